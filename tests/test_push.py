@@ -136,5 +136,5 @@ def test_xfrc_matches_point_force_at_site(stand, dz):
     np.testing.assert_allclose(d2.qfrc_smooth - base, qfrc_ref, rtol=1e-9, atol=1e-9)
 
     # (b) MJX's accumulation (what the batched rollout uses) agrees too.
-    qfrc_mjx = np.asarray(mjx._src.support.xfrc_accumulate(mx, dxp))
+    qfrc_mjx = np.asarray(mjx.xfrc_accumulate(mx, dxp))
     np.testing.assert_allclose(qfrc_mjx, qfrc_ref, rtol=1e-9, atol=1e-9)
