@@ -1,0 +1,430 @@
+"""Validated run configuration (``cam-push simulate CONFIG.yaml --out DIR``).
+
+Schema (YAML; every key optional, defaults are those of the dataclasses below)::
+
+    name: exp                # str, non-empty
+    support: double          # double | single_right
+    horizon_s: 3.0           # > 0, simulated time (s)
+    push:                    # cam_push.push.PushParams (same field names)
+      start_s: 1.0           # >= 0
+      impulse_Ns: 18.0       # >= 0
+      direction_deg: 0.0     # any finite number (0 = +x = push from behind, 90 = +y)
+      duration_s: 0.1        # > 0
+      height_offset_m: 0.0   # in [-0.3, 0.3], along world z from hip height
+    controller:
+      cam_enabled: false     # true needs the CAM hip strategy (not available yet)
+      alpha: 0.9             # in [0, 1], eq. (23); a number (all axes) or {x: .., y: .., z: ..}
+      beta: 0.4              # in (0, 1], eq. (27); same forms
+      mu: 0.5                # in (0, 2], friction coefficient of the wrench distribution QP
+    seed: 0                  # integer >= 0
+
+Bad input raises ``ConfigError``, whose message is one line naming the dotted field, the bad value
+and what is allowed, e.g. ``push.impulse_Ns: must be a number >= 0, got -3``.
+
+The validation is declarative: each dataclass field carries a ``Spec`` (``Number``,
+``Integer``, ``Boolean``, ``Choice``, ``Text``, ``PerAxis``, ``Section``) in its metadata, and
+``parse_section`` walks a mapping against a dataclass. Later configurations (sweeps, regions,
+tuning) add their own ``Spec`` kinds (e.g. leaves that are lists or ranges) on the same machinery.
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+import math
+import os
+from collections.abc import Mapping
+from typing import Any, ClassVar
+
+import yaml
+
+__all__ = [
+    "AXES",
+    "Boolean",
+    "Choice",
+    "ConfigError",
+    "ControllerConfig",
+    "Integer",
+    "Number",
+    "PerAxis",
+    "PushConfig",
+    "Section",
+    "SimConfig",
+    "Spec",
+    "Text",
+    "load_config",
+    "option",
+    "parse_section",
+    "section",
+    "to_dict",
+]
+
+AXES = ("x", "y", "z")
+
+
+class ConfigError(Exception):
+    """A configuration error; ``str(e)`` is one line: ``<dotted.field>: <what is wrong>``.
+
+    Attributes:
+        field: dotted path of the offending field ("" for file-level problems).
+        message: what is wrong and what is allowed.
+    """
+
+    def __init__(self, field: str, message: str):
+        self.field = field
+        # One line, whatever the message came from (e.g. multi-line YAML parser errors).
+        self.message = " ".join(str(message).split())
+        super().__init__(f"{field}: {self.message}" if field else self.message)
+
+
+def _show(value: Any) -> str:
+    """A value as the user wrote it, short and on one line (YAML spelling for bools/None)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if value is None:
+        return "null (nothing)"
+    text = " ".join(repr(value).split())
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _kind(value: Any) -> str:
+    if value is None:
+        return "nothing (null)"
+    names = {bool: "a boolean", str: "a string", list: "a list", dict: "a mapping"}
+    for t, n in names.items():
+        if isinstance(value, t):
+            return n
+    return type(value).__name__
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+# --------------------------------------------------------------------------------------------
+# Field specs
+
+
+class Spec(abc.ABC):
+    """How one configuration value is checked and converted.
+
+    ``parse(value, path, default)`` returns the converted value or raises ``ConfigError`` with
+    ``path`` (dotted). ``default`` is the field's default (some specs fill partial input).
+    ``unavailable`` maps a valid value to a reason it cannot be used yet.
+    """
+
+    unavailable: ClassVar[Mapping[Any, str]] = {}
+
+    @abc.abstractmethod
+    def parse(self, value: Any, path: str, default: Any) -> Any:
+        """The checked, converted value (raises ``ConfigError`` naming ``path``)."""
+
+    @abc.abstractmethod
+    def describe(self) -> str:
+        """What is allowed, as it reads after 'must be'."""
+
+    def fail(self, path: str, value: Any, hint: str = "") -> ConfigError:
+        got = _show(value)
+        if hint:
+            got = f"{got} ({hint})"
+        return ConfigError(path, f"must be {self.describe()}, got {got}")
+
+
+def _fmt(x: float) -> str:
+    return f"{x:g}"
+
+
+@dataclasses.dataclass(frozen=True)
+class Number(Spec):
+    """A finite real number (int or float, never bool) in an optional interval; gives float."""
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+
+    def describe(self) -> str:
+        return f"a number{self._range()}"
+
+    def _range(self) -> str:
+        if self.lo is not None and self.hi is not None:
+            left = "(" if self.lo_open else "["
+            right = ")" if self.hi_open else "]"
+            return f" in {left}{_fmt(self.lo)}, {_fmt(self.hi)}{right}"
+        if self.lo is not None:
+            return f" {'>' if self.lo_open else '>='} {_fmt(self.lo)}"
+        if self.hi is not None:
+            return f" {'<' if self.hi_open else '<='} {_fmt(self.hi)}"
+        return ""
+
+    def _in_range(self, x: float) -> bool:
+        if self.lo is not None and (x <= self.lo if self.lo_open else x < self.lo):
+            return False
+        return not (self.hi is not None and (x >= self.hi if self.hi_open else x > self.hi))
+
+    def _check_type(self, value: Any, path: str) -> None:
+        # bool is an int subclass in Python: `impulse_Ns: true` must not read as 1.
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            hint = _kind(value)
+            if isinstance(value, str):
+                try:
+                    float(value)
+                    # PyYAML (YAML 1.1) reads 1e3 as a string; say how to write the number.
+                    hint += "; YAML reads exponents without a dot as text, write e.g. 1.0e3"
+                except ValueError:
+                    pass
+            raise self.fail(path, value, hint)
+
+    def parse(self, value: Any, path: str, default: Any) -> float:
+        self._check_type(value, path)
+        x = float(value)
+        if not math.isfinite(x) or not self._in_range(x):
+            raise self.fail(path, value)
+        return x
+
+
+@dataclasses.dataclass(frozen=True)
+class Integer(Number):
+    """An integer (never bool, never float) in an optional interval; gives int."""
+
+    def describe(self) -> str:
+        return f"an integer{self._range()}"
+
+    def parse(self, value: Any, path: str, default: Any) -> int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.fail(path, value, _kind(value) if not isinstance(value, float) else "")
+        if not self._in_range(value):
+            raise self.fail(path, value)
+        return int(value)
+
+
+@dataclasses.dataclass(frozen=True)
+class Boolean(Spec):
+    """true or false (YAML booleans only; 0/1 and strings are rejected)."""
+
+    unavailable: Mapping[Any, str] = dataclasses.field(default_factory=dict)
+
+    def describe(self) -> str:
+        return "true or false"
+
+    def parse(self, value: Any, path: str, default: Any) -> bool:
+        if not isinstance(value, bool):
+            raise self.fail(path, value)
+        return value
+
+
+@dataclasses.dataclass(frozen=True)
+class Choice(Spec):
+    """One of a fixed set of strings."""
+
+    choices: tuple[str, ...] = ()
+
+    def describe(self) -> str:
+        return "one of " + " | ".join(self.choices)
+
+    def parse(self, value: Any, path: str, default: Any) -> str:
+        if not isinstance(value, str) or value not in self.choices:
+            raise self.fail(path, value)
+        return value
+
+
+@dataclasses.dataclass(frozen=True)
+class Text(Spec):
+    """A non-empty string."""
+
+    def describe(self) -> str:
+        return "a non-empty string"
+
+    def parse(self, value: Any, path: str, default: Any) -> str:
+        if not isinstance(value, str) or not value.strip():
+            raise self.fail(path, value)
+        return value
+
+
+@dataclasses.dataclass(frozen=True)
+class PerAxis(Spec):
+    """A per-axis (x, y, z) value: one number for all axes, or a mapping {x:, y:, z:}.
+
+    Gives a 3-tuple of floats. In the mapping form, missing axes keep the field's default.
+    """
+
+    inner: Number = Number()
+
+    def describe(self) -> str:
+        return f"{self.inner.describe()} or a mapping {{x: .., y: .., z: ..}} of such numbers"
+
+    def parse(self, value: Any, path: str, default: Any) -> tuple[float, float, float]:
+        if isinstance(value, Mapping):
+            unknown = [k for k in value if k not in AXES]
+            if unknown:
+                raise ConfigError(
+                    _join(path, str(unknown[0])), f"unknown key (allowed: {', '.join(AXES)})"
+                )
+            return tuple(
+                self.inner.parse(value[a], _join(path, a), None) if a in value else float(d)
+                for a, d in zip(AXES, default, strict=True)
+            )
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise self.fail(path, value, _kind(value))
+        x = self.inner.parse(value, path, None)
+        return (x, x, x)
+
+
+@dataclasses.dataclass(frozen=True)
+class Section(Spec):
+    """A nested mapping described by a dataclass whose fields carry specs (see ``option``)."""
+
+    cls: type = object
+
+    def describe(self) -> str:
+        return "a mapping"
+
+    def parse(self, value: Any, path: str, default: Any) -> Any:
+        return parse_section(self.cls, value, path)
+
+
+def option(default: Any, spec: Spec, doc: str = "") -> Any:
+    """A dataclass field with an immutable default and its ``Spec`` (and a one-line doc)."""
+    return dataclasses.field(default=default, metadata={"spec": spec, "doc": doc})
+
+
+def section(cls: type, doc: str = "") -> dict:
+    """Field metadata of a nested section; use with ``dataclasses.field(default_factory=cls)``."""
+    return {"spec": Section(cls), "doc": doc}
+
+
+def parse_section(cls: type, value: Any, path: str = "") -> Any:
+    """Build dataclass ``cls`` from mapping ``value``, checking every key against its spec.
+
+    Unknown keys are errors (they are usually typos); missing keys take the dataclass defaults.
+    """
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    if value is None and path:
+        value = {}  # `push:` with every entry commented out: all defaults
+    if not isinstance(value, Mapping):
+        what = "must be a mapping of settings" if path else "top level must be a mapping"
+        raise ConfigError(path, f"{what}, got {_kind(value)}")
+    for key in value:
+        if key not in fields:
+            raise ConfigError(_join(path, str(key)), f"unknown key (allowed: {', '.join(fields)})")
+    kwargs = {}
+    for name, f in fields.items():
+        if name not in value:
+            continue
+        spec: Spec = f.metadata["spec"]
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        sub = _join(path, name)
+        parsed = spec.parse(value[name], sub, default)
+        reason = spec.unavailable.get(parsed) if isinstance(parsed, bool | str) else None
+        if reason:
+            raise ConfigError(sub, f"{_show(parsed)} {reason}")
+        kwargs[name] = parsed
+    return cls(**kwargs)
+
+
+# --------------------------------------------------------------------------------------------
+# The simulate configuration
+
+
+@dataclasses.dataclass(frozen=True)
+class PushConfig:
+    """The push (``cam_push.push``; the field names are those of ``PushParams``)."""
+
+    start_s: float = option(1.0, Number(lo=0.0), "s, start time t0")
+    impulse_Ns: float = option(18.0, Number(lo=0.0), "N s, impulse I")
+    direction_deg: float = option(0.0, Number(), "deg, 0 = +x (from behind), 90 = +y")
+    duration_s: float = option(0.1, Number(lo=0.0, lo_open=True), "s, half-sine duration T")
+    height_offset_m: float = option(
+        0.0, Number(lo=-0.3, hi=0.3), "m, along world z from hip height"
+    )
+
+
+_CAM_NOT_YET = "needs the CAM hip strategy, not available yet"
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerConfig:
+    """Controller parameters; ``alpha``/``beta`` per axis (x, y, z) of the virtual stance foot.
+
+    alpha: eq. (23), tau_thres = alpha tau_min/max (hip strategy activation threshold).
+    beta: eq. (27), ldot_max = beta max |ldot_ref| (speed of the CAM reduction phase).
+    mu: Coulomb friction coefficient of the wrench distribution QP (Sec. II-B, after eq. (8)).
+    """
+
+    cam_enabled: bool = option(
+        False, Boolean(unavailable={True: _CAM_NOT_YET}), "CAM-based hip strategy on/off"
+    )
+    alpha: tuple[float, float, float] = option(
+        (0.9, 0.9, 0.9), PerAxis(Number(lo=0.0, hi=1.0)), "eq. (23), per axis"
+    )
+    beta: tuple[float, float, float] = option(
+        (0.4, 0.4, 0.4), PerAxis(Number(lo=0.0, hi=1.0, lo_open=True)), "eq. (27), per axis"
+    )
+    mu: float = option(0.5, Number(lo=0.0, hi=2.0, lo_open=True), "friction coefficient")
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """One simulation run (``cam-push simulate``)."""
+
+    name: str = option("exp", Text(), "run name")
+    support: str = option("double", Choice(("double", "single_right")), "support phase")
+    horizon_s: float = option(3.0, Number(lo=0.0, lo_open=True), "s, simulated time")
+    push: PushConfig = dataclasses.field(
+        default_factory=PushConfig, metadata=section(PushConfig, "the push")
+    )
+    controller: ControllerConfig = dataclasses.field(
+        default_factory=ControllerConfig,
+        metadata=section(ControllerConfig, "controller parameters"),
+    )
+    seed: int = option(0, Integer(lo=0), "random seed")
+
+
+def _read_yaml(path: str | os.PathLike) -> Any:
+    try:
+        with open(path, encoding="utf-8") as fh:
+            text = fh.read()
+    except FileNotFoundError:
+        raise ConfigError("", f"config file not found: {os.fspath(path)}") from None
+    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as e:
+        raise ConfigError("", f"cannot read config file {os.fspath(path)}: {e}") from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(e, "problem", None) or str(e)
+        raise ConfigError("", f"{os.fspath(path)}: YAML syntax error{where}: {problem}") from None
+
+
+def load_config(source: str | os.PathLike | Mapping) -> SimConfig:
+    """Load and validate a simulate configuration from a YAML file path or a mapping.
+
+    Raises:
+        ConfigError: one line naming the field, the bad value and what is allowed (or the file
+            problem: missing, unreadable, YAML syntax, top level not a mapping).
+    """
+    if not isinstance(source, str | os.PathLike):
+        return parse_section(SimConfig, source)  # a mapping (anything else: top-level error)
+    data = _read_yaml(source)
+    if not isinstance(data, Mapping):
+        got = "an empty file" if data is None else _kind(data)
+        raise ConfigError("", f"{os.fspath(source)}: top level must be a mapping, got {got}")
+    return parse_section(SimConfig, data)
+
+
+def to_dict(cfg: Any) -> dict:
+    """The resolved configuration as plain JSON-serializable data (accepted by ``load_config``).
+
+    Per-axis values are written as {x: .., y: .., z: ..}.
+    """
+    out = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            out[f.name] = to_dict(v)
+        elif isinstance(f.metadata.get("spec"), PerAxis):
+            out[f.name] = dict(zip(AXES, v, strict=True))
+        else:
+            out[f.name] = v
+    return out

@@ -1,0 +1,235 @@
+"""The run configuration: defaults, per-axis gains, and one-line errors naming the field."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+import yaml
+
+from cam_push import config
+from cam_push.config import ConfigError, load_config
+
+PAPER_EXPERIMENT_1 = """\
+name: paper_push_1
+support: double
+horizon_s: 4.0
+push:
+  start_s: 1.0
+  impulse_Ns: 18.0
+  direction_deg: 0.0
+  duration_s: 0.435
+controller:
+  alpha: {x: 0.9, y: 0.9}
+  beta: 0.4
+  mu: 0.7
+seed: 3
+"""
+
+
+def _error(source) -> str:
+    with pytest.raises(ConfigError) as info:
+        load_config(source)
+    msg = str(info.value)
+    assert "\n" not in msg and msg.strip() == msg and msg
+    return msg
+
+
+def test_defaults_from_the_dataclasses():
+    cfg = load_config({})
+    assert cfg == config.SimConfig()
+    assert cfg.name == "exp" and cfg.support == "double" and cfg.horizon_s == 3.0
+    assert cfg.push == config.PushConfig(1.0, 18.0, 0.0, 0.1, 0.0)
+    assert cfg.controller.cam_enabled is False
+    assert cfg.controller.alpha == (0.9, 0.9, 0.9)
+    assert cfg.controller.beta == (0.4, 0.4, 0.4)
+    assert cfg.controller.mu == 0.5
+    assert cfg.seed == 0
+    # Partial sections keep the defaults of the keys they omit; an empty section is all defaults.
+    assert load_config({"push": {"impulse_Ns": 12}}).push.duration_s == 0.1
+    assert load_config({"push": None}).push == config.PushConfig()
+
+
+def test_yaml_file_and_round_trip(tmp_path):
+    path = tmp_path / "exp1.yaml"
+    path.write_text(PAPER_EXPERIMENT_1)
+    cfg = load_config(path)
+    assert cfg.name == "paper_push_1" and cfg.seed == 3 and cfg.horizon_s == 4.0
+    assert cfg.push.duration_s == 0.435 and cfg.push.height_offset_m == 0.0
+    assert cfg.controller.alpha == (0.9, 0.9, 0.9)  # z from the default
+    assert cfg.controller.mu == 0.7
+    assert isinstance(cfg.push.impulse_Ns, float) and isinstance(cfg.seed, int)
+    d = config.to_dict(cfg)
+    assert json.loads(json.dumps(d)) == d  # JSON-serializable as it stands
+    assert load_config(d) == cfg  # and a valid config again
+    assert load_config(str(path)) == cfg
+    hash(cfg)  # frozen and hashable (usable as a jit static argument)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.seed = 4
+
+
+def test_per_axis_gains():
+    c = load_config({"controller": {"alpha": 0.7, "beta": {"x": 0.3, "y": 0.5, "z": 1.0}}})
+    assert c.controller.alpha == (0.7, 0.7, 0.7)
+    assert c.controller.beta == (0.3, 0.5, 1.0)
+    c = load_config({"controller": {"alpha": {"y": 0.8}}})
+    assert c.controller.alpha == (0.9, 0.8, 0.9)
+    assert config.to_dict(c)["controller"]["alpha"] == {"x": 0.9, "y": 0.8, "z": 0.9}
+    # Integers are numbers: 1 is a valid alpha and comes back as a float.
+    assert load_config({"controller": {"alpha": 1}}).controller.alpha == (1.0, 1.0, 1.0)
+
+
+@pytest.mark.parametrize(
+    ("data", "expected"),
+    [
+        ({"push": {"impulse_Ns": -3}}, "push.impulse_Ns: must be a number >= 0, got -3"),
+        (
+            {"controller": {"alpha": {"x": 1.5}}},
+            "controller.alpha.x: must be a number in [0, 1], got 1.5",
+        ),
+        ({"controller": {"alpha": 1.5}}, "controller.alpha: must be a number in [0, 1], got 1.5"),
+        ({"controller": {"beta": 0}}, "controller.beta: must be a number in (0, 1], got 0"),
+        (
+            {"controller": {"beta": {"z": 0.0}}},
+            "controller.beta.z: must be a number in (0, 1], got 0.0",
+        ),
+        ({"controller": {"mu": 2.5}}, "controller.mu: must be a number in (0, 2], got 2.5"),
+        ({"push": {"duration_s": 0}}, "push.duration_s: must be a number > 0, got 0"),
+        ({"push": {"start_s": -0.1}}, "push.start_s: must be a number >= 0, got -0.1"),
+        (
+            {"push": {"height_offset_m": 0.31}},
+            "push.height_offset_m: must be a number in [-0.3, 0.3], got 0.31",
+        ),
+        (
+            {"push": {"direction_deg": float("nan")}},
+            "push.direction_deg: must be a number, got nan",
+        ),
+        ({"horizon_s": 0.0}, "horizon_s: must be a number > 0, got 0.0"),
+        ({"seed": -1}, "seed: must be an integer >= 0, got -1"),
+        ({"seed": 1.5}, "seed: must be an integer >= 0, got 1.5"),
+        (
+            {"support": "single_left"},
+            "support: must be one of double | single_right, got 'single_left'",
+        ),
+        ({"name": ""}, "name: must be a non-empty string, got ''"),
+    ],
+)
+def test_range_errors(data, expected):
+    assert _error(data) == expected
+
+
+@pytest.mark.parametrize(
+    ("data", "field", "got"),
+    [
+        ({"push": {"impulse_Ns": "18"}}, "push.impulse_Ns", "got '18' (a string"),
+        ({"push": {"impulse_Ns": "lots"}}, "push.impulse_Ns", "got 'lots' (a string)"),
+        ({"push": {"impulse_Ns": True}}, "push.impulse_Ns", "got true (a boolean)"),
+        ({"horizon_s": False}, "horizon_s", "got false (a boolean)"),
+        ({"seed": True}, "seed", "got true (a boolean)"),
+        ({"controller": {"alpha": True}}, "controller.alpha", "got true (a boolean)"),
+        ({"controller": {"alpha": {"x": "0.9"}}}, "controller.alpha.x", "got '0.9' (a string"),
+        ({"controller": {"alpha": [0.9, 0.9]}}, "controller.alpha", "got [0.9, 0.9] (a list)"),
+        ({"controller": {"cam_enabled": 1}}, "controller.cam_enabled", "true or false, got 1"),
+        ({"controller": {"cam_enabled": "no"}}, "controller.cam_enabled", "got 'no'"),
+        ({"push": {"impulse_Ns": None}}, "push.impulse_Ns", "got null"),
+        ({"name": 7}, "name", "got 7"),
+    ],
+)
+def test_type_errors(data, field, got):
+    msg = _error(data)
+    assert msg.startswith(f"{field}: must be ")
+    assert got in msg
+
+
+def test_yaml_exponent_hint():
+    # PyYAML reads 1e3 (no dot) as a string; the message says how to write the number.
+    msg = _error(yaml.safe_load("push: {impulse_Ns: 1e3}"))
+    assert msg.startswith("push.impulse_Ns: must be a number >= 0, got '1e3' (a string;")
+    assert "1.0e3" in msg
+
+
+@pytest.mark.parametrize(
+    ("data", "expected"),
+    [
+        (
+            {"push": {"impuls": 18}},
+            "push.impuls: unknown key (allowed: start_s, impulse_Ns, direction_deg, duration_s, "
+            "height_offset_m)",
+        ),
+        (
+            {"horizon": 3},
+            "horizon: unknown key (allowed: name, support, horizon_s, push, controller, seed)",
+        ),
+        (
+            {"controller": {"alpha": {"w": 0.5}}},
+            "controller.alpha.w: unknown key (allowed: x, y, z)",
+        ),
+        (
+            {"controller": {"gain": 1}},
+            "controller.gain: unknown key (allowed: cam_enabled, alpha, beta, mu)",
+        ),
+        ({"push": [18.0]}, "push: must be a mapping of settings, got a list"),
+        ({"controller": 3}, "controller: must be a mapping of settings, got int"),
+    ],
+)
+def test_unknown_keys_and_bad_sections(data, expected):
+    assert _error(data) == expected
+
+
+def test_cam_enabled_is_not_available_yet():
+    msg = _error({"controller": {"cam_enabled": True}})
+    assert msg == "controller.cam_enabled: true needs the CAM hip strategy, not available yet"
+    assert load_config({"controller": {"cam_enabled": False}}).controller.cam_enabled is False
+
+
+def test_file_errors(tmp_path):
+    missing = tmp_path / "nope.yaml"
+    assert _error(missing) == f"config file not found: {missing}"
+
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("push:\n  impulse_Ns: [1, 2\n  duration_s: 0.1\n")
+    msg = _error(broken)
+    assert msg.startswith(f"{broken}: YAML syntax error at line ")
+
+    tabs = tmp_path / "tabs.yaml"
+    tabs.write_text("push:\n\timpulse_Ns: 1\n")
+    assert "YAML syntax error" in _error(tabs)
+
+    listy = tmp_path / "list.yaml"
+    listy.write_text("- name: exp\n- seed: 1\n")
+    assert _error(listy) == f"{listy}: top level must be a mapping, got a list"
+
+    scalar = tmp_path / "scalar.yaml"
+    scalar.write_text("just text\n")
+    assert _error(scalar) == f"{scalar}: top level must be a mapping, got a string"
+
+    empty = tmp_path / "empty.yaml"
+    empty.write_text("# nothing here\n")
+    assert _error(empty) == f"{empty}: top level must be a mapping, got an empty file"
+
+    assert _error(tmp_path).startswith(f"cannot read config file {tmp_path}")
+
+    assert _error([1, 2]) == "top level must be a mapping, got a list"
+
+
+def test_error_carries_field():
+    with pytest.raises(ConfigError) as info:
+        load_config({"controller": {"beta": {"y": 2}}})
+    assert info.value.field == "controller.beta.y"
+    assert "(0, 1]" in info.value.message
+
+
+def test_spec_machinery_is_reusable():
+    """A new section built from the same specs validates the same way (what sweeps build on)."""
+
+    @dataclasses.dataclass(frozen=True)
+    class Grid:
+        num: int = config.option(5, config.Integer(lo=1))
+        gain: tuple = config.option((1.0, 1.0, 1.0), config.PerAxis(config.Number(lo=0.0)))
+
+    assert config.parse_section(Grid, {"num": 3, "gain": {"z": 2}}, "sweep") == Grid(
+        3, (1.0, 1.0, 2.0)
+    )
+    with pytest.raises(ConfigError, match=r"^sweep\.num: must be an integer >= 1, got 0$"):
+        config.parse_section(Grid, {"num": 0}, "sweep")
