@@ -65,6 +65,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 from mujoco import mjx
 
@@ -229,8 +230,6 @@ def metric_ids(m) -> MetricIds:
     Works under ``jit``: the name tables and ``body_parentid`` of an ``mjx.Model`` are static
     numpy metadata, so this runs at trace time only.
     """
-    import mujoco  # local: only the enum is needed
-
     body = mjx.name2id(m, mujoco.mjtObj.mjOBJ_BODY, toro.BASE_BODY)
     soles = tuple(mjx.name2id(m, mujoco.mjtObj.mjOBJ_SITE, s) for s in toro.SOLE_SITES)
     head = mjx.name2id(m, mujoco.mjtObj.mjOBJ_SITE, toro.HEAD_SITE)
@@ -345,7 +344,8 @@ def init(mx, dx, support: str) -> MetricsState:
         support: static, ``"double"`` or ``"single_right"``: which soles are stance.
 
     The initial configuration counts as the first sample: the extremes start at its values, so
-    a rollout that starts fallen is reported as fallen (at ``start_s``).
+    a rollout that starts fallen is reported as fallen (``fall_time_s`` = the time of the first
+    ``update``, or ``start_s`` if there was none).
     """
     if support not in SUPPORTS:
         raise ValueError(f"support must be one of {SUPPORTS}, got {support!r}")

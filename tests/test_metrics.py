@@ -228,7 +228,7 @@ def test_soft_margin_sign_exact_and_bounded():
     s = rng.normal(0.3, 0.5, size=(4000, 5))
     s[:100] = np.abs(s[:100]) + 1e-9  # all positive ...
     s[:50, 2] = 0.0  # ... but for one exact zero: not recovered, margin exactly 0
-    g = np.asarray(jax.vmap(lambda x: metrics.soft_margin(x, tau))(s))
+    g = np.asarray(jax.jit(jax.vmap(lambda x: metrics.soft_margin(x, tau)))(s))
     hard = s.min(axis=1)
     np.testing.assert_array_equal(g > 0, np.all(s > 0, axis=1))
     assert np.all(g <= hard + 1e-12)
@@ -267,6 +267,27 @@ def test_single_support_ignores_swing_foot(model):
     assert float(verdicts["double"].fall_time_s) == pytest.approx(0.2)
     with pytest.raises(ValueError, match="support"):
         metrics.init(mx, dx, "single_left")
+
+
+def test_vmap_over_a_batch_of_rollouts(model, stand):
+    """update/finalize batch over rollouts (leading axis on data and state), model shared."""
+    _, mx = model
+    d, dx, state = stand
+    dz = jnp.array([0.0, -0.2, -0.5])  # pelvis at 1.13, 0.93, 0.63 m
+    states = jax.tree.map(lambda x: jnp.broadcast_to(x, (3, *jnp.shape(x))), state)
+
+    @jax.jit
+    def run(states, dz):
+        def one(s, z):
+            s = metrics.update(CRIT, s, mx, dx.replace(xpos=dx.xpos.at[1, 2].add(z)), 0.3)
+            return metrics.finalize(CRIT, s, dx, d.subtree_com[0, :2])
+
+        return jax.vmap(one)(states, dz)
+
+    out = run(states, dz)
+    np.testing.assert_array_equal(np.asarray(out.status), [0, 0, metrics.STATUS_FELL])
+    np.testing.assert_array_equal(np.asarray(out.fall_time_s), [np.inf, np.inf, 0.3])
+    assert float(out.margin[0]) > float(out.margin[1]) > 0 > float(out.margin[2])
 
 
 def test_sole_tilt_angle(stand):

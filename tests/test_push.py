@@ -112,7 +112,7 @@ def test_xfrc_matches_point_force_at_site(stand, dz):
         18.0, direction_deg=30.0, duration_s=0.1, start_s=0.0, height_offset_m=dz
     )
     dx = dx.replace(time=jnp.asarray(0.03))
-    dxp = push.apply_push(mx, dx, p, ids.body, ids.site)
+    dxp = jax.jit(push.apply_push, static_argnums=(3, 4))(mx, dx, p, ids.body, ids.site)
     xfrc = np.asarray(dxp.xfrc_applied)
     assert xfrc.shape == (m.nbody, 6)
     assert np.all(np.delete(xfrc, ids.body, axis=0) == 0.0)
@@ -136,5 +136,5 @@ def test_xfrc_matches_point_force_at_site(stand, dz):
     np.testing.assert_allclose(d2.qfrc_smooth - base, qfrc_ref, rtol=1e-9, atol=1e-9)
 
     # (b) MJX's accumulation (what the batched rollout uses) agrees too.
-    qfrc_mjx = np.asarray(mjx.xfrc_accumulate(mx, dxp))
+    qfrc_mjx = np.asarray(jax.jit(mjx.xfrc_accumulate)(mx, dxp))
     np.testing.assert_allclose(qfrc_mjx, qfrc_ref, rtol=1e-9, atol=1e-9)
