@@ -1,0 +1,368 @@
+"""QP solver benchmark (``cam-push bench qp``; ``python benchmarks/qp_bench.py``).
+
+Throughput (QPs per second) of :func:`cam_push.qp.solve_qp` under ``jit(vmap)`` for several batch
+sizes, of jaxopt's ``BoxOSQP`` on the same device at the same tolerance, and of qpsolvers' CPU
+solvers (daqp, osqp, proxqp, quadprog) looping over the same problems; accuracy of each vs
+quadprog. Also home of the random-QP generator the tests use.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+DEFAULT_BATCHES = (1, 256, 4096, 16384)
+DEFAULT_SIZES = ((12, 24), (15, 30))
+
+
+# ---------------------------------------------------------------------------------------------
+# Problems and references
+# ---------------------------------------------------------------------------------------------
+
+
+def random_feasible_qp(
+    rng: np.random.Generator,
+    n: int,
+    m: int,
+    *,
+    n_eq: int | None = None,
+    frac_one_sided: float = 0.3,
+    cond: float = 1e3,
+):
+    """Random strictly convex, feasible QP in OSQP form (float64 numpy).
+
+    P has eigenvalues log-uniform in [1/cond, 1] * 10 (condition number up to ``cond``); A is
+    Gaussian; bounds are built around a random feasible point: ``n_eq`` equality rows (default
+    random in [1, n // 3]), then two-sided rows, a fraction ``frac_one_sided`` of them one-sided.
+
+    Returns ``P: (n, n), q: (n,), A: (m, n), l: (m,), u: (m,)``.
+    """
+    Q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+    lam = 10.0 * 10.0 ** rng.uniform(-np.log10(cond), 0.0, n)
+    P = (Q * lam) @ Q.T
+    P = 0.5 * (P + P.T)
+    q = 10.0 * rng.standard_normal(n)
+    A = rng.standard_normal((m, n))
+    x0 = rng.standard_normal(n)
+    Ax0 = A @ x0
+    if n_eq is None:
+        n_eq = int(rng.integers(1, max(2, n // 3) + 1))
+    n_eq = min(n_eq, m, n - 1)
+    slack_l = rng.uniform(0.05, 1.0, m)
+    slack_u = rng.uniform(0.05, 1.0, m)
+    l = Ax0 - slack_l
+    u = Ax0 + slack_u
+    l[:n_eq] = u[:n_eq] = Ax0[:n_eq]
+    one = rng.uniform(size=m) < frac_one_sided
+    one[:n_eq] = False
+    side = rng.uniform(size=m) < 0.5
+    l[one & side] = -np.inf
+    u[one & ~side] = np.inf
+    return P, q, A, l, u
+
+
+def random_qp_batch(seed: int, count: int, n: int, m: int, **kw):
+    """``count`` problems of shape (n, m) stacked on a leading axis."""
+    rng = np.random.default_rng(seed)
+    probs = [random_feasible_qp(rng, n, m, **kw) for _ in range(count)]
+    return tuple(np.stack(v) for v in zip(*probs, strict=True))
+
+
+def to_qpsolvers(P, q, A, l, u):
+    """l <= Ax <= u  ->  qpsolvers' (P, q, G, h, A_eq, b_eq) with G x <= h, A_eq x = b_eq."""
+    P, q, A, l, u = (np.asarray(v, dtype=np.float64) for v in (P, q, A, l, u))
+    fl, fu = np.isfinite(l), np.isfinite(u)
+    eq = fl & fu & (np.abs(u - l) <= 1e-12 * np.maximum(1.0, np.abs(l)))
+    up = fu & ~eq
+    lo = fl & ~eq
+    G = np.concatenate([A[up], -A[lo]])
+    h = np.concatenate([u[up], -l[lo]])
+    A_eq, b_eq = A[eq], l[eq]
+    return (
+        P,
+        q,
+        G if len(h) else None,
+        h if len(h) else None,
+        A_eq if len(b_eq) else None,
+        b_eq if len(b_eq) else None,
+    )
+
+
+def reference_solve(P, q, A, l, u, solver: str = "quadprog", **kw):
+    """Solve one problem with qpsolvers (returns x or None if the solver failed)."""
+    import qpsolvers
+
+    Pn, qn, G, h, A_eq, b_eq = to_qpsolvers(P, q, A, l, u)
+    if solver in ("osqp", "proxqp"):
+        kw = {"eps_abs": 1e-9, "eps_rel": 1e-9, **kw}
+        if solver == "osqp":
+            kw = {"max_iter": 100000, "polish": True, **kw}
+    return qpsolvers.solve_qp(Pn, qn, G, h, A_eq, b_eq, solver=solver, **kw)
+
+
+def rel_error(x, x_ref):
+    """|x - x_ref|_inf / (1 + |x_ref|_inf) (the acceptance metric)."""
+    x, x_ref = np.asarray(x, np.float64), np.asarray(x_ref, np.float64)
+    return float(np.max(np.abs(x - x_ref)) / (1.0 + np.max(np.abs(x_ref))))
+
+
+# ---------------------------------------------------------------------------------------------
+# Benchmark
+# ---------------------------------------------------------------------------------------------
+
+
+def _time(fn: Callable[[], object], reps: int, budget_s: float) -> float:
+    """Median wall time of ``fn`` (already compiled) over up to ``reps`` runs within a budget."""
+    times = []
+    t_end = time.perf_counter() + budget_s
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+        if time.perf_counter() > t_end:
+            break
+    return float(np.median(times))
+
+
+def _acc_stats(errs: Sequence[float]) -> dict:
+    e = np.asarray(errs, np.float64)
+    if e.size == 0:
+        return {}
+    return {
+        "median": float(np.median(e)),
+        "p99": float(np.quantile(e, 0.99)),
+        "max": float(np.max(e)),
+        "pass_1e-4": float(np.mean(e <= 1e-4)),
+        "count": int(e.size),
+    }
+
+
+def _tile(arrs, B):
+    N = arrs[0].shape[0]
+    idx = np.arange(B) % N
+    return tuple(a[idx] for a in arrs)
+
+
+def _bench_ours(probs, batches, dtype, refs, reps, budget, log, **options):
+    import jax
+    import jax.numpy as jnp
+
+    from cam_push.qp import solve_qp
+
+    f = jax.jit(jax.vmap(lambda P, q, A, l, u: solve_qp(P, q, A, l, u, **options)))
+    out = []
+    for B in batches:
+        args = tuple(jnp.asarray(a, dtype) for a in _tile(probs, B))
+        t0 = time.perf_counter()
+        sol = jax.block_until_ready(f(*args))
+        t_first = time.perf_counter() - t0
+        t = _time(lambda args=args: jax.block_until_ready(f(*args)), reps, budget)
+        x = np.asarray(sol.x, np.float64)
+        k = min(B, len(refs))
+        errs = [rel_error(x[i], refs[i]) for i in range(k) if refs[i] is not None]
+        row = {
+            "solver": "cam_push.solve_qp",
+            "dtype": str(jnp.dtype(dtype)),
+            "batch": B,
+            "seconds_per_batch": t,
+            "qps_per_s": B / t,
+            "us_per_qp": 1e6 * t / B,
+            "first_call_s": t_first,
+            "iterations_mean": float(np.mean(np.asarray(sol.iterations))),
+            "iterations_max": int(np.max(np.asarray(sol.iterations))),
+            "solved_fraction": float(np.mean(np.asarray(sol.status) == 0)),
+            "accuracy": _acc_stats(errs),
+        }
+        log(row)
+        out.append(row)
+    return out
+
+
+def _bench_jaxopt(probs, batches, dtype, refs, reps, budget, log, tol, max_seconds):
+    import jax
+    import jax.numpy as jnp
+
+    try:
+        from jaxopt import BoxOSQP
+    except ImportError:
+        log({"solver": "jaxopt.BoxOSQP", "skipped": "jaxopt not installed"})
+        return []
+    out = []
+    for eq_qp_solve in ("lu", "cg"):
+        solver = BoxOSQP(tol=tol, maxiter=4000, eq_qp_solve=eq_qp_solve, jit=True)
+
+        def one(P, q, A, l, u, solver=solver):
+            return solver.run(
+                params_obj=(P, q), params_eq=A, params_ineq=(jnp.maximum(l, -1e20), u)
+            ).params.primal[0]
+
+        f = jax.jit(jax.vmap(one))
+        for B in batches:
+            args = tuple(jnp.asarray(a, dtype) for a in _tile(probs, B))
+            t0 = time.perf_counter()
+            x = jax.block_until_ready(f(*args))
+            t_first = time.perf_counter() - t0
+            t = _time(lambda args=args, f=f: jax.block_until_ready(f(*args)), reps, budget)
+            x = np.asarray(x, np.float64)
+            k = min(B, len(refs))
+            errs = [rel_error(x[i], refs[i]) for i in range(k) if refs[i] is not None]
+            row = {
+                "solver": f"jaxopt.BoxOSQP(eq_qp_solve={eq_qp_solve!r}, tol={tol:g})",
+                "dtype": str(jnp.dtype(dtype)),
+                "batch": B,
+                "seconds_per_batch": t,
+                "qps_per_s": B / t,
+                "us_per_qp": 1e6 * t / B,
+                "first_call_s": t_first,
+                "accuracy": _acc_stats(errs),
+            }
+            log(row)
+            out.append(row)
+            if t_first > max_seconds:  # larger batches would only take longer
+                break
+    return out
+
+
+def _bench_cpu_solvers(probs, count, refs, log):
+    try:
+        import qpsolvers
+    except ImportError:
+        log({"solver": "qpsolvers", "skipped": "qpsolvers not installed"})
+        return []
+    out = []
+    for name in ("daqp", "osqp", "proxqp", "quadprog"):
+        if name not in qpsolvers.available_solvers:
+            log({"solver": f"qpsolvers.{name}", "skipped": "not installed"})
+            continue
+        kw = {}
+        if name == "osqp":
+            kw = {"eps_abs": 1e-6, "eps_rel": 1e-6, "polish": True}
+        elif name == "proxqp":
+            kw = {"eps_abs": 1e-9}
+        conv = [to_qpsolvers(*(a[i] for a in probs)) for i in range(count)]
+        xs = []
+        t0 = time.perf_counter()
+        for c in conv:
+            xs.append(qpsolvers.solve_qp(*c, solver=name, **kw))
+        t = (time.perf_counter() - t0) / count
+        errs = [
+            rel_error(x, r) if x is not None else np.inf
+            for x, r in zip(xs, refs[:count], strict=True)
+            if r is not None
+        ]
+        row = {
+            "solver": f"qpsolvers.{name}",
+            "dtype": "float64",
+            "batch": 1,
+            "loop_count": count,
+            "seconds_per_batch": t,
+            "qps_per_s": 1.0 / t,
+            "us_per_qp": 1e6 * t,
+            "accuracy": _acc_stats(errs),
+        }
+        log(row)
+        out.append(row)
+    return out
+
+
+def _parse_batches(values: list[str] | None) -> list[int]:
+    if not values:
+        return list(DEFAULT_BATCHES)
+    out = []
+    for v in values:
+        out += [int(s) for s in v.split(",") if s.strip()]
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="cam-push bench qp", description=__doc__.split("\n\n")[0])
+    p.add_argument("--batch", action="append", help="batch size(s); repeatable or comma list")
+    p.add_argument("--json", metavar="OUT", help="write all results to this JSON file")
+    p.add_argument("--quick", action="store_true", help="small batches and few repetitions")
+    p.add_argument("--dtype", default="float64", help="comma list of float32,float64")
+    p.add_argument("--sizes", default=",".join(f"{n}x{m}" for n, m in DEFAULT_SIZES))
+    p.add_argument("--reps", type=int, default=10)
+    p.add_argument("--tol", type=float, default=1e-6, help="eps_abs = eps_rel for all solvers")
+    p.add_argument("--no-jaxopt", action="store_true")
+    p.add_argument("--no-cpu-solvers", action="store_true")
+    p.add_argument("--cpu-count", type=int, default=500, help="problems per CPU-solver loop")
+    p.add_argument("--ref-count", type=int, default=512, help="problems checked vs quadprog")
+    p.add_argument(
+        "--jaxopt-max-seconds",
+        type=float,
+        default=20.0,
+        help="stop growing jaxopt's batch once one call takes longer",
+    )
+    args = p.parse_args(argv)
+
+    import jax
+
+    from cam_push._cache import enable_compilation_cache
+
+    if "float64" in args.dtype:
+        jax.config.update("jax_enable_x64", True)
+    enable_compilation_cache()
+
+    batches = _parse_batches(args.batch)
+    reps, budget = args.reps, 10.0
+    if args.quick:
+        batches = [b for b in batches if b <= 256] or [min(batches)]
+        reps, budget = 3, 2.0
+        args.cpu_count = min(args.cpu_count, 50)
+        args.ref_count = min(args.ref_count, 64)
+    sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
+    dtypes = [d.strip() for d in args.dtype.split(",") if d.strip()]
+    dev = jax.devices()[0]
+    results = {
+        "device": {"platform": dev.platform, "kind": dev.device_kind, "count": jax.device_count()},
+        "host": platform.node(),
+        "jax": jax.__version__,
+        "tol": args.tol,
+        "runs": [],
+    }
+
+    def log(row):
+        row = {"n": cur[0], "m": cur[1], **row}
+        results["runs"].append(row)
+        acc = row.get("accuracy", {})
+        print(
+            f"{row['n']:3d}x{row['m']:<3d} {row.get('solver', ''):50s} {row.get('dtype', ''):8s} "
+            f"B={row.get('batch', '-')!s:>6} {row.get('qps_per_s', float('nan')):12.0f} QP/s "
+            f"{row.get('us_per_qp', float('nan')):10.3f} us/QP  "
+            f"err med {acc.get('median', float('nan')):.1e} max {acc.get('max', float('nan')):.1e}"
+            f" pass {acc.get('pass_1e-4', float('nan')):.3f}"
+            + (f"  [{row['skipped']}]" if "skipped" in row else ""),
+            flush=True,
+        )
+
+    for n, m in sizes:
+        cur = (n, m)
+        n_probs = max(max(batches), args.ref_count, args.cpu_count)
+        n_probs = min(n_probs, 4096)  # larger batches tile these
+        probs = random_qp_batch(1000 + n, n_probs, n, m)
+        k_ref = min(max(args.ref_count, args.cpu_count), n_probs)
+        try:
+            refs = [reference_solve(*(a[i] for a in probs)) for i in range(k_ref)]
+        except ImportError:
+            refs = []
+        for dt in dtypes:
+            _bench_ours(
+                probs, batches, dt, refs, reps, budget, log, eps_abs=args.tol, eps_rel=args.tol
+            )
+            if not args.no_jaxopt:
+                _bench_jaxopt(
+                    probs, batches, dt, refs, reps, budget, log, args.tol, args.jaxopt_max_seconds
+                )
+        if not args.no_cpu_solvers:
+            _bench_cpu_solvers(probs, min(args.cpu_count, len(refs)), refs, log)
+
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(results, fh, indent=1)
+        print(f"wrote {args.json}")
+    return 0

@@ -1,0 +1,911 @@
+"""Batched, differentiable dense QP solver (OSQP-style ADMM) for the controller's QPs.
+
+Problem (OSQP form)::
+
+    minimize    1/2 x'Px + q'x
+    subject to  l <= Ax <= u          (equalities: l = u; one-sided rows: -inf / +inf)
+
+with ``P: (n, n)`` symmetric positive semidefinite, ``q: (n,)``, ``A: (m, n)``, ``l, u: (m,)``.
+
+:func:`solve_qp` solves one problem; every argument can be :func:`jax.vmap`-ed (the controller
+solves thousands of them per 1 kHz tick), the whole solver is pure and jit-able, and the iteration
+budget is static (:class:`QPSettings` is a frozen, hashable dataclass).
+
+Method (see docs/qp.md for the derivation and the measured accuracy):
+
+* Ruiz equilibration of the KKT matrix plus cost scaling (fixed number of passes).
+* Dense ADMM in the OSQP form with over-relaxation ``alpha`` and a per-row step size ``rho``
+  (x1e3 on equality rows, ``rho_min`` on free rows). The reduced KKT matrix
+  ``P + sigma I + A' diag(rho) A`` is factored once per rho value (Cholesky; by default its
+  explicit inverse is formed so each iteration is three small matvecs, which batch well on GPU).
+* Early exit: a ``while_loop`` over chunks of ``check_interval`` iterations with convergence and
+  infeasibility checks after every chunk; under ``vmap`` converged problems are frozen (masked),
+  so batched and single solves agree. rho is adapted (OSQP rule) and the matrix re-factored only
+  at the static iteration points ``check_interval * 2**k``.
+* Infeasibility certificates per OSQP (``delta y`` / ``delta x``); status codes below. ``x`` is
+  always finite.
+* Polish: with the active set guessed from the ADMM iterate, one solve of the equality-constrained
+  KKT system (regularized, with iterative refinement) gives ``x`` to machine precision; it is
+  accepted only where it does not worsen the residuals.
+* Derivatives: implicit differentiation of the KKT conditions at the final active set with
+  :func:`jax.custom_jvp` (forward mode native, reverse mode by JAX's transposition of the linear
+  tangent map). The ADMM loop itself is never differentiated.
+
+:func:`solve_box_qp` handles ``lb <= x <= ub`` with a cheaper method (Jacobi scaling, one
+eigendecomposition of P so rho can be adapted every check without re-factoring, no A matvecs).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jax.scipy.linalg import cho_factor, cho_solve, lu_factor, lu_solve
+
+__all__ = [
+    "DUAL_INFEASIBLE",
+    "MAX_ITER_REACHED",
+    "PRIMAL_INFEASIBLE",
+    "SOLVED",
+    "QPSettings",
+    "QPSolution",
+    "QPState",
+    "solve_box_qp",
+    "solve_qp",
+]
+
+# Status codes (int32 in QPSolution.status).
+SOLVED = 0  #: primal and dual residuals within tolerance
+MAX_ITER_REACHED = 1  #: iteration budget spent; x is the last (finite) iterate
+PRIMAL_INFEASIBLE = 2  #: OSQP certificate: no x satisfies l <= Ax <= u
+DUAL_INFEASIBLE = 3  #: OSQP certificate: objective unbounded below on the feasible set
+_RUNNING = -1
+
+# Bounds beyond this magnitude are treated as infinite (OSQP uses 1e30; 1e20 stays finite after
+# scaling in float32 too).
+_INF = 1e20
+
+
+@dataclasses.dataclass(frozen=True)
+class QPSettings:
+    """Static solver settings (hashable; part of the jit cache key).
+
+    Attributes:
+      max_iter: ADMM iteration budget (static).
+      eps_abs, eps_rel: OSQP termination tolerances on the unscaled residuals
+        ``|Ax - z|_inf <= eps_abs + eps_rel max(|Ax|, |z|)`` and
+        ``|Px + q + A'y|_inf <= eps_abs + eps_rel max(|Px|, |A'y|, |q|)``.
+      eps_pinf, eps_dinf: infeasibility-certificate tolerances.
+      rho: initial step size (scaled problem); ``rho_eq_scale`` multiplies it on equality rows.
+      rho_min, rho_max: clip range of rho (``rho_min`` is also used on free rows).
+      adaptive_rho: adapt rho at the static points ``check_interval * 2**k``.
+      adaptive_rho_tolerance: only re-factor when rho changes by more than this factor.
+      sigma: proximal regularization of x.
+      alpha: over-relaxation parameter in (0, 2).
+      check_interval: iterations per chunk between termination checks.
+      scaling_iter: Ruiz equilibration passes (0 disables scaling).
+      polish: solve the KKT system at the guessed active set after ADMM.
+      polish_refine_iter: iterative-refinement steps of the (regularized) polish solve.
+      delta: regularization of the active-set KKT system (polish and derivatives), relative to
+        the dtype (``delta * 1`` for float64, ``sqrt(delta)`` floor for float32, see
+        :meth:`delta_for`).
+      linear_solver: ``"inverse"`` (explicit inverse of the reduced KKT matrix: one matvec per
+        iteration, fastest on GPU) or ``"cholesky"`` (two triangular solves per iteration).
+      dtype: ``None`` keeps the promoted input dtype; ``"float32"`` / ``"float64"`` casts.
+      f32_eps_floor: float32 cannot reach tighter residuals reliably; eps_abs/eps_rel are raised
+        to at least this value for float32 inputs.
+    """
+
+    max_iter: int = 4000
+    eps_abs: float = 1e-6
+    eps_rel: float = 1e-6
+    eps_pinf: float = 1e-5
+    eps_dinf: float = 1e-5
+    rho: float = 0.1
+    rho_eq_scale: float = 1e3
+    rho_min: float = 1e-6
+    rho_max: float = 1e6
+    adaptive_rho: bool = True
+    adaptive_rho_tolerance: float = 5.0
+    adaptive_rho_interval: int = 50
+    sigma: float = 1e-6
+    alpha: float = 1.6
+    check_interval: int = 25
+    scaling_iter: int = 10
+    polish: bool = True
+    polish_refine_iter: int = 3
+    delta: float = 1e-9
+    linear_solver: str = "inverse"
+    dtype: str | None = None
+    f32_eps_floor: float = 1e-5
+
+    def __post_init__(self):
+        if self.linear_solver not in ("inverse", "cholesky"):
+            raise ValueError(
+                f"linear_solver must be 'inverse' or 'cholesky', got {self.linear_solver!r}"
+            )
+        if not 0.0 < self.alpha < 2.0:
+            raise ValueError(f"alpha must be in (0, 2), got {self.alpha}")
+        if self.max_iter < 1 or self.check_interval < 1:
+            raise ValueError("max_iter and check_interval must be >= 1")
+
+    def eps_for(self, dtype) -> tuple[float, float]:
+        """(eps_abs, eps_rel) actually used for inputs of ``dtype``."""
+        if jnp.dtype(dtype) == jnp.float32:
+            return max(self.eps_abs, self.f32_eps_floor), max(self.eps_rel, self.f32_eps_floor)
+        return self.eps_abs, self.eps_rel
+
+    def delta_for(self, dtype) -> float:
+        """KKT regularization for ``dtype`` (float32 needs more to stay well conditioned)."""
+        if jnp.dtype(dtype) == jnp.float32:
+            return max(self.delta, 1e-6)
+        return self.delta
+
+
+class QPSolution(NamedTuple):
+    """Result of :func:`solve_qp` / :func:`solve_box_qp` (a pytree; batched under vmap).
+
+    Attributes:
+      x: (n,) primal solution (differentiable w.r.t. P, q, A, l, u).
+      y: (m,) duals of ``l <= Ax <= u`` (OSQP sign: y > 0 upper bound active, y < 0 lower);
+        differentiable. For the box QP, m = n (duals of the bounds).
+      z: (m,) ``Ax`` projected on [l, u] (warm-start data; not differentiated).
+      status: () int32 status code (SOLVED, MAX_ITER_REACHED, PRIMAL_INFEASIBLE, DUAL_INFEASIBLE).
+      primal_residual: () ``|Ax - z|_inf`` (unscaled).
+      dual_residual: () ``|Px + q + A'y|_inf`` (unscaled).
+      iterations: () int32 ADMM iterations run.
+      rho: () final scalar step size of the scaled problem (warm-start data).
+    """
+
+    x: jax.Array
+    y: jax.Array
+    z: jax.Array
+    status: jax.Array
+    primal_residual: jax.Array
+    dual_residual: jax.Array
+    iterations: jax.Array
+    rho: jax.Array
+
+
+class QPState(NamedTuple):
+    """ADMM state of the scaled problem (internal; shapes for one problem).
+
+    Attributes:
+      iteration: () int32 iterations run.
+      x: (n,), z: (m,), y: (m,) scaled iterates; x_prev, y_prev: previous iterate (certificates).
+      primal_residual, dual_residual: () unscaled residuals at the last check.
+      status: () int32, ``-1`` while running.
+      rho: () scalar rho of the current factorization.
+    """
+
+    iteration: jax.Array
+    x: jax.Array
+    z: jax.Array
+    y: jax.Array
+    x_prev: jax.Array
+    y_prev: jax.Array
+    primal_residual: jax.Array
+    dual_residual: jax.Array
+    status: jax.Array
+    rho: jax.Array
+
+
+def _settings(settings: QPSettings | None, options: dict) -> QPSettings:
+    if settings is None:
+        return QPSettings(**options)
+    return dataclasses.replace(settings, **options) if options else settings
+
+
+def _inf_norm(v):
+    return jnp.max(jnp.abs(v), initial=0.0)
+
+
+def _safe_div(a, b, tiny):
+    # Primal path only (never differentiated), so a plain clamp of the denominator suffices.
+    return a / jnp.maximum(b, tiny)
+
+
+# ---------------------------------------------------------------------------------------------
+# Scaling
+# ---------------------------------------------------------------------------------------------
+
+
+def _ruiz(P, q, A, iters):
+    """Ruiz equilibration of [[P, A'], [A, 0]] and cost scaling. Returns (D, E, c)."""
+    n, m = P.shape[0], A.shape[0]
+    dt = P.dtype
+    D = jnp.ones(n, dt)
+    E = jnp.ones(m, dt)
+    c = jnp.ones((), dt)
+
+    def clip_norm(v):
+        # Zero (padding) columns/rows get scale 1, huge ones are capped like OSQP.
+        return jnp.where(v < 1e-4, 1.0, jnp.minimum(v, 1e4))
+
+    def body(_, carry):
+        D, E, c = carry
+        Ps = c * D[:, None] * P * D[None, :]
+        As = E[:, None] * A * D[None, :]
+        col = jnp.maximum(jnp.max(jnp.abs(Ps), axis=0), jnp.max(jnp.abs(As), axis=0, initial=0.0))
+        row = jnp.max(jnp.abs(As), axis=1, initial=0.0)
+        dD = 1.0 / jnp.sqrt(clip_norm(col))
+        dE = 1.0 / jnp.sqrt(clip_norm(row)) if m else E
+        D = D * dD
+        E = E * dE
+        Ps = c * D[:, None] * P * D[None, :]
+        qs = c * D * q
+        gamma = jnp.maximum(jnp.mean(jnp.max(jnp.abs(Ps), axis=0)), _inf_norm(qs))
+        c = c / clip_norm(gamma)
+        return D, E, c
+
+    return lax.fori_loop(0, iters, body, (D, E, c))
+
+
+# ---------------------------------------------------------------------------------------------
+# General QP
+# ---------------------------------------------------------------------------------------------
+
+
+class _Scaled(NamedTuple):
+    P: jax.Array
+    q: jax.Array
+    A: jax.Array
+    l: jax.Array
+    u: jax.Array
+    D: jax.Array
+    E: jax.Array
+    c: jax.Array
+    eq: jax.Array  # (m,) bool equality rows
+    free: jax.Array  # (m,) bool rows with both bounds infinite
+    l_inf: jax.Array  # (m,) bool l = -inf
+    u_inf: jax.Array  # (m,) bool u = +inf
+
+
+def _rho_vec(rho, sc: _Scaled, s: QPSettings):
+    return jnp.where(sc.free, s.rho_min, jnp.where(sc.eq, rho * s.rho_eq_scale, rho))
+
+
+def _factor(rho, sc: _Scaled, s: QPSettings):
+    """Factor P + sigma I + A' diag(rho) A: returns its inverse or Cholesky factor (n, n)."""
+    n = sc.P.shape[0]
+    rv = _rho_vec(rho, sc, s)
+    K = sc.P + s.sigma * jnp.eye(n, dtype=sc.P.dtype) + (sc.A.T * rv[None, :]) @ sc.A
+    cf = cho_factor(K, lower=True)
+    if s.linear_solver == "inverse":
+        Kinv = cho_solve(cf, jnp.eye(n, dtype=K.dtype))
+        return 0.5 * (Kinv + Kinv.T)
+    return cf[0]
+
+
+def _kkt_solve(F, b, s: QPSettings):
+    if s.linear_solver == "inverse":
+        return F @ b
+    return cho_solve((F, True), b)
+
+
+def _residuals(x, z, y, sc: _Scaled):
+    """Unscaled residuals and normalizers from scaled iterates."""
+    Dinv_E = 1.0 / sc.E
+    Ax = sc.A @ x
+    Px = sc.P @ x
+    Aty = sc.A.T @ y
+    # unscaled: A x = E^-1 (As xs), z = E^-1 zs, Px+q+A'y = D^-1 c^-1 (Ps xs + qs + As' ys)
+    r_prim = _inf_norm(Dinv_E * (Ax - z))
+    n_prim = jnp.maximum(_inf_norm(Dinv_E * Ax), _inf_norm(Dinv_E * z))
+    cinv_Dinv = 1.0 / (sc.c * sc.D)
+    r_dual = _inf_norm(cinv_Dinv * (Px + sc.q + Aty))
+    n_dual = jnp.maximum(
+        jnp.maximum(_inf_norm(cinv_Dinv * Px), _inf_norm(cinv_Dinv * Aty)),
+        _inf_norm(cinv_Dinv * sc.q),
+    )
+    # scaled quantities for the rho rule
+    sp = _safe_div(_inf_norm(Ax - z), jnp.maximum(_inf_norm(Ax), _inf_norm(z)), 1e-30)
+    sd = _safe_div(
+        _inf_norm(Px + sc.q + Aty),
+        jnp.maximum(jnp.maximum(_inf_norm(Px), _inf_norm(Aty)), _inf_norm(sc.q)),
+        1e-30,
+    )
+    return r_prim, n_prim, r_dual, n_dual, sp, sd
+
+
+def _primal_infeasible(dy, sc: _Scaled, eps):
+    """OSQP certificate on the scaled problem: A'dy ~ 0 and u'dy+ + l'dy- < 0."""
+    dy_unsc = sc.E * dy  # unscaled dual direction (up to the positive factor 1/c)
+    norm = _inf_norm(dy_unsc)
+    At_dy = _inf_norm((sc.A.T @ dy) / sc.D)
+    pos = jnp.maximum(dy, 0.0)
+    neg = jnp.minimum(dy, 0.0)
+    # Infinite bounds contribute +inf when dy points into them: then not a certificate.
+    bad = jnp.any((sc.u_inf & (pos * sc.E > eps * norm)) | (sc.l_inf & (-neg * sc.E > eps * norm)))
+    support = jnp.sum(jnp.where(sc.u_inf, 0.0, sc.u * pos)) + jnp.sum(
+        jnp.where(sc.l_inf, 0.0, sc.l * neg)
+    )
+    return (norm > 1e-30) & (At_dy <= eps * norm) & (support <= -eps * norm) & ~bad
+
+
+def _dual_infeasible(dx, sc: _Scaled, eps):
+    """OSQP certificate: P dx ~ 0, q'dx < 0, A dx in the recession cone of [l, u]."""
+    dxu = sc.D * dx
+    norm = _inf_norm(dxu)
+    Pdx = _inf_norm((sc.P @ dx) / sc.D) / sc.c
+    qdx = jnp.dot(sc.q, dx) / sc.c
+    Adx = (sc.A @ dx) / sc.E
+    tol = eps * norm
+    ok_rows = jnp.where(
+        sc.free,
+        True,
+        jnp.where(sc.u_inf, Adx >= -tol, jnp.where(sc.l_inf, Adx <= tol, jnp.abs(Adx) <= tol)),
+    )
+    return (norm > 1e-30) & (Pdx <= tol) & (qdx <= -tol) & jnp.all(ok_rows)
+
+
+def _admm_step(F, rv, state_xzy, sc: _Scaled, s: QPSettings):
+    x, z, y = state_xzy
+    rhs = s.sigma * x - sc.q + sc.A.T @ (rv * z - y)
+    xt = _kkt_solve(F, rhs, s)
+    zt = sc.A @ xt
+    x_new = s.alpha * xt + (1.0 - s.alpha) * x
+    zeta = s.alpha * zt + (1.0 - s.alpha) * z
+    z_new = jnp.clip(zeta + y / rv, sc.l, sc.u)
+    y_new = y + rv * (zeta - z_new)
+    return x_new, z_new, y_new
+
+
+def _check(state: QPState, sc: _Scaled, s: QPSettings, eps_abs, eps_rel):
+    r_prim, n_prim, r_dual, n_dual, _, _ = _residuals(state.x, state.z, state.y, sc)
+    converged = (r_prim <= eps_abs + eps_rel * n_prim) & (r_dual <= eps_abs + eps_rel * n_dual)
+    pinf = _primal_infeasible(state.y - state.y_prev, sc, s.eps_pinf)
+    dinf = _dual_infeasible(state.x - state.x_prev, sc, s.eps_dinf)
+    out_of_iter = state.iteration >= s.max_iter
+    status = jnp.where(
+        converged,
+        SOLVED,
+        jnp.where(
+            pinf,
+            PRIMAL_INFEASIBLE,
+            jnp.where(dinf, DUAL_INFEASIBLE, jnp.where(out_of_iter, MAX_ITER_REACHED, _RUNNING)),
+        ),
+    ).astype(jnp.int32)
+    return state._replace(primal_residual=r_prim, dual_residual=r_dual, status=status)
+
+
+def _phase_end(p, s: QPSettings):
+    """Iteration at which rho is adapted for the p-th time (static schedule)."""
+    if s.adaptive_rho_interval > 0:
+        k = max(1, -(-s.adaptive_rho_interval // s.check_interval))
+        return s.check_interval * k * (p + 1)
+    return s.check_interval * 2**p
+
+
+def _admm(sc: _Scaled, x0, z0, y0, rho0, s: QPSettings, eps_abs, eps_rel):
+    dt = sc.P.dtype
+    n_phases = 1
+    while _phase_end(n_phases - 1, s) < s.max_iter:
+        n_phases += 1
+    if not s.adaptive_rho:
+        n_phases = 1
+
+    state = QPState(
+        iteration=jnp.zeros((), jnp.int32),
+        x=x0,
+        z=z0,
+        y=y0,
+        x_prev=x0,
+        y_prev=y0,
+        primal_residual=jnp.asarray(jnp.inf, dt),
+        dual_residual=jnp.asarray(jnp.inf, dt),
+        status=jnp.asarray(_RUNNING, jnp.int32),
+        rho=rho0,
+    )
+
+    def chunk(F, rv, st: QPState):
+        def one(_, c):
+            x, z, y, _, _ = c
+            xn, zn, yn = _admm_step(F, rv, (x, z, y), sc, s)
+            return xn, zn, yn, x, y
+
+        x, z, y, xp, yp = lax.fori_loop(
+            0, s.check_interval, one, (st.x, st.z, st.y, st.x_prev, st.y_prev)
+        )
+        st = st._replace(
+            x=x, z=z, y=y, x_prev=xp, y_prev=yp, iteration=st.iteration + s.check_interval
+        )
+        return _check(st, sc, s, eps_abs, eps_rel)
+
+    def phase(carry):
+        p, st, F = carry
+        end = jnp.minimum(_phase_end(p, s), s.max_iter) if n_phases > 1 else s.max_iter
+        rv = _rho_vec(st.rho, sc, s)
+        st = lax.while_loop(
+            lambda st: (st.status == _RUNNING) & (st.iteration < end),
+            lambda st: chunk(F, rv, st),
+            st,
+        )
+        if n_phases > 1:
+            # OSQP rho rule on the scaled residuals, at this static point only.
+            _, _, _, _, sp, sd = _residuals(st.x, st.z, st.y, sc)
+            ratio = jnp.sqrt(_safe_div(sp, sd, 1e-30))
+            ratio = jnp.where((sp > 0) & (sd > 0), ratio, 1.0)
+            rho_new = jnp.clip(st.rho * ratio, s.rho_min, s.rho_max)
+            change = (ratio > s.adaptive_rho_tolerance) | (ratio < 1.0 / s.adaptive_rho_tolerance)
+            update = change & (st.status == _RUNNING)
+            rho_new = jnp.where(update, rho_new, st.rho)
+            F_new = _factor(rho_new, sc, s)
+            F = jnp.where(update, F_new, F)
+            st = st._replace(rho=rho_new)
+        return p + 1, st, F
+
+    F0 = _factor(rho0, sc, s)
+    carry = (jnp.zeros((), jnp.int32), state, F0)
+    if n_phases == 1:
+        _, state, _ = phase(carry)
+    else:
+        _, state, _ = lax.while_loop(
+            lambda c: (c[1].status == _RUNNING) & (c[0] < n_phases), phase, carry
+        )
+    return state
+
+
+def _scale_problem(P, q, A, l, u, s: QPSettings) -> _Scaled:
+    dt = P.dtype
+    l_inf = l <= -_INF
+    u_inf = u >= _INF
+    eq = (~l_inf) & (~u_inf) & (jnp.abs(u - l) <= 1e-9 * jnp.maximum(1.0, jnp.abs(l)))
+    free = l_inf & u_inf
+    if s.scaling_iter > 0:
+        D, E, c = _ruiz(P, q, A, s.scaling_iter)
+    else:
+        D, E, c = jnp.ones(P.shape[0], dt), jnp.ones(A.shape[0], dt), jnp.ones((), dt)
+    Ps = c * D[:, None] * P * D[None, :]
+    Ps = 0.5 * (Ps + Ps.T)
+    qs = c * D * q
+    As = E[:, None] * A * D[None, :]
+    ls = jnp.where(l_inf, -_INF, E * jnp.maximum(l, -_INF))
+    us = jnp.where(u_inf, _INF, E * jnp.minimum(u, _INF))
+    return _Scaled(Ps, qs, As, ls, us, D, E, c, eq, free, l_inf, u_inf)
+
+
+def _active_sets(z, y, l, u, l_inf, u_inf):
+    """OSQP polish rule: lower active if z - l < -y, upper active if u - z < y (scaled units)."""
+    lower = (~l_inf) & (z - l < -y)
+    upper = (~u_inf) & (u - z < y) & ~lower
+    return lower, upper
+
+
+def _kkt_matrix(P, A, active, delta):
+    """[[P, A' Da], [Da A, -(I - Da) - delta Da]] with Da = diag(active): (n+m, n+m)."""
+    m = A.shape[0]
+    a = active.astype(P.dtype)
+    Aa = a[:, None] * A
+    br = -jnp.diag((1.0 - a) + delta * a) if m else jnp.zeros((0, 0), P.dtype)
+    top = jnp.concatenate([P, Aa.T], axis=1)
+    bot = jnp.concatenate([Aa, br], axis=1)
+    return jnp.concatenate([top, bot], axis=0)
+
+
+def _kkt_matrix_exact(P, A, active):
+    return _kkt_matrix(P, A, active, 0.0)
+
+
+def _polish(x_admm, z_admm, y_admm, sc: _Scaled, s: QPSettings, delta):
+    """Solve the KKT system at the ADMM active set (scaled problem)."""
+    n = sc.P.shape[0]
+    lower, upper = _active_sets(z_admm, y_admm, sc.l, sc.u, sc.l_inf, sc.u_inf)
+    active = lower | upper
+    b = jnp.where(lower, sc.l, jnp.where(upper, sc.u, 0.0))
+    rhs = jnp.concatenate([-sc.q, b])
+    Kd = _kkt_matrix(sc.P, sc.A, active, delta)
+    K = _kkt_matrix_exact(sc.P, sc.A, active)
+    lu = lu_factor(Kd)
+    sol = lu_solve(lu, rhs)
+    for _ in range(s.polish_refine_iter):
+        sol = sol + lu_solve(lu, rhs - K @ sol)
+    xp, yp = sol[:n], sol[n:]
+    yp = jnp.where(active, yp, 0.0)
+    return xp, yp, lower, upper
+
+
+def _finite_or(v, fallback):
+    return jnp.where(jnp.isfinite(v), v, fallback)
+
+
+def _solve_qp_primal(P, q, A, l, u, init, s: QPSettings):
+    """Primal solve (never differentiated). Returns a QPSolution with unscaled x, y, z."""
+    dt = P.dtype
+    n, m = P.shape[0], A.shape[0]
+    eps_abs, eps_rel = s.eps_for(dt)
+    P = 0.5 * (P + P.T)
+    sc = _scale_problem(P, q, A, l, u, s)
+    if init is None:
+        x0 = jnp.zeros(n, dt)
+        z0 = jnp.zeros(m, dt)
+        y0 = jnp.zeros(m, dt)
+        rho0 = jnp.asarray(s.rho, dt)
+    else:
+        x0 = _finite_or(init.x.astype(dt) / sc.D, 0.0)
+        y0 = _finite_or(init.y.astype(dt) * sc.c / sc.E, 0.0)
+        z_init = init.z if init.z is not None else A @ init.x
+        z0 = jnp.clip(_finite_or(z_init.astype(dt) * sc.E, 0.0), sc.l, sc.u)
+        rho0 = jnp.asarray(s.rho, dt) if init.rho is None else init.rho.astype(dt)
+        rho0 = jnp.clip(_finite_or(rho0, s.rho), s.rho_min, s.rho_max)
+
+    st = _admm(sc, x0, z0, y0, rho0, s, eps_abs, eps_rel)
+    xs, zs, ys = st.x, st.z, st.y
+    status, r_prim, r_dual = st.status, st.primal_residual, st.dual_residual
+
+    if s.polish:
+        xp, yp, lower, upper = _polish(xs, zs, ys, sc, s, s.delta_for(dt))
+        zp = jnp.clip(sc.A @ xp, sc.l, sc.u)
+        rp_prim, _, rp_dual, n_dual, _, _ = _residuals(xp, zp, yp, sc)
+        # Duals of the reduced system must have the right sign for the active side.
+        sign_bad = jnp.where(sc.eq, 0.0, jnp.where(lower, jnp.maximum(yp, 0.0), 0.0))
+        sign_bad = sign_bad + jnp.where(sc.eq, 0.0, jnp.where(upper, jnp.maximum(-yp, 0.0), 0.0))
+        sign_bad = _inf_norm(sign_bad * sc.E / sc.c)
+        tol_d = eps_abs + eps_rel * n_dual
+        good = (
+            (status == SOLVED) | (status == MAX_ITER_REACHED)
+        ) & (  # no polish on infeasible problems
+            jnp.all(jnp.isfinite(xp)) & jnp.all(jnp.isfinite(yp))
+        )
+        good = (
+            good
+            & (rp_prim <= jnp.maximum(r_prim, eps_abs))
+            & (rp_dual <= jnp.maximum(r_dual, eps_abs))
+        )
+        good = good & (sign_bad <= tol_d)
+        xs = jnp.where(good, xp, xs)
+        ys = jnp.where(good, yp, ys)
+        zs = jnp.where(good, zp, zs)
+        r_prim = jnp.where(good, rp_prim, r_prim)
+        r_dual = jnp.where(good, rp_dual, r_dual)
+        status = jnp.where(good, SOLVED, status).astype(jnp.int32)
+
+    # Active sides for the derivative: OSQP rule on the final (scaled) iterate; on a polished
+    # solution inactive rows have y = 0 exactly and active ones z = l or u exactly.
+    lower, upper = _active_sets(zs, ys, sc.l, sc.u, sc.l_inf, sc.u_inf)
+    x = _finite_or(sc.D * xs, 0.0)
+    y = _finite_or(sc.E * ys / sc.c, 0.0)
+    z = _finite_or(zs / sc.E, 0.0)
+    return (
+        lower,
+        upper,
+        QPSolution(
+            x=x,
+            y=y,
+            z=z,
+            status=status,
+            primal_residual=r_prim,
+            dual_residual=r_dual,
+            iterations=st.iteration,
+            rho=st.rho,
+        ),
+    )
+
+
+@jax.custom_jvp
+def _implicit_qp(P, q, A, l, u, x, y, lower, upper):
+    """Identity on (x, y); the JVP differentiates the KKT conditions at the active set."""
+    del P, q, A, l, u, lower, upper
+    return x, y
+
+
+def _qp_delta(dt):
+    return 1e-12 if jnp.dtype(dt) == jnp.float64 else 1e-7
+
+
+@_implicit_qp.defjvp
+def _implicit_qp_jvp(primals, tangents):
+    P, _q, A, _l, _u, x, y, lower, upper = primals
+    dP, dq, dA, dl, du = tangents[:5]  # tangents of x, y, masks are ignored (stop_gradient'ed)
+    n = P.shape[0]
+    Ps = 0.5 * (P + P.T)
+    dPs = 0.5 * (dP + dP.T)
+    lower = lower > 0.5
+    upper = upper > 0.5
+    active = lower | upper
+    a = active.astype(P.dtype)
+    # Active-set KKT system, tangent form:
+    #   P dx + A_a' dy_a = -(dP x + dq + dA' y)
+    #   A_a dx         = db_a - dA_a x,   dy_i = 0 on inactive rows.
+    r1 = -(dPs @ x + dq + dA.T @ y)
+    db = jnp.where(lower, dl, jnp.where(upper, du, 0.0))
+    r2 = a * (db - dA @ x)
+    rhs = jnp.concatenate([r1, r2])
+    # A tiny regularization keeps degenerate active sets (dependent rows) finite; one step of
+    # iterative refinement against the exact matrix removes its first-order effect.
+    Kd = _kkt_matrix(Ps, A, active, _qp_delta(P.dtype) * (1.0 + _inf_norm(Ps)))
+    K = _kkt_matrix_exact(Ps, A, active)
+    lu = lu_factor(Kd)
+    t = lu_solve(lu, rhs)
+    t = t + lu_solve(lu, rhs - K @ t)
+    dx = t[:n]
+    dy = a * t[n:]
+    return (x, y), (dx, dy)
+
+
+def solve_qp(
+    P: jax.Array,
+    q: jax.Array,
+    A: jax.Array,
+    l: jax.Array,
+    u: jax.Array,
+    *,
+    init: QPSolution | None = None,
+    settings: QPSettings | None = None,
+    **options,
+) -> QPSolution:
+    """Solve ``min 1/2 x'Px + q'x  s.t.  l <= Ax <= u`` (one problem; vmap for batches).
+
+    Args:
+      P: (n, n) symmetric PSD cost matrix (only its symmetric part is used).
+      q: (n,) linear cost.
+      A: (m, n) constraint matrix (m may be 0).
+      l, u: (m,) bounds; ``l = u`` for equalities, ``-inf`` / ``+inf`` for one-sided rows.
+      init: warm start from a previous solution (x, y; z and rho used when present).
+      settings: :class:`QPSettings`; keyword ``options`` override its fields
+        (e.g. ``max_iter=200, eps_abs=1e-5``).
+
+    Returns:
+      :class:`QPSolution`. ``x`` and ``y`` are differentiable (forward and reverse) w.r.t.
+      P, q, A, l, u by implicit differentiation at the final active set; ``x`` is finite even for
+      infeasible or unbounded problems (then ``status`` says so).
+    """
+    s = _settings(settings, options)
+    P, q, A, l, u = (jnp.asarray(v) for v in (P, q, A, l, u))
+    if s.dtype is not None:
+        dt = jnp.dtype(s.dtype)
+    else:
+        dt = jnp.result_type(P, q, A, l, u, jnp.float32)
+    P, q, A, l, u = (v.astype(dt) for v in (P, q, A, l, u))
+    n = q.shape[-1]
+    if P.shape != (n, n) or A.ndim != 2 or A.shape[1] != n or l.shape != (A.shape[0],):
+        raise ValueError(
+            f"shapes: P {P.shape}, q {q.shape}, A {A.shape}, l {l.shape}, u {u.shape}; "
+            "expected P (n, n), q (n,), A (m, n), l (m,), u (m,) (vmap for batches)"
+        )
+    if u.shape != l.shape:
+        raise ValueError(f"l {l.shape} and u {u.shape} differ")
+    sg = lax.stop_gradient
+    if init is not None:
+        init = jax.tree_util.tree_map(sg, init)
+    lower, upper, sol = _solve_qp_primal(sg(P), sg(q), sg(A), sg(l), sg(u), init, s)
+    x, y = _implicit_qp(P, q, A, l, u, sol.x, sol.y, lower.astype(dt), upper.astype(dt))
+    return sol._replace(x=x, y=y)
+
+
+# ---------------------------------------------------------------------------------------------
+# Box QP
+# ---------------------------------------------------------------------------------------------
+
+
+def _box_primal(P, q, lb, ub, init, s: QPSettings):
+    """ADMM for min 1/2 x'Px + q'x, lb <= x <= ub with A = I, scalar rho adapted freely.
+
+    Jacobi scaling x = D xs (D = 1/sqrt(diag P)); one eigendecomposition of the scaled P makes
+    (Ps + (sigma + rho) I)^-1 available for every rho without re-factoring.
+    """
+    dt = P.dtype
+    n = P.shape[0]
+    eps_abs, eps_rel = s.eps_for(dt)
+    P = 0.5 * (P + P.T)
+    l_inf = lb <= -_INF
+    u_inf = ub >= _INF
+    dg = jnp.diag(P)
+    D = jnp.where(dg > 1e-8, 1.0 / jnp.sqrt(jnp.maximum(dg, 1e-8)), 1.0) if s.scaling_iter else 1.0
+    D = jnp.ones(n, dt) * D
+    Ps = D[:, None] * P * D[None, :]
+    qs = D * q
+    c = 1.0 / jnp.clip(
+        jnp.maximum(jnp.mean(jnp.max(jnp.abs(Ps), axis=0)), _inf_norm(qs)), 1e-4, 1e4
+    )
+    Ps, qs = c * Ps, c * qs
+    ls = jnp.where(l_inf, -_INF, jnp.maximum(lb, -_INF) / D)
+    us = jnp.where(u_inf, _INF, jnp.minimum(ub, _INF) / D)
+    lam, V = jnp.linalg.eigh(Ps)
+    lam = jnp.maximum(lam, 0.0)
+    pinf = jnp.any(lb > ub)
+
+    def kinv(rho, b):
+        return V @ ((V.T @ b) / (lam + s.sigma + rho))
+
+    if init is None:
+        x0 = jnp.clip(jnp.zeros(n, dt), ls, us)
+        y0 = jnp.zeros(n, dt)
+        rho0 = jnp.asarray(s.rho, dt)
+    else:
+        x0 = _finite_or(init.x.astype(dt) / D, 0.0)
+        y0 = _finite_or(init.y.astype(dt) * D * c, 0.0)
+        rho0 = jnp.asarray(s.rho, dt) if init.rho is None else init.rho.astype(dt)
+        rho0 = jnp.clip(_finite_or(rho0, s.rho), s.rho_min, s.rho_max)
+    z0 = jnp.clip(x0, ls, us)
+
+    def step(rho, c3):
+        x, z, y = c3
+        xt = kinv(rho, s.sigma * x - qs + rho * z - y)
+        xn = s.alpha * xt + (1.0 - s.alpha) * x
+        zeta = s.alpha * xt + (1.0 - s.alpha) * z
+        zn = jnp.clip(zeta + y / rho, ls, us)
+        yn = y + rho * (zeta - zn)
+        return xn, zn, yn
+
+    def residuals(x, z, y):
+        Px = Ps @ x
+        rp = _inf_norm(D * (x - z))
+        npn = jnp.maximum(_inf_norm(D * x), _inf_norm(D * z))
+        w = 1.0 / (c * D)
+        rd = _inf_norm(w * (Px + qs + y))
+        nd = jnp.maximum(jnp.maximum(_inf_norm(w * Px), _inf_norm(w * y)), _inf_norm(w * qs))
+        sp = _safe_div(_inf_norm(x - z), jnp.maximum(_inf_norm(x), _inf_norm(z)), 1e-30)
+        sd = _safe_div(
+            _inf_norm(Px + qs + y),
+            jnp.maximum(jnp.maximum(_inf_norm(Px), _inf_norm(y)), _inf_norm(qs)),
+            1e-30,
+        )
+        return rp, npn, rd, nd, sp, sd
+
+    def chunk(st: QPState):
+        def one(_, cc):
+            x, z, y, _, _ = cc
+            xn, zn, yn = step(st.rho, (x, z, y))
+            return xn, zn, yn, x, y
+
+        x, z, y, xp, yp = lax.fori_loop(
+            0, s.check_interval, one, (st.x, st.z, st.y, st.x_prev, st.y_prev)
+        )
+        it = st.iteration + s.check_interval
+        rp, npn, rd, nd, sp, sd = residuals(x, z, y)
+        converged = (rp <= eps_abs + eps_rel * npn) & (rd <= eps_abs + eps_rel * nd)
+        dx = x - xp
+        dxn = _inf_norm(D * dx)
+        tol = s.eps_dinf * dxn
+        Adx = D * dx
+        rec = jnp.all(
+            jnp.where(
+                l_inf & u_inf,
+                True,
+                jnp.where(u_inf, Adx >= -tol, jnp.where(l_inf, Adx <= tol, jnp.abs(Adx) <= tol)),
+            )
+        )
+        dinf = (
+            (dxn > 1e-30)
+            & (_inf_norm((Ps @ dx) / D) / c <= tol)
+            & (jnp.dot(qs, dx) / c <= -tol)
+            & rec
+        )
+        status = jnp.where(
+            converged,
+            SOLVED,
+            jnp.where(
+                dinf, DUAL_INFEASIBLE, jnp.where(it >= s.max_iter, MAX_ITER_REACHED, _RUNNING)
+            ),
+        ).astype(jnp.int32)
+        rho = st.rho
+        if s.adaptive_rho:
+            ratio = jnp.where((sp > 0) & (sd > 0), jnp.sqrt(_safe_div(sp, sd, 1e-30)), 1.0)
+            change = (ratio > s.adaptive_rho_tolerance) | (ratio < 1.0 / s.adaptive_rho_tolerance)
+            rho = jnp.where(
+                change & (status == _RUNNING), jnp.clip(rho * ratio, s.rho_min, s.rho_max), rho
+            )
+        return QPState(it, x, z, y, xp, yp, rp, rd, status, rho)
+
+    st0 = QPState(
+        jnp.zeros((), jnp.int32),
+        x0,
+        z0,
+        y0,
+        x0,
+        y0,
+        jnp.asarray(jnp.inf, dt),
+        jnp.asarray(jnp.inf, dt),
+        jnp.where(pinf, PRIMAL_INFEASIBLE, _RUNNING).astype(jnp.int32),
+        rho0,
+    )
+    st = lax.while_loop(lambda st: st.status == _RUNNING, chunk, st0)
+    xs, zs, ys = st.x, st.z, st.y
+    status, rp, rd = st.status, st.primal_residual, st.dual_residual
+
+    if s.polish:
+        lower = (~l_inf) & (zs - ls < -ys)
+        upper = (~u_inf) & (us - zs < ys) & ~lower
+        act = lower | upper
+        fa = act.astype(dt)
+        xb = jnp.where(lower, ls, jnp.where(upper, us, 0.0))
+        M = (1.0 - fa)[:, None] * Ps * (1.0 - fa)[None, :] + jnp.diag(fa)
+        M = M + s.delta_for(dt) * jnp.eye(n, dtype=dt)
+        rhs = (1.0 - fa) * (-qs - Ps @ xb) + fa * xb
+        cf = cho_factor(M, lower=True)
+        xp_ = cho_solve(cf, rhs)
+        for _ in range(s.polish_refine_iter):
+            Mex = M - s.delta_for(dt) * jnp.eye(n, dtype=dt)
+            xp_ = xp_ + cho_solve(cf, rhs - Mex @ xp_)
+        xp_ = jnp.clip(xp_, ls, us)
+        yp_ = fa * (-(Ps @ xp_ + qs))
+        rpp, _, rdp, ndp, _, _ = residuals(xp_, xp_, yp_)
+        sign_bad = _inf_norm(
+            jnp.where(lower, jnp.maximum(yp_, 0.0), 0.0)
+            + jnp.where(upper, jnp.maximum(-yp_, 0.0), 0.0)
+        )
+        good = ((status == SOLVED) | (status == MAX_ITER_REACHED)) & jnp.all(jnp.isfinite(xp_))
+        good = good & (rdp <= jnp.maximum(rd, eps_abs)) & (sign_bad / c <= eps_abs + eps_rel * ndp)
+        xs = jnp.where(good, xp_, xs)
+        zs = jnp.where(good, xp_, zs)
+        ys = jnp.where(good, yp_, ys)
+        rp = jnp.where(good, rpp, rp)
+        rd = jnp.where(good, rdp, rd)
+        status = jnp.where(good, SOLVED, status).astype(jnp.int32)
+
+    # Primal infeasible box (lb > ub somewhere): report the midpoint-clipped point.
+    x = _finite_or(D * xs, 0.0)
+    x_inf = jnp.clip(jnp.zeros_like(x), jnp.minimum(lb, ub), jnp.maximum(lb, ub))
+    x = jnp.where(pinf, _finite_or(x_inf, 0.0), x)
+    y = _finite_or(ys / (c * D), 0.0)
+    z = _finite_or(D * zs, 0.0)
+    lower = (~l_inf) & (zs - ls < -ys) & ~pinf
+    upper = (~u_inf) & (us - zs < ys) & ~lower & ~pinf
+    return lower, upper, QPSolution(x, y, z, status, rp, rd, st.iteration, st.rho)
+
+
+@jax.custom_jvp
+def _implicit_box(P, q, lb, ub, x, y, lower, upper):
+    del P, q, lb, ub, lower, upper
+    return x, y
+
+
+@_implicit_box.defjvp
+def _implicit_box_jvp(primals, tangents):
+    P, _q, _lb, _ub, x, y, lower, upper = primals
+    dP, dq, dlb, dub = tangents[:4]
+    n = P.shape[0]
+    Ps = 0.5 * (P + P.T)
+    dPs = 0.5 * (dP + dP.T)
+    a = jnp.maximum(lower, upper)
+    f = 1.0 - a
+    # x_A = b_A;  P_FF dx_F = -(dP x + dq + P dx_A)_F  -> one SPD system M dx = rhs with
+    # M = F P F + diag(a), F = diag(free).
+    db = lower * dlb + upper * dub
+    rhs = f * (-(dPs @ x + dq) - Ps @ (a * db)) + a * db
+    M = f[:, None] * Ps * f[None, :] + jnp.diag(a)
+    M = M + _qp_delta(P.dtype) * (1.0 + _inf_norm(Ps)) * jnp.eye(n, dtype=P.dtype)
+    cf = cho_factor(M, lower=True)
+    dx = cho_solve(cf, rhs)
+    # y = -(P x + q) on active bounds, 0 on free ones.
+    dy = a * (-(dPs @ x + Ps @ dx + dq))
+    return (x, y), (dx, dy)
+
+
+def solve_box_qp(
+    P: jax.Array,
+    q: jax.Array,
+    lb: jax.Array,
+    ub: jax.Array,
+    *,
+    init: QPSolution | None = None,
+    settings: QPSettings | None = None,
+    **options,
+) -> QPSolution:
+    """Solve ``min 1/2 x'Px + q'x  s.t.  lb <= x <= ub`` (cheaper than :func:`solve_qp`).
+
+    Args:
+      P: (n, n) symmetric PSD; q: (n,); lb, ub: (n,) (``-inf`` / ``+inf`` allowed).
+      init, settings, options: as for :func:`solve_qp`.
+
+    Returns:
+      :class:`QPSolution` with ``y: (n,)`` the bound duals (``y > 0``: upper bound active) and
+      ``z`` the projected x. ``lb > ub`` anywhere gives ``PRIMAL_INFEASIBLE``.
+    """
+    s = _settings(settings, options)
+    P, q, lb, ub = (jnp.asarray(v) for v in (P, q, lb, ub))
+    dt = jnp.dtype(s.dtype) if s.dtype is not None else jnp.result_type(P, q, lb, ub, jnp.float32)
+    P, q, lb, ub = (v.astype(dt) for v in (P, q, lb, ub))
+    n = q.shape[-1]
+    if P.shape != (n, n) or lb.shape != (n,) or ub.shape != (n,):
+        raise ValueError(f"shapes: P {P.shape}, q {q.shape}, lb {lb.shape}, ub {ub.shape}")
+    sg = lax.stop_gradient
+    if init is not None:
+        init = jax.tree_util.tree_map(sg, init)
+    lower, upper, sol = _box_primal(sg(P), sg(q), sg(lb), sg(ub), init, s)
+    x, y = _implicit_box(P, q, lb, ub, sol.x, sol.y, lower.astype(dt), upper.astype(dt))
+    return sol._replace(x=x, y=y)

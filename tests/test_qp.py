@@ -1,0 +1,493 @@
+"""Tests of the batched differentiable QP solver (cam_push.qp).
+
+Random problems of different (n, m) are padded into two fixed-shape buckets so each compiled
+function is built once and vmapped over all instances. ``assert_matches_reference`` is meant to be
+reused by other tests (e.g. on the controller's wrench-distribution / motion-optimization QPs):
+``from test_qp import assert_matches_reference``.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cam_push._bench_qp import random_feasible_qp, reference_solve, rel_error
+from cam_push.qp import (
+    DUAL_INFEASIBLE,
+    PRIMAL_INFEASIBLE,
+    SOLVED,
+    QPSettings,
+    QPSolution,
+    solve_box_qp,
+    solve_qp,
+)
+
+BUCKETS = ((12, 24), (40, 80))  # (n, m) padded shapes
+F32_TOL = 5e-3  # documented float32 accuracy (docs/qp.md): rel. error bound on >= 97% of QPs
+F32_PASS = 0.97
+
+
+# ---------------------------------------------------------------------------------------------
+# Reusable helper
+# ---------------------------------------------------------------------------------------------
+
+_batched_solve = jax.jit(jax.vmap(solve_qp))
+_single_solve = jax.jit(solve_qp)
+
+
+def _xy(*a):
+    s = solve_qp(*a)
+    return s.x, s.y
+
+
+_batched_xy = jax.vmap(_xy)
+# Shared compiled derivative functions (one compile each for the (12, 24) bucket).
+_batched_jvp = jax.jit(lambda p, d: jax.jvp(_batched_xy, p, d))
+_batched_grad = jax.jit(
+    jax.grad(lambda w, *a: jnp.sum(w * _batched_xy(*a)[0]), argnums=(1, 2, 3, 4, 5))
+)
+
+
+def assert_matches_reference(
+    P,
+    q,
+    A,
+    l,
+    u,
+    *,
+    x=None,
+    tol: float = 1e-4,
+    min_pass_rate: float = 1.0,
+    references: tuple[str, ...] = ("quadprog", "daqp"),
+) -> dict:
+    """Assert that solve_qp matches qpsolvers' references on one problem or a batch.
+
+    Args:
+      P: (n, n) or (B, n, n); q: (n,) or (B, n); A: (m, n) or (B, m, n); l, u: (m,) or (B, m).
+      x: optional solutions (n,) / (B, n) to check instead of calling ``solve_qp`` (float64,
+        default settings, ``jit(vmap)``).
+      tol: bound on ``|x - x_ref|_inf / (1 + |x_ref|_inf)``.
+      min_pass_rate: fraction of problems that must be within ``tol`` for each reference.
+      references: qpsolvers solver names.
+
+    Returns:
+      ``{reference: per-problem relative errors (np.ndarray)}``.
+    """
+    P, q, A, l, u = (np.asarray(v, np.float64) for v in (P, q, A, l, u))
+    single = q.ndim == 1
+    if single:
+        P, q, A, l, u = P[None], q[None], A[None], l[None], u[None]
+        x = None if x is None else np.asarray(x)[None]
+    if x is None:
+        x = np.asarray(_batched_solve(P, q, A, l, u).x)
+    out = {}
+    for ref in references:
+        errs = []
+        for i in range(q.shape[0]):
+            xr = reference_solve(P[i], q[i], A[i], l[i], u[i], solver=ref)
+            assert xr is not None, f"{ref} failed on problem {i}"
+            errs.append(rel_error(x[i], xr))
+        errs = np.asarray(errs)
+        rate = float(np.mean(errs <= tol))
+        assert rate >= min_pass_rate, (
+            f"{ref}: only {rate:.3f} of {errs.size} within {tol:g} "
+            f"(worst {np.sort(errs)[-5:]}, indices {np.argsort(errs)[-5:]})"
+        )
+        out[ref] = errs
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Problem sets
+# ---------------------------------------------------------------------------------------------
+
+
+def pad_qp(P, q, A, l, u, N, M):
+    """Pad to (N, M): free variables (P = I, q = 0) and free rows (0 <= +-inf)."""
+    n, m = q.size, l.size
+    Pp = np.eye(N)
+    Pp[:n, :n] = P
+    qp = np.zeros(N)
+    qp[:n] = q
+    Ap = np.zeros((M, N))
+    Ap[:m, :n] = A
+    lp = np.full(M, -np.inf)
+    up = np.full(M, np.inf)
+    lp[:m], up[:m] = l, u
+    return Pp, qp, Ap, lp, up
+
+
+def _bucket_problems(seed, count, N, M, n_min):
+    rng = np.random.default_rng(seed)
+    probs, sizes = [], []
+    for _ in range(count):
+        n = int(rng.integers(n_min, N + 1))
+        m = int(rng.integers(n // 2, 2 * n + 1))
+        probs.append(pad_qp(*random_feasible_qp(rng, n, m), N, M))
+        sizes.append((n, m))
+    return tuple(np.stack(v) for v in zip(*probs, strict=True)), sizes
+
+
+@pytest.fixture(scope="module")
+def random_sets():
+    """>= 200 random QPs (n 6..40, m up to 2n) in two padded buckets, with float64 solutions."""
+    sets = []
+    for (N, M), (seed, count, n_min) in zip(BUCKETS, ((1, 120, 6), (2, 100, 13)), strict=True):
+        probs, sizes = _bucket_problems(seed, count, N, M, n_min)
+        sol = _batched_solve(*probs)
+        sets.append((probs, sizes, sol))
+    return sets
+
+
+# ---------------------------------------------------------------------------------------------
+# Accuracy
+# ---------------------------------------------------------------------------------------------
+
+
+def test_problem_set_covers_the_spec(random_sets):
+    sizes = [s for _, ss, _ in random_sets for s in ss]
+    assert len(sizes) >= 200
+    ns = [n for n, _ in sizes]
+    assert min(ns) == 6 and max(ns) == 40
+    assert max(m / n for n, m in sizes) == 2.0
+    for probs, _, _ in random_sets:
+        _, _, _, l, u = probs
+        fin = np.isfinite(l) & np.isfinite(u)
+        assert np.any(fin & (l == u)), "equality rows"
+        assert np.any(np.isfinite(l) ^ np.isfinite(u)), "one-sided rows"
+
+
+def test_float64_matches_quadprog_and_daqp(random_sets):
+    worst = []
+    for probs, _, sol in random_sets:
+        assert np.all(np.isfinite(np.asarray(sol.x)))
+        errs = assert_matches_reference(*probs, x=np.asarray(sol.x), min_pass_rate=0.99)
+        worst.append(max(e.max() for e in errs.values()))
+        assert np.mean(np.asarray(sol.status) == SOLVED) >= 0.99
+        # residuals reported are those of the returned point
+        P, q, A, _, _ = probs
+        x, y = np.asarray(sol.x), np.asarray(sol.y)
+        dual = np.einsum("bij,bj->bi", P, x) + q + np.einsum("bji,bj->bi", A, y)
+        np.testing.assert_allclose(
+            np.abs(dual).max(axis=1), np.asarray(sol.dual_residual), rtol=1e-3, atol=1e-9
+        )
+    print("worst rel. error per bucket:", worst)
+
+
+def test_helper_detects_wrong_solutions(random_sets):
+    probs, _, sol = random_sets[0]
+    P, q, A, l, u = (a[:3] for a in probs)
+    x = np.asarray(sol.x[:3]) + 1e-2
+    with pytest.raises(AssertionError):
+        assert_matches_reference(P, q, A, l, u, x=x, references=("quadprog",))
+
+
+def test_single_problem_and_batched_agree(random_sets):
+    probs, _, sol = random_sets[0]
+    f = _single_solve
+    for i in (0, 7, 31):
+        s = f(*(a[i] for a in probs))
+        np.testing.assert_allclose(np.asarray(s.x), np.asarray(sol.x[i]), rtol=0, atol=1e-9)
+        assert int(s.status) == int(sol.status[i])
+        assert int(s.iterations) == int(sol.iterations[i])
+
+
+def test_without_polish_admm_alone_is_accurate(random_sets):
+    probs, _, _ = random_sets[0]
+    sol = jax.jit(jax.vmap(lambda *a: solve_qp(*a, polish=False)))(*probs)
+    assert np.mean(np.asarray(sol.status) == SOLVED) >= 0.99
+    assert_matches_reference(*probs, x=np.asarray(sol.x), min_pass_rate=0.99, references=("daqp",))
+
+
+def test_float32_accuracy(random_sets):
+    probs, _, _ = random_sets[0]
+    f32 = tuple(jnp.asarray(a, jnp.float32) for a in probs)
+    sol = _batched_solve(*f32)
+    assert sol.x.dtype == jnp.float32
+    assert np.all(np.isfinite(np.asarray(sol.x)))
+    errs = assert_matches_reference(
+        *probs, x=np.asarray(sol.x), tol=F32_TOL, min_pass_rate=F32_PASS, references=("quadprog",)
+    )
+    med, p99 = np.quantile(errs["quadprog"], [0.5, 0.99])
+    print(f"float32 rel. error: median {med:.1e} p99 {p99:.1e}")
+
+
+def test_unconstrained_and_no_rows():
+    rng = np.random.default_rng(5)
+    P, q, _, _, _ = random_feasible_qp(rng, 12, 4)
+    x_ref = -np.linalg.solve(P, q)
+    s = _single_solve(*pad_qp(P, q, np.zeros((0, 12)), np.zeros(0), np.zeros(0), 12, 24))
+    np.testing.assert_allclose(np.asarray(s.x), x_ref, atol=1e-8)
+    assert int(s.status) == SOLVED
+    s = jax.jit(solve_qp)(P, q, np.zeros((0, 12)), np.zeros(0), np.zeros(0))
+    np.testing.assert_allclose(np.asarray(s.x), x_ref, atol=1e-8)
+
+
+# ---------------------------------------------------------------------------------------------
+# Infeasible / unbounded
+# ---------------------------------------------------------------------------------------------
+
+
+def _infeasible_batch(seed, count, N=12, M=24):
+    """Primal-infeasible (two contradicting rows) and dual-infeasible (a flat, unbounded
+    direction) problems built from random feasible ones."""
+    rng = np.random.default_rng(seed)
+    prim, dual = [], []
+    for _ in range(count):
+        n = int(rng.integers(6, N + 1))
+        P, q, A, l, u = random_feasible_qp(rng, n, n)
+        a = rng.standard_normal(n)
+        A2 = np.vstack([A, a, a])
+        lo = rng.uniform(1.0, 2.0)
+        l2 = np.concatenate([l, [-np.inf, lo]])
+        u2 = np.concatenate([u, [lo - rng.uniform(0.5, 1.0), np.inf]])
+        prim.append(pad_qp(P, q, A2, l2, u2, N, M))
+        # dual infeasible: P loses one direction d, no row restricts d, q'd < 0
+        d = rng.standard_normal(n)
+        d /= np.linalg.norm(d)
+        Pd = (np.eye(n) - np.outer(d, d)) @ P @ (np.eye(n) - np.outer(d, d))
+        Ad = A - np.outer(A @ d, d)  # rows orthogonal to d
+        qd = q - (q @ d + 1.0) * d
+        dual.append(pad_qp(Pd, qd, Ad, l, u, N, M))
+    stack = lambda ps: tuple(np.stack(v) for v in zip(*ps, strict=True))  # noqa: E731
+    return stack(prim), stack(dual)
+
+
+def test_infeasible_and_unbounded_are_flagged():
+    prim, dual = _infeasible_batch(11, 16)
+    sp = _batched_solve(*prim)
+    sd = _batched_solve(*dual)
+    assert np.all(np.asarray(sp.status) == PRIMAL_INFEASIBLE), np.asarray(sp.status)
+    assert np.all(np.asarray(sd.status) == DUAL_INFEASIBLE), np.asarray(sd.status)
+    for s in (sp, sd):
+        for leaf in (s.x, s.y, s.z, s.primal_residual, s.dual_residual):
+            assert np.all(np.isfinite(np.asarray(leaf)))
+    # batched and single solves agree on infeasible problems too
+    f = _single_solve
+    for probs, sb in ((prim, sp), (dual, sd)):
+        for i in (0, 5):
+            s = f(*(a[i] for a in probs))
+            assert int(s.status) == int(sb.status[i])
+            np.testing.assert_allclose(np.asarray(s.x), np.asarray(sb.x[i]), rtol=1e-9, atol=1e-9)
+
+
+def test_gradients_finite_on_infeasible():
+    prim, _ = _infeasible_batch(12, 6)
+    g = _batched_grad(np.ones(prim[1].shape), *prim)
+    for gi in g:
+        assert np.all(np.isfinite(np.asarray(gi)))
+
+
+# ---------------------------------------------------------------------------------------------
+# Derivatives
+# ---------------------------------------------------------------------------------------------
+
+
+def _smooth_instances(count, n=10, m=16, seed=3, margin=1e-3):
+    """Random QPs whose active set is strictly complementary by ``margin`` (FD-safe)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    while len(out) < count:
+        P, q, A, l, u = pad_qp(*random_feasible_qp(rng, n, m, cond=1e2), *BUCKETS[0])
+        s = _single_solve(P, q, A, l, u)
+        y, Ax = np.asarray(s.y), A @ np.asarray(s.x)
+        eq = l == u
+        act = np.abs(y) > margin
+        slack = np.minimum(Ax - l, u - Ax)
+        if int(s.status) != SOLVED or np.any(~act & ~eq & (slack < margin)):
+            continue
+        if act.sum() >= n - 1:  # keep some free directions so dx depends on everything
+            continue
+        out.append((P, q, A, l, u))
+    return tuple(np.stack(v) for v in zip(*out, strict=True))
+
+
+def _directions(rng, P, q, A, l, u):
+    dP = rng.standard_normal(P.shape)
+    dP = dP + np.swapaxes(dP, -1, -2)
+    dq, dA, dl, du = (rng.standard_normal(v.shape) for v in (q, A, l, u))
+    dl = np.where(np.isfinite(l), dl, 0.0)
+    du = np.where(np.isfinite(u), du, 0.0)
+    du = np.where(l == u, dl, du)  # keep equalities equalities
+    return dP, dq, dA, dl, du
+
+
+@pytest.fixture(scope="module")
+def smooth_set():
+    probs = _smooth_instances(6)
+    dirs = _directions(np.random.default_rng(4), *probs)
+    return probs, dirs
+
+
+def _fd(f, probs, dirs, h=1e-6):
+    plus = f(*(p + h * d for p, d in zip(probs, dirs, strict=True)))
+    minus = f(*(p - h * d for p, d in zip(probs, dirs, strict=True)))
+    return (np.asarray(plus) - np.asarray(minus)) / (2 * h)
+
+
+def _fx(*a):
+    return _batched_solve(*a).x
+
+
+def _fy(*a):
+    return _batched_solve(*a).y
+
+
+def test_jvp_matches_finite_differences(smooth_set):
+    probs, dirs = smooth_set
+    _, (tx, ty) = _batched_jvp(probs, dirs)
+    fd = _fd(_fx, probs, dirs)
+    rel = np.abs(np.asarray(tx) - fd).max(axis=1) / np.abs(fd).max(axis=1)
+    print("JVP rel. error vs central FD:", rel)
+    assert np.all(rel <= 1e-4), rel
+    fdy = _fd(_fy, probs, dirs)
+    rel_y = np.abs(np.asarray(ty) - fdy).max(axis=1) / np.abs(fdy).max(axis=1)
+    assert np.all(rel_y <= 1e-4), rel_y
+    # per-argument directions too (P, q, A, l, u separately)
+    for k in range(5):
+        d_k = tuple(d if i == k else np.zeros_like(d) for i, d in enumerate(dirs))
+        _, (tk, _) = _batched_jvp(probs, d_k)
+        fdk = _fd(_fx, probs, d_k)
+        scale = np.maximum(np.abs(fdk).max(axis=1), 1e-12)
+        assert np.all(np.abs(np.asarray(tk) - fdk).max(axis=1) / scale <= 1e-4), k
+
+
+def test_vjp_matches_finite_differences(smooth_set):
+    probs, dirs = smooth_set
+    w = np.random.default_rng(9).standard_normal(probs[1].shape)
+    grads = _batched_grad(w, *probs)
+    directional = sum(
+        np.sum(np.asarray(g) * d, axis=tuple(range(1, d.ndim)))
+        for g, d in zip(grads, dirs, strict=True)
+    )
+    fd = np.sum(w * _fd(_fx, probs, dirs), axis=1)
+    rel = np.abs(directional - fd) / np.abs(fd)
+    print("VJP rel. error vs central FD:", rel)
+    assert np.all(rel <= 1e-4), rel
+
+
+def test_jacfwd_equals_jacrev(smooth_set):
+    probs, _ = smooth_set
+    P, q, A, l, u = (a[0] for a in probs)
+    jac = jax.jit(
+        lambda q: (
+            jax.jacfwd(lambda q: solve_qp(P, q, A, l, u).x)(q),
+            jax.jacrev(lambda q: solve_qp(P, q, A, l, u).x)(q),
+        )
+    )
+    Jx, Jr = (np.asarray(J) for J in jac(jnp.asarray(q)))
+    np.testing.assert_allclose(Jx, Jr, atol=1e-9)
+    # dx/dq is minus the inverse reduced Hessian: symmetric negative semidefinite, not zero
+    np.testing.assert_allclose(Jx, Jx.T, atol=1e-8)
+    ev = np.linalg.eigvalsh(Jx)
+    assert ev.max() <= 1e-9 and ev.min() < -1e-3
+
+
+# ---------------------------------------------------------------------------------------------
+# Warm start, settings
+# ---------------------------------------------------------------------------------------------
+
+
+def test_warm_start_reduces_iterations(random_sets):
+    probs, _, sol = random_sets[0]
+    rng = np.random.default_rng(8)
+    P, q, A, l, u = probs
+    q2 = q + 1e-3 * rng.standard_normal(q.shape)
+    f = jax.jit(jax.vmap(lambda P, q, A, l, u, init: solve_qp(P, q, A, l, u, init=init)))
+    cold = _batched_solve(P, q2, A, l, u)
+    warm = f(P, q2, A, l, u, sol)
+    print("iterations cold / warm:", np.mean(cold.iterations), np.mean(warm.iterations))
+    assert np.mean(np.asarray(warm.iterations)) < 0.5 * np.mean(np.asarray(cold.iterations))
+    np.testing.assert_allclose(np.asarray(warm.x), np.asarray(cold.x), atol=1e-5)
+    # x and y only (no z / rho) are accepted too
+    part = QPSolution(sol.x[0], sol.y[0], None, None, None, None, None, None)
+    warm2 = jax.jit(lambda *a: solve_qp(*a, init=part))(P[0], q2[0], A[0], l[0], u[0])
+    np.testing.assert_allclose(np.asarray(warm2.x), np.asarray(cold.x[0]), atol=1e-5)
+
+
+def test_settings_are_static_and_validated():
+    s = QPSettings(max_iter=100)
+    assert hash(s) == hash(QPSettings(max_iter=100))
+    with pytest.raises(ValueError):
+        QPSettings(alpha=2.5)
+    with pytest.raises(ValueError):
+        solve_qp(np.eye(3), np.zeros(3), np.zeros((2, 4)), np.zeros(2), np.ones(2))
+    # a tiny budget ends with MAX_ITER_REACHED and a finite x
+    rng = np.random.default_rng(2)
+    prob = random_feasible_qp(rng, 12, 24)
+    sol = jax.jit(lambda *a: solve_qp(*a, max_iter=25, polish=False))(*prob)
+    assert int(sol.status) == 1 and int(sol.iterations) == 25
+    assert np.all(np.isfinite(np.asarray(sol.x)))
+
+
+# ---------------------------------------------------------------------------------------------
+# Box QP
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def box_set():
+    rng = np.random.default_rng(21)
+    B, n = 40, 12
+    P = np.stack([random_feasible_qp(rng, n, 1)[0] for _ in range(B)])
+    q = 10.0 * rng.standard_normal((B, n))
+    lb = -rng.uniform(0.1, 1.0, (B, n))
+    ub = rng.uniform(0.1, 1.0, (B, n))
+    lb[:, :2] = -np.inf
+    ub[:, 2:4] = np.inf
+    return P, q, lb, ub
+
+
+_batched_box = jax.jit(jax.vmap(solve_box_qp))
+
+
+def _box_x(*a):
+    return _batched_box(*a).x
+
+
+def test_box_qp_matches_reference(box_set):
+    P, q, lb, ub = box_set
+    sol = _batched_box(P, q, lb, ub)
+    assert np.all(np.asarray(sol.status) == SOLVED)
+    eye = np.broadcast_to(np.eye(P.shape[1]), P.shape)
+    assert_matches_reference(P, q, eye, lb, ub, x=np.asarray(sol.x), tol=1e-6)
+    # same answer as the general solver (A = I padded into the bucket), fewer flops per iteration
+    padded = [pad_qp(P[i], q[i], np.eye(12), lb[i], ub[i], *BUCKETS[0]) for i in range(len(q))]
+    gen = _batched_solve(*(np.stack(v) for v in zip(*padded, strict=True)))
+    np.testing.assert_allclose(np.asarray(sol.x), np.asarray(gen.x), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(sol.y), np.asarray(gen.y)[:, :12], atol=1e-5)
+
+
+def test_box_qp_gradients_and_infeasible(box_set):
+    P, q, lb, ub = (a[:6] for a in box_set)
+    rng = np.random.default_rng(22)
+    dP = rng.standard_normal(P.shape)
+    dP = dP + np.swapaxes(dP, -1, -2)
+    dirs = (
+        dP,
+        rng.standard_normal(q.shape),
+        rng.standard_normal(lb.shape),
+        rng.standard_normal(ub.shape),
+    )
+    dirs = (
+        dirs[0],
+        dirs[1],
+        np.where(np.isfinite(lb), dirs[2], 0.0),
+        np.where(np.isfinite(ub), dirs[3], 0.0),
+    )
+    fx = jax.vmap(lambda *a: solve_box_qp(*a).x)
+    probs = (P, q, lb, ub)
+    _, tx = jax.jit(lambda p, d: jax.jvp(fx, p, d))(probs, dirs)
+    fd = _fd(_box_x, probs, dirs)
+    rel = np.abs(np.asarray(tx) - fd).max(axis=1) / np.abs(fd).max(axis=1)
+    assert np.all(rel <= 1e-4), rel
+    w = rng.standard_normal(q.shape)
+    g = jax.jit(jax.grad(lambda *a: jnp.sum(w * fx(*a)), argnums=(0, 1, 2, 3)))(*probs)
+    directional = sum(np.sum(np.asarray(gi) * d) for gi, d in zip(g, dirs, strict=True))
+    assert abs(directional - np.sum(w * fd)) <= 1e-4 * abs(np.sum(w * fd))
+    # lb > ub: flagged, finite
+    bad = _batched_box(*box_set[:2], box_set[3] + 1.0, box_set[3])
+    assert np.all(np.asarray(bad.status) == PRIMAL_INFEASIBLE)
+    assert np.all(np.isfinite(np.asarray(bad.x)))
