@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
+import warnings
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -183,7 +185,7 @@ def _bench_ours(probs, batches, dtype, refs, reps, budget, log, **options):
     return out
 
 
-def _bench_jaxopt(probs, batches, dtype, refs, reps, budget, log, tol, max_seconds):
+def _bench_jaxopt(probs, batches, dtype, refs, reps, budget, log, tol, max_seconds, variants):
     import jax
     import jax.numpy as jnp
 
@@ -193,7 +195,7 @@ def _bench_jaxopt(probs, batches, dtype, refs, reps, budget, log, tol, max_secon
         log({"solver": "jaxopt.BoxOSQP", "skipped": "jaxopt not installed"})
         return []
     out = []
-    for eq_qp_solve in ("lu", "cg"):
+    for eq_qp_solve in variants:
         solver = BoxOSQP(tol=tol, maxiter=4000, eq_qp_solve=eq_qp_solve, jit=True)
 
         def one(P, q, A, l, u, solver=solver):
@@ -223,7 +225,7 @@ def _bench_jaxopt(probs, batches, dtype, refs, reps, budget, log, tol, max_secon
             }
             log(row)
             out.append(row)
-            if t_first > max_seconds:  # larger batches would only take longer
+            if t > max_seconds:  # larger batches would only take longer
                 break
     return out
 
@@ -246,10 +248,12 @@ def _bench_cpu_solvers(probs, count, refs, log):
             kw = {"eps_abs": 1e-9}
         conv = [to_qpsolvers(*(a[i] for a in probs)) for i in range(count)]
         xs = []
-        t0 = time.perf_counter()
-        for c in conv:
-            xs.append(qpsolvers.solve_qp(*c, solver=name, **kw))
-        t = (time.perf_counter() - t0) / count
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # osqp's dense -> csc conversion notices
+            t0 = time.perf_counter()
+            for c in conv:
+                xs.append(qpsolvers.solve_qp(*c, solver=name, **kw))
+            t = (time.perf_counter() - t0) / count
         errs = [
             rel_error(x, r) if x is not None else np.inf
             for x, r in zip(xs, refs[:count], strict=True)
@@ -287,8 +291,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dtype", default="float64", help="comma list of float32,float64")
     p.add_argument("--sizes", default=",".join(f"{n}x{m}" for n, m in DEFAULT_SIZES))
     p.add_argument("--reps", type=int, default=10)
+    p.add_argument("--budget", type=float, default=10.0, help="seconds of timing per row")
     p.add_argument("--tol", type=float, default=1e-6, help="eps_abs = eps_rel for all solvers")
     p.add_argument("--no-jaxopt", action="store_true")
+    p.add_argument("--jaxopt-variants", default="lu,cg", help="BoxOSQP eq_qp_solve values")
+    p.add_argument(
+        "--refs",
+        metavar="NPZ",
+        help="quadprog reference solutions: loaded if the file exists, else computed and saved"
+        " (lets a machine without qpsolvers report accuracy)",
+    )
     p.add_argument("--no-cpu-solvers", action="store_true")
     p.add_argument("--cpu-count", type=int, default=500, help="problems per CPU-solver loop")
     p.add_argument("--ref-count", type=int, default=512, help="problems checked vs quadprog")
@@ -309,7 +321,7 @@ def main(argv: list[str] | None = None) -> int:
     enable_compilation_cache()
 
     batches = _parse_batches(args.batch)
-    reps, budget = args.reps, 10.0
+    reps, budget = args.reps, args.budget
     if args.quick:
         batches = [b for b in batches if b <= 256] or [min(batches)]
         reps, budget = 3, 2.0
@@ -329,6 +341,9 @@ def main(argv: list[str] | None = None) -> int:
     def log(row):
         row = {"n": cur[0], "m": cur[1], **row}
         results["runs"].append(row)
+        if args.json:  # incremental, so a run cut short keeps what it measured
+            with open(args.json, "w") as fh:
+                json.dump(results, fh, indent=1)
         acc = row.get("accuracy", {})
         print(
             f"{row['n']:3d}x{row['m']:<3d} {row.get('solver', ''):50s} {row.get('dtype', ''):8s} "
@@ -346,17 +361,36 @@ def main(argv: list[str] | None = None) -> int:
         n_probs = min(n_probs, 4096)  # larger batches tile these
         probs = random_qp_batch(1000 + n, n_probs, n, m)
         k_ref = min(max(args.ref_count, args.cpu_count), n_probs)
-        try:
-            refs = [reference_solve(*(a[i] for a in probs)) for i in range(k_ref)]
-        except ImportError:
-            refs = []
+        key = f"{n}x{m}"
+        stored = {}
+        if args.refs and os.path.exists(args.refs):
+            stored = dict(np.load(args.refs))
+        if key in stored and len(stored[key]) >= k_ref:
+            refs = list(stored[key][:k_ref])
+        else:
+            try:
+                refs = [reference_solve(*(a[i] for a in probs)) for i in range(k_ref)]
+            except ImportError:
+                refs = []
+            if args.refs and refs and all(r is not None for r in refs):
+                stored[key] = np.stack(refs)
+                np.savez(args.refs, **stored)
         for dt in dtypes:
             _bench_ours(
                 probs, batches, dt, refs, reps, budget, log, eps_abs=args.tol, eps_rel=args.tol
             )
             if not args.no_jaxopt:
                 _bench_jaxopt(
-                    probs, batches, dt, refs, reps, budget, log, args.tol, args.jaxopt_max_seconds
+                    probs,
+                    batches,
+                    dt,
+                    refs,
+                    reps,
+                    budget,
+                    log,
+                    args.tol,
+                    args.jaxopt_max_seconds,
+                    args.jaxopt_variants.split(","),
                 )
         if not args.no_cpu_solvers:
             _bench_cpu_solvers(probs, min(args.cpu_count, len(refs)), refs, log)
