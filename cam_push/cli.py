@@ -1,7 +1,7 @@
 """The ``cam-push`` command line.
 
 Bad input never produces a traceback: it prints one line naming the field and what is allowed,
-and exits with status 2 (see ``cam_push.config.ConfigError``).
+and exits with status 2 (see ``cam_push.config.ConfigError``); no result file is written then.
 """
 
 from __future__ import annotations
@@ -52,19 +52,81 @@ def _cmd_model(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    """Validate the config first (no files on bad input), then simulate and write results."""
+    from pathlib import Path
+
+    from cam_push import config
+
+    try:
+        cfg = config.load_config(args.config)
+    except config.ConfigError as e:
+        raise UsageError(str(e)) from None
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out: {out} exists and is not a directory")
+
+    from cam_push import simulate
+    from cam_push._cache import enable_compilation_cache
+
+    enable_compilation_cache()
+    _log(f"simulating {cfg.name}: {cfg.support} support, {cfg.horizon_s:g} s ...")
+    summary, df, poly = simulate.run(cfg)
+    simulate.write_outputs(out, summary, df, poly)
+    _log(
+        f"{summary['status']} (margin {summary['margin']:.4f}); wrote {out}/summary.json, "
+        "trajectory.parquet, run.png"
+    )
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    if args.what == "qp":
+        from cam_push import _bench_qp
+
+        return int(_bench_qp.main(args.rest))
+    raise UsageError(f"bench: unknown benchmark {args.what!r} (allowed: qp)")
+
+
+def _log(msg: str) -> None:
+    print(f"cam-push: {msg}", file=sys.stderr, flush=True)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="cam-push", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
     pm = sub.add_parser("model", help="print the TORO model's facts")
     pm.add_argument("--check", action="store_true", help="also run a 2 s joint-PD hold")
     pm.set_defaults(func=_cmd_model)
+    ps = sub.add_parser("simulate", help="one closed-loop push-recovery run")
+    ps.add_argument("config", help="YAML config (see configs/simulate.yaml)")
+    ps.add_argument("--out", required=True, help="output directory")
+    ps.set_defaults(func=_cmd_simulate)
+    pb = sub.add_parser("bench", help="benchmarks (qp)")
+    pb.add_argument("what", help="which benchmark: qp")
+    pb.add_argument("rest", nargs=argparse.REMAINDER, help="arguments of the benchmark")
+    pb.set_defaults(func=_cmd_bench)
     return p
+
+
+def _configure_precision() -> None:
+    """float64 unless CAM_PUSH_PRECISION=float32 (the GPU speed setting, accuracy measured in
+    docs/performance.md)."""
+    import os
+
+    import jax
+
+    precision = os.environ.get("CAM_PUSH_PRECISION", "float64")
+    if precision not in ("float32", "float64"):
+        raise UsageError(f"CAM_PUSH_PRECISION: must be float32 or float64, got {precision!r}")
+    jax.config.update("jax_enable_x64", precision == "float64")
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        _configure_precision()
         return int(args.func(args))
     except UsageError as e:
         print(f"cam-push: error: {e}", file=sys.stderr)

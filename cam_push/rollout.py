@@ -1,0 +1,273 @@
+"""Closed-loop rollouts: the balancer at every 1 ms physics step, in one ``lax.scan``.
+
+A physics step is split around the controller so that every stage runs once per step, on fresh
+kinematics (MJX's own ``step`` would need a second forward pass for that)::
+
+    fwd_position (kinematics, CoM, inertia, contacts at the current q)
+      -> controller (reads those quantities and qvel; writes ctrl)
+      -> push (xfrc_applied at the current pelvis pose)
+      -> fwd_velocity -> fwd_actuation -> fwd_acceleration -> constraint solve -> integrate
+
+Static settings are a frozen ``RolloutConfig``; everything a user sweeps or differentiates is in
+``RolloutParams`` (a pytree of arrays), so ``jax.vmap(rollout, in_axes=(None, ..., 0))`` batches
+over it and ``jax.jvp`` differentiates through it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from cam_push import dynamics, metrics, push, toro, wbc
+
+__all__ = [
+    "Record",
+    "RolloutConfig",
+    "RolloutParams",
+    "RolloutResult",
+    "Simulator",
+    "batched",
+    "default_params",
+    "make_simulator",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutConfig:
+    """Static rollout settings (hashable; changing one recompiles)."""
+
+    support: str = "double"  # "double" (keyframe `stand`) | "single_right" (`stand_right`)
+    horizon_s: float = 3.0
+    record: bool = False  # return a per-step time series (for `simulate`, plots)
+    wbc: wbc.WbcConfig | None = None  # defaults to WbcConfig(support)
+    criteria: metrics.RecoveryCriteria = dataclasses.field(default_factory=metrics.RecoveryCriteria)
+
+    def __post_init__(self):
+        if self.support not in wbc.SUPPORT_MODES:
+            raise ValueError(f"support must be one of {wbc.SUPPORT_MODES}, got {self.support!r}")
+        if self.horizon_s <= 0:
+            raise ValueError(f"horizon_s must be > 0, got {self.horizon_s}")
+        if self.wbc is None:
+            object.__setattr__(self, "wbc", wbc.WbcConfig(support=self.support))
+        elif self.wbc.support != self.support:
+            raise ValueError("wbc.support must equal support")
+
+    @property
+    def keyframe(self) -> str:
+        return "stand" if self.support == "double" else "stand_right"
+
+
+class RolloutParams(NamedTuple):
+    """Traced inputs of one rollout."""
+
+    balancer: wbc.BalancerParams
+    push: push.PushParams
+
+
+class Record(NamedTuple):
+    """Per-step time series (leading axis: step), world axes."""
+
+    t: jax.Array  # (T,) s, time at the start of the step
+    com: jax.Array  # (T, 3) m
+    com_vel: jax.Array  # (T, 3) m/s
+    cam: jax.Array  # (T, 3) N m s, measured CAM about the CoM
+    pelvis_height: jax.Array  # (T,) m
+    cop: jax.Array  # (T, 2) m, CoP of the measured contact forces (NaN-free: 0 without contact)
+    contact_fz: jax.Array  # (T,) N, total measured normal force
+    tau_v: jax.Array  # (T, 3) N m, virtual stance-foot torque (eq. 18)
+    tau_ankle: jax.Array  # (T, 3) N m (eq. 19)
+    tau_hip: jax.Array  # (T, 3) N m (eq. 19)
+    f_vz: jax.Array  # (T,) N
+    push_force: jax.Array  # (T, 3) N
+    tau: jax.Array  # (T, n) N m, commanded joint torques
+    qp_status: jax.Array  # (T,) int32
+    qp_iterations: jax.Array  # (T,) int32
+
+
+class RolloutResult(NamedTuple):
+    metrics: metrics.RolloutMetrics
+    record: Record | None
+
+
+class _Carry(NamedTuple):
+    dx: mjx.Data
+    wbc: wbc.WbcState
+    metrics: metrics.MetricsState
+
+
+def measured_cop(mx: mjx.Model, dx: mjx.Data) -> tuple[jax.Array, jax.Array]:
+    """CoP ``(2,)`` m (world xy) and total normal force ``()`` N of the sole-floor contacts.
+
+    Uses the constraint forces of the last solve (``efc_force``) through ``mjx``'s contact-force
+    decoding. A contact that is not active has zero force, so it does not bias the mean.
+    """
+    ncon = dx._impl.contact.dist.shape[0]
+    forces = jnp.stack(
+        [mjx._src.support.contact_force(mx, dx, i, to_world_frame=True)[:3] for i in range(ncon)]
+    )
+    pos = dx._impl.contact.pos
+    fz = jnp.maximum(forces[:, 2], 0.0)
+    total = jnp.sum(fz)
+    # Double where: without contact (flight, fall) the CoP is undefined; report 0 and keep the
+    # gradient finite.
+    safe = jnp.where(total > 1e-6, total, 1.0)
+    cop = jnp.where(total > 1e-6, jnp.einsum("c,ci->i", fz, pos[:, :2]) / safe, 0.0)
+    return cop, total
+
+
+class Simulator(NamedTuple):
+    """Everything a rollout needs that does not change between rollouts (build once)."""
+
+    cfg: RolloutConfig
+    mx: mjx.Model
+    idx: dynamics.ModelIndex
+    push_ids: push.PushIds
+    dx0: mjx.Data  # the keyframe state with position stages evaluated
+    cmd: wbc.Command  # the balancing reference (hold the keyframe posture)
+    torque_limit: jax.Array  # (n,) N m
+    gravity: jax.Array  # (3,)
+    total_mass: jax.Array  # ()
+
+    @property
+    def n_steps(self) -> int:
+        return round(self.cfg.horizon_s / float(self.mx.opt.timestep))
+
+    def rollout(self, params: RolloutParams) -> RolloutResult:
+        """Run one closed-loop rollout (pure; jit/vmap/jvp it)."""
+        return _rollout(self, params)
+
+
+def make_simulator(
+    cfg: RolloutConfig, m: mujoco.MjModel | None = None, dtype=jnp.float64
+) -> Simulator:
+    """Build the static parts of a rollout for ``cfg`` (model on the default JAX device)."""
+    m = toro.load_model() if m is None else m
+    idx = dynamics.model_index(m)
+    mx = mjx.put_model(m, impl="jax")
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key(cfg.keyframe).id)
+    mujoco.mj_forward(m, d)
+    dx0 = mjx.put_data(m, d, impl="jax")
+    dx0 = jax.jit(mjx.fwd_position)(mx, dx0)
+    frame = dynamics.centroidal_frame(mx, dx0, idx)
+    cmd = wbc.reference_command(frame, dx0.qpos, idx)
+    return Simulator(
+        cfg=cfg,
+        mx=mx,
+        idx=idx,
+        push_ids=push.push_ids(m),
+        dx0=dx0,
+        cmd=cmd,
+        torque_limit=jnp.asarray(m.actuator_ctrlrange[:, 1], dtype),
+        gravity=jnp.asarray(m.opt.gravity, dtype),
+        total_mass=jnp.asarray(m.body_subtreemass[0], dtype),
+    )
+
+
+def default_params(sim: Simulator, push_params: push.PushParams | None = None) -> RolloutParams:
+    """Default balancer gains and (unless given) no push."""
+    dt = sim.total_mass.dtype
+    if push_params is None:
+        push_params = push.PushParams(
+            impulse_Ns=jnp.asarray(0.0, dt),
+            direction_deg=jnp.asarray(0.0, dt),
+            duration_s=jnp.asarray(0.1, dt),
+            start_s=jnp.asarray(1.0, dt),
+            height_offset_m=jnp.asarray(0.0, dt),
+        )
+    return RolloutParams(balancer=wbc.default_balancer_params(sim.idx, dt), push=push_params)
+
+
+def _physics_after_control(mx: mjx.Model, dx: mjx.Data) -> mjx.Data:
+    """The velocity, actuation, acceleration, constraint and integration stages of a step."""
+    dx = mjx.fwd_velocity(mx, dx)
+    dx = mjx.fwd_actuation(mx, dx)
+    dx = mjx.fwd_acceleration(mx, dx)
+    dx = mjx.solve(mx, dx)
+    if mx.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST:
+        return mjx.implicit(mx, dx)
+    return mjx.euler(mx, dx)
+
+
+def _rollout(sim: Simulator, params: RolloutParams) -> RolloutResult:
+    cfg, mx, idx = sim.cfg, sim.mx, sim.idx
+    dt = float(mx.opt.timestep)
+    criteria = cfg.criteria
+
+    def step(carry: _Carry, k):
+        t = k * dt
+        dx = mjx.fwd_position(mx, carry.dx)
+        frame = dynamics.centroidal_frame(mx, dx, idx)
+        pd = dynamics.paper_dynamics(frame, dynamics.inertia_matrix(mx, dx), idx)
+        wstate, out = wbc.balance(
+            params.balancer,
+            cfg.wbc,
+            carry.wbc,
+            frame,
+            pd,
+            dx.qpos,
+            dx.qvel,
+            sim.cmd,
+            sim.torque_limit,
+            sim.gravity,
+            sim.total_mass,
+            idx,
+        )
+        # A diverged state must not poison the controller's warm start of the next tick.
+        dx = dx.replace(ctrl=jnp.where(jnp.isfinite(out.tau), out.tau, 0.0))
+        dx = push.apply_push(mx, dx, params.push, sim.push_ids.body, sim.push_ids.site)
+        mstate = metrics.update(criteria, carry.metrics, mx, dx, t)
+        rec = None
+        if cfg.record:
+            cop, fz = measured_cop(mx, dx)
+            rec = Record(
+                t=jnp.asarray(t, frame.com.dtype),
+                com=frame.com,
+                com_vel=frame.com_vel,
+                cam=frame.cam,
+                pelvis_height=dx.xpos[idx.base_body, 2],
+                cop=cop,
+                contact_fz=fz,
+                tau_v=out.tau_v,
+                tau_ankle=out.tau_ankle,
+                tau_hip=out.tau_hip,
+                f_vz=out.f_vz,
+                push_force=push.push_force(params.push, t),
+                tau=out.tau,
+                qp_status=out.qp_status,
+                qp_iterations=out.qp_iterations,
+            )
+        dx = _physics_after_control(mx, dx)
+        return _Carry(dx=dx, wbc=wstate, metrics=mstate), rec
+
+    dtype = sim.total_mass.dtype
+    carry0 = _Carry(
+        dx=sim.dx0,
+        wbc=wbc.init_state(cfg.wbc, dtype),
+        metrics=metrics.init(mx, sim.dx0, cfg.support),
+    )
+    carry, rec = jax.lax.scan(step, carry0, jnp.arange(sim.n_steps))
+    final = mjx.fwd_position(mx, carry.dx)
+    com_ref = sim.cmd.com[:2]
+    # final CoM via the whole-body subtree (metrics reads subtree_com[0])
+    result = metrics.finalize(criteria, carry.metrics, final, com_ref)
+    return RolloutResult(metrics=result, record=rec)
+
+
+def batched(sim: Simulator):
+    """A jitted ``vmap`` of ``sim.rollout`` over a leading batch axis of ``params``.
+
+    Build it once and reuse it: each new batch shape compiles once.
+    """
+    return jax.jit(jax.vmap(sim.rollout))
+
+
+def to_numpy(tree):
+    """Device arrays -> numpy (host) for writing results."""
+    return jax.tree.map(np.asarray, tree)

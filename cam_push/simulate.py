@@ -1,0 +1,169 @@
+"""One closed-loop run from a validated config: ``cam-push simulate CONFIG.yaml --out DIR``.
+
+Writes ``DIR/summary.json`` (verdict, margin, resolved config), ``DIR/trajectory.parquet`` (a row
+per 1 ms step) and ``DIR/run.png``. Files are written to temporary names and renamed, so an
+interrupted run leaves no half-written result.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+
+from cam_push import config as config_mod
+from cam_push import metrics, push, rollout, toro
+
+__all__ = ["STATUS_NAMES", "run", "support_polygon", "trajectory_frame", "write_outputs"]
+
+STATUS_NAMES = {
+    metrics.STATUS_RECOVERED: "recovered",
+    metrics.STATUS_FELL: "fell",
+    metrics.STATUS_DIVERGED: "diverged",
+    metrics.STATUS_NOT_SETTLED: "not_settled",
+}
+
+
+def rollout_params(sim: rollout.Simulator, cfg: config_mod.SimConfig) -> rollout.RolloutParams:
+    """Traced parameters of the run described by ``cfg``."""
+    dt = sim.total_mass.dtype
+    p = cfg.push
+    pp = push.PushParams(
+        impulse_Ns=jnp.asarray(p.impulse_Ns, dt),
+        direction_deg=jnp.asarray(p.direction_deg, dt),
+        duration_s=jnp.asarray(p.duration_s, dt),
+        start_s=jnp.asarray(p.start_s, dt),
+        height_offset_m=jnp.asarray(p.height_offset_m, dt),
+    )
+    base = rollout.default_params(sim, pp)
+    bal = base.balancer._replace(mu=jnp.asarray(cfg.controller.mu, dt))
+    return base._replace(balancer=bal)
+
+
+def support_polygon(sim: rollout.Simulator) -> dict[str, float]:
+    """Axis-aligned support area (m, world) of the stance sole(s) at the start."""
+    hx, hy = toro.SOLE_HALF_SIZE
+    soles = np.asarray(sim.dx0.site_xpos[np.array(sim.idx.sole_sites)])
+    stance = soles if sim.cfg.support == "double" else soles[:1]
+    return {
+        "x_min": float(stance[:, 0].min() - hx),
+        "x_max": float(stance[:, 0].max() + hx),
+        "y_min": float(stance[:, 1].min() - hy),
+        "y_max": float(stance[:, 1].max() + hy),
+    }
+
+
+def trajectory_frame(rec: rollout.Record) -> pd.DataFrame:
+    """The recorded time series as a table (a row per step; SI units in the column names' doc)."""
+    r = jax.tree.map(np.asarray, rec)
+    cols: dict[str, np.ndarray] = {"t": r.t}
+    for name, arr in (("com", r.com), ("com_vel", r.com_vel), ("l_meas", r.cam)):
+        for k, ax in enumerate("xyz"):
+            cols[f"{name}_{ax}"] = arr[:, k]
+    cols["cop_x"], cols["cop_y"] = r.cop[:, 0], r.cop[:, 1]
+    cols["contact_fz"] = r.contact_fz
+    for name, arr in (("tau_ankle", r.tau_ankle), ("tau_hip", r.tau_hip), ("tau_v", r.tau_v)):
+        for k, ax in enumerate("xyz"):
+            cols[f"{name}_{ax}"] = arr[:, k]
+    cols["f_vz"] = r.f_vz
+    cols["pelvis_height"] = r.pelvis_height
+    for k, ax in enumerate("xyz"):
+        cols[f"push_f{ax}"] = r.push_force[:, k]
+    cols["qp_status"] = r.qp_status
+    cols["qp_iterations"] = r.qp_iterations
+    return pd.DataFrame(cols)
+
+
+def run(cfg: config_mod.SimConfig) -> tuple[dict, pd.DataFrame, dict[str, float]]:
+    """Simulate ``cfg``; returns (summary, trajectory table, support polygon)."""
+    sim = rollout.make_simulator(
+        rollout.RolloutConfig(support=cfg.support, horizon_s=cfg.horizon_s, record=True)
+    )
+    res = jax.jit(sim.rollout)(rollout_params(sim, cfg))
+    m = jax.tree.map(np.asarray, res.metrics)
+    status = int(m.status)
+    fall = float(m.fall_time_s)
+    summary = {
+        "name": cfg.name,
+        "recovered": bool(m.recovered),
+        "margin": float(m.margin),
+        "status": STATUS_NAMES[status],
+        "status_code": status,
+        "fall_time_s": fall if np.isfinite(fall) else None,
+        "slacks": dict(zip(metrics.SLACK_NAMES, (float(s) for s in m.slacks), strict=True)),
+        "peak_force_N": float(np.pi * cfg.push.impulse_Ns / (2 * cfg.push.duration_s)),
+        "device": str(jax.devices()[0]),
+        "config": config_mod.to_dict(cfg),
+    }
+    return summary, trajectory_frame(res.record), support_polygon(sim)
+
+
+def _atomic_write(path: Path, write) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; results are for sharing
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def plot_run(df: pd.DataFrame, poly: dict[str, float], summary: dict, path: str) -> None:
+    """CoM, CoP with the support limits, virtual-foot torques and the push force."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(4, 1, figsize=(8, 10), sharex=True)
+    t = df["t"]
+    for a in "xy":
+        ax[0].plot(t, df[f"com_{a}"], label=f"CoM {a}")
+        ax[1].plot(t, df[f"cop_{a}"], label=f"CoP {a}")
+    for a, ls in (("x", ":"), ("y", "--")):
+        for b in ("min", "max"):
+            ax[1].axhline(poly[f"{a}_{b}"], color="gray", ls=ls, lw=0.8)
+    ax[1].plot([], [], color="gray", ls=":", label="support x limits")
+    ax[1].plot([], [], color="gray", ls="--", label="support y limits")
+    for a in "xy":
+        ax[2].plot(t, df[f"tau_ankle_{a}"], label=rf"$\tau^{{ankle}}_{{v,{a}}}$")
+        ax[2].plot(t, df[f"tau_v_{a}"], ls="--", label=rf"$\tau_{{v,{a}}}$")
+    ax[3].plot(t, np.hypot(df["push_fx"], df["push_fy"]), color="k", label="|push force|")
+    ax[0].set_ylabel("CoM (m)")
+    ax[1].set_ylabel("CoP (m)")
+    ax[2].set_ylabel("virtual foot torque (N m)")
+    ax[3].set_ylabel("push (N)")
+    ax[3].set_xlabel("time (s)")
+    for a in ax:
+        a.legend(loc="upper right", fontsize=8)
+        a.grid(alpha=0.3)
+    p = summary["config"]["push"]
+    fig.suptitle(
+        f"{summary['name']}: {summary['config']['support']} support, "
+        f"{p['impulse_Ns']:g} N s at {p['direction_deg']:g} deg -> {summary['status']} "
+        f"(margin {summary['margin']:.3f})"
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=110, format="png")
+    plt.close(fig)
+
+
+def write_outputs(out: Path, summary: dict, df: pd.DataFrame, poly: dict[str, float]) -> None:
+    """Write summary.json, trajectory.parquet and run.png into ``out`` (atomically each)."""
+    out.mkdir(parents=True, exist_ok=True)
+    summary = {**summary, "support_polygon_m": poly}
+    _atomic_write(
+        out / "trajectory.parquet", lambda p: df.to_parquet(p, index=False, engine="pyarrow")
+    )
+    _atomic_write(out / "run.png", lambda p: plot_run(df, poly, summary, p))
+    _atomic_write(
+        out / "summary.json", lambda p: Path(p).write_text(json.dumps(summary, indent=2) + "\n")
+    )

@@ -1,0 +1,77 @@
+"""Closed-loop balancer acceptance (issue: balancer, push, rollout) on the CPU.
+
+One compiled, vmapped 10 s rollout of three pushes in double support (0, 5 and 90 N s from
+behind) serves every test here; a second one checks single support at rest.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cam_push import metrics, rollout, simulate, toro
+
+IMPULSES = (0.0, 5.0, 90.0)
+
+
+def _batch(sim, impulses):
+    base = rollout.default_params(sim)
+    b = len(impulses)
+    params = jax.tree.map(lambda x: jnp.broadcast_to(x, (b, *x.shape)), base)
+    return params._replace(push=params.push._replace(impulse_Ns=jnp.asarray(impulses)))
+
+
+@pytest.fixture(scope="module")
+def double_support():
+    sim = rollout.make_simulator(rollout.RolloutConfig("double", horizon_s=10.0, record=True))
+    res = rollout.batched(sim)(_batch(sim, IMPULSES))
+    return sim, rollout.to_numpy(res)
+
+
+def test_no_push_10s_recovered_without_drift(double_support):
+    sim, res = double_support
+    assert bool(res.metrics.recovered[0]) and res.metrics.status[0] == metrics.STATUS_RECOVERED
+    com = res.record.com[0]
+    drift = np.linalg.norm(com - com[0], axis=1).max()
+    assert drift < 5e-3, drift
+    # CoP of the measured contact forces inside the support area at every step
+    poly = simulate.support_polygon(sim)
+    cop = res.record.cop[0]
+    assert np.all(res.record.contact_fz[0] > 0.5 * toro.PAPER_MASS_KG * 9.81)
+    assert poly["x_min"] < cop[:, 0].min() and cop[:, 0].max() < poly["x_max"]
+    assert poly["y_min"] < cop[:, 1].min() and cop[:, 1].max() < poly["y_max"]
+    # the wrench QP converged at every tick
+    assert np.all(res.record.qp_status[0] == 0)
+
+
+def test_small_push_recovered_by_ankle_strategy(double_support):
+    _, res = double_support
+    assert bool(res.metrics.recovered[1]) and res.metrics.margin[1] > 0
+    # the push did move the robot (a test that cannot fail would not)
+    com_x = res.record.com[1, :, 0]
+    assert com_x.max() - com_x[0] > 2e-3
+
+
+def test_large_push_falls_with_lower_margin(double_support):
+    _, res = double_support
+    m = res.metrics
+    assert not bool(m.recovered[2]) and m.status[2] == metrics.STATUS_FELL
+    assert m.margin[2] < 0 < m.margin[1] < m.margin[0]
+    assert 1.0 < m.fall_time_s[2] < 3.0  # the push starts at 1 s
+
+
+def test_virtual_foot_torque_split(double_support):
+    """Without commanded motion tau_hip = 0 and tau_v = tau_ankle (eqs. 19, 21)."""
+    _, res = double_support
+    assert np.abs(res.record.tau_hip).max() < 1e-9
+    np.testing.assert_allclose(res.record.tau_v, res.record.tau_ankle, atol=1e-9)
+    # a push from behind (+x) makes the ankle torque about y negative (CoP moves forward)
+    assert res.record.tau_ankle[1, :, 1].min() < -10.0
+
+
+def test_single_support_holds_stand_right():
+    sim = rollout.make_simulator(rollout.RolloutConfig("single_right", horizon_s=2.0))
+    res = rollout.to_numpy(jax.jit(sim.rollout)(rollout.default_params(sim)))
+    assert bool(res.metrics.recovered) and res.metrics.margin > 0.5
