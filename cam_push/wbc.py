@@ -11,8 +11,9 @@ and the commanded task-space trajectory (``Command``):
    at the sole contact-surface centres) minimizing ``|Ad^T w_grf - w_des|_Q^2 + reg |w_grf|^2``
    subject to unilateral contact, linearized Coulomb friction, bounded normal force, bounded
    torque about z and CoP inside each sole; solved by ``cam_push.qp``, warm-started every tick.
-4. Joint torques by eq. (9): ``tau = M_q nudot_cmd - J'^T w_grf (- J'_l^T w_imp_l) - S_f^T tau_imp``,
-   clipped to the motor limits.
+4. Joint torques by eq. (9):
+   ``tau = M_q nudot_cmd - J'^T w_grf (- J'_l^T w_imp_l) - S_f^T tau_imp``, clipped to the motor
+   limits.
 
 Sign convention. ``w_imp = K (x - x_cmd) + D (xdot - xdot_cmd)`` grows with the error, and it is
 subtracted (eq. 4: ``M dnudot + C dnu = tau_ext - J^T w_imp``), so ``w_des`` is restoring.
@@ -204,11 +205,11 @@ def _constraint_rows(frame: CentroidalFrame, params: BalancerParams, contact) ->
     rows, lo, hi = [], [], []
     dt = frame.com.dtype
     inf = jnp.asarray(jnp.inf, dt)
+    z3 = jnp.zeros(3, dt)
+    cx, cy = params.cop_margin * hx, params.cop_margin * hy
     for i in range(2):
         r = frame.sole_rot[i]  # sole -> world; local f = R^T f_world
         ex, ey, ez = r[:, 0], r[:, 1], r[:, 2]
-        z3 = jnp.zeros(3, dt)
-        cx, cy = params.cop_margin * hx, params.cop_margin * hy
 
         def row(f, t, _i=i):
             blocks = [z3] * 4
