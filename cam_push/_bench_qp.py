@@ -207,7 +207,18 @@ def _bench_jaxopt(probs, batches, dtype, refs, reps, budget, log, tol, max_secon
         for B in batches:
             args = tuple(jnp.asarray(a, dtype) for a in _tile(probs, B))
             t0 = time.perf_counter()
-            x = jax.block_until_ready(f(*args))
+            try:
+                x = jax.block_until_ready(f(*args))
+            except Exception as e:  # e.g. BoxOSQP's float32 cond dtype mismatch under x64
+                log(
+                    {
+                        "solver": f"jaxopt.BoxOSQP(eq_qp_solve={eq_qp_solve!r})",
+                        "batch": B,
+                        "dtype": str(jnp.dtype(dtype)),
+                        "skipped": f"{type(e).__name__}: {e}"[:200],
+                    }
+                )
+                break
             t_first = time.perf_counter() - t0
             t = _time(lambda args=args, f=f: jax.block_until_ready(f(*args)), reps, budget)
             x = np.asarray(x, np.float64)

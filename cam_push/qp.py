@@ -64,6 +64,10 @@ PRIMAL_INFEASIBLE = 2  #: OSQP certificate: no x satisfies l <= Ax <= u
 DUAL_INFEASIBLE = 3  #: OSQP certificate: objective unbounded below on the feasible set
 _RUNNING = -1
 
+# Full float32 precision in every matmul: on GPUs the default (TF32 / bf16 passes) has ~1e-3
+# relative error, which stalls ADMM's residuals above any useful tolerance.
+_PRECISION = "highest"
+
 # Bounds beyond this magnitude are treated as infinite (OSQP uses 1e30; 1e20 stays finite after
 # scaling in float32 too).
 _INF = 1e20
@@ -120,7 +124,7 @@ class QPSettings:
     delta: float = 1e-9
     linear_solver: str = "inverse"
     dtype: str | None = None
-    f32_eps_floor: float = 1e-5
+    f32_eps_floor: float = 1e-4
 
     def __post_init__(self):
         if self.linear_solver not in ("inverse", "cholesky"):
@@ -597,6 +601,7 @@ def _qp_delta(dt):
 
 
 @_implicit_qp.defjvp
+@jax.default_matmul_precision(_PRECISION)
 def _implicit_qp_jvp(primals, tangents):
     P, _q, A, _l, _u, x, y, lower, upper = primals
     dP, dq, dA, dl, du = tangents[:5]  # tangents of x, y, masks are ignored (stop_gradient'ed)
@@ -626,6 +631,7 @@ def _implicit_qp_jvp(primals, tangents):
     return (x, y), (dx, dy)
 
 
+@jax.default_matmul_precision(_PRECISION)
 def solve_qp(
     P: jax.Array,
     q: jax.Array,
@@ -855,6 +861,7 @@ def _implicit_box(P, q, lb, ub, x, y, lower, upper):
 
 
 @_implicit_box.defjvp
+@jax.default_matmul_precision(_PRECISION)
 def _implicit_box_jvp(primals, tangents):
     P, _q, _lb, _ub, x, y, lower, upper = primals
     dP, dq, dlb, dub = tangents[:4]
@@ -876,6 +883,7 @@ def _implicit_box_jvp(primals, tangents):
     return (x, y), (dx, dy)
 
 
+@jax.default_matmul_precision(_PRECISION)
 def solve_box_qp(
     P: jax.Array,
     q: jax.Array,
