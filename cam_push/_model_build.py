@@ -223,6 +223,7 @@ def build_mjcf(table: dict) -> str:
     body("hip_base", None, 2)
 
     effort = {j["name"]: j["effort"] for j in joints}
+    velocity = {j["name"]: j["velocity"] for j in joints}
     actuated = [n for g in JOINT_GROUPS.values() for n in g]
     motors = [
         f'    <motor name="{n}" joint="{n}" ctrlrange="{-effort[n]:g} {effort[n]:g}"/>'
@@ -270,6 +271,11 @@ def build_mjcf(table: dict) -> str:
             "  <actuator>",
             *motors,
             "  </actuator>",
+            "  <custom>",
+            # Joint velocity limits (rad/s, motor order) of the table: MuJoCo has no such field;
+            # the motion optimization (eq. 17) reads them through toro.velocity_limits.
+            f'    <numeric name="velocity_limits" data="{_fmt([velocity[n] for n in actuated])}"/>',
+            "  </custom>",
             "</mujoco>",
             "",
         ]

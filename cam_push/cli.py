@@ -85,7 +85,13 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from cam_push import _bench_qp
 
         return int(_bench_qp.main(args.rest))
-    raise UsageError(f"bench: unknown benchmark {args.what!r} (allowed: qp)")
+    if args.what == "rollout":
+        from cam_push import _bench_rollout
+        from cam_push._cache import enable_compilation_cache
+
+        enable_compilation_cache()
+        return int(_bench_rollout.main(args.rest))
+    raise UsageError(f"bench: unknown benchmark {args.what!r} (allowed: qp, rollout)")
 
 
 def _log(msg: str) -> None:
@@ -102,8 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
     ps.add_argument("config", help="YAML config (see configs/simulate.yaml)")
     ps.add_argument("--out", required=True, help="output directory")
     ps.set_defaults(func=_cmd_simulate)
-    pb = sub.add_parser("bench", help="benchmarks (qp)")
-    pb.add_argument("what", help="which benchmark: qp")
+    pb = sub.add_parser("bench", help="benchmarks (qp, rollout)")
+    pb.add_argument("what", help="which benchmark: qp | rollout")
     pb.add_argument("rest", nargs=argparse.REMAINDER, help="arguments of the benchmark")
     pb.set_defaults(func=_cmd_bench)
     return p

@@ -24,7 +24,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from cam_push import dynamics, metrics, push, toro, wbc
+from cam_push import cam_reference, dynamics, metrics, motion_opt, push, toro, wbc
 
 __all__ = [
     "Record",
@@ -44,8 +44,11 @@ class RolloutConfig:
 
     support: str = "double"  # "double" (keyframe `stand`) | "single_right" (`stand_right`)
     horizon_s: float = 3.0
+    cam_enabled: bool = False  # the CAM hip strategy (Sec. III); False: plain balancer
+    tau_z_max: float = 20.0  # N m, predefined z-axis torque limit of the virtual foot (Sec. III-C)
     record: bool = False  # return a per-step time series (for `simulate`, plots)
     wbc: wbc.WbcConfig | None = None  # defaults to WbcConfig(support)
+    motion: motion_opt.MotionOptConfig | None = None  # defaults to MotionOptConfig(support)
     criteria: metrics.RecoveryCriteria = dataclasses.field(default_factory=metrics.RecoveryCriteria)
 
     def __post_init__(self):
@@ -57,6 +60,10 @@ class RolloutConfig:
             object.__setattr__(self, "wbc", wbc.WbcConfig(support=self.support))
         elif self.wbc.support != self.support:
             raise ValueError("wbc.support must equal support")
+        if self.motion is None:
+            object.__setattr__(self, "motion", motion_opt.MotionOptConfig(support=self.support))
+        elif self.motion.support != self.support:
+            raise ValueError("motion.support must equal support")
 
     @property
     def keyframe(self) -> str:
@@ -68,6 +75,8 @@ class RolloutParams(NamedTuple):
 
     balancer: wbc.BalancerParams
     push: push.PushParams
+    cam: cam_reference.CamRefParams  # alpha, beta per axis (eqs. 23, 27)
+    motion: motion_opt.MotionOptParams  # Q_l, Q_p, K_p, K_a (eqs. 13-17)
 
 
 class Record(NamedTuple):
@@ -88,6 +97,16 @@ class Record(NamedTuple):
     tau: jax.Array  # (T, n) N m, commanded joint torques
     qp_status: jax.Array  # (T,) int32
     qp_iterations: jax.Array  # (T,) int32
+    qpos: jax.Array  # (T, nq)
+    qvel: jax.Array  # (T, nv)
+    phase: jax.Array  # (T, 3) int32, CAM reference phase per axis (0 idle .. 3 recovery)
+    l_ref: jax.Array  # (T, 3) N m s, reference CAM
+    l_cmd: jax.Array  # (T, 3) N m s, commanded CAM (motion optimization output)
+    tau_min: jax.Array  # (T, 3) N m, virtual-foot torque limits (eq. 22)
+    tau_max: jax.Array  # (T, 3) N m
+    xdot_opt: jax.Array  # (T, k) optimized velocities (zeros with CAM off)
+    xdot_lo: jax.Array  # (T, k) their bounds (eq. 17)
+    xdot_hi: jax.Array  # (T, k)
 
 
 class RolloutResult(NamedTuple):
@@ -99,6 +118,12 @@ class _Carry(NamedTuple):
     dx: mjx.Data
     wbc: wbc.WbcState
     metrics: metrics.MetricsState
+    cam: cam_reference.CamRefState
+    motion: motion_opt.MotionOptState
+    # The reference generator reads the balancer's ankle torque of the previous tick (1 ms): the
+    # torque of this tick depends on the command the generator is about to produce.
+    tau_ankle: jax.Array  # (3,) N m
+    f_vz: jax.Array  # () N
 
 
 def measured_cop(mx: mjx.Model, dx: mjx.Data) -> tuple[jax.Array, jax.Array]:
@@ -133,6 +158,9 @@ class Simulator(NamedTuple):
     torque_limit: jax.Array  # (n,) N m
     gravity: jax.Array  # (3,)
     total_mass: jax.Array  # ()
+    layout: motion_opt.Layout  # adjusted DoF of the motion optimization
+    limits: motion_opt.MotionLimits
+    cop_box: jax.Array  # (2, 2) m, [[x_min, y_min], [x_max, y_max]] of the virtual foot (eq. 22)
 
     @property
     def n_steps(self) -> int:
@@ -157,6 +185,13 @@ def make_simulator(
     dx0 = jax.jit(mjx.fwd_position)(mx, dx0)
     frame = dynamics.centroidal_frame(mx, dx0, idx)
     cmd = wbc.reference_command(frame, dx0.qpos, idx)
+    lay = motion_opt.layout(m, idx, cfg.support)
+    # Support area of the virtual stance foot, relative to its centre (Sec. III-B): the hull of
+    # both soles in double support (soles side by side, world-aligned), the stance sole else.
+    hx, hy = toro.SOLE_HALF_SIZE
+    soles = np.asarray(frame.sole_pos)
+    half_gap = 0.5 * abs(soles[0, 1] - soles[1, 1]) if cfg.support == "double" else 0.0
+    cop_box = np.array([[-hx, -hy - half_gap], [hx, hy + half_gap]])
     return Simulator(
         cfg=cfg,
         mx=mx,
@@ -167,11 +202,15 @@ def make_simulator(
         torque_limit=jnp.asarray(m.actuator_ctrlrange[:, 1], dtype),
         gravity=jnp.asarray(m.opt.gravity, dtype),
         total_mass=jnp.asarray(m.body_subtreemass[0], dtype),
+        layout=lay,
+        limits=motion_opt.motion_limits(m, lay, dtype),
+        cop_box=jnp.asarray(cop_box, dtype),
     )
 
 
 def default_params(sim: Simulator, push_params: push.PushParams | None = None) -> RolloutParams:
-    """Default balancer gains and (unless given) no push."""
+    """Default gains, the paper's alpha = 0.9, beta = 0.4 on every axis, and (unless given) no
+    push."""
     dt = sim.total_mass.dtype
     if push_params is None:
         push_params = push.PushParams(
@@ -181,7 +220,12 @@ def default_params(sim: Simulator, push_params: push.PushParams | None = None) -
             start_s=jnp.asarray(1.0, dt),
             height_offset_m=jnp.asarray(0.0, dt),
         )
-    return RolloutParams(balancer=wbc.default_balancer_params(sim.idx, dt), push=push_params)
+    return RolloutParams(
+        balancer=wbc.default_balancer_params(sim.idx, dt),
+        push=push_params,
+        cam=cam_reference.CamRefParams(alpha=jnp.full(3, 0.9, dt), beta=jnp.full(3, 0.4, dt)),
+        motion=motion_opt.default_params(sim.layout, dt),
+    )
 
 
 def _physics_after_control(mx: mjx.Model, dx: mjx.Data) -> mjx.Data:
@@ -205,6 +249,38 @@ def _rollout(sim: Simulator, params: RolloutParams) -> RolloutResult:
         dx = mjx.fwd_position(mx, carry.dx)
         frame = dynamics.centroidal_frame(mx, dx, idx)
         pd = dynamics.paper_dynamics(frame, dynamics.inertia_matrix(mx, dx), idx)
+        # CAM reference (eqs. 22-27) and motion optimization (eqs. 13-17) -> command (eq. 5).
+        tau_min, tau_max = cam_reference.torque_limits(
+            carry.f_vz, sim.cop_box[0], sim.cop_box[1], cfg.tau_z_max
+        )
+        cam_state, cam_out = cam_reference.step(
+            params.cam, carry.cam, carry.tau_ankle, tau_min, tau_max, dt
+        )
+        if cfg.cam_enabled:
+            mstate_opt, cmd, mout = motion_opt.step(
+                params.motion,
+                cfg.motion,
+                sim.layout,
+                sim.limits,
+                carry.motion,
+                pd,
+                sim.cmd,
+                cam_out.l_ref,
+                dt,
+            )
+        else:
+            # Plain balancer: the reference generator still runs (it reports what the hip
+            # strategy would have been asked for) but nothing moves the upper body.
+            mstate_opt, cmd = carry.motion, sim.cmd
+            k = len(sim.layout.task)
+            zk = jnp.zeros(k, frame.com.dtype)
+            mout = motion_opt.MotionOptOutput(
+                xdot_opt=zk,
+                xdot_lo=zk,
+                xdot_hi=zk,
+                l_cmd=jnp.zeros(3, frame.com.dtype),
+                qp_status=jnp.zeros((), jnp.int32),
+            )
         wstate, out = wbc.balance(
             params.balancer,
             cfg.wbc,
@@ -213,7 +289,7 @@ def _rollout(sim: Simulator, params: RolloutParams) -> RolloutResult:
             pd,
             dx.qpos,
             dx.qvel,
-            sim.cmd,
+            cmd,
             sim.torque_limit,
             sim.gravity,
             sim.total_mass,
@@ -242,15 +318,38 @@ def _rollout(sim: Simulator, params: RolloutParams) -> RolloutResult:
                 tau=out.tau,
                 qp_status=out.qp_status,
                 qp_iterations=out.qp_iterations,
+                qpos=dx.qpos,
+                qvel=dx.qvel,
+                phase=cam_out.phase,
+                l_ref=cam_out.l_ref,
+                l_cmd=mout.l_cmd,
+                tau_min=tau_min,
+                tau_max=tau_max,
+                xdot_opt=mout.xdot_opt,
+                xdot_lo=mout.xdot_lo,
+                xdot_hi=mout.xdot_hi,
             )
         dx = _physics_after_control(mx, dx)
-        return _Carry(dx=dx, wbc=wstate, metrics=mstate), rec
+        new = _Carry(
+            dx=dx,
+            wbc=wstate,
+            metrics=mstate,
+            cam=cam_state,
+            motion=mstate_opt,
+            tau_ankle=out.tau_ankle,
+            f_vz=out.f_vz,
+        )
+        return new, rec
 
     dtype = sim.total_mass.dtype
     carry0 = _Carry(
         dx=sim.dx0,
         wbc=wbc.init_state(cfg.wbc, dtype),
         metrics=metrics.init(mx, sim.dx0, cfg.support),
+        cam=cam_reference.init_state(dtype),
+        motion=motion_opt.init_state(sim.cmd, sim.layout, cfg.motion),
+        tau_ankle=jnp.zeros(3, dtype),
+        f_vz=sim.total_mass * (-sim.gravity[2]),
     )
     carry, rec = jax.lax.scan(step, carry0, jnp.arange(sim.n_steps))
     final = mjx.fwd_position(mx, carry.dx)

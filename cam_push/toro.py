@@ -37,6 +37,7 @@ __all__ = [
     "load_model",
     "model_xml_path",
     "qpos_indices",
+    "velocity_limits",
 ]
 
 PAPER_MASS_KG = 79.2
@@ -84,6 +85,11 @@ def dof_indices(model: mujoco.MjModel, joints) -> np.ndarray:
 def qpos_indices(model: mujoco.MjModel, joints) -> np.ndarray:
     """Indices into ``qpos`` (size nq) of hinge joints given by name."""
     return np.array([model.jnt_qposadr[model.joint(n).id] for n in joints], dtype=np.int32)
+
+
+def velocity_limits(model: mujoco.MjModel) -> np.ndarray:
+    """Joint velocity limits ``(n,)`` rad/s in motor order (the table's, stored as custom data)."""
+    return model.numeric("velocity_limits").data.copy()
 
 
 def keyframe_qpos(model: mujoco.MjModel, name: str) -> np.ndarray:

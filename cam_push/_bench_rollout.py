@@ -1,0 +1,126 @@
+"""Rollout throughput: bare MJX vs the closed loop, in one process on one device.
+
+``cam-push bench rollout --batch 4096 --steps 1000 --json OUT`` (also ``benchmarks/
+rollout_bench.py``). For every batch size it measures, after a warm-up call (compile excluded
+and reported separately):
+
+* ``bare_steps_per_s``: ``mjx.step`` of the TORO model with zero torque, same solver settings;
+* ``closed_loop_steps_per_s``: the full controller (balancer, and with ``--cam`` the CAM
+  reference generator and motion optimization) at every step;
+* compile times and, on GPU, peak device memory.
+
+steps/s counts environment steps (batch x steps / wall time).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+
+def _peak_memory() -> int | None:
+    try:
+        stats = jax.devices()[0].memory_stats()
+    except Exception:
+        return None
+    return None if not stats else int(stats.get("peak_bytes_in_use", 0))
+
+
+def _time(fn, *args) -> tuple[float, float]:
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    return compile_s, time.perf_counter() - t0
+
+
+def bench(batch: int, steps: int, cam: bool, dtype) -> dict:
+    from mujoco import mjx
+
+    from cam_push import rollout
+
+    cfg = rollout.RolloutConfig(support="double", horizon_s=steps * 1e-3, cam_enabled=cam)
+    sim = rollout.make_simulator(cfg, dtype=dtype)
+    base = rollout.default_params(sim)
+    params = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch, *x.shape)), base)
+    # a spread of pushes so the batch is not degenerate
+    imp = jnp.linspace(0.0, 20.0, batch, dtype=dtype)
+    params = params._replace(push=params.push._replace(impulse_Ns=imp))
+    closed = jax.jit(jax.vmap(sim.rollout))
+
+    mx = sim.mx
+    dx0 = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch, *x.shape)), sim.dx0)
+
+    @jax.jit
+    def bare(dx):
+        def body(d, _):
+            return jax.vmap(mjx.step, in_axes=(None, 0))(mx, d), None
+
+        d, _ = jax.lax.scan(body, dx, None, length=steps)
+        return d.qpos
+
+    c_bare, t_bare = _time(bare, dx0)
+    c_closed, t_closed = _time(closed, params)
+    return {
+        "batch": batch,
+        "steps": steps,
+        "cam_enabled": cam,
+        "dtype": str(jnp.dtype(dtype)),
+        "bare_steps_per_s": batch * steps / t_bare,
+        "closed_loop_steps_per_s": batch * steps / t_closed,
+        "closed_over_bare": t_bare / t_closed,
+        "bare_compile_s": c_bare - t_bare,
+        "closed_loop_compile_s": c_closed - t_closed,
+        "peak_device_memory_bytes": _peak_memory(),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="cam-push bench rollout", description=__doc__.splitlines()[0])
+    ap.add_argument("--batch", default="1024", help="batch sizes, comma separated")
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--cam", action="store_true", help="closed loop with the CAM hip strategy")
+    ap.add_argument("--dtype", default=None, choices=["float32", "float64"])
+    ap.add_argument("--json", default=None, help="write the results here (incrementally)")
+    args = ap.parse_args(argv)
+    dtype = args.dtype or ("float64" if jax.config.jax_enable_x64 else "float32")
+    if dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    dev = jax.devices()[0]
+    out = {
+        "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
+        "jax": jax.__version__,
+        "python": platform.python_version(),
+        "date": time.strftime("%Y-%m-%d"),
+        "runs": [],
+    }
+    try:
+        import mujoco
+
+        out["mujoco"] = mujoco.__version__
+    except ImportError:
+        pass
+    for b in [int(v) for v in args.batch.split(",")]:
+        r = bench(b, args.steps, args.cam, jnp.dtype(dtype))
+        out["runs"].append(r)
+        print(json.dumps(r), flush=True)
+        if args.json:
+            Path(args.json).write_text(json.dumps(out, indent=2))
+    # top-level keys of the last run, for a single-batch call
+    out.update({k: out["runs"][-1][k] for k in ("bare_steps_per_s", "closed_loop_steps_per_s")})
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2))
+    print(json.dumps({k: v for k, v in out.items() if k != "runs"}), file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
