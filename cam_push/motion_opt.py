@@ -65,6 +65,12 @@ class MotionOptConfig:
     hip_rate_max: float = 2.0  # rad/s, velocity limit of the hip angular velocity
     swing_range_m: float = 0.10  # |swing sole - reference| per axis (single support)
     swing_rate_max: float = 1.0  # m/s
+    # Acceleration limits of the commanded motion. Not in the paper's eq. (17): without them the
+    # box-QP solution jumps when a bound of (17) switches on, and its numerical derivative (the
+    # feedforward of eqs. 8, 9, 20) spikes to hundreds of rad/s^2, saturating the motors.
+    hip_accel_max: float = 20.0  # rad/s^2
+    joint_accel_max: float = 30.0  # rad/s^2
+    swing_accel_max: float = 10.0  # m/s^2
     qp_settings: qp.QPSettings = dataclasses.field(
         default_factory=lambda: qp.QPSettings(max_iter=200, eps_abs=1e-7, eps_rel=1e-7)
     )
@@ -251,6 +257,17 @@ def step(
     # Outside a limit (possible after a disturbance) the box would be empty: keep it non-empty
     # by letting the bound nearer to zero give way, which steers back inside.
     lo = jnp.minimum(lo, hi)
+    # Acceleration limits win over (17): clip the box into the reachable velocities of this tick
+    # (always non-empty), so the commanded motion stays twice differentiable.
+    acc = np.concatenate(
+        [
+            np.full(nh, cfg.hip_accel_max),
+            np.full(nj, cfg.joint_accel_max),
+            np.full(ns, cfg.swing_accel_max),
+        ]
+    )
+    a_lo, a_hi = state.xdot - acc * dt, state.xdot + acc * dt
+    lo, hi = jnp.clip(lo, a_lo, a_hi), jnp.clip(hi, a_lo, a_hi)
 
     # QP (13): P = A_a' Q_l A_a + Q_p, q = -A_a' Q_l (l_ref - A_u xdot_u^ref) - Q_p xdot_d.
     target = l_ref - a_u @ xdot_u_ref

@@ -42,8 +42,10 @@ def rollout_params(sim: rollout.Simulator, cfg: config_mod.SimConfig) -> rollout
         height_offset_m=jnp.asarray(p.height_offset_m, dt),
     )
     base = rollout.default_params(sim, pp)
-    bal = base.balancer._replace(mu=jnp.asarray(cfg.controller.mu, dt))
-    return base._replace(balancer=bal)
+    c = cfg.controller
+    bal = base.balancer._replace(mu=jnp.asarray(c.mu, dt))
+    cam = base.cam._replace(alpha=jnp.asarray(c.alpha, dt), beta=jnp.asarray(c.beta, dt))
+    return base._replace(balancer=bal, cam=cam)
 
 
 def support_polygon(sim: rollout.Simulator) -> dict[str, float]:
@@ -68,7 +70,17 @@ def trajectory_frame(rec: rollout.Record) -> pd.DataFrame:
             cols[f"{name}_{ax}"] = arr[:, k]
     cols["cop_x"], cols["cop_y"] = r.cop[:, 0], r.cop[:, 1]
     cols["contact_fz"] = r.contact_fz
-    for name, arr in (("tau_ankle", r.tau_ankle), ("tau_hip", r.tau_hip), ("tau_v", r.tau_v)):
+    per_axis = (
+        ("tau_ankle", r.tau_ankle),
+        ("tau_hip", r.tau_hip),
+        ("tau_v", r.tau_v),
+        ("tau_min", r.tau_min),
+        ("tau_max", r.tau_max),
+        ("phase", r.phase),
+        ("l_ref", r.l_ref),
+        ("l_cmd", r.l_cmd),
+    )
+    for name, arr in per_axis:
         for k, ax in enumerate("xyz"):
             cols[f"{name}_{ax}"] = arr[:, k]
     cols["f_vz"] = r.f_vz
@@ -83,7 +95,12 @@ def trajectory_frame(rec: rollout.Record) -> pd.DataFrame:
 def run(cfg: config_mod.SimConfig) -> tuple[dict, pd.DataFrame, dict[str, float]]:
     """Simulate ``cfg``; returns (summary, trajectory table, support polygon)."""
     sim = rollout.make_simulator(
-        rollout.RolloutConfig(support=cfg.support, horizon_s=cfg.horizon_s, record=True)
+        rollout.RolloutConfig(
+            support=cfg.support,
+            horizon_s=cfg.horizon_s,
+            cam_enabled=cfg.controller.cam_enabled,
+            record=True,
+        )
     )
     res = jax.jit(sim.rollout)(rollout_params(sim, cfg))
     m = jax.tree.map(np.asarray, res.metrics)

@@ -103,7 +103,9 @@ class BalancerParams(NamedTuple):
     cop_margin: jax.Array  # () in (0, 1], fraction of the sole half-size usable by the CoP
     w_force: jax.Array  # () QP weight of the CoM force residual, 1/N^2 (scaled units)
     w_torque: jax.Array  # () QP weight of the CoM torque residual, 1/(N m)^2
-    reg: jax.Array  # () QP regularization of the sole wrenches (scaled units)
+    reg: jax.Array  # () QP regularization of the sole wrenches (scaled units). It alone fixes
+    # the internal (null-space) wrench between the feet in double support: 1e-4 left it to
+    # float32 round-off (hip-roll torque spikes at rest); 1e-3 biases the CoM wrench by ~0.1 %.
 
 
 def default_balancer_params(idx: ModelIndex, dtype=jnp.float64) -> BalancerParams:
@@ -129,7 +131,7 @@ def default_balancer_params(idx: ModelIndex, dtype=jnp.float64) -> BalancerParam
         cop_margin=a(0.95),
         w_force=a(1.0),
         w_torque=a(10.0),
-        reg=a(1e-4),
+        reg=a(1e-3),
     )
 
 
