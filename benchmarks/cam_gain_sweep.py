@@ -59,34 +59,65 @@ def main() -> None:
         ]
         arr = np.array(cases, dtype=float)
         n = len(arr)
+        chunk = min(args.chunk, 1 << (n - 1).bit_length())  # small runs: next power of two
         t0 = time.perf_counter()
-        for s in range(0, n, args.chunk):
-            a = arr[s : s + args.chunk]
+        for s in range(0, n, chunk):
+            a = arr[s : s + chunk]
             b = len(a)
-            pad = args.chunk - b
+            pad = chunk - b
             a_p = np.concatenate([a, np.repeat(a[-1:], pad, 0)]) if pad else a
-            p = jax.tree.map(lambda x: jnp.broadcast_to(x, (len(a_p), *x.shape)), base)
-            col = lambda j: jnp.asarray(a_p[:, j], dt)  # noqa: E731
-            ones3 = jnp.ones((len(a_p), 3), dt)
+            nb = len(a_p)
+            p = jax.tree.map(lambda x, nb=nb: jnp.broadcast_to(x, (nb, *x.shape)), base)
+            cols = [jnp.asarray(a_p[:, j], dt) for j in range(a_p.shape[1])]
+
+            def col(j, cols=cols):
+                return cols[j]
+
+            ones3 = jnp.ones((nb, 3), dt)
             bal = p.balancer._replace(
                 kc=ones3 * jnp.stack([col(0), col(0), jnp.full(len(a_p), 3000.0, dt)], 1),
                 dc=ones3 * jnp.stack([col(1), col(1), jnp.full(len(a_p), 800.0, dt)], 1),
             )
             camp = p.cam._replace(alpha=ones3 * col(2)[:, None], beta=ones3 * col(3)[:, None])
-            mot = p.motion._replace(qp=p.motion.qp * col(4)[:, None], ql=p.motion.ql * col(5)[:, None])
-            push = p.push._replace(impulse_Ns=col(6), duration_s=col(7), start_s=jnp.full(len(a_p), 0.5, dt))
+            mot = p.motion._replace(
+                qp=p.motion.qp * col(4)[:, None], ql=p.motion.ql * col(5)[:, None]
+            )
+            push = p.push._replace(
+                impulse_Ns=col(6), duration_s=col(7), start_s=jnp.full(len(a_p), 0.5, dt)
+            )
             res = rollout.to_numpy(f(p._replace(balancer=bal, cam=camp, motion=mot, push=push)))
             for k in range(b):
-                rows.append((cam, *a[k], bool(res.metrics.recovered[k]), float(res.metrics.margin[k])))
-            print(f"cam={cam} {min(s + args.chunk, n)}/{n} rollouts, {time.perf_counter() - t0:.0f} s", flush=True)
-    df = pd.DataFrame(rows, columns=["cam", "kc", "dc", "alpha", "beta", "qp_scale", "ql_scale", "impulse_Ns", "duration_s", "recovered", "margin"])
+                rows.append(
+                    (cam, *a[k], bool(res.metrics.recovered[k]), float(res.metrics.margin[k]))
+                )
+            print(
+                f"cam={cam} {min(s + chunk, n)}/{n} rollouts, {time.perf_counter() - t0:.0f} s",
+                flush=True,
+            )
+    df = pd.DataFrame(
+        rows,
+        columns=[
+            "cam",
+            "kc",
+            "dc",
+            "alpha",
+            "beta",
+            "qp_scale",
+            "ql_scale",
+            "impulse_Ns",
+            "duration_s",
+            "recovered",
+            "margin",
+        ],
+    )
     df.to_csv(args.out, index=False)
     keys = ["cam", "kc", "dc", "alpha", "beta", "qp_scale", "ql_scale", "duration_s"]
     best = df[df.recovered].groupby(keys).impulse_Ns.max().reset_index()
     for d in durations:
         sub = best[best.duration_s == d].sort_values("impulse_Ns", ascending=False)
         print(f"duration {d} s: top settings\n{sub.head(12).to_string(index=False)}")
-        print(f"  plain (CAM off) best: {sub[~sub.cam].impulse_Ns.max()}  CAM on best: {sub[sub.cam].impulse_Ns.max()}")
+        off, on = sub[~sub.cam].impulse_Ns.max(), sub[sub.cam].impulse_Ns.max()
+        print(f"  plain (CAM off) best: {off}  CAM on best: {on}")
 
 
 if __name__ == "__main__":
