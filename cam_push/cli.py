@@ -80,6 +80,39 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_region(args: argparse.Namespace) -> int:
+    """Validate first (no files on bad input), then search and write the boundary table."""
+    import time
+    from pathlib import Path
+
+    from cam_push import config, region
+
+    try:
+        cfg = region.load_region_config(args.config)
+    except config.ConfigError as e:
+        raise UsageError(str(e)) from None
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out: {out} exists and is not a directory")
+
+    import jax
+
+    from cam_push._cache import enable_compilation_cache
+
+    enable_compilation_cache()
+    start = time.strftime("%Y-%m-%dT%H:%M:%S")
+    df = region.run_region(cfg, log=region.log_stderr)
+    meta = {
+        "config": config.to_dict(cfg),
+        "device": str(jax.devices()[0]),
+        "start": start,
+        "end": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
+    region.write_region(out, cfg, df, meta)
+    _log(f"wrote {out}/boundary.parquet ({len(df)} rows), region.png, meta.json")
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "qp":
         from cam_push import _bench_qp
@@ -108,6 +141,10 @@ def build_parser() -> argparse.ArgumentParser:
     ps.add_argument("config", help="YAML config (see configs/simulate.yaml)")
     ps.add_argument("--out", required=True, help="output directory")
     ps.set_defaults(func=_cmd_simulate)
+    pr = sub.add_parser("region", help="max recoverable impulse per push direction (bisection)")
+    pr.add_argument("config", help="YAML config (see configs/region.yaml)")
+    pr.add_argument("--out", required=True, help="output directory")
+    pr.set_defaults(func=_cmd_region)
     pb = sub.add_parser("bench", help="benchmarks (qp, rollout)")
     pb.add_argument("what", help="which benchmark: qp | rollout")
     pb.add_argument("rest", nargs=argparse.REMAINDER, help="arguments of the benchmark")

@@ -12,7 +12,7 @@ Schema (YAML; every key optional, defaults are those of the dataclasses below)::
       duration_s: 0.1        # > 0
       height_offset_m: 0.0   # in [-0.3, 0.3], along world z from hip height
     controller:
-      cam_enabled: false     # true needs the CAM hip strategy (not available yet)
+      cam_enabled: false     # the CAM hip strategy of Sec. III (see docs/cam.md for its status)
       alpha: 0.9             # in [0, 1], eq. (23); a number (all axes) or {x: .., y: .., z: ..}
       beta: 0.4              # in (0, 1], eq. (27); same forms
       mu: 0.5                # in (0, 2], friction coefficient of the wrench distribution QP
@@ -202,8 +202,6 @@ class Integer(Number):
 class Boolean(Spec):
     """true or false (YAML booleans only; 0/1 and strings are rejected)."""
 
-    unavailable: Mapping[Any, str] = dataclasses.field(default_factory=dict)
-
     def describe(self) -> str:
         return "true or false"
 
@@ -314,11 +312,7 @@ def parse_section(cls: type, value: Any, path: str = "") -> Any:
         spec: Spec = f.metadata["spec"]
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
         sub = _join(path, name)
-        parsed = spec.parse(value[name], sub, default)
-        reason = spec.unavailable.get(parsed) if isinstance(parsed, bool | str) else None
-        if reason:
-            raise ConfigError(sub, f"{_show(parsed)} {reason}")
-        kwargs[name] = parsed
+        kwargs[name] = spec.parse(value[name], sub, default)
     return cls(**kwargs)
 
 
@@ -339,9 +333,6 @@ class PushConfig:
     )
 
 
-_CAM_NOT_YET = "needs the CAM hip strategy, not available yet"
-
-
 @dataclasses.dataclass(frozen=True)
 class ControllerConfig:
     """Controller parameters; ``alpha``/``beta`` per axis (x, y, z) of the virtual stance foot.
@@ -351,9 +342,7 @@ class ControllerConfig:
     mu: Coulomb friction coefficient of the wrench distribution QP (Sec. II-B, after eq. (8)).
     """
 
-    cam_enabled: bool = option(
-        False, Boolean(unavailable={True: _CAM_NOT_YET}), "CAM-based hip strategy on/off"
-    )
+    cam_enabled: bool = option(False, Boolean(), "CAM-based hip strategy on/off")
     alpha: tuple[float, float, float] = option(
         (0.9, 0.9, 0.9), PerAxis(Number(lo=0.0, hi=1.0)), "eq. (23), per axis"
     )

@@ -78,6 +78,11 @@ class ModelIndex:
     def n(self) -> int:
         return len(self.joint_dofs)
 
+    @property
+    def free_qpos(self) -> np.ndarray:
+        """qpos indices of the free joints q_f, in ``free_dofs`` order."""
+        return np.array([self.joint_qpos[i] for i in self.joint_slot(self.free_dofs)], np.int32)
+
     def joint_slot(self, dofs) -> np.ndarray:
         """Positions in the joint vector (0..n-1) of the given dof indices."""
         where = {d: i for i, d in enumerate(self.joint_dofs)}

@@ -153,7 +153,7 @@ def reference_command(frame: CentroidalFrame, qpos: jax.Array, idx: ModelIndex) 
     return Command(
         com=frame.com,
         rot_base=frame.rot_base,
-        q_free=qpos[np.array([idx.joint_qpos[i] for i in idx.joint_slot(idx.free_dofs)])],
+        q_free=qpos[idx.free_qpos],
         swing_pos=frame.sole_pos[1],
         swing_rot=frame.sole_rot[1],
         xdot=jnp.zeros(nbar, frame.com.dtype),
@@ -298,7 +298,7 @@ def balance(
             + params.db * (frame.omega_base - nu_cmd[3:6]),
         ]
     )
-    qf = qpos[np.array([idx.joint_qpos[i] for i in free_slots])]
+    qf = qpos[idx.free_qpos]
     qdf = qvel[np.array(idx.free_dofs)]
     tau_imp_f = params.kf * (qf - cmd.q_free) + params.df * (qdf - nu_cmd[6:][free_slots])
 

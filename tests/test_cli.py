@@ -31,7 +31,7 @@ def _cli(*args, cwd=None):
         ("controller:\n  alpha: {x: 1.5}\n", "controller.alpha.x"),
         ("horizon_s: fast\n", "horizon_s"),
         ("support: triple\n", "support"),
-        ("controller:\n  cam_enabled: true\n", "controller.cam_enabled"),
+        ("controller:\n  cam_enabled: 1\n", "controller.cam_enabled"),
     ],
 )
 def test_bad_config_one_line_exit_2_no_files(tmp_path, text, field):

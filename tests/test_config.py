@@ -177,9 +177,8 @@ def test_unknown_keys_and_bad_sections(data, expected):
     assert _error(data) == expected
 
 
-def test_cam_enabled_is_not_available_yet():
-    msg = _error({"controller": {"cam_enabled": True}})
-    assert msg == "controller.cam_enabled: true needs the CAM hip strategy, not available yet"
+def test_cam_enabled_true_and_false():
+    assert load_config({"controller": {"cam_enabled": True}}).controller.cam_enabled is True
     assert load_config({"controller": {"cam_enabled": False}}).controller.cam_enabled is False
 
 
