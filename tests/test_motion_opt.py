@@ -1,0 +1,379 @@
+"""Unit tests of the CAM motion optimization ``motion_opt.step`` (paper Sec. III-A, eqs. 13-17).
+
+Inputs come from the real TORO model at the ``stand`` keyframe, built the way
+``rollout.make_simulator`` builds them. One jitted ``step`` and one jitted multi-tick scan (both
+module-scoped, fixed shapes) serve every test; the expected values are computed independently in
+numpy from ``PaperDynamics.a_bar`` and the parameters.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from cam_push import dynamics, motion_opt, rollout, toro
+
+DT = 1e-3
+N_HOLD = 1500  # ticks of constant large l_ref in the scan, then as many with l_ref = 0
+L_SMALL = np.array([0.01, -0.02, 0.015])  # N m s: keeps every bound of the box inactive
+L_LARGE = np.array([30.0, 30.0, 30.0])  # N m s: far beyond what the adjusted DoF can produce
+
+
+class Setup(NamedTuple):
+    sim: rollout.Simulator
+    m: mujoco.MjModel
+    pd: dynamics.PaperDynamics
+    cfg: motion_opt.MotionOptConfig
+    params: motion_opt.MotionOptParams
+    state0: motion_opt.MotionOptState
+
+
+@pytest.fixture(scope="module")
+def setup() -> Setup:
+    sim = rollout.make_simulator(rollout.RolloutConfig("double", horizon_s=0.01))
+    frame = dynamics.centroidal_frame(sim.mx, sim.dx0, sim.idx)
+    pd = dynamics.paper_dynamics(frame, dynamics.inertia_matrix(sim.mx, sim.dx0), sim.idx)
+    cfg = motion_opt.MotionOptConfig("double")
+    return Setup(
+        sim=sim,
+        m=toro.load_model(),
+        pd=pd,
+        cfg=cfg,
+        params=motion_opt.default_params(sim.layout),
+        state0=motion_opt.init_state(sim.cmd, sim.layout, cfg),
+    )
+
+
+@pytest.fixture(scope="module")
+def jstep(setup):
+    """``step`` with the static inputs closed over: ``(params, state, l_ref) -> (state, cmd, out)``.
+
+    The pd and reference at ``stand`` are constants of the compiled function."""
+    s = setup
+
+    def f(params, state, l_ref):
+        return motion_opt.step(
+            params, s.cfg, s.sim.layout, s.sim.limits, state, s.pd, s.sim.cmd, l_ref, DT
+        )
+
+    f_jit = jax.jit(f)
+    dev = jax.devices()[0]
+
+    def call(params, state, l_ref):
+        # Commit every input to one device: a mix of committed (from the simulator) and
+        # uncommitted arrays would be a new sharding signature, i.e. a recompile.
+        return f_jit(*jax.device_put((params, state, l_ref), dev))
+
+    return call
+
+
+# --- independent numpy references --------------------------------------------------------------
+
+
+def _np(x):
+    return np.asarray(x, dtype=np.float64)
+
+
+def _orientation_error(rot, rot_ref):
+    e = rot_ref.T @ rot
+    return rot_ref @ (0.5 * np.array([e[2, 1] - e[1, 2], e[0, 2] - e[2, 0], e[1, 0] - e[0, 1]]))
+
+
+def _posture_deviation(s: Setup, state) -> np.ndarray:
+    """``x_a^ref - x_a^opt`` of eq. (16): hip orientation error (world) and joint offsets."""
+    lay = s.sim.layout
+    q_ref = _np(s.sim.cmd.q_free)[np.array(lay.joint_free_slots)]
+    e_hip = _orientation_error(_np(state.rot_base), _np(s.sim.cmd.rot_base))
+    return np.concatenate([-e_hip, q_ref - _np(state.q_joints)])
+
+
+def _closed_form(s: Setup, params, state, l_ref) -> np.ndarray:
+    """Unconstrained minimizer of eq. (13):
+    ``x = (A_a' Q_l A_a + Q_p)^-1 (A_a' Q_l (l_ref - A_u xdot_u^ref) + Q_p xdot_d)``."""
+    lay = s.sim.layout
+    a_bar = _np(s.pd.a_bar)
+    a_a, a_u = a_bar[:, list(lay.task)], a_bar[:, list(lay.unchanged)]
+    xdot_ref = _np(s.sim.cmd.xdot)
+    ql, qp = np.diag(_np(params.ql)), np.diag(_np(params.qp))
+    xdot_d = xdot_ref[list(lay.task)] + _np(params.kp) * _posture_deviation(s, state)
+    target = np.asarray(l_ref) - a_u @ xdot_ref[list(lay.unchanged)]
+    return np.linalg.solve(a_a.T @ ql @ a_a + qp, a_a.T @ ql @ target + qp @ xdot_d)
+
+
+def _v_max(s: Setup) -> np.ndarray:
+    return np.concatenate([np.full(3, s.cfg.hip_rate_max), _np(s.sim.limits.qd_max)])
+
+
+def _acc_max(s: Setup) -> np.ndarray:
+    nj = len(s.sim.layout.joint_slots)
+    return np.concatenate([np.full(3, s.cfg.hip_accel_max), np.full(nj, s.cfg.joint_accel_max)])
+
+
+def _offset_state(s: Setup) -> motion_opt.MotionOptState:
+    """Posture slightly off the reference (hip rotated, joints offset), at rest."""
+    rot = Rotation.from_rotvec([0.004, -0.003, 0.002]).as_matrix() @ _np(s.sim.cmd.rot_base)
+    dq = 0.004 * np.sin(np.arange(len(s.sim.layout.joint_slots)) + 1.0)
+    return s.state0._replace(
+        rot_base=jnp.asarray(rot), q_joints=s.state0.q_joints + jnp.asarray(dq)
+    )
+
+
+def _varied_params(s: Setup) -> motion_opt.MotionOptParams:
+    k = len(s.sim.layout.task)
+    return s.params._replace(kp=jnp.asarray(1.5 + 0.1 * np.arange(k)))
+
+
+# --- layout -------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("support", ["double", "single_right"])
+def test_layout_maps_adjusted_dof_to_eq2_positions(setup, support):
+    s, m = setup, setup.m
+    idx = s.sim.idx
+    lay = motion_opt.layout(m, idx, support)
+    names = (
+        *toro.JOINT_GROUPS["waist"],
+        *toro.JOINT_GROUPS["right_arm"][:4],
+        *toro.JOINT_GROUPS["left_arm"][:4],
+    )
+    n_swing = 3 if support == "single_right" else 0
+    assert len(lay.task) == 12 + n_swing == (12 if support == "double" else 15)
+    assert lay.n_hip == 3 and lay.n_swing == n_swing
+    assert sorted(lay.task + lay.unchanged) == list(range(idx.nv))
+    assert list(lay.unchanged) == sorted(lay.unchanged)
+    # eq. (2): xdot = (xdot_c 0:3, w_b 3:6, nu_r 6:12, nu_l 12:18, qdot_f 18:)
+    assert lay.task[:3] == (3, 4, 5)
+    dofs = [int(m.jnt_dofadr[m.joint(n).id]) for n in names]
+    assert list(lay.task[3:12]) == [18 + idx.free_dofs.index(d) for d in dofs]
+    if n_swing:
+        assert lay.task[12:] == (12, 13, 14)  # translational part of nu_l
+    # the motor slots drive exactly these joints
+    act_joint = [m.joint(int(m.actuator_trnid[a, 0])).name for a in lay.joint_slots]
+    assert tuple(act_joint) == names
+    assert np.array_equal(np.array(idx.free_dofs)[list(lay.joint_free_slots)], dofs)
+
+    # The task Jacobian J_x (xdot = J_x qvel) confirms what each position measures.
+    jx = _np(s.pd.task_jac_qvel)
+    rb = _np(s.sim.cmd.rot_base)
+    np.testing.assert_allclose(jx[3:6, 3:6], rb, atol=1e-12)  # w_b = R_b w_b^B
+    assert np.abs(np.delete(jx[3:6], [3, 4, 5], axis=1)).max() == 0.0
+    for pos, d in zip(lay.task[3:12], dofs, strict=True):
+        np.testing.assert_array_equal(jx[pos], np.eye(idx.nv)[d])
+    if n_swing:
+        left = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, toro.SOLE_SITES[1])
+        assert idx.sole_sites[1] == left
+        d = mujoco.MjData(m)
+        mujoco.mj_resetDataKeyframe(m, d, m.key("stand").id)
+        mujoco.mj_forward(m, d)
+        jp = np.zeros((3, m.nv))
+        mujoco.mj_jacSite(m, d, jp, None, left)
+        np.testing.assert_allclose(jx[list(lay.task[12:])], jp, atol=1e-10)
+
+    # Joint limits of the adjusted joints, model order.
+    lim = motion_opt.motion_limits(m, lay)
+    ids = [m.joint(n).id for n in names]
+    np.testing.assert_array_equal(_np(lim.q_lo), m.jnt_range[ids, 0])
+    np.testing.assert_array_equal(_np(lim.q_hi), m.jnt_range[ids, 1])
+    np.testing.assert_array_equal(_np(lim.qd_max), toro.velocity_limits(m)[list(lay.joint_slots)])
+
+
+# --- one tick -----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("case", ["at_reference", "offset_posture"])
+def test_inactive_box_equals_closed_form_least_squares(setup, jstep, case):
+    s = setup
+    if case == "at_reference":
+        params, state = s.params, s.state0
+    else:
+        params, state = _varied_params(s), _offset_state(s)
+    _, cmd, out = jstep(params, state, jnp.asarray(L_SMALL))
+    x = _np(out.xdot_opt)
+    lo, hi = _np(out.xdot_lo), _np(out.xdot_hi)
+    assert int(out.qp_status) == 0
+    # the box really is inactive (a clipped answer would not test eq. 13)
+    assert np.all(lo + 1e-3 < x) and np.all(x < hi - 1e-3), (lo, x, hi)
+    expected = _closed_form(s, params, state, L_SMALL)
+    assert np.abs(expected).max() > 1e-3  # not trivially zero
+    rel = np.linalg.norm(x - expected) / np.linalg.norm(expected)
+    assert rel <= 1e-6, rel
+    # commanded CAM (eq. 12): l_cmd = A_a xdot_a + A_u xdot_u^ref (the latter is 0 here)
+    a_a = _np(s.pd.a_bar)[:, list(s.sim.layout.task)]
+    np.testing.assert_allclose(_np(out.l_cmd), a_a @ x, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(_np(out.l_cmd), a_a @ expected, rtol=1e-6, atol=0)
+    # the command carries the optimized velocities at the task positions, zeros elsewhere
+    xd = _np(cmd.xdot)
+    np.testing.assert_array_equal(xd[list(s.sim.layout.task)], x)
+    assert np.all(xd[list(s.sim.layout.unchanged)] == 0.0)
+
+
+def _moving_state(s: Setup) -> motion_opt.MotionOptState:
+    """Already moving (the acceleration box is centred on this xdot), near some joint limits."""
+    lim = s.sim.limits
+    q = s.state0.q_joints.at[4].set(lim.q_hi[4] - 0.02).at[2].set(lim.q_lo[2] + 0.01)
+    # (the joints at slots 4 and 2 sit at task positions 7 and 5, moving towards their limits)
+    xdot = jnp.asarray([1.0, -0.5, 0.8, 0.3, -0.2, -0.1, 0.4, 0.2, 0.2, -0.3, 0.1, -0.25])
+    return s.state0._replace(q_joints=q, xdot=xdot)
+
+
+@pytest.mark.parametrize("case", ["at_rest", "moving"])
+def test_large_l_ref_respects_box_velocity_and_acceleration_limits(setup, jstep, case):
+    s = setup
+    state = s.state0 if case == "at_rest" else _moving_state(s)
+    _, _, out = jstep(s.params, state, jnp.asarray(L_LARGE))
+    x, lo, hi = _np(out.xdot_opt), _np(out.xdot_lo), _np(out.xdot_hi)
+    assert np.all(lo <= x) and np.all(x <= hi)
+    assert np.all(np.abs(x) <= _v_max(s) + 1e-12)
+    assert np.all(np.abs(x - _np(state.xdot)) <= _acc_max(s) * DT + 1e-12)
+    # The bounds are eq. (17) intersected with the acceleration box, recomputed here.
+    lim = s.sim.limits
+    ka = _np(s.params.ka)
+    e_hip = _orientation_error(_np(state.rot_base), _np(s.sim.cmd.rot_base))
+    rng = s.cfg.hip_range_rad
+    q = _np(state.q_joints)
+    lo17 = np.maximum(ka * np.r_[-rng - e_hip, _np(lim.q_lo) - q], -_v_max(s))
+    hi17 = np.minimum(ka * np.r_[rng - e_hip, _np(lim.q_hi) - q], _v_max(s))
+    lo17 = np.minimum(lo17, hi17)
+    a_lo, a_hi = _np(state.xdot) - _acc_max(s) * DT, _np(state.xdot) + _acc_max(s) * DT
+    np.testing.assert_allclose(lo, np.clip(lo17, a_lo, a_hi), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(hi, np.clip(hi17, a_lo, a_hi), rtol=0, atol=1e-14)
+    # the CAM demand is out of reach: the QP hits its box somewhere
+    assert np.any(np.isclose(x, lo, rtol=0, atol=1e-9) | np.isclose(x, hi, rtol=0, atol=1e-9))
+    if case == "moving":  # near a limit, the K_a term of eq. (17) sets the box edge
+        assert hi[3 + 4] == pytest.approx(ka[3 + 4] * 0.02, abs=1e-12)
+        assert lo[3 + 2] == pytest.approx(-ka[3 + 2] * 0.01, abs=1e-12)
+
+
+def test_integration_of_positions_and_hip_rotation(setup, jstep):
+    s = setup
+    state = _moving_state(s)
+    new, cmd, out = jstep(s.params, state, jnp.asarray(L_LARGE))
+    x = _np(out.xdot_opt)
+    w = x[:3]
+    assert np.linalg.norm(w) > 0.5  # a rotation that is not vanishingly small
+    lay = s.sim.layout
+    np.testing.assert_allclose(
+        _np(new.q_joints), _np(state.q_joints) + DT * x[3:], rtol=0, atol=1e-15
+    )
+    r0, r1 = _np(state.rot_base), _np(new.rot_base)
+    np.testing.assert_allclose(r1 @ r1.T, np.eye(3), rtol=0, atol=1e-12)
+    assert np.linalg.det(r1) == pytest.approx(1.0, abs=1e-12)
+    rel_rot = Rotation.from_matrix(r1 @ r0.T)
+    assert rel_rot.magnitude() == pytest.approx(np.linalg.norm(w) * DT, rel=1e-9)
+    # world-frame angular velocity: R1 = exp(skew(w dt)) R0
+    np.testing.assert_allclose(rel_rot.as_rotvec(), w * DT, rtol=1e-9, atol=1e-15)
+    # the command: integrated positions, optimized velocities, numerical accelerations
+    np.testing.assert_array_equal(_np(new.xdot), x)
+    np.testing.assert_array_equal(_np(cmd.rot_base), r1)
+    np.testing.assert_array_equal(_np(cmd.q_free)[list(lay.joint_free_slots)], _np(new.q_joints))
+    np.testing.assert_allclose(
+        _np(cmd.xddot)[list(lay.task)], (x - _np(state.xdot)) / DT, rtol=1e-12, atol=1e-9
+    )
+
+
+def test_jvp_wrt_kp_matches_finite_difference(setup, jstep):
+    s = setup
+    params, state = _varied_params(s), _offset_state(s)
+    l_ref = jnp.asarray(L_SMALL)
+
+    def xdot_of(kp):
+        return jstep(params._replace(kp=kp), state, l_ref)[2].xdot_opt
+
+    kp = params.kp
+    dkp = jnp.asarray(np.cos(np.arange(kp.shape[0]) * 0.7))
+    _, jv = jax.jvp(xdot_of, (kp,), (dkp,))
+    jv = _np(jv)
+    assert np.all(np.isfinite(jv)) and np.linalg.norm(jv) > 1e-4
+    h = 1e-4
+    fd = (_np(xdot_of(kp + h * dkp)) - _np(xdot_of(kp - h * dkp))) / (2 * h)
+    assert np.linalg.norm(jv - fd) <= 1e-4 * np.linalg.norm(fd), (jv, fd)
+    # analytic: d x / d kp = (A_a' Q_l A_a + Q_p)^-1 Q_p diag(x_ref - x_opt) dkp
+    a_a = _np(s.pd.a_bar)[:, list(s.sim.layout.task)]
+    big_p = a_a.T @ np.diag(_np(params.ql)) @ a_a + np.diag(_np(params.qp))
+    dev = _posture_deviation(s, state)
+    analytic = np.linalg.solve(big_p, _np(params.qp) * dev * _np(dkp))
+    np.testing.assert_allclose(jv, analytic, rtol=1e-6, atol=1e-6 * np.abs(analytic).max())
+
+
+# --- many ticks ---------------------------------------------------------------------------------
+
+
+class Trace(NamedTuple):
+    q: np.ndarray  # (T, k_j) joint positions after each tick
+    e_hip: np.ndarray  # (T, 3) hip orientation error after each tick
+    xdot: np.ndarray  # (T, k)
+    xdot_prev: np.ndarray  # (T, k) the state's xdot before the tick
+    lo: np.ndarray  # (T, k)
+    hi: np.ndarray  # (T, k)
+    status: np.ndarray  # (T,)
+
+
+@pytest.fixture(scope="module")
+def trace(setup) -> Trace:
+    """``N_HOLD`` ticks of ``L_LARGE``, then ``N_HOLD`` of l_ref = 0 (pd held at stand)."""
+    s = setup
+    l_refs = np.zeros((2 * N_HOLD, 3))
+    l_refs[:N_HOLD] = L_LARGE
+
+    @jax.jit
+    def run(params, state0, l_refs):
+        def body(state, l_ref):
+            new, _, out = motion_opt.step(
+                params, s.cfg, s.sim.layout, s.sim.limits, state, s.pd, s.sim.cmd, l_ref, DT
+            )
+            e = motion_opt.orientation_error(new.rot_base, s.sim.cmd.rot_base)
+            ys = (new.q_joints, e, out.xdot_opt, state.xdot, out.xdot_lo, out.xdot_hi)
+            return new, (*ys, out.qp_status)
+
+        return jax.lax.scan(body, state0, l_refs)[1]
+
+    return Trace(*(np.asarray(v) for v in run(s.params, s.state0, jnp.asarray(l_refs))))
+
+
+def test_scan_stays_within_position_velocity_and_acceleration_limits(setup, trace):
+    s, tr = setup, trace
+    lim = s.sim.limits
+    q_lo, q_hi = _np(lim.q_lo), _np(lim.q_hi)
+    assert np.all(tr.status == 0)
+    assert np.all(tr.lo <= tr.xdot) and np.all(tr.xdot <= tr.hi)
+    assert np.all(np.abs(tr.xdot) <= _v_max(s) + 1e-12)
+    assert np.all(np.abs(tr.xdot - tr.xdot_prev) <= _acc_max(s) * DT + 1e-12)
+    # K_a (x_hi - x) with K_a dt < 1 can only approach a limit: never past it, at any tick.
+    assert np.all(q_lo <= tr.q) and np.all(tr.q <= q_hi)
+    # The hip "position" is the orientation error e = R_ref vee(skew(R_ref' R)), whose rate is not
+    # exactly w at large rotations (here |e| = 0.61 rad on three axes at once), so eq. (17) lets it
+    # overshoot its box slightly: measured 4.5e-5 rad past 0.35 rad.
+    assert np.all(np.abs(tr.e_hip) <= s.cfg.hip_range_rad + 1e-4)
+    # ... and the large l_ref does drive joints (and the hip) up against their limits, through
+    # the velocity limits on the way (not a vacuous check).
+    q_end = tr.q[N_HOLD - 1]
+    gap = np.minimum(q_end - q_lo, q_hi - q_end)
+    assert np.sum(gap < 0.02) >= 3, gap
+    assert np.abs(tr.e_hip[N_HOLD - 1]).max() > s.cfg.hip_range_rad - 0.02
+    assert np.any(np.isclose(np.abs(tr.xdot[:N_HOLD]), _v_max(s), rtol=0, atol=1e-9))
+
+
+def test_scan_posture_task_returns_to_reference(setup, trace):
+    s, tr = setup, trace
+    q_ref = _np(s.sim.cmd.q_free)[np.array(s.sim.layout.joint_free_slots)]
+    dist = np.linalg.norm(tr.q - q_ref, axis=1)
+    d_switch, d_end = dist[N_HOLD - 1], dist[-1]
+    assert d_switch > 0.5  # the first phase moved the posture far away (measured 5.65 rad)
+    # The distance to the reference decreases at every tick of the second phase ...
+    assert np.all(np.diff(dist[N_HOLD - 1 :]) <= 1e-12), np.diff(dist[N_HOLD - 1 :]).max()
+    # ... but slowly: with Q_l >> Q_p (defaults 1 vs 0.02) the QP returns the posture mostly in
+    # the null space of A_a; motion that changes the CAM is weighted down by about
+    # Q_p / (Q_p + sigma(A_a)^2). Measured 5.65 -> 4.43 rad in 1.5 s (K_p = 2/s alone: e^-3);
+    # the hip stays at its 0.35 rad box (it cancels the CAM of the returning arms).
+    assert d_end < 0.85 * d_switch, (d_switch, d_end)
+    # the posture task's weighted deviation |x_ref - x_opt|^2_{Q_p} decreases too
+    qp = _np(s.params.qp)
+    dev = np.concatenate([-tr.e_hip, q_ref - tr.q], axis=1)
+    v = np.sum(qp * dev**2, axis=1)[N_HOLD - 1 :]
+    assert np.all(np.diff(v) <= 1e-12) and v[-1] < 0.8 * v[0], (v[0], v[-1])
