@@ -19,6 +19,10 @@ in eq. (1). The task coordinates of eq. (2) are
 ``xdot = (xdot_c, w_b, nu_r, nu_l, qdot_f)`` with the sole twists ``nu_i = (v_i, w_i)`` (world
 axes, at each sole site) and the joints not in the legs, ``qdot_f``. We build the task Jacobian in
 qvel coordinates, ``J_x = d xdot / d qvel``, and the paper's ``J = J_x T^-1``.
+
+Single support uses the same ``J``: both soles stay task coordinates (the swing sole is held by a
+Cartesian impedance, ref. [22]; its translational velocity is an optimized DoF of the motion
+optimization), and only the contact set of the wrench distribution changes (``wbc``).
 """
 
 from __future__ import annotations
@@ -139,14 +143,32 @@ def com(mx: mjx.Model, dx: mjx.Data) -> jax.Array:
     return jnp.einsum("b,bi->i", mass, dx.xipos) / jnp.sum(mass)
 
 
-def body_jacobians(mx: mjx.Model, dx: mjx.Data, idx: ModelIndex) -> tuple[jax.Array, jax.Array]:
+def _body_dof_mask(mx: mjx.Model, idx: ModelIndex | None) -> np.ndarray:
+    """``(nbody, nv)`` ancestor mask: from ``idx`` if given, else from the model's (static, numpy)
+    tree arrays."""
+    if idx is not None:
+        return np.array(idx.body_dof_mask, dtype=np.float64)
+    parent, dof_body = np.asarray(mx.body_parentid), np.asarray(mx.dof_bodyid)
+    mask = np.zeros((len(parent), len(dof_body)))
+    for b in range(len(parent)):
+        a = b
+        while a > 0:
+            mask[b, dof_body == a] = 1.0
+            a = parent[a]
+    return mask
+
+
+def body_jacobians(
+    mx: mjx.Model, dx: mjx.Data, idx: ModelIndex | None = None
+) -> tuple[jax.Array, jax.Array]:
     """Jacobians of every body's COM point: ``(jp, jr)``, each ``(nbody, 3, nv)``.
 
     ``jp[b] @ qvel`` is the world linear velocity of ``xipos[b]``; ``jr[b] @ qvel`` the body's world
     angular velocity. Built from MuJoCo's ``cdof`` (motion axes at the root subtree COM) and the
-    static ancestor mask, which is what ``mj_jacBody`` does one body at a time.
+    static ancestor mask (precomputed in ``idx`` if given), which is what ``mj_jacBody`` does one
+    body at a time.
     """
-    mask = jnp.asarray(np.array(idx.body_dof_mask, dtype=np.float64), dtype=dx.cdof.dtype)
+    mask = jnp.asarray(_body_dof_mask(mx, idx), dtype=dx.cdof.dtype)
     ref = dx.subtree_com[mx.body_rootid]  # (nbody, 3) reference point of cdof per body
     ang, lin = dx.cdof[:, :3], dx.cdof[:, 3:]  # (nv, 3)
     off = dx.xipos - ref  # (nbody, 3)
@@ -157,14 +179,14 @@ def body_jacobians(mx: mjx.Model, dx: mjx.Data, idx: ModelIndex) -> tuple[jax.Ar
     return jp, jr
 
 
-def com_jacobian(mx: mjx.Model, dx: mjx.Data, idx: ModelIndex) -> jax.Array:
+def com_jacobian(mx: mjx.Model, dx: mjx.Data, idx: ModelIndex | None = None) -> jax.Array:
     """CoM Jacobian ``J_com: (3, nv)``: ``xdot_c = J_com @ qvel`` (m/s, world)."""
     jp, _ = body_jacobians(mx, dx, idx)
     mass = mx.body_mass
     return jnp.einsum("b,bij->ij", mass, jp) / jnp.sum(mass)
 
 
-def cam_matrix(mx: mjx.Model, dx: mjx.Data, idx: ModelIndex) -> jax.Array:
+def cam_matrix(mx: mjx.Model, dx: mjx.Data, idx: ModelIndex | None = None) -> jax.Array:
     """Rotational part of the centroidal momentum matrix ``A: (3, nv)`` (eq. 3), qvel coords.
 
     ``cam = A @ qvel`` is the angular momentum about the whole-body CoM, world-aligned axes,
@@ -181,7 +203,7 @@ def cam_matrix(mx: mjx.Model, dx: mjx.Data, idx: ModelIndex) -> jax.Array:
     return jnp.sum(lin_part + ang_part, axis=0)
 
 
-def cam(mx: mjx.Model, dx: mjx.Data, idx: ModelIndex) -> jax.Array:
+def cam(mx: mjx.Model, dx: mjx.Data, idx: ModelIndex | None = None) -> jax.Array:
     """Centroidal angular momentum ``l_c: (3,)`` N m s about the CoM, world axes (eq. 3)."""
     return cam_matrix(mx, dx, idx) @ dx.qvel
 

@@ -56,7 +56,7 @@ def samples(toro_model, mjx_model, model_idx):
             paper=pd,
             mq=mq,
             com=dyn.com(mjx_model, dx),
-            cam=dyn.cam(mjx_model, dx, model_idx),
+            cam=dyn.cam(mjx_model, dx),  # the (mx, dx) form: mask derived from the model
             cmm=dyn.cam_matrix(mjx_model, dx, model_idx),
             jcom=dyn.com_jacobian(mjx_model, dx, model_idx),
             qvel=dx.qvel,
