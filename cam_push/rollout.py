@@ -89,6 +89,8 @@ class Record(NamedTuple):
     pelvis_height: jax.Array  # (T,) m
     cop: jax.Array  # (T, 2) m, CoP of the measured contact forces (NaN-free: 0 without contact)
     contact_fz: jax.Array  # (T,) N, total measured normal force
+    w_des: jax.Array  # (T, 6) N and N m, desired CoM wrench (eq. 8)
+    wrench: jax.Array  # (T, 12) N and N m, the wrench QP's sole wrenches (f_r, t_r, f_l, t_l)
     tau_v: jax.Array  # (T, 3) N m, virtual stance-foot torque (eq. 18)
     tau_ankle: jax.Array  # (T, 3) N m (eq. 19)
     tau_hip: jax.Array  # (T, 3) N m (eq. 19)
@@ -310,6 +312,8 @@ def _rollout(sim: Simulator, params: RolloutParams) -> RolloutResult:
                 pelvis_height=dx.xpos[idx.base_body, 2],
                 cop=cop,
                 contact_fz=fz,
+                w_des=out.w_des,
+                wrench=out.wrench,
                 tau_v=out.tau_v,
                 tau_ankle=out.tau_ankle,
                 tau_hip=out.tau_hip,

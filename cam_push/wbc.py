@@ -46,12 +46,14 @@ __all__ = [
     "WbcConfig",
     "WbcOutput",
     "WbcState",
+    "WrenchProblem",
     "balance",
     "default_balancer_params",
     "init_state",
     "orientation_error",
     "reference_command",
     "virtual_foot",
+    "wrench_problem",
 ]
 
 SUPPORT_MODES = ("double", "single_right")
@@ -243,6 +245,41 @@ def _constraint_rows(frame: CentroidalFrame, params: BalancerParams, contact) ->
     return jnp.stack(rows), jnp.concatenate(lo), jnp.concatenate(hi)
 
 
+class WrenchProblem(NamedTuple):
+    """The wrench-distribution QP in OSQP form, in scaled variables ``w = scale * x``."""
+
+    P: jax.Array  # (12, 12)
+    q: jax.Array  # (12,)
+    A: jax.Array  # (22, 12)
+    l: jax.Array  # (22,)
+    u: jax.Array  # (22,)
+    scale: jax.Array  # (12,) N (forces) and N m (torques) per unit of x
+
+
+def wrench_problem(
+    params: BalancerParams,
+    frame: CentroidalFrame,
+    pd: PaperDynamics,
+    w_des: jax.Array,
+    contact: tuple[bool, bool],
+) -> WrenchProblem:
+    """Build the QP ``min |Ad^T w - w_des|_Q^2 + reg |x|^2`` s.t. the contact constraints.
+
+    ``w_des: (6,)`` N and N m about the CoM (eq. 8); ``contact``: (right, left) in contact.
+    """
+    dt = frame.com.dtype
+    ad = pd.adjoint.reshape(2, 6, 6)
+    scale = jnp.asarray(np.tile(np.r_[[_F_SCALE] * 3, [_T_SCALE] * 3], 2), dt)
+    ad_t = jnp.concatenate([ad[0].T, ad[1].T], axis=1) * scale[None, :]  # (6, 12)
+    qw = jnp.concatenate([jnp.full(3, params.w_force), jnp.full(3, params.w_torque)])
+    # Residual weights in scaled units (1/(100 N)^2 ...) keep P's entries O(1).
+    qw = qw * jnp.asarray(np.r_[[1 / _F_SCALE**2] * 3, [1 / _T_SCALE**2] * 3], dt)
+    P = ad_t.T @ (qw[:, None] * ad_t) + params.reg * jnp.eye(12, dtype=dt)
+    q = -ad_t.T @ (qw * w_des)
+    A, lo, hi = _constraint_rows(frame, params, contact)
+    return WrenchProblem(P=P, q=q, A=A * scale[None, :], l=lo, u=hi, scale=scale)
+
+
 def init_state(cfg: WbcConfig, dtype=jnp.float64) -> WbcState:
     """Cold warm-start: half the weight on each stance sole (single support: all on the right)."""
     n, m = 12, 2 * _N_ROWS_PER_FOOT
@@ -321,17 +358,11 @@ def balance(
         )
         w_des = w_des - ad[1].T @ w_swing
 
-    # Wrench distribution QP in scaled variables w = S w_s.
-    scale = jnp.asarray(np.tile(np.r_[[_F_SCALE] * 3, [_T_SCALE] * 3], 2), dt)
-    ad_t = jnp.concatenate([ad[0].T, ad[1].T], axis=1) * scale[None, :]  # (6, 12)
-    qw = jnp.concatenate([jnp.full(3, params.w_force), jnp.full(3, params.w_torque)])
-    # Residual weights in scaled units (1/(100 N)^2 ...) keep P's entries O(1).
-    qw = qw * jnp.asarray(np.r_[[1 / _F_SCALE**2] * 3, [1 / _T_SCALE**2] * 3], dt)
-    P = ad_t.T @ (qw[:, None] * ad_t) + params.reg * jnp.eye(12, dtype=dt)
-    q = -ad_t.T @ (qw * w_des)
-    A, lo, hi = _constraint_rows(frame, params, contact)
-    sol = qp.solve_qp(P, q, A * scale[None, :], lo, hi, init=state.qp, settings=cfg.qp_settings)
-    wrench = sol.x * scale
+    prob = wrench_problem(params, frame, pd, w_des, contact)
+    sol = qp.solve_qp(
+        prob.P, prob.q, prob.A, prob.l, prob.u, init=state.qp, settings=cfg.qp_settings
+    )
+    wrench = sol.x * prob.scale
 
     # Joint torques (eq. 9).
     tau = pd.mass_matrix[6:] @ nudot_cmd - pd.leg_jac.T @ wrench
