@@ -1,8 +1,15 @@
 """cam_push: differentiable batch simulation of humanoid push recovery (TORO, CAM hip strategy).
 
-Modules follow the paper (Schuller et al., RA-L 2021): ``toro`` (model), ``dynamics`` (centroidal
-quantities, Sec. II-A), ``qp`` (batched QP solver), and, as they land, ``wbc``, ``cam_reference``,
-``motion_opt``, ``push``, ``rollout``, ``metrics``, ``sweep``, ``tune``, ``cli``.
+Modules follow the paper (Schuller et al., RA-L 2021):
+
+* ``toro``: the TORO MJCF and its names (Sec. IV).
+* ``dynamics``: CoM, centroidal momentum matrix, the paper's coordinates (Sec. II-A).
+* ``qp``: batched, differentiable dense QP solver (OSQP-style ADMM).
+* ``wbc``: passivity-based balancer with wrench distribution (Sec. II-B).
+* ``cam_reference``: three-phase CAM reference (Sec. III-C).
+* ``motion_opt``: CAM motion optimization (Sec. III-A).
+* ``push``, ``rollout``, ``metrics``: the push, the closed loop in MJX, recovery and margin.
+* ``config``, ``simulate``, ``region``, ``cli``: validated configs and the ``cam-push`` command.
 """
 
 __version__ = "0.1.0"

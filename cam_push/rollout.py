@@ -1,10 +1,14 @@
-"""Closed-loop rollouts: the balancer at every 1 ms physics step, in one ``lax.scan``.
+"""Closed-loop rollouts: the controller at every 1 ms physics step, in one ``lax.scan``.
+
+The controller is the balancer (``wbc``), and with ``cam_enabled`` also the CAM reference
+generator (``cam_reference``) and the motion optimization (``motion_opt``) that feed it.
 
 A physics step is split around the controller so that every stage runs once per step, on fresh
 kinematics (MJX's own ``step`` would need a second forward pass for that)::
 
     fwd_position (kinematics, CoM, inertia, contacts at the current q)
-      -> controller (reads those quantities and qvel; writes ctrl)
+      -> controller (CAM reference, motion optimization, balancer; reads those quantities and
+         qvel; writes ctrl)
       -> push (xfrc_applied at the current pelvis pose)
       -> fwd_velocity -> fwd_actuation -> fwd_acceleration -> constraint solve -> integrate
 
