@@ -113,6 +113,25 @@ def _cmd_region(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    """Run one of the paper's figures (fig3 | exp1 | exp2) and write its PNGs and JSON."""
+    import time
+    from pathlib import Path
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out: {out} exists and is not a directory")
+
+    from cam_push import reproduce
+    from cam_push._cache import enable_compilation_cache
+
+    enable_compilation_cache()
+    t0 = time.perf_counter()
+    reproduce.run(args.target, out, log=_log)
+    _log(f"{args.target} done in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "qp":
         from cam_push import _bench_qp
@@ -145,6 +164,10 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("config", help="YAML config (see configs/region.yaml)")
     pr.add_argument("--out", required=True, help="output directory")
     pr.set_defaults(func=_cmd_region)
+    pp = sub.add_parser("reproduce", help="the paper's Fig. 3 and experiments #1, #2")
+    pp.add_argument("target", choices=("fig3", "exp1", "exp2"), help="which figure")
+    pp.add_argument("--out", required=True, help="output directory")
+    pp.set_defaults(func=_cmd_reproduce)
     pb = sub.add_parser("bench", help="benchmarks (qp, rollout)")
     pb.add_argument("what", help="which benchmark: qp | rollout")
     pb.add_argument("rest", nargs=argparse.REMAINDER, help="arguments of the benchmark")
