@@ -52,24 +52,35 @@ def _cmd_model(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_simulate(args: argparse.Namespace) -> int:
-    """Validate the config first (no files on bad input), then simulate and write results."""
+def _prepare(args: argparse.Namespace, loader=None):
+    """Shared preamble of the commands that write results: validate the config (if ``loader``)
+    and ``--out`` before anything is computed or written, then enable the compile cache.
+
+    Returns ``(config or None, output directory)``; bad input raises ``UsageError``.
+    """
     from pathlib import Path
 
     from cam_push import config
+    from cam_push._cache import enable_compilation_cache
 
-    try:
-        cfg = config.load_config(args.config)
-    except config.ConfigError as e:
-        raise UsageError(str(e)) from None
+    cfg = None
+    if loader is not None:
+        try:
+            cfg = loader(args.config)
+        except config.ConfigError as e:
+            raise UsageError(str(e)) from None
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out: {out} exists and is not a directory")
-
-    from cam_push import simulate
-    from cam_push._cache import enable_compilation_cache
-
     enable_compilation_cache()
+    return cfg, out
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    """Validate the config first (no files on bad input), then simulate and write results."""
+    from cam_push import config, simulate
+
+    cfg, out = _prepare(args, config.load_config)
     _log(f"simulating {cfg.name}: {cfg.support} support, {cfg.horizon_s:g} s ...")
     summary, df, poly = simulate.run(cfg)
     simulate.write_outputs(out, summary, df, poly)
@@ -83,23 +94,12 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 def _cmd_region(args: argparse.Namespace) -> int:
     """Validate first (no files on bad input), then search and write the boundary table."""
     import time
-    from pathlib import Path
-
-    from cam_push import config, region
-
-    try:
-        cfg = region.load_region_config(args.config)
-    except config.ConfigError as e:
-        raise UsageError(str(e)) from None
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out: {out} exists and is not a directory")
 
     import jax
 
-    from cam_push._cache import enable_compilation_cache
+    from cam_push import config, region
 
-    enable_compilation_cache()
+    cfg, out = _prepare(args, region.load_region_config)
     start = time.strftime("%Y-%m-%dT%H:%M:%S")
     df = region.run_region(cfg, log=region.log_stderr)
     meta = {
@@ -116,16 +116,10 @@ def _cmd_region(args: argparse.Namespace) -> int:
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     """Run one of the paper's figures (fig3 | exp1 | exp2) and write its PNGs and JSON."""
     import time
-    from pathlib import Path
-
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out: {out} exists and is not a directory")
 
     from cam_push import reproduce
-    from cam_push._cache import enable_compilation_cache
 
-    enable_compilation_cache()
+    _, out = _prepare(args)
     t0 = time.perf_counter()
     reproduce.run(args.target, out, log=_log)
     _log(f"{args.target} done in {time.perf_counter() - t0:.0f} s")
