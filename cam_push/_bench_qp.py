@@ -150,6 +150,23 @@ def _tile(arrs, B):
     return tuple(a[idx] for a in arrs)
 
 
+def _timing_row(solver: str, dtype, B: int, t: float, t_first: float, x, refs) -> dict:
+    """One result row: timings of a batch of ``B`` QPs and the accuracy of ``x`` vs ``refs``."""
+    x = np.asarray(x, np.float64)
+    k = min(B, len(refs))
+    errs = [rel_error(x[i], refs[i]) for i in range(k) if refs[i] is not None]
+    return {
+        "solver": solver,
+        "dtype": str(np.dtype(dtype)),
+        "batch": B,
+        "seconds_per_batch": t,
+        "qps_per_s": B / t,
+        "us_per_qp": 1e6 * t / B,
+        "first_call_s": t_first,
+        "accuracy": _acc_stats(errs),
+    }
+
+
 def _bench_ours(probs, batches, dtype, refs, reps, budget, log, **options):
     import jax
     import jax.numpy as jnp
@@ -164,22 +181,12 @@ def _bench_ours(probs, batches, dtype, refs, reps, budget, log, **options):
         sol = jax.block_until_ready(f(*args))
         t_first = time.perf_counter() - t0
         t = _time(lambda args=args: jax.block_until_ready(f(*args)), reps, budget)
-        x = np.asarray(sol.x, np.float64)
-        k = min(B, len(refs))
-        errs = [rel_error(x[i], refs[i]) for i in range(k) if refs[i] is not None]
-        row = {
-            "solver": "cam_push.solve_qp",
-            "dtype": str(jnp.dtype(dtype)),
-            "batch": B,
-            "seconds_per_batch": t,
-            "qps_per_s": B / t,
-            "us_per_qp": 1e6 * t / B,
-            "first_call_s": t_first,
-            "iterations_mean": float(np.mean(np.asarray(sol.iterations))),
-            "iterations_max": int(np.max(np.asarray(sol.iterations))),
-            "solved_fraction": float(np.mean(np.asarray(sol.status) == 0)),
-            "accuracy": _acc_stats(errs),
-        }
+        row = _timing_row("cam_push.solve_qp", dtype, B, t, t_first, sol.x, refs)
+        row.update(
+            iterations_mean=float(np.mean(np.asarray(sol.iterations))),
+            iterations_max=int(np.max(np.asarray(sol.iterations))),
+            solved_fraction=float(np.mean(np.asarray(sol.status) == 0)),
+        )
         log(row)
         out.append(row)
     return out
@@ -221,19 +228,8 @@ def _bench_jaxopt(probs, batches, dtype, refs, reps, budget, log, tol, max_secon
                 break
             t_first = time.perf_counter() - t0
             t = _time(lambda args=args, f=f: jax.block_until_ready(f(*args)), reps, budget)
-            x = np.asarray(x, np.float64)
-            k = min(B, len(refs))
-            errs = [rel_error(x[i], refs[i]) for i in range(k) if refs[i] is not None]
-            row = {
-                "solver": f"jaxopt.BoxOSQP(eq_qp_solve={eq_qp_solve!r}, tol={tol:g})",
-                "dtype": str(jnp.dtype(dtype)),
-                "batch": B,
-                "seconds_per_batch": t,
-                "qps_per_s": B / t,
-                "us_per_qp": 1e6 * t / B,
-                "first_call_s": t_first,
-                "accuracy": _acc_stats(errs),
-            }
+            name = f"jaxopt.BoxOSQP(eq_qp_solve={eq_qp_solve!r}, tol={tol:g})"
+            row = _timing_row(name, dtype, B, t, t_first, x, refs)
             log(row)
             out.append(row)
             if t > max_seconds:  # larger batches would only take longer
