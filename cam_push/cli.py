@@ -126,18 +126,46 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+# Benchmarks: `cam-push bench NAME ARGS...` runs ``cam_push._bench_NAME.main(ARGS)``.
+BENCHMARKS = ("qp", "rollout", "region", "grad")
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
-    if args.what == "qp":
-        from cam_push import _bench_qp
+    import importlib
 
-        return int(_bench_qp.main(args.rest))
-    if args.what == "rollout":
-        from cam_push import _bench_rollout
-        from cam_push._cache import enable_compilation_cache
+    if args.what not in BENCHMARKS:
+        allowed = ", ".join(BENCHMARKS)
+        raise UsageError(f"bench: unknown benchmark {args.what!r} (allowed: {allowed})")
+    from cam_push._cache import enable_compilation_cache
 
-        enable_compilation_cache()
-        return int(_bench_rollout.main(args.rest))
-    raise UsageError(f"bench: unknown benchmark {args.what!r} (allowed: qp, rollout)")
+    enable_compilation_cache()
+    mod = importlib.import_module(f"cam_push._bench_{args.what}")
+    return int(mod.main(args.rest))
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    """Validate first (no files on bad input), then run the chunks not yet on disk."""
+    from cam_push import sweep
+
+    cfg, out = _prepare(args, sweep.load_sweep_config)
+    try:
+        return int(sweep.main(cfg, out, args, log=_log))
+    except sweep.SweepError as e:
+        raise UsageError(str(e)) from None
+
+
+def _cmd_grad(args: argparse.Namespace) -> int:
+    from cam_push import tune
+
+    cfg, out = _prepare(args, tune.load_grad_config)
+    return int(tune.grad_main(cfg, out, args, log=_log))
+
+
+def _cmd_tune(args: argparse.Namespace) -> int:
+    from cam_push import tune
+
+    cfg, out = _prepare(args, tune.load_tune_config)
+    return int(tune.tune_main(cfg, out, args, log=_log))
 
 
 def _log(msg: str) -> None:
@@ -162,8 +190,27 @@ def build_parser() -> argparse.ArgumentParser:
     pp.add_argument("target", choices=("fig3", "exp1", "exp2"), help="which figure")
     pp.add_argument("--out", required=True, help="output directory")
     pp.set_defaults(func=_cmd_reproduce)
-    pb = sub.add_parser("bench", help="benchmarks (qp, rollout)")
-    pb.add_argument("what", help="which benchmark: qp | rollout")
+    pw = sub.add_parser("sweep", help="batched parameter sweep -> DIR/results.parquet (resumable)")
+    pw.add_argument("config", help="YAML config (see configs/quickstart.yaml)")
+    pw.add_argument("--out", required=True, help="output directory")
+    pw.add_argument(
+        "--fresh", action="store_true", help="discard DIR's results of a different config"
+    )
+    pw.add_argument("--backend", choices=("local", "ray"), default="local", help="where chunks run")
+    pw.add_argument("--ray-address", default=None, help="Ray cluster address (default: local)")
+    pw.add_argument("--max-chunks", type=int, default=None, help=argparse.SUPPRESS)
+    pw.set_defaults(func=_cmd_sweep)
+    pg = sub.add_parser("grad", help="forward-mode gradient of the recovery margin")
+    pg.add_argument("config", help="YAML config (see configs/grad.yaml)")
+    pg.add_argument("--out", required=True, help="output directory")
+    pg.add_argument("--fd", action="store_true", help="also central finite differences")
+    pg.set_defaults(func=_cmd_grad)
+    pt = sub.add_parser("tune", help="gradient-based tuning of the design parameters")
+    pt.add_argument("config", help="YAML config (see configs/tune_paper_ds.yaml)")
+    pt.add_argument("--out", required=True, help="output directory")
+    pt.set_defaults(func=_cmd_tune)
+    pb = sub.add_parser("bench", help="benchmarks (" + ", ".join(BENCHMARKS) + ")")
+    pb.add_argument("what", help="which benchmark: " + " | ".join(BENCHMARKS))
     pb.add_argument("rest", nargs=argparse.REMAINDER, help="arguments of the benchmark")
     pb.set_defaults(func=_cmd_bench)
     return p

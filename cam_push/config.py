@@ -16,6 +16,15 @@ Schema (YAML; every key optional, defaults are those of the dataclasses below)::
       alpha: 0.9             # in [0, 1], eq. (23); a number (all axes) or {x: .., y: .., z: ..}
       beta: 0.4              # in (0, 1], eq. (27); same forms
       mu: 0.5                # in (0, 2], friction coefficient of the wrench distribution QP
+      kp: 1.0                # in (0, 100], scaling of the posture gain K_p (eq. 16)
+      ql: 1.0                # in (0, 100], scaling of the CAM task weight Q_l (eq. 13)
+      qp: 1.0                # in (0, 100], scaling of the posture task weight Q_p (eq. 13)
+      ka: 1.0                # in (0, 100], scaling of the limit-avoidance gain K_a (eq. 17)
+    model:                   # the simulated robot vs the controller's nominal model
+      mass_scale: 1.0        # in [0.5, 2], every body's mass and inertia (controller: nominal)
+      friction: 1.0          # in (0, 2], sole-floor sliding friction (the controller assumes mu)
+      push_height_offset_m: 0.0  # in [-0.3, 0.3], error of the push point's height, m (added
+                                 # to push.height_offset_m)
     seed: 0                  # integer >= 0
 
 Bad input raises ``ConfigError``, whose message is one line naming the dotted field, the bad value
@@ -45,6 +54,7 @@ __all__ = [
     "ConfigError",
     "ControllerConfig",
     "Integer",
+    "ModelConfig",
     "Number",
     "PerAxis",
     "PushConfig",
@@ -320,6 +330,10 @@ def parse_section(cls: type, value: Any, path: str = "") -> Any:
 # The simulate configuration
 
 
+# Scalings of the motion optimization's diagonal gain and weight matrices (1 = hand-tuned default).
+GAIN_SCALE = Number(lo=0.0, hi=100.0, lo_open=True)
+
+
 @dataclasses.dataclass(frozen=True)
 class PushConfig:
     """The push (``cam_push.push``; the field names are those of ``PushParams``)."""
@@ -350,6 +364,26 @@ class ControllerConfig:
         (0.4, 0.4, 0.4), PerAxis(Number(lo=0.0, hi=1.0, lo_open=True)), "eq. (27), per axis"
     )
     mu: float = option(0.5, Number(lo=0.0, hi=2.0, lo_open=True), "friction coefficient")
+    kp: float = option(1.0, GAIN_SCALE, "scaling of K_p (eq. 16)")
+    ql: float = option(1.0, GAIN_SCALE, "scaling of Q_l (eq. 13)")
+    qp: float = option(1.0, GAIN_SCALE, "scaling of Q_p (eq. 13)")
+    ka: float = option(1.0, GAIN_SCALE, "scaling of K_a (eq. 17)")
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """The simulated robot's deviation from the controller's nominal model (robustness)."""
+
+    mass_scale: float = option(1.0, Number(lo=0.5, hi=2.0), "body masses and inertias x this")
+    friction: float = option(1.0, Number(lo=0.0, hi=2.0, lo_open=True), "sole-floor friction")
+    push_height_offset_m: float = option(
+        0.0, Number(lo=-0.3, hi=0.3), "m, push height error (added to push.height_offset_m)"
+    )
+
+    @property
+    def nominal(self) -> bool:
+        """True if this is the controller's own model (no plant variation needed)."""
+        return self.mass_scale == 1.0 and self.friction == 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -365,6 +399,9 @@ class SimConfig:
     controller: ControllerConfig = dataclasses.field(
         default_factory=ControllerConfig,
         metadata=section(ControllerConfig, "controller parameters"),
+    )
+    model: ModelConfig = dataclasses.field(
+        default_factory=ModelConfig, metadata=section(ModelConfig, "model uncertainty")
     )
     seed: int = option(0, Integer(lo=0), "random seed")
 

@@ -31,13 +31,20 @@ from mujoco import mjx
 from cam_push import cam_reference, dynamics, metrics, motion_opt, push, toro, wbc
 
 __all__ = [
+    "DESIGN_NAMES",
+    "Design",
+    "PlantParams",
     "Record",
     "RolloutConfig",
     "RolloutParams",
     "RolloutResult",
+    "RolloutSummary",
     "Simulator",
+    "apply_design",
     "batched",
+    "default_design",
     "default_params",
+    "design_of",
     "make_simulator",
 ]
 
@@ -54,6 +61,10 @@ class RolloutConfig:
     wbc: wbc.WbcConfig | None = None  # defaults to WbcConfig(support)
     motion: motion_opt.MotionOptConfig | None = None  # defaults to MotionOptConfig(support)
     criteria: metrics.RecoveryCriteria = dataclasses.field(default_factory=metrics.RecoveryCriteria)
+    # Model uncertainty: the physics uses ``params.plant`` (scaled masses, sole friction) while the
+    # controller keeps the nominal model. Off: ``params.plant`` is ignored and each step runs
+    # one forward-kinematics pass instead of two.
+    plant_variation: bool = False
 
     def __post_init__(self):
         if self.support not in wbc.SUPPORT_MODES:
@@ -74,6 +85,16 @@ class RolloutConfig:
         return "stand" if self.support == "double" else "stand_right"
 
 
+class PlantParams(NamedTuple):
+    """The simulated robot's deviation from the controller's nominal model (robustness studies).
+
+    Used only with ``RolloutConfig.plant_variation``.
+    """
+
+    mass_scale: jax.Array  # () every body's mass and rotational inertia times this (CoM unchanged)
+    friction: jax.Array  # () sliding friction coefficient of the sole-floor contacts (nominal 1)
+
+
 class RolloutParams(NamedTuple):
     """Traced inputs of one rollout."""
 
@@ -81,6 +102,45 @@ class RolloutParams(NamedTuple):
     push: push.PushParams
     cam: cam_reference.CamRefParams  # alpha, beta per axis (eqs. 23, 27)
     motion: motion_opt.MotionOptParams  # Q_l, Q_p, K_p, K_a (eqs. 13-17)
+    plant: PlantParams
+
+
+class Design(NamedTuple):
+    """The design parameters of the hip strategy that sweeps vary and the tuner optimizes.
+
+    The four gain matrices are diagonal; each is given as one scaling of its hand-tuned default
+    (``motion_opt.default_params``), so ``kp = 2`` doubles every entry of K_p.
+    """
+
+    alpha: jax.Array  # (3,) in [0, 1], activation threshold per axis x, y, z (eq. 23)
+    beta: jax.Array  # (3,) in (0, 1], CAM reduction speed per axis (eq. 27)
+    kp: jax.Array  # () > 0, scaling of K_p, posture convergence gain (eq. 16)
+    ql: jax.Array  # () > 0, scaling of Q_l, CAM task weight (eq. 13)
+    qp: jax.Array  # () > 0, scaling of Q_p, posture task weight (eq. 13)
+    ka: jax.Array  # () > 0, scaling of K_a, limit-avoidance gain (eq. 17)
+    mu: jax.Array  # () in (0, 2], friction coefficient assumed by the wrench QP (Sec. II-B)
+
+
+# Scalar names of the design parameters, as configs and result tables spell them.
+DESIGN_NAMES = (
+    *(f"alpha_{a}" for a in "xyz"),
+    *(f"beta_{a}" for a in "xyz"),
+    "kp",
+    "ql",
+    "qp",
+    "ka",
+    "mu",
+)
+
+
+class RolloutSummary(NamedTuple):
+    """Peaks of one rollout, accumulated online (no trajectory stored)."""
+
+    cam_peak: jax.Array  # (3,) N m s, max_t |L| per world axis (measured CAM about the CoM)
+    hip_torque_peak: jax.Array  # () N m, max_t |tau_hip| (eq. 19)
+    cop_margin_min: jax.Array  # () m, min over ticks with contact of the measured CoP's signed
+    # distance to the edge of the support rectangle (negative: outside); +inf without contact
+    joint_limit_usage_max: jax.Array  # () max_t, joints |q - mid| / half-range (1: at a limit)
 
 
 class Record(NamedTuple):
@@ -117,6 +177,7 @@ class Record(NamedTuple):
 
 class RolloutResult(NamedTuple):
     metrics: metrics.RolloutMetrics
+    summary: RolloutSummary
     record: Record | None
 
 
@@ -130,6 +191,7 @@ class _Carry(NamedTuple):
     # torque of this tick depends on the command the generator is about to produce.
     tau_ankle: jax.Array  # (3,) N m
     f_vz: jax.Array  # () N
+    summary: RolloutSummary
 
 
 def measured_cop(mx: mjx.Model, dx: mjx.Data) -> tuple[jax.Array, jax.Array]:
@@ -167,6 +229,10 @@ class Simulator(NamedTuple):
     layout: motion_opt.Layout  # adjusted DoF of the motion optimization
     limits: motion_opt.MotionLimits
     cop_box: jax.Array  # (2, 2) m, [[x_min, y_min], [x_max, y_max]] of the virtual foot (eq. 22)
+    support_center: jax.Array  # (2,) m, world xy of the virtual foot at the start
+    joint_qpos: tuple[int, ...]  # qpos indices of the limited hinge joints
+    joint_mid: jax.Array  # (n_lim,) rad, middle of their ranges
+    joint_half: jax.Array  # (n_lim,) rad, half-widths of their ranges
 
     @property
     def n_steps(self) -> int:
@@ -198,6 +264,13 @@ def make_simulator(
     soles = np.asarray(frame.sole_pos)
     half_gap = 0.5 * abs(soles[0, 1] - soles[1, 1]) if cfg.support == "double" else 0.0
     cop_box = np.array([[-hx, -hy - half_gap], [hx, hy + half_gap]])
+    centre = soles[:, :2].mean(axis=0) if cfg.support == "double" else soles[0, :2]
+    hinge = [
+        j
+        for j in range(m.njnt)
+        if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE and m.jnt_limited[j]
+    ]
+    rng = m.jnt_range[hinge]
     return Simulator(
         cfg=cfg,
         mx=mx,
@@ -211,6 +284,10 @@ def make_simulator(
         layout=lay,
         limits=motion_opt.motion_limits(m, lay, dtype),
         cop_box=jnp.asarray(cop_box, dtype),
+        support_center=jnp.asarray(centre, dtype),
+        joint_qpos=tuple(int(m.jnt_qposadr[j]) for j in hinge),
+        joint_mid=jnp.asarray(rng.mean(axis=1), dtype),
+        joint_half=jnp.asarray(0.5 * (rng[:, 1] - rng[:, 0]), dtype),
     )
 
 
@@ -231,6 +308,63 @@ def default_params(sim: Simulator, push_params: push.PushParams | None = None) -
         push=push_params,
         cam=cam_reference.CamRefParams(alpha=jnp.full(3, 0.9, dt), beta=jnp.full(3, 0.4, dt)),
         motion=motion_opt.default_params(sim.layout, dt),
+        plant=PlantParams(
+            mass_scale=jnp.asarray(1.0, dt),
+            friction=jnp.asarray(float(sim.mx.pair_friction[0, 0]), dt),
+        ),
+    )
+
+
+def default_design(dtype=jnp.float64) -> Design:
+    """The paper's alpha = 0.9, beta = 0.4 on every axis, unit gain scalings, mu = 0.5."""
+    one = jnp.asarray(1.0, dtype)
+    return Design(
+        alpha=jnp.full(3, 0.9, dtype),
+        beta=jnp.full(3, 0.4, dtype),
+        kp=one,
+        ql=one,
+        qp=one,
+        ka=one,
+        mu=jnp.asarray(0.5, dtype),
+    )
+
+
+def apply_design(sim: Simulator, params: RolloutParams, design: Design) -> RolloutParams:
+    """``params`` with the design parameters set; the gain scalings multiply the defaults of
+    ``motion_opt.default_params`` (not ``params``'), so applying twice is idempotent.
+
+    Pure and differentiable in ``design`` (forward and reverse mode).
+    """
+    base = motion_opt.default_params(sim.layout, sim.total_mass.dtype)
+    motion = motion_opt.MotionOptParams(
+        ql=base.ql * design.ql,
+        qp=base.qp * design.qp,
+        kp=base.kp * design.kp,
+        ka=base.ka * design.ka,
+    )
+    return params._replace(
+        cam=cam_reference.CamRefParams(alpha=design.alpha, beta=design.beta),
+        motion=motion,
+        balancer=params.balancer._replace(mu=design.mu),
+    )
+
+
+def design_of(design: Design) -> dict[str, float]:
+    """A (host) design as ``{name: value}`` in ``DESIGN_NAMES`` order."""
+    a, b = np.asarray(design.alpha), np.asarray(design.beta)
+    out = {f"alpha_{x}": float(a[i]) for i, x in enumerate("xyz")}
+    out |= {f"beta_{x}": float(b[i]) for i, x in enumerate("xyz")}
+    out |= {k: float(getattr(design, k)) for k in ("kp", "ql", "qp", "ka", "mu")}
+    return out
+
+
+def plant_model(mx: mjx.Model, plant: PlantParams) -> mjx.Model:
+    """The simulated robot: masses and inertias scaled, sole-floor friction replaced (traced)."""
+    fr = mx.pair_friction.at[:, :2].set(plant.friction)
+    return mx.replace(
+        body_mass=mx.body_mass * plant.mass_scale,
+        body_inertia=mx.body_inertia * plant.mass_scale,
+        pair_friction=fr,
     )
 
 
@@ -250,11 +384,17 @@ def _rollout(sim: Simulator, params: RolloutParams) -> RolloutResult:
     dt = float(mx.opt.timestep)
     criteria = cfg.criteria
 
+    # The physics model; the controller always uses the nominal ``mx``.
+    mp = plant_model(mx, params.plant) if cfg.plant_variation else mx
+
     def step(carry: _Carry, k):
         t = k * dt
-        dx = mjx.fwd_position(mx, carry.dx)
-        frame = dynamics.centroidal_frame(mx, dx, idx)
-        pd = dynamics.paper_dynamics(frame, dynamics.inertia_matrix(mx, dx), idx)
+        dx = mjx.fwd_position(mp, carry.dx)
+        # What the controller believes: the nominal model's mass-dependent quantities (CoM,
+        # CMM, M) at the measured state; kinematics are the same for both models.
+        dxc = mjx.fwd_position(mx, carry.dx) if cfg.plant_variation else dx
+        frame = dynamics.centroidal_frame(mx, dxc, idx)
+        pd = dynamics.paper_dynamics(frame, dynamics.inertia_matrix(mx, dxc), idx)
         # CAM reference (eqs. 22-27) and motion optimization (eqs. 13-17) -> command (eq. 5).
         tau_min, tau_max = cam_reference.torque_limits(
             carry.f_vz, sim.cop_box[0], sim.cop_box[1], cfg.tau_z_max
@@ -303,11 +443,12 @@ def _rollout(sim: Simulator, params: RolloutParams) -> RolloutResult:
         )
         # A diverged state must not poison the controller's warm start of the next tick.
         dx = dx.replace(ctrl=jnp.where(jnp.isfinite(out.tau), out.tau, 0.0))
-        dx = push.apply_push(mx, dx, params.push, sim.push_ids.body, sim.push_ids.site)
-        mstate = metrics.update(criteria, carry.metrics, mx, dx, t)
+        dx = push.apply_push(mp, dx, params.push, sim.push_ids.body, sim.push_ids.site)
+        mstate = metrics.update(criteria, carry.metrics, mp, dx, t)
+        cop, fz = measured_cop(mp, dx)
+        summary = _update_summary(sim, carry.summary, frame.cam, out.tau_hip, cop, fz, dx.qpos)
         rec = None
         if cfg.record:
-            cop, fz = measured_cop(mx, dx)
             rec = Record(
                 t=jnp.asarray(t, frame.com.dtype),
                 com=frame.com,
@@ -337,7 +478,7 @@ def _rollout(sim: Simulator, params: RolloutParams) -> RolloutResult:
                 xdot_lo=mout.xdot_lo,
                 xdot_hi=mout.xdot_hi,
             )
-        dx = _physics_after_control(mx, dx)
+        dx = _physics_after_control(mp, dx)
         new = _Carry(
             dx=dx,
             wbc=wstate,
@@ -346,6 +487,7 @@ def _rollout(sim: Simulator, params: RolloutParams) -> RolloutResult:
             motion=mstate_opt,
             tau_ankle=out.tau_ankle,
             f_vz=out.f_vz,
+            summary=summary,
         )
         return new, rec
 
@@ -358,13 +500,39 @@ def _rollout(sim: Simulator, params: RolloutParams) -> RolloutResult:
         motion=motion_opt.init_state(sim.cmd, sim.layout, cfg.motion),
         tau_ankle=jnp.zeros(3, dtype),
         f_vz=sim.total_mass * (-sim.gravity[2]),
+        summary=RolloutSummary(
+            cam_peak=jnp.zeros(3, dtype),
+            hip_torque_peak=jnp.zeros((), dtype),
+            cop_margin_min=jnp.asarray(jnp.inf, dtype),
+            joint_limit_usage_max=jnp.zeros((), dtype),
+        ),
     )
     carry, rec = jax.lax.scan(step, carry0, jnp.arange(sim.n_steps))
-    final = mjx.fwd_position(mx, carry.dx)
+    final = mjx.fwd_position(mp, carry.dx)
     com_ref = sim.cmd.com[:2]
     # final CoM via the whole-body subtree (metrics reads subtree_com[0])
     result = metrics.finalize(criteria, carry.metrics, final, com_ref)
-    return RolloutResult(metrics=result, record=rec)
+    return RolloutResult(metrics=result, summary=carry.summary, record=rec)
+
+
+def _update_summary(sim, s: RolloutSummary, cam, tau_hip, cop, fz, qpos) -> RolloutSummary:
+    """Fold one tick into the running peaks (see ``RolloutSummary``)."""
+    lo = sim.support_center + sim.cop_box[0]
+    hi = sim.support_center + sim.cop_box[1]
+    edge = jnp.min(jnp.concatenate([cop - lo, hi - cop]))
+    # Only ticks that carry weight: without contact the CoP is undefined (0 by convention).
+    edge = jnp.where(fz > 0.1 * sim.total_mass * (-sim.gravity[2]), edge, jnp.inf)
+    q = qpos[np.array(sim.joint_qpos)]
+    usage = jnp.max(jnp.abs(q - sim.joint_mid) / sim.joint_half)
+    # Double where: the norm's gradient at tau_hip = 0 would be NaN.
+    sq = jnp.sum(tau_hip**2)
+    hip = jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
+    return RolloutSummary(
+        cam_peak=jnp.maximum(s.cam_peak, jnp.abs(cam)),
+        hip_torque_peak=jnp.maximum(s.hip_torque_peak, hip),
+        cop_margin_min=jnp.minimum(s.cop_margin_min, edge),
+        joint_limit_usage_max=jnp.maximum(s.joint_limit_usage_max, usage),
+    )
 
 
 def batched(sim: Simulator):

@@ -30,6 +30,28 @@ STATUS_NAMES = {
 }
 
 
+def design_from_config(c: config_mod.ControllerConfig, dtype=jnp.float64) -> rollout.Design:
+    """The design parameters of a validated ``controller:`` section."""
+
+    def a(v):
+        return jnp.asarray(v, dtype)
+
+    return rollout.Design(
+        alpha=a(c.alpha), beta=a(c.beta), kp=a(c.kp), ql=a(c.ql), qp=a(c.qp), ka=a(c.ka), mu=a(c.mu)
+    )
+
+
+def rollout_config(cfg: config_mod.SimConfig, record: bool = True) -> rollout.RolloutConfig:
+    """The static rollout settings of a simulate config."""
+    return rollout.RolloutConfig(
+        support=cfg.support,
+        horizon_s=cfg.horizon_s,
+        cam_enabled=cfg.controller.cam_enabled,
+        record=record,
+        plant_variation=not cfg.model.nominal,
+    )
+
+
 def rollout_params(sim: rollout.Simulator, cfg: config_mod.SimConfig) -> rollout.RolloutParams:
     """Traced parameters of the run described by ``cfg``."""
     dt = sim.total_mass.dtype
@@ -39,13 +61,16 @@ def rollout_params(sim: rollout.Simulator, cfg: config_mod.SimConfig) -> rollout
         direction_deg=jnp.asarray(p.direction_deg, dt),
         duration_s=jnp.asarray(p.duration_s, dt),
         start_s=jnp.asarray(p.start_s, dt),
-        height_offset_m=jnp.asarray(p.height_offset_m, dt),
+        height_offset_m=jnp.asarray(p.height_offset_m + cfg.model.push_height_offset_m, dt),
     )
     base = rollout.default_params(sim, pp)
-    c = cfg.controller
-    bal = base.balancer._replace(mu=jnp.asarray(c.mu, dt))
-    cam = base.cam._replace(alpha=jnp.asarray(c.alpha, dt), beta=jnp.asarray(c.beta, dt))
-    return base._replace(balancer=bal, cam=cam)
+    base = base._replace(
+        plant=rollout.PlantParams(
+            mass_scale=jnp.asarray(cfg.model.mass_scale, dt),
+            friction=jnp.asarray(cfg.model.friction, dt),
+        )
+    )
+    return rollout.apply_design(sim, base, design_from_config(cfg.controller, dt))
 
 
 def support_polygon(sim: rollout.Simulator) -> dict[str, float]:
@@ -94,14 +119,7 @@ def trajectory_frame(rec: rollout.Record) -> pd.DataFrame:
 
 def run(cfg: config_mod.SimConfig) -> tuple[dict, pd.DataFrame, dict[str, float]]:
     """Simulate ``cfg``; returns (summary, trajectory table, support polygon)."""
-    sim = rollout.make_simulator(
-        rollout.RolloutConfig(
-            support=cfg.support,
-            horizon_s=cfg.horizon_s,
-            cam_enabled=cfg.controller.cam_enabled,
-            record=True,
-        )
-    )
+    sim = rollout.make_simulator(rollout_config(cfg, record=True))
     res = jax.jit(sim.rollout)(rollout_params(sim, cfg))
     m = jax.tree.map(np.asarray, res.metrics)
     status = int(m.status)
@@ -117,6 +135,13 @@ def run(cfg: config_mod.SimConfig) -> tuple[dict, pd.DataFrame, dict[str, float]
         "peak_force_N": float(np.pi * cfg.push.impulse_Ns / (2 * cfg.push.duration_s)),
         "device": str(jax.devices()[0]),
         "config": config_mod.to_dict(cfg),
+    }
+    peaks = jax.tree.map(np.asarray, res.summary)
+    summary |= {
+        **{f"cam_peak_{a}_Nms": float(peaks.cam_peak[k]) for k, a in enumerate("xyz")},
+        "hip_torque_peak_Nm": float(peaks.hip_torque_peak),
+        "cop_margin_min_m": float(peaks.cop_margin_min),
+        "joint_limit_usage_max": float(peaks.joint_limit_usage_max),
     }
     return summary, trajectory_frame(res.record), support_polygon(sim)
 

@@ -159,7 +159,8 @@ def test_yaml_exponent_hint():
         ),
         (
             {"horizon": 3},
-            "horizon: unknown key (allowed: name, support, horizon_s, push, controller, seed)",
+            "horizon: unknown key (allowed: name, support, horizon_s, push, controller, model, "
+            "seed)",
         ),
         (
             {"controller": {"alpha": {"w": 0.5}}},
@@ -167,7 +168,7 @@ def test_yaml_exponent_hint():
         ),
         (
             {"controller": {"gain": 1}},
-            "controller.gain: unknown key (allowed: cam_enabled, alpha, beta, mu)",
+            "controller.gain: unknown key (allowed: cam_enabled, alpha, beta, mu, kp, ql, qp, ka)",
         ),
         ({"push": [18.0]}, "push: must be a mapping of settings, got a list"),
         ({"controller": 3}, "controller: must be a mapping of settings, got int"),
