@@ -229,8 +229,19 @@ def _cubic(l2, ldot2, T, s):
     return l, dl_ds / T  # T >= dt > 0: safe
 
 
+def _soft_hinge(x, temperature: float):
+    """``max(x, 0)`` smoothed: ``k softplus(x / k)`` for temperature ``k > 0`` (N m)."""
+    return temperature * jax.nn.softplus(x / temperature)
+
+
 def step(
-    params: CamRefParams, state: CamRefState, tau_ankle, tau_min, tau_max, dt
+    params: CamRefParams,
+    state: CamRefState,
+    tau_ankle,
+    tau_min,
+    tau_max,
+    dt,
+    smoothing: float = 0.0,
 ) -> tuple[CamRefState, CamRefOutput]:
     """One tick of the CAM reference generator (eqs. 23-27), every axis independently.
 
@@ -242,10 +253,22 @@ def step(
         tau_min, tau_max: (3,) N m, contact-torque limits this tick, ``tau_min < 0 < tau_max``
             (eq. 22 for x, y via ``torque_limits``; predefined for z).
         dt: () s, tick length (> 0).
+        smoothing: static, N m, temperature k of the smoothed threshold logic (0: the exact
+            logic of eqs. 23-24, the default). With ``k > 0`` the phase-1 rate of eq. (24) is the
+            soft hinge ``ldot1 = -k softplus((tau_ankle - alpha tau_max) / k) + k softplus((alpha
+            tau_min - tau_ankle) / k)`` (the exact ``thres - tau_ankle`` outside the band, 0
+            inside, as k -> 0), and the tick's output is blended between the phase-1 value and
+            the value of the other phases with the weight ``sigmoid(d / k)``, d the signed
+            excess over the nearer threshold (> 0 outside the band), so that ``l_ref`` and
+            ``ldot_ref`` are continuous in alpha and tau_ankle at the threshold crossing. The
+            phase bookkeeping (``phase``, the start of phase 2, eq. 26's T, the peak of eq. 27)
+            keeps the exact decisions. See docs/tuning.md for the bias this introduces.
 
     Returns:
         ``(state, out)``: the new state and ``CamRefOutput`` (l_ref, ldot_ref, phase) of this tick.
     """
+    if smoothing < 0:
+        raise ValueError(f"smoothing must be >= 0, got {smoothing}")
     alpha, beta = params.alpha, params.beta
     prev = state.phase
     dt = jnp.asarray(dt, state.l_ref.dtype)
@@ -256,6 +279,10 @@ def step(
     push = above | below
     thres = jnp.where(above, thr_max, thr_min)
     ldot1 = thres - tau_ankle
+    if smoothing > 0:
+        d_hi, d_lo = tau_ankle - thr_max, thr_min - tau_ankle
+        ldot1 = _soft_hinge(d_lo, smoothing) - _soft_hinge(d_hi, smoothing)
+        weight = jax.nn.sigmoid(jnp.maximum(d_hi, d_lo) / smoothing)
     l1 = state.l_ref + dt * ldot1  # explicit Euler from the current l_ref (also on a restart)
     peak1 = jnp.where(
         prev == GENERATION, jnp.maximum(state.ldot_peak, jnp.abs(ldot1)), jnp.abs(ldot1)
@@ -278,8 +305,24 @@ def step(
         jnp.where(in_reduction, REDUCTION, jnp.where(prev == IDLE, IDLE, POSTURE_RECOVERY)),
     ).astype(jnp.int32)
     zero = jnp.zeros_like(l1)
-    l_ref = jnp.where(push, l1, jnp.where(in_reduction, l_c, zero))
-    ldot_ref = jnp.where(push, ldot1, jnp.where(in_reduction, ldot_c, zero))
+    if smoothing > 0:
+        # The value of the other phases as if this tick were not phase 1 (continuous blend).
+        entering_np = prev == GENERATION
+        T_np = jnp.where(
+            entering_np, _phase2_duration(state.l_ref, state.ldot_peak, beta, dt), state.T
+        )
+        l2_np = jnp.where(entering_np, state.l_ref, state.l2)
+        ldot2_np = jnp.where(entering_np, state.ldot_ref, state.ldot2)
+        t0_np = jnp.where(entering_np, 0.0, state.t_phase2)
+        red_np = (entering_np | (prev == REDUCTION)) & (t0_np < T_np)
+        l_np, ldot_np = _cubic(l2_np, ldot2_np, T_np, jnp.minimum((t0_np + dt) / T_np, 1.0))
+        l_other = jnp.where(red_np, l_np, zero)
+        ldot_other = jnp.where(red_np, ldot_np, zero)
+        l_ref = weight * l1 + (1.0 - weight) * l_other
+        ldot_ref = weight * ldot1 + (1.0 - weight) * ldot_other
+    else:
+        l_ref = jnp.where(push, l1, jnp.where(in_reduction, l_c, zero))
+        ldot_ref = jnp.where(push, ldot1, jnp.where(in_reduction, ldot_c, zero))
     t_phase2 = jnp.where(
         phase == REDUCTION, t_end, jnp.where(phase == POSTURE_RECOVERY, t_start, zero)
     )
@@ -297,7 +340,13 @@ def step(
 
 
 def rollout(
-    params: CamRefParams, tau_ankle, tau_min, tau_max, dt, state: CamRefState | None = None
+    params: CamRefParams,
+    tau_ankle,
+    tau_min,
+    tau_max,
+    dt,
+    state: CamRefState | None = None,
+    smoothing: float = 0.0,
 ) -> tuple[CamRefState, CamRefOutput]:
     """``step`` over a torque sequence with ``lax.scan``.
 
@@ -306,6 +355,7 @@ def rollout(
         tau_min, tau_max: (N, 3) or (3,) N m (constant limits are broadcast).
         dt: () s.
         state: initial state (default ``init_state`` in the dtype of ``tau_ankle``).
+        smoothing: static, N m, temperature of the smoothed threshold logic (see ``step``).
 
     Returns:
         ``(final state, outputs)`` with every output field stacked to (N, 3).
@@ -317,6 +367,6 @@ def rollout(
     tau_max = jnp.broadcast_to(tau_max, tau_ankle.shape)
 
     def body(st, xs):
-        return step(params, st, *xs, dt)
+        return step(params, st, *xs, dt, smoothing)
 
     return jax.lax.scan(body, state, (tau_ankle, tau_min, tau_max))

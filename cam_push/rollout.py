@@ -65,6 +65,9 @@ class RolloutConfig:
     # controller keeps the nominal model. Off: ``params.plant`` is ignored and each step runs
     # one forward-kinematics pass instead of two.
     plant_variation: bool = False
+    # N m, temperature of the CAM reference's smoothed threshold logic (``cam_reference.step``'s
+    # ``smoothing``; 0 = the exact logic of eqs. 23-24). For gradients (``cam_push.tune``).
+    cam_smoothing: float = 0.0
 
     def __post_init__(self):
         if self.support not in wbc.SUPPORT_MODES:
@@ -400,7 +403,7 @@ def _rollout(sim: Simulator, params: RolloutParams) -> RolloutResult:
             carry.f_vz, sim.cop_box[0], sim.cop_box[1], cfg.tau_z_max
         )
         cam_state, cam_out = cam_reference.step(
-            params.cam, carry.cam, carry.tau_ankle, tau_min, tau_max, dt
+            params.cam, carry.cam, carry.tau_ankle, tau_min, tau_max, dt, cfg.cam_smoothing
         )
         if cfg.cam_enabled:
             mstate_opt, cmd, mout = motion_opt.step(
