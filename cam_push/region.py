@@ -4,13 +4,29 @@
 is a number or a list, ``push.impulse_Ns`` a search range ``{min: .., max: ..}``, and ``support``,
 ``controller.cam_enabled``, ``controller.alpha``, ``controller.beta`` may be lists (a grid).
 
-Search: a batched bisection. Every case (support x CAM x alpha x beta x direction) keeps a
-bracket ``[lo, hi]`` (recovered at ``lo``, not at ``hi``); each round evaluates all midpoints in
-one vmapped batch, until ``hi - lo <= resolution_Ns``. It assumes recovery is monotone in the
-impulse, as it is for a balancer without stepping. ``max_impulse_Ns`` is the bracket's ``lo``:
-an impulse that was simulated and recovered, within ``resolution_Ns`` of the boundary.
-Cases whose ``min`` already falls get ``status = below_range`` (and NaN); cases that recover at
-``max`` get ``above_range``.
+Search. Every case (support x CAM x alpha x beta x direction) keeps a bracket ``[lo, hi]``
+(recovered at ``lo``, not at ``hi``) that shrinks until ``hi - lo <= resolution_Ns``. It assumes
+recovery is monotone in the impulse, as it is for a balancer without stepping. Each round is one
+(or, when it does not fit ``batch_size``, a few) batched rollout call; a round costs the same
+wall time on a GPU whether it simulates 100 or 1000 rollouts (latency-bound), so the number of
+rounds sets the time to a map.
+
+* ``search: bisection``: two rounds for the range ends, then one midpoint per case and round:
+  ``2 + ceil(log2(range / resolution))`` rounds of ``n_cases`` rollouts.
+* ``search: multisection`` (default): ``m`` impulses per case and round, ``m`` chosen from
+  ``batch_size // n_cases``. Round 1 evaluates ``m`` evenly spaced impulses from ``min`` to
+  ``max`` (the range ends included), each later round ``m`` evenly spaced interior points of the
+  bracket, which shrinks by ``m + 1``. ``m`` is the smallest count that reaches the fewest
+  rounds ``batch_size`` allows (fewer rollouts, same number of rounds). With
+  ``batch_size < 2 n_cases`` it is the bisection. The new bracket is ``[last recovered impulse
+  before the first failure, first failure]``: with one interior point that is the bisection step.
+
+Either way ``max_impulse_Ns`` is the bracket's ``lo``: an impulse that was simulated and
+recovered, within ``resolution_Ns`` of the boundary, and ``upper_bracket_Ns`` the simulated
+failure above it. Cases whose ``min`` already falls get ``status = below_range`` (and NaN);
+cases that recover at ``max`` get ``above_range``; both keep the bracket ``[min, max]``. The two
+methods give the same boundary (brackets that overlap, each at most ``resolution_Ns`` wide), on
+different impulse grids (tests/test_region.py).
 
 Writes ``DIR/boundary.parquet``, ``DIR/region.png`` (polar plot) and ``DIR/meta.json``.
 """
@@ -25,7 +41,7 @@ import sys
 import time
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -48,7 +64,22 @@ from cam_push.config import (
     section,
 )
 
-__all__ = ["RegionConfig", "load_region_config", "run_region", "search", "write_region"]
+__all__ = [
+    "SEARCH_METHODS",
+    "RegionConfig",
+    "SearchPlan",
+    "SearchResult",
+    "case_rows",
+    "load_region_config",
+    "make_runner",
+    "plan_search",
+    "run_region",
+    "search",
+    "search_cases",
+    "write_region",
+]
+
+SEARCH_METHODS = ("multisection", "bisection")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,8 +153,11 @@ class RegionConfig:
         ("double",), OneOrList(Choice(("double", "single_right"))), "grid axis"
     )
     horizon_s: float = option(3.0, Number(lo=0.0, lo_open=True), "s, simulated time per rollout")
-    resolution_Ns: float = option(0.5, Number(lo=0.0, lo_open=True), "N s, bisection stop")
+    resolution_Ns: float = option(0.5, Number(lo=0.0, lo_open=True), "N s, search stop")
     batch_size: int = option(256, Integer(lo=1), "rollouts per compiled batch")
+    search: str = option(
+        "multisection", Choice(SEARCH_METHODS), "impulses per case and round: batch/cases, or 1"
+    )
     push: RegionPush = dataclasses.field(
         default_factory=RegionPush, metadata=section(RegionPush, "the push")
     )
@@ -171,49 +205,242 @@ def _params_batch(sim: rollout.Simulator, cfg: RegionConfig, cases, impulses):
     return p._replace(push=push, balancer=bal, cam=p.cam._replace(alpha=alpha, beta=beta))
 
 
+# Relative slack when comparing a bracket width with the resolution (float round-off of the
+# evenly spaced impulses; 1e-9 is far below any resolution a config can ask for).
+_WIDTH_RTOL = 1e-9
+
+
+class SearchPlan(NamedTuple):
+    """How the search of one (support, CAM) pair runs (see the module docstring)."""
+
+    method: str  # what runs: "bisection" | "multisection" (after the batch_size fallback)
+    points: int  # impulses per case and round (1: bisection)
+    rounds: int  # rounds of batched calls, the range ends' rounds included
+    batch: int  # rollouts per compiled call (one shape for the whole search)
+
+
+class SearchResult(NamedTuple):
+    """Outcome of one (support, CAM) search over ``n`` cases.
+
+    ``lo``, ``hi``: (n,) N s, the final brackets; ``ok_min``, ``ok_max``: (n,) bool, recovered at
+    the range ends. ``rollouts``: rollouts asked for (padding excluded); ``calls``: batched calls
+    of ``plan.batch`` rollouts each; ``seconds``: wall time of the search (s, compile included
+    unless the runner was compiled beforehand).
+    """
+
+    lo: np.ndarray
+    hi: np.ndarray
+    ok_min: np.ndarray
+    ok_max: np.ndarray
+    plan: SearchPlan
+    rollouts: int
+    calls: int
+    seconds: float
+
+
+class Runner(NamedTuple):
+    """A simulator and its batched rollout ``run(params) -> RolloutResult`` (leading axis:
+    ``SearchPlan.batch``); ``run`` may be ``rollout.batched(sim)`` or an AOT-compiled
+    executable of it."""
+
+    sim: rollout.Simulator
+    run: Any
+
+
+def _multisection_rounds(ratio: float, points: int) -> int:
+    """Rounds of the ``points``-impulse schedule (``points >= 2``) until a range of
+    ``ratio`` resolutions is resolved: round 1 leaves ``ratio / (points - 1)``, each later round
+    divides by ``points + 1``."""
+    width, rounds = ratio / (points - 1), 1
+    while width > 1.0 + _WIDTH_RTOL:
+        width /= points + 1
+        rounds += 1
+    return rounds
+
+
+def plan_search(
+    n_cases: int,
+    impulse_range: tuple[float, float],
+    resolution: float,
+    batch_size: int,
+    method: str = "multisection",
+    points: int | None = None,
+) -> SearchPlan:
+    """The schedule of a search over ``n_cases`` cases (``impulse_range`` and ``resolution`` in
+    N s). ``points`` forces the impulses per case and round of a multisection (tests,
+    benchmarks); by default it is the smallest count that needs no more rounds than
+    ``batch_size // n_cases`` would."""
+    if method not in SEARCH_METHODS:
+        raise ValueError(f"method must be one of {SEARCH_METHODS}, got {method!r}")
+    if points is not None and points < 1:
+        raise ValueError(f"points must be >= 1, got {points}")
+    ratio = (impulse_range[1] - impulse_range[0]) / resolution
+    m_max = points if points is not None else batch_size // n_cases
+    if method == "bisection" or m_max < 2:
+        rounds = 2 + max(0, math.ceil(math.log2(ratio)))  # the range ends, then midpoints
+        return SearchPlan("bisection", 1, rounds, min(batch_size, n_cases))
+    fewest = _multisection_rounds(ratio, m_max)
+    m = m_max
+    if points is None:
+        m = next(k for k in range(2, m_max + 1) if _multisection_rounds(ratio, k) == fewest)
+    return SearchPlan("multisection", m, fewest, min(batch_size, n_cases * m))
+
+
+def make_runner(support: str, horizon_s: float, cam: bool) -> Runner:
+    """The simulator of one (support, CAM) pair in the current precision (float64 iff x64 is
+    enabled) and ``rollout.batched`` of it (compiles on its first call)."""
+    dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+    sim = rollout.make_simulator(
+        rollout.RolloutConfig(support=support, horizon_s=horizon_s, cam_enabled=cam), dtype=dtype
+    )
+    return Runner(sim, rollout.batched(sim))
+
+
+def _first_failure_bracket(pts: np.ndarray, ok: np.ndarray, lo: np.ndarray, hi: np.ndarray):
+    """New brackets from one round: ``pts``, ``ok`` (na, m) sorted impulses strictly inside the
+    brackets ``lo``, ``hi`` (na,) and whether each recovered. Returns ``(lo, hi)``: the last
+    recovered impulse before the first failure and that failure (``lo`` / ``hi`` when every /
+    no impulse recovered)."""
+    if pts.shape[1] == 0:  # round 1 of a 2-impulse plan: the range ends only
+        return lo, hi
+    rows = np.arange(len(pts))
+    first = np.where((~ok).any(axis=1), (~ok).argmax(axis=1), pts.shape[1])
+    ext = np.concatenate([lo[:, None], pts, hi[:, None]], axis=1)
+    return ext[rows, first], ext[rows, first + 1]
+
+
+def search_cases(
+    cfg: RegionConfig,
+    support: str,
+    cam: bool,
+    cases,
+    log=print,
+    runner: Runner | None = None,
+    points: int | None = None,
+) -> SearchResult:
+    """Search one (support, cam) pair over ``cases`` = [(alpha3, beta3, direction)] with
+    ``cfg.search`` (see the module docstring); ``runner`` reuses a built (or compiled) one,
+    ``points`` forces the impulses per case and round (``plan_search``)."""
+    runner = runner or make_runner(support, cfg.horizon_s, cam)
+    sim, run = runner
+    n = len(cases)
+    a, b = cfg.push.impulse_Ns
+    plan = plan_search(n, (a, b), cfg.resolution_Ns, cfg.batch_size, cfg.search, points)
+    bs = plan.batch
+    counts = {"rollouts": 0, "calls": 0}
+
+    def recovered(case_idx: np.ndarray, impulses: np.ndarray) -> np.ndarray:
+        """Whether case ``case_idx[i]`` recovers at ``impulses[i]`` N s, in calls of ``bs``."""
+        out = np.zeros(len(case_idx), bool)
+        for s in range(0, len(case_idx), bs):
+            sl = slice(s, min(s + bs, len(case_idx)))
+            ci, imp = case_idx[sl], impulses[sl]
+            pad = bs - len(ci)  # one compiled shape: pad with a repeat
+            ci_p, imp_p = np.r_[ci, np.repeat(ci[-1:], pad)], np.r_[imp, np.repeat(imp[-1:], pad)]
+            p = _params_batch(sim, cfg, [cases[i] for i in ci_p], imp_p)
+            out[sl] = np.asarray(run(p).metrics.recovered)[: len(ci)]
+            counts["calls"] += 1
+        counts["rollouts"] += len(case_idx)
+        return out
+
+    log(
+        f"{support}, CAM {'on' if cam else 'off'}: {n} cases, {plan.method}, "
+        f"{plan.points} impulses per case and round, {plan.rounds} rounds of batch {bs}"
+    )
+    t0 = time.perf_counter()
+    every = np.arange(n)
+
+    def progress(r: int) -> None:
+        rate = counts["rollouts"] / (time.perf_counter() - t0)
+        log(f"  round {r}/{plan.rounds}: {counts['rollouts']} rollouts, {rate:.1f} rollouts/s")
+
+    lo, hi = np.full(n, float(a)), np.full(n, float(b))
+    if plan.method == "bisection":
+        ok_min = recovered(every, lo)
+        progress(1)
+        ok_max = recovered(every, hi)
+        progress(2)
+        active = ok_min & ~ok_max
+        for r in range(3, plan.rounds + 1):
+            act = np.flatnonzero(active)
+            if len(act):
+                mid = 0.5 * (lo[act] + hi[act])
+                ok = recovered(act, mid)
+                lo[act], hi[act] = np.where(ok, mid, lo[act]), np.where(ok, hi[act], mid)
+            progress(r)
+    else:
+        m = plan.points
+        grid = np.linspace(a, b, m)  # the range ends exactly
+        ok = recovered(np.repeat(every, m), np.tile(grid, n)).reshape(n, m)
+        ok_min, ok_max = ok[:, 0], ok[:, -1]
+        active = ok_min & ~ok_max
+        act = np.flatnonzero(active)
+        pts = np.broadcast_to(grid, (len(act), m))
+        lo[act], hi[act] = _first_failure_bracket(
+            pts[:, 1:-1], ok[act, 1:-1], pts[:, 0], pts[:, -1]
+        )
+        progress(1)
+        frac = np.arange(1, m + 1) / (m + 1)
+        for r in range(2, plan.rounds + 1):
+            if len(act):
+                pts = lo[act, None] + (hi[act] - lo[act])[:, None] * frac
+                ok = recovered(np.repeat(act, m), pts.ravel()).reshape(len(act), m)
+                lo[act], hi[act] = _first_failure_bracket(pts, ok, lo[act], hi[act])
+            progress(r)
+    wide = active & (hi - lo > cfg.resolution_Ns * (1 + _WIDTH_RTOL))
+    if wide.any():  # the plan's round count is wrong: a bug, not a property of the cases
+        raise RuntimeError(f"brackets wider than resolution_Ns after the search: cases {wide}")
+    return SearchResult(
+        lo=lo,
+        hi=hi,
+        ok_min=ok_min,
+        ok_max=ok_max,
+        plan=plan,
+        rollouts=counts["rollouts"],
+        calls=counts["calls"],
+        seconds=time.perf_counter() - t0,
+    )
+
+
 def search(
     cfg: RegionConfig, support: str, cam: bool, cases, log=print
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Bisection for one (support, cam) pair over ``cases`` = [(alpha3, beta3, direction)].
+    """``search_cases`` for one (support, cam) pair over ``cases`` = [(alpha3, beta3,
+    direction)].
 
-    Returns ``(lo, hi, ok_min, ok_max)`` per case: the final bracket and whether the range ends
-    recovered.
+    Returns ``(lo, hi, ok_min, ok_max)`` per case: the final bracket (N s) and whether the
+    range ends recovered.
     """
-    sim = rollout.make_simulator(
-        rollout.RolloutConfig(support=support, horizon_s=cfg.horizon_s, cam_enabled=cam)
-    )
-    run = rollout.batched(sim)
-    n, bs = len(cases), min(cfg.batch_size, len(cases))
+    res = search_cases(cfg, support, cam, cases, log)
+    return res.lo, res.hi, res.ok_min, res.ok_max
 
-    def recovered(impulses) -> np.ndarray:
-        out = np.zeros(n, bool)
-        for s in range(0, n, bs):
-            idx = list(range(s, min(s + bs, n)))
-            pad = bs - len(idx)
-            idx_p = idx + [idx[-1]] * pad  # one compiled shape: pad with a repeat
-            p = _params_batch(sim, cfg, [cases[i] for i in idx_p], impulses[idx_p])
-            rec = np.asarray(run(p).metrics.recovered)
-            out[idx] = rec[: len(idx)]
-        return out
 
-    lo_v, hi_v = cfg.push.impulse_Ns
-    lo = np.full(n, lo_v)
-    hi = np.full(n, hi_v)
-    t0 = time.perf_counter()
-    ok_min = recovered(lo)
-    ok_max = recovered(hi)
-    rounds = max(0, math.ceil(math.log2((hi_v - lo_v) / cfg.resolution_Ns)))
-    log(f"{support}, CAM {'on' if cam else 'off'}: {n} cases, {rounds} bisection rounds")
-    active = ok_min & ~ok_max
-    for r in range(rounds):
-        mid = 0.5 * (lo + hi)
-        ok = recovered(mid)
-        lo = np.where(active & ok, mid, lo)
-        hi = np.where(active & ~ok, mid, hi)
-        done = (r + 1) * n + 2 * n
-        rate = done / (time.perf_counter() - t0)
-        log(f"  round {r + 1}/{rounds}: {done} rollouts, {rate:.1f} rollouts/s")
-    return lo, hi, ok_min, ok_max
+def case_rows(
+    support: str, cam: bool, cases, res: SearchResult, resolution: float
+) -> list[dict[str, Any]]:
+    """The boundary table's rows of one searched (support, CAM) pair (one per case)."""
+    rows = []
+    for k, (alpha, beta, direction) in enumerate(cases):
+        ok_min, ok_max = bool(res.ok_min[k]), bool(res.ok_max[k])
+        status = "ok" if ok_min and not ok_max else ("below_range" if not ok_min else "above_range")
+        rows.append(
+            {
+                "support": support,
+                "cam_enabled": cam,
+                "direction_deg": direction,
+                "alpha_x": alpha[0],
+                "alpha_y": alpha[1],
+                "alpha_z": alpha[2],
+                "beta_x": beta[0],
+                "beta_y": beta[1],
+                "beta_z": beta[2],
+                "max_impulse_Ns": float(res.lo[k]) if ok_min else float("nan"),
+                "upper_bracket_Ns": float(res.hi[k]),
+                "resolution_Ns": resolution,
+                "status": status,
+            }
+        )
+    return rows
 
 
 def run_region(cfg: RegionConfig, log=print) -> pd.DataFrame:
@@ -222,30 +449,8 @@ def run_region(cfg: RegionConfig, log=print) -> pd.DataFrame:
     cases = list(itertools.product(c.alpha, c.beta, cfg.push.direction_deg))
     rows = []
     for support, cam in itertools.product(cfg.support, c.cam_enabled):
-        lo, hi, ok_min, ok_max = search(cfg, support, cam, cases, log)
-        for k, (alpha, beta, direction) in enumerate(cases):
-            status = (
-                "ok"
-                if ok_min[k] and not ok_max[k]
-                else ("below_range" if not ok_min[k] else "above_range")
-            )
-            rows.append(
-                {
-                    "support": support,
-                    "cam_enabled": cam,
-                    "direction_deg": direction,
-                    "alpha_x": alpha[0],
-                    "alpha_y": alpha[1],
-                    "alpha_z": alpha[2],
-                    "beta_x": beta[0],
-                    "beta_y": beta[1],
-                    "beta_z": beta[2],
-                    "max_impulse_Ns": float(lo[k]) if ok_min[k] else float("nan"),
-                    "upper_bracket_Ns": float(hi[k]),
-                    "resolution_Ns": cfg.resolution_Ns,
-                    "status": status,
-                }
-            )
+        res = search_cases(cfg, support, cam, cases, log)
+        rows += case_rows(support, cam, cases, res, cfg.resolution_Ns)
     return pd.DataFrame(rows)
 
 

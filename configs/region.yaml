@@ -4,8 +4,9 @@
 name: region_ds
 support: double            # or a list: [double, single_right]
 horizon_s: 3.0
-resolution_Ns: 0.5         # bisection stops when the bracket is this narrow
+resolution_Ns: 0.5         # the search stops when the bracket is this narrow
 batch_size: 16             # rollouts per compiled batch (GPU: 4096)
+search: bisection          # fewest rollouts (CPU); multisection: fewest rounds (GPU, batch 4096)
 push:
   start_s: 1.0
   impulse_Ns: {min: 0.0, max: 64.0}

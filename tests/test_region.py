@@ -1,4 +1,5 @@
-"""`cam-push region`: config validation and the batched bisection on a small grid."""
+"""`cam-push region`: config validation, the batched bisection on a small grid, and the
+multisection search (same boundary as the bisection, fewer rounds)."""
 
 from __future__ import annotations
 
@@ -31,6 +32,7 @@ SMALL = {
         ({"controller": {"cam_enabled": [True, 0]}}, "controller.cam_enabled[1]"),
         ({"push": {"start_s": 5.0}}, "push.start_s"),
         ({"resolution_Ns": 0}, "resolution_Ns"),
+        ({"search": "ternary"}, "search"),
     ],
 )
 def test_bad_region_config_names_the_field(bad, field):
@@ -92,3 +94,120 @@ def test_region_brackets_the_boundary(small_region):
     meta = json.loads((small_region / "meta.json").read_text())
     assert meta["config"]["push"]["direction_deg"] == [0.0, 180.0]
     assert (small_region / "region.png").read_bytes()[:4] == b"\x89PNG"
+
+
+# ---------------------------------------------------------------------------------------------
+# Multisection vs bisection
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("n", "batch", "method", "expected"),
+    [
+        # the GPU map: 72 directions, 0..64 N s at 0.5 N s. 56 impulses per case would fit a
+        # batch of 4096; 12 reach the same 2 rounds (64/11/13 = 0.45 N s), 11 would need 3.
+        (72, 4096, "multisection", region.SearchPlan("multisection", 12, 2, 864)),
+        # one round needs every 0.5 N s step from 0 to 64: 129 impulses per case
+        (72, 72 * 129, "multisection", region.SearchPlan("multisection", 129, 1, 72 * 129)),
+        # a batch smaller than two impulses per case: the bisection (2 + log2(128) rounds)
+        (72, 100, "multisection", region.SearchPlan("bisection", 1, 9, 72)),
+        (72, 4096, "bisection", region.SearchPlan("bisection", 1, 9, 72)),
+    ],
+)
+def test_search_plan(n, batch, method, expected):
+    assert region.plan_search(n, (0.0, 64.0), 0.5, batch, method) == expected
+
+
+@pytest.fixture(scope="module")
+def runner_03():
+    """Closed loop (double support, CAM off) with a 0.3 s horizon; compiles on first use."""
+    return region.make_runner("double", 0.3, False)
+
+
+class _FakeResult:
+    """What ``search_cases`` reads of a batched ``RolloutResult``: ``metrics.recovered``."""
+
+    def __init__(self, recovered):
+        self.metrics = type("M", (), {"recovered": recovered})()
+
+
+def _cfg(search: str, lo: float, hi: float, resolution: float, batch: int, dirs) -> object:
+    return region.load_region_config(
+        {
+            "search": search,
+            "horizon_s": 0.3,
+            "resolution_Ns": resolution,
+            "batch_size": batch,
+            "push": {"start_s": 0.1, "impulse_Ns": {"min": lo, "max": hi}, "direction_deg": dirs},
+        }
+    )
+
+
+def _check_same_boundary(bis, mul, resolution, truth=None):
+    """Same statuses; brackets of recovered cases overlap and are at most ``resolution`` wide
+    (a monotone boundary lies in both), and contain ``truth`` (N s) where it is known."""
+    np.testing.assert_array_equal(bis.ok_min, mul.ok_min)
+    np.testing.assert_array_equal(bis.ok_max, mul.ok_max)
+    ok = bis.ok_min & ~bis.ok_max
+    for r in (bis, mul):
+        assert np.all(r.hi[ok] - r.lo[ok] <= resolution * (1 + 1e-9))
+        if truth is not None:
+            assert np.all((r.lo[ok] < truth[ok]) & (truth[ok] <= r.hi[ok]))
+    assert np.all(np.maximum(bis.lo, mul.lo)[ok] < np.minimum(bis.hi, mul.hi)[ok])
+
+
+@pytest.mark.parametrize(("points", "resolution"), [(None, 0.5), (2, 0.5), (5, 0.7), (3, 100.0)])
+def test_multisection_matches_bisection_synthetic(runner_03, points, resolution):
+    """A synthetic monotone boundary per direction (recovered iff impulse < threshold), some
+    thresholds outside the range: every search brackets it within the resolution."""
+    rng = np.random.default_rng(0)
+    dirs = [float(d) for d in range(0, 360, 9)]  # 40 cases
+    thresh = dict(zip(dirs, rng.uniform(-5.0, 70.0, len(dirs)), strict=True))
+
+    def fake_run(p):
+        d = np.asarray(p.push.direction_deg)
+        return _FakeResult(np.asarray(p.push.impulse_Ns) < np.array([thresh[x] for x in d]))
+
+    fake = region.Runner(runner_03.sim, fake_run)
+    truth = np.array([thresh[d] for d in dirs])
+    res = {}
+    for method in ("bisection", "multisection"):
+        cfg = _cfg(method, 0.0, 64.0, resolution, 200, dirs)
+        res[method] = region.search_cases(
+            cfg,
+            "double",
+            False,
+            [((0.9,) * 3, (0.4,) * 3, d) for d in dirs],
+            lambda _: None,
+            fake,
+            points=points if method == "multisection" else None,
+        )
+    bis, mul = res["bisection"], res["multisection"]
+    assert mul.plan.method == "multisection" and mul.plan.rounds < bis.plan.rounds
+    assert bis.calls == bis.plan.rounds  # 40 cases fit one batch: one call per round
+    assert not (bis.ok_min & ~bis.ok_max).all() and (bis.ok_min & ~bis.ok_max).any()
+    _check_same_boundary(bis, mul, resolution, truth)
+
+
+def test_multisection_matches_bisection_simulated(runner_03):
+    """The closed loop (0.3 s horizon, push 0.1-0.2 s, 8 directions): both searches give the
+    same statuses and overlapping brackets of 5 N s. Batch 8 for both (one compiled shape)."""
+    dirs = [float(d) for d in range(0, 360, 45)]
+    cases = [((0.9,) * 3, (0.4,) * 3, d) for d in dirs]
+    bis = region.search_cases(
+        _cfg("bisection", 0.0, 60.0, 5.0, 8, dirs), "double", False, cases, print, runner_03
+    )
+    mul = region.search_cases(
+        _cfg("multisection", 0.0, 60.0, 5.0, 8, dirs),
+        "double",
+        False,
+        cases,
+        print,
+        runner_03,
+        points=4,
+    )
+    assert (bis.plan.rounds, bis.plan.batch) == (6, 8)  # 2 + ceil(log2(60 / 5))
+    assert (mul.plan.rounds, mul.plan.batch) == (2, 8) and mul.calls <= 8  # 60/3/5 = 4 N s
+    ok = bis.ok_min & ~bis.ok_max
+    assert ok.sum() >= 4, (bis.lo, bis.hi)  # the boundary lies inside the range mostly
+    _check_same_boundary(bis, mul, 5.0)
