@@ -1,0 +1,70 @@
+"""The notebooks under notebooks/: committed without outputs, and each runs top to bottom in
+quick mode (``CAM_PUSH_QUICK=1``: tiny batches and horizons) without a cell error.
+
+Each notebook runs in its own kernel (nbclient) with the repository's ``notebooks/`` folder as
+working directory and ``CAM_PUSH_FIGURES_DIR`` pointing to a temporary folder, so nothing is
+written under ``results/``. The kernels share compiled rollouts only through the persistent
+compilation cache the notebooks enable (``cam_push._cache``).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+
+nbformat = pytest.importorskip("nbformat")
+nbclient = pytest.importorskip("nbclient")
+
+NB_DIR = Path(__file__).resolve().parents[1] / "notebooks"
+NOTEBOOKS = sorted(NB_DIR.glob("*.ipynb"))
+CELL_TIMEOUT_S = 600  # a cold compile of a batched rollout takes about a minute on a CPU
+RESULTS = NB_DIR.parent / "results"
+
+
+def _results_snapshot() -> dict[str, int]:
+    return {str(p): p.stat().st_mtime_ns for p in RESULTS.rglob("*") if p.is_file()}
+
+
+def test_notebooks_exist():
+    names = {p.name for p in NOTEBOOKS}
+    assert {"01_cam_phases.ipynb", "02_stability_regions.ipynb"} <= names
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_committed_without_outputs(path):
+    nb = nbformat.read(path, as_version=4)
+    nbformat.validate(nb)
+    for i, cell in enumerate(nb.cells):
+        if cell.cell_type != "code":
+            continue
+        assert cell.get("outputs", []) == [], f"{path.name}: cell {i} has outputs"
+        assert cell.get("execution_count") is None, f"{path.name}: cell {i} has an execution count"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_runs_in_quick_mode(path, tmp_path, monkeypatch):
+    # The kernel inherits this process's environment (JAX_PLATFORMS=cpu from conftest).
+    monkeypatch.setenv("CAM_PUSH_QUICK", "1")
+    monkeypatch.setenv("CAM_PUSH_FIGURES_DIR", str(tmp_path / "figures"))
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    monkeypatch.setenv("PYDEVD_DISABLE_FILE_VALIDATION", "1")
+    before = _results_snapshot()
+    nb = nbformat.read(path, as_version=4)
+    client = nbclient.NotebookClient(
+        nb,
+        timeout=CELL_TIMEOUT_S,
+        kernel_name="python3",
+        resources={"metadata": {"path": str(NB_DIR)}},
+    )
+    t0 = time.perf_counter()
+    client.execute()  # raises CellExecutionError (with the traceback) on any cell error
+    wall = time.perf_counter() - t0
+    print(f"{path.name}: {wall:.0f} s in quick mode")
+    figures = sorted(p.name for p in (tmp_path / "figures").glob("*.png"))
+    assert figures, f"{path.name} saved no figure"
+    prefix = path.name.split("_")[0] + "_"
+    assert all(f.startswith(prefix) for f in figures), figures
+    assert _results_snapshot() == before, "the notebook wrote under results/"
