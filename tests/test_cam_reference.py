@@ -391,3 +391,45 @@ def test_init_state_and_params_make():
     p = cr.CamRefParams.make(alpha=(0.7, 0.8, 0.9), beta=0.4)
     np.testing.assert_allclose(p.alpha, [0.7, 0.8, 0.9])
     np.testing.assert_allclose(p.beta, [0.4, 0.4, 0.4])
+
+
+# --------------------------------------------------------------------------------------------
+# Smoothed threshold logic (``smoothing`` > 0, for gradients; cam_push.tune)
+
+_run_smooth = jax.jit(cr.rollout, static_argnames=("smoothing",))
+
+
+def test_smoothing_zero_is_the_exact_logic_and_small_smoothing_converges():
+    tau = _bump(0.2, 0.3, 1.25 * TAU_MAX[0], 0)
+    p = _params(0.8, 0.4)
+    _, exact = _run_np(p, tau)
+    _, zero = _run_smooth(p, jnp.asarray(tau), TAU_MIN, TAU_MAX, DT, None, smoothing=0.0)
+    np.testing.assert_array_equal(np.asarray(zero.l_ref), exact.l_ref)
+    errs = []
+    for k in (1.0, 0.1, 0.01):
+        _, sm = _run_smooth(p, jnp.asarray(tau), TAU_MIN, TAU_MAX, DT, None, smoothing=k)
+        errs.append(np.abs(np.asarray(sm.l_ref) - exact.l_ref).max())
+    peak = np.abs(exact.l_ref).max()
+    assert errs[0] > errs[1] > errs[2] and errs[2] < 1e-3 * peak, (errs, peak)
+    # and the smoothing is not a no-op (a test that cannot fail would not)
+    assert errs[0] > 1e-4 * peak
+
+
+def test_smoothing_makes_l_ref_continuous_in_alpha_at_the_crossing():
+    """A bump that just touches alpha tau_max: the exact logic switches phase 1 on at a
+    threshold alpha, the smoothed output varies smoothly (its jvp matches central differences)."""
+    peak = 0.8 * TAU_MAX[0]
+    tau = jnp.asarray(_bump(0.2, 0.3, peak, 0))
+    k = 2.0  # N m
+
+    def l_end(a):
+        p = cr.CamRefParams(alpha=jnp.array([a, 0.9, 0.9]), beta=jnp.full(3, 0.4))
+        _, out = cr.rollout(p, tau, TAU_MIN, TAU_MAX, DT, None, smoothing=k)
+        return out.l_ref[400, 0]
+
+    a0 = 0.8  # alpha tau_max = peak: exactly at the crossing
+    _, d_ad = jax.jvp(l_end, (a0,), (1.0,))
+    h = 1e-5
+    d_fd = (l_end(a0 + h) - l_end(a0 - h)) / (2 * h)
+    assert np.isfinite(float(d_ad)) and abs(float(d_ad)) > 0
+    assert float(d_ad) == pytest.approx(float(d_fd), rel=1e-4)
