@@ -1,0 +1,83 @@
+"""``cam-push sweep --backend ray``: sweep chunks as Ray tasks (one GPU each where GPUs exist).
+
+Ray is an optional extra (``pip install cam-push[ray]``). Without ``--ray-address`` a local Ray
+instance is started for the run and shut down after it; with one, the tasks go to that running
+cluster. Each worker process builds and compiles the chunk function once per static group (the
+persistent compile cache, ``CAM_PUSH_CACHE_DIR``, is shared through the environment) and keeps it
+for later tasks. The driver writes each chunk file as its task finishes, so a killed run resumes
+exactly as with the default backend.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+
+import pandas as pd
+
+__all__ = ["run_chunks"]
+
+
+def _task(rows: pd.DataFrame, chunk, horizon_s: float, batch_size: int, pv: bool, x64: bool):
+    """Run one chunk in a Ray worker; returns its outcome table."""
+    import jax
+
+    # The driver's precision (workers are fresh processes with JAX's default float32).
+    jax.config.update("jax_enable_x64", x64)
+    from cam_push import sweep
+    from cam_push._cache import enable_compilation_cache
+
+    enable_compilation_cache()
+    # One device per task: Ray assigns the GPU (CUDA_VISIBLE_DEVICES) or a CPU. The worker
+    # process keeps the runner for its later tasks.
+    runner = sweep.runner_for(horizon_s, batch_size, pv, jax.local_devices()[:1])
+    return runner.run(rows, chunk)
+
+
+def run_chunks(df: pd.DataFrame, todo, cfg, plant_variation: bool, address: str | None) -> Iterator:
+    """Yield ``(chunk, outcome table)`` for every chunk of ``todo``, in completion order."""
+    try:
+        import ray
+    except ImportError:
+        from cam_push.sweep import SweepError
+
+        raise SweepError(
+            "--backend ray: Ray is not installed (pip install 'cam-push[ray]')"
+        ) from None
+    import jax
+
+    env = {
+        k: os.environ[k]
+        for k in (
+            "CAM_PUSH_CACHE_DIR",
+            "CAM_PUSH_PRECISION",
+            "JAX_PLATFORMS",
+            "XLA_PYTHON_CLIENT_PREALLOCATE",
+        )
+        if k in os.environ
+    }
+    started = False
+    if not ray.is_initialized():
+        kwargs = {"runtime_env": {"env_vars": env}, "logging_level": "ERROR"}
+        if address:
+            ray.init(address=address, **kwargs)
+        else:
+            ray.init(include_dashboard=False, **kwargs)
+        started = True
+    try:
+        gpus = ray.cluster_resources().get("GPU", 0)
+        task = ray.remote(num_gpus=1 if gpus else 0, num_cpus=1, max_retries=2)(_task)
+        x64 = bool(jax.config.jax_enable_x64)
+        by_case = df.set_index("case", drop=False)
+        pending = {}
+        for c in todo:
+            rows = by_case.loc[c.cases].reset_index(drop=True)
+            ref = task.remote(rows, c, cfg.horizon_s, cfg.batch_size, plant_variation, x64)
+            pending[ref] = c
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            for ref in ready:
+                yield pending.pop(ref), ray.get(ref)
+    finally:
+        if started:
+            ray.shutdown()

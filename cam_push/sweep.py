@@ -1,0 +1,907 @@
+"""Parameter sweeps at scale: ``cam-push sweep CONFIG.yaml --out DIR``.
+
+A sweep runs thousands of closed-loop rollouts (``cam_push.rollout``) over a grid and/or random
+samples of push, controller and model parameters, and leaves one table, ``DIR/results.parquet``,
+with a row per rollout.
+
+Config (extends the ``simulate`` schema, ``cam_push.config``)::
+
+    name: paper_ds
+    support: double               # double | single_right, or a list of them (grid axis)
+    horizon_s: 3.0                # s per rollout
+    batch_size: 4096              # rollouts per compiled chunk
+    samples: 0                    # draws of the random leaves (0: no random leaves allowed)
+    seed: 0                       # of the random draws
+    push:                         # start_s, impulse_Ns, direction_deg, duration_s, height_offset_m
+      impulse_Ns: {min: 0, max: 60, num: 61}
+      direction_deg: [0, 90, 180, 270]
+    controller:                   # cam_enabled, alpha, beta (per axis), kp, ql, qp, ka, mu
+      cam_enabled: [false, true]
+      alpha: {x: 0.9, y: [0.8, 0.9], z: 0.9}
+    model:                        # mass_scale, friction, push_height_offset_m (robustness)
+      mass_scale: {normal: [1.0, 0.05]}
+
+Every numeric leaf under ``push``, ``controller`` and ``model`` is one of
+
+* a number: fixed;
+* a list of numbers: a grid axis;
+* ``{min: a, max: b, num: n}``: a grid axis of ``n`` evenly spaced values (``numpy.linspace``);
+* ``{uniform: [lo, hi]}`` or ``{normal: [mean, sd]}``: a random leaf, drawn ``samples`` times.
+  Normal draws outside the field's allowed range are redrawn (a truncated normal).
+
+``alpha`` and ``beta`` take these forms for all three axes at once, or a mapping
+``{x: .., y: .., z: ..}`` of them (one axis each). ``cam_enabled`` and ``support`` are a value
+or a list. The rollouts are the Cartesian product of the grid axes with the ``samples`` draws
+(each draw sets all random leaves at once). Unknown keys, values out of range and wrong types
+are one-line errors naming the field (``cam_push.config.ConfigError``).
+
+The gain keys ``kp``, ``ql``, ``qp``, ``ka`` scale the diagonal matrices K_p, Q_l, Q_p, K_a of
+the motion optimization (eqs. 13-17) relative to their hand-tuned defaults
+(``motion_opt.default_params``); ``mu`` is the friction coefficient assumed by the wrench QP.
+The ``model`` keys change the simulated robot only (the controller keeps the nominal model):
+``mass_scale`` scales every body's mass and inertia, ``friction`` is the sole-floor friction
+coefficient (nominal 1), ``push_height_offset_m`` adds to ``push.height_offset_m``.
+
+Execution. Rows are grouped by the static settings (``support``, ``cam_enabled``), and each
+group is cut into chunks of ``batch_size`` rollouts; a chunk is one call of a jitted ``vmap``
+(one compile per group: the last chunk is padded by repeating its last row). With several local
+devices the chunk's batch axis is sharded over them (``jax.sharding``). ``--backend ray`` runs
+chunks as Ray tasks instead (one GPU each where there are GPUs).
+
+Results. Each finished chunk is written atomically to ``DIR/chunks/chunk_NNNNN.parquet``; at the
+end they are consolidated into ``DIR/results.parquet``. ``DIR/meta.json`` holds the resolved
+config, its hash, the git commit, package versions, device and start/end times. Running the same
+command again skips the chunks already on disk (resume after a crash or ``kill -9``: nothing
+lost, nothing duplicated). A different config against an existing DIR is refused unless
+``--fresh``. Same config and seed, same table.
+
+Columns: the parameters (``impulse_Ns``, ``direction_deg``, ``duration_s``, ``start_s``,
+``height_offset_m``, ``support``, ``cam_enabled``, ``alpha_x`` .. ``beta_z``, ``kp``, ``ql``,
+``qp``, ``ka``, ``mu``, ``mass_scale``, ``friction``, ``push_height_offset_m``); the outcomes
+(``recovered``, ``margin``, ``status`` (recovered | fell | diverged | not_settled),
+``fall_time_s``, ``cam_peak_{x,y,z}_Nms``, ``hip_torque_peak_Nm``, ``cop_margin_min_m``,
+``joint_limit_usage_max``); and ``case`` (row of the expansion), ``chunk``, ``seed``. A rollout
+that diverged or produced NaN has status ``diverged`` and is never ``recovered``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import itertools
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+import pandas as pd
+
+from cam_push import config as cfgmod
+from cam_push.config import (
+    AXES,
+    GAIN_SCALE,
+    Boolean,
+    Choice,
+    ConfigError,
+    Integer,
+    Number,
+    Spec,
+    Text,
+    option,
+    parse_section,
+    section,
+)
+
+__all__ = [
+    "PARAM_COLUMNS",
+    "Fixed",
+    "Grid",
+    "RandomLeaf",
+    "SweepConfig",
+    "SweepError",
+    "boundary",
+    "expand",
+    "load_sweep_config",
+    "main",
+    "run_sweep",
+]
+
+
+class SweepError(Exception):
+    """A user-facing problem with the output directory (e.g. it holds another config's results)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Leaves: fixed values, grid axes, random draws
+
+
+class Fixed(NamedTuple):
+    value: Any
+
+
+class Grid(NamedTuple):
+    values: tuple
+
+
+class RandomLeaf(NamedTuple):
+    dist: str  # "uniform" | "normal"
+    a: float  # lo or mean
+    b: float  # hi or standard deviation
+
+
+@dataclasses.dataclass(frozen=True)
+class Leaf(Spec):
+    """A sweepable value of ``inner``: fixed, a list (grid), ``{min, max, num}`` (linspace) or, for
+    numbers, ``{uniform: [lo, hi]}`` / ``{normal: [mean, sd]}`` (random)."""
+
+    inner: Spec = dataclasses.field(default_factory=Number)
+
+    @property
+    def numeric(self) -> bool:
+        return isinstance(self.inner, Number) and not isinstance(self.inner, Integer)
+
+    def describe(self) -> str:
+        forms = f"{self.inner.describe()}, or a non-empty list of them"
+        if self.numeric:
+            forms += ", or {min: .., max: .., num: ..}, {uniform: [lo, hi]}, {normal: [mean, sd]}"
+        return forms
+
+    def parse(self, value: Any, path: str, default: Any) -> Fixed | Grid | RandomLeaf:
+        if isinstance(value, list):
+            if not value:
+                raise self.fail(path, value, "an empty list")
+            return Grid(
+                tuple(self.inner.parse(v, f"{path}[{i}]", None) for i, v in enumerate(value))
+            )
+        if isinstance(value, Mapping) and self.numeric:
+            return self._parse_mapping(value, path)
+        return Fixed(self.inner.parse(value, path, default))
+
+    def _parse_mapping(self, value: Mapping, path: str) -> Grid | RandomLeaf:
+        keys = set(value)
+        if keys <= {"min", "max", "num"} and keys:
+            for k in ("min", "max", "num"):
+                if k not in value:
+                    raise ConfigError(f"{path}.{k}", "missing (a range needs min, max and num)")
+            lo = self.inner.parse(value["min"], f"{path}.min", None)
+            hi = self.inner.parse(value["max"], f"{path}.max", None)
+            num = Integer(lo=1, hi=100_000).parse(value["num"], f"{path}.num", None)
+            if hi < lo:
+                raise ConfigError(path, f"must have min <= max, got min {lo:g}, max {hi:g}")
+            return Grid(tuple(float(v) for v in np.linspace(lo, hi, num)))
+        if len(keys) == 1 and keys <= {"uniform", "normal"}:
+            (dist,) = keys
+            pair = value[dist]
+            sub = f"{path}.{dist}"
+            if not (isinstance(pair, list) and len(pair) == 2):
+                raise ConfigError(sub, f"must be a list of two numbers [a, b], got {pair!r}")
+            if dist == "uniform":
+                lo = self.inner.parse(pair[0], f"{sub}[0]", None)
+                hi = self.inner.parse(pair[1], f"{sub}[1]", None)
+                if not lo < hi:
+                    raise ConfigError(sub, f"must have lo < hi, got [{lo:g}, {hi:g}]")
+                return RandomLeaf("uniform", lo, hi)
+            mean = self.inner.parse(pair[0], f"{sub}[0]", None)
+            sd = Number(lo=0.0, lo_open=True).parse(pair[1], f"{sub}[1]", None)
+            return RandomLeaf("normal", mean, sd)
+        allowed = "min, max, num | uniform | normal"
+        raise ConfigError(path, f"unknown form {sorted(keys)} (allowed keys: {allowed})")
+
+
+@dataclasses.dataclass(frozen=True)
+class AxisLeaf(Spec):
+    """A per-axis (x, y, z) sweepable value: one ``Leaf`` form for all three axes at once, or a
+    mapping ``{x: .., y: .., z: ..}`` of them (missing axes keep the default)."""
+
+    inner: Number = dataclasses.field(default_factory=Number)
+
+    def describe(self) -> str:
+        return f"{Leaf(self.inner).describe()}; or a mapping {{x: .., y: .., z: ..}} of such"
+
+    def parse(self, value: Any, path: str, default: Any) -> dict:
+        leaf = Leaf(self.inner)
+        if isinstance(value, Mapping) and set(value) and set(value) <= set(AXES):
+            return {
+                a: (leaf.parse(value[a], f"{path}.{a}", None) if a in value else Fixed(d))
+                for a, d in zip(AXES, default, strict=True)
+            }
+        forms = {"min", "max", "num", "uniform", "normal"}
+        if isinstance(value, Mapping) and not set(value) <= forms:
+            bad = sorted(str(k) for k in set(value) - set(AXES) - forms)[0]
+            raise ConfigError(
+                f"{path}.{bad}",
+                "unknown key (allowed: x, y, z per axis; or min, max, num | uniform | normal)",
+            )
+        return {"all": leaf.parse(value, path, None)}
+
+
+def _leaf(default, spec: Spec, doc: str = ""):
+    return option(Fixed(default), Leaf(spec), doc)
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepPush:
+    start_s: Fixed | Grid | RandomLeaf = _leaf(1.0, Number(lo=0.0), "s")
+    impulse_Ns: Fixed | Grid | RandomLeaf = _leaf(18.0, Number(lo=0.0), "N s")
+    direction_deg: Fixed | Grid | RandomLeaf = _leaf(0.0, Number(), "deg")
+    duration_s: Fixed | Grid | RandomLeaf = _leaf(0.1, Number(lo=0.0, lo_open=True), "s")
+    height_offset_m: Fixed | Grid | RandomLeaf = _leaf(0.0, Number(lo=-0.3, hi=0.3), "m")
+
+
+_ALPHA = Number(lo=0.0, hi=1.0)
+_BETA = Number(lo=0.0, hi=1.0, lo_open=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepController:
+    cam_enabled: Fixed | Grid = _leaf(False, Boolean(), "CAM hip strategy on/off")
+    alpha: dict = option((0.9, 0.9, 0.9), AxisLeaf(_ALPHA), "eq. (23), per axis")
+    beta: dict = option((0.4, 0.4, 0.4), AxisLeaf(_BETA), "eq. (27), per axis")
+    kp: Fixed | Grid | RandomLeaf = _leaf(1.0, GAIN_SCALE, "scaling of K_p (eq. 16)")
+    ql: Fixed | Grid | RandomLeaf = _leaf(1.0, GAIN_SCALE, "scaling of Q_l (eq. 13)")
+    qp: Fixed | Grid | RandomLeaf = _leaf(1.0, GAIN_SCALE, "scaling of Q_p (eq. 13)")
+    ka: Fixed | Grid | RandomLeaf = _leaf(1.0, GAIN_SCALE, "scaling of K_a (eq. 17)")
+    mu: Fixed | Grid | RandomLeaf = _leaf(0.5, Number(lo=0.0, hi=2.0, lo_open=True), "friction")
+
+    def __post_init__(self):
+        # Defaults of the per-axis fields are plain tuples; normalise them to the parsed form.
+        for name in ("alpha", "beta"):
+            v = getattr(self, name)
+            if isinstance(v, tuple):
+                object.__setattr__(self, name, {a: Fixed(x) for a, x in zip(AXES, v, strict=True)})
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepModel:
+    mass_scale: Fixed | Grid | RandomLeaf = _leaf(1.0, Number(lo=0.5, hi=2.0), "mass x this")
+    friction: Fixed | Grid | RandomLeaf = _leaf(1.0, Number(lo=0.0, hi=2.0, lo_open=True), "")
+    push_height_offset_m: Fixed | Grid | RandomLeaf = _leaf(0.0, Number(lo=-0.3, hi=0.3), "m")
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    """A validated sweep (see the module docstring for the schema)."""
+
+    name: str = option("sweep", Text(), "run name")
+    support: Fixed | Grid = _leaf("double", Choice(("double", "single_right")), "support")
+    horizon_s: float = option(3.0, Number(lo=0.0, lo_open=True), "s per rollout")
+    batch_size: int = option(256, Integer(lo=1, hi=1_000_000), "rollouts per chunk")
+    samples: int = option(0, Integer(lo=0, hi=10_000_000), "draws of the random leaves")
+    push: SweepPush = dataclasses.field(
+        default_factory=SweepPush, metadata=section(SweepPush, "the push")
+    )
+    controller: SweepController = dataclasses.field(
+        default_factory=SweepController, metadata=section(SweepController, "controller")
+    )
+    model: SweepModel = dataclasses.field(
+        default_factory=SweepModel, metadata=section(SweepModel, "model uncertainty")
+    )
+    seed: int = option(0, Integer(lo=0), "random seed of the draws")
+
+    def __post_init__(self):
+        leaves = dict(_leaves(self))
+        random = [k for k, v in leaves.items() if isinstance(v, RandomLeaf)]
+        if random and self.samples == 0:
+            raise ConfigError("samples", f"must be >= 1 when a leaf is random ({random[0]}), got 0")
+        if not random and self.samples > 0:
+            raise ConfigError("samples", "must be 0 when no leaf is random ({uniform:}/{normal:})")
+        starts, durations = _values(leaves["push.start_s"]), _values(leaves["push.duration_s"])
+        if max(starts) + max(durations) > self.horizon_s:
+            raise ConfigError(
+                "push.start_s",
+                f"every push must end within horizon_s = {self.horizon_s:g} s, got start "
+                f"{max(starts):g} s + duration {max(durations):g} s",
+            )
+        n = self.n_rollouts
+        if n > 50_000_000:
+            raise ConfigError("", f"the sweep expands to {n} rollouts (at most 50,000,000)")
+
+    @property
+    def n_rollouts(self) -> int:
+        grid = math.prod(len(v.values) for _, v in _leaves(self) if isinstance(v, Grid))
+        return grid * max(1, self.samples)
+
+
+def _values(leaf) -> list:
+    """Every value a leaf can take (the range ends for random leaves)."""
+    if isinstance(leaf, Fixed):
+        return [leaf.value]
+    if isinstance(leaf, Grid):
+        return list(leaf.values)
+    if leaf.dist == "uniform":
+        return [leaf.a, leaf.b]
+    return [leaf.a]  # normal: bounded by the field's range when drawn
+
+
+# Columns of the expansion, in table order, and the config leaf each comes from.
+_COLUMN_LEAVES = (
+    ("support", "support"),
+    ("cam_enabled", "controller.cam_enabled"),
+    ("impulse_Ns", "push.impulse_Ns"),
+    ("direction_deg", "push.direction_deg"),
+    ("duration_s", "push.duration_s"),
+    ("start_s", "push.start_s"),
+    ("height_offset_m", "push.height_offset_m"),
+    *((f"alpha_{a}", f"controller.alpha.{a}") for a in AXES),
+    *((f"beta_{a}", f"controller.beta.{a}") for a in AXES),
+    ("kp", "controller.kp"),
+    ("ql", "controller.ql"),
+    ("qp", "controller.qp"),
+    ("ka", "controller.ka"),
+    ("mu", "controller.mu"),
+    ("mass_scale", "model.mass_scale"),
+    ("friction", "model.friction"),
+    ("push_height_offset_m", "model.push_height_offset_m"),
+)
+PARAM_COLUMNS = tuple(c for c, _ in _COLUMN_LEAVES)
+
+
+def _leaves(cfg: SweepConfig):
+    """``(dotted name, leaf)`` for every sweepable leaf; a joint per-axis leaf is named
+    ``controller.alpha`` (one axis of the grid for all three components)."""
+    yield "support", cfg.support
+    for sec in ("push", "controller", "model"):
+        obj = getattr(cfg, sec)
+        for f in dataclasses.fields(obj):
+            v = getattr(obj, f.name)
+            if isinstance(v, dict):
+                if "all" in v:
+                    yield f"{sec}.{f.name}", v["all"]
+                else:
+                    for a in AXES:
+                        yield f"{sec}.{f.name}.{a}", v[a]
+            else:
+                yield f"{sec}.{f.name}", v
+
+
+def _field_spec(cfg_cls, dotted: str) -> Number:
+    """The ``Number`` spec that bounds a leaf (for redrawing truncated normals)."""
+    sec, name = dotted.split(".")[:2]
+    cls = {"push": SweepPush, "controller": SweepController, "model": SweepModel}[sec]
+    spec = {f.name: f.metadata["spec"] for f in dataclasses.fields(cls)}[name]
+    return spec.inner
+
+
+def _draw(leaf: RandomLeaf, spec: Number, n: int, rng: np.random.Generator, name: str):
+    if leaf.dist == "uniform":
+        return rng.uniform(leaf.a, leaf.b, n)
+    out = rng.normal(leaf.a, leaf.b, n)
+    for _ in range(100):  # truncated normal: redraw what falls outside the field's range
+        bad = ~np.array([spec._in_range(float(x)) for x in out])
+        if not bad.any():
+            return out
+        out[bad] = rng.normal(leaf.a, leaf.b, int(bad.sum()))
+    raise ConfigError(name, f"normal [{leaf.a:g}, {leaf.b:g}] mostly falls outside the range")
+
+
+def expand(cfg: SweepConfig) -> pd.DataFrame:
+    """The rollouts of a sweep, a row each (``PARAM_COLUMNS`` + ``case``), in a fixed order:
+    the grid's Cartesian product (first leaf slowest) times the random draws."""
+    leaves = dict(_leaves(cfg))
+    grid_names = [k for k, v in leaves.items() if isinstance(v, Grid)]
+    grid = list(itertools.product(*(leaves[k].values for k in grid_names))) or [()]
+    n_s = max(1, cfg.samples)
+    rng = np.random.default_rng(cfg.seed)
+    draws = {
+        k: _draw(v, _field_spec(SweepConfig, k), n_s, rng, k)
+        for k, v in leaves.items()
+        if isinstance(v, RandomLeaf)
+    }
+    n = len(grid) * n_s
+    cols: dict[str, np.ndarray] = {}
+    for k, v in leaves.items():
+        if isinstance(v, Fixed):
+            cols[k] = np.full(n, v.value, dtype=object if isinstance(v.value, str) else None)
+        elif isinstance(v, Grid):
+            j = grid_names.index(k)
+            cols[k] = np.repeat(np.array([g[j] for g in grid]), n_s)
+        else:
+            cols[k] = np.tile(draws[k], len(grid))
+    # A joint per-axis leaf sets all three components.
+    for sec in ("alpha", "beta"):
+        key = f"controller.{sec}"
+        if key in cols:
+            v = cols.pop(key)
+            for a in AXES:
+                cols[f"{key}.{a}"] = v
+    df = pd.DataFrame({col: cols[leaf] for col, leaf in _COLUMN_LEAVES})
+    df["cam_enabled"] = df["cam_enabled"].astype(bool)
+    df["support"] = df["support"].astype(str)
+    df.insert(0, "case", np.arange(n, dtype=np.int64))
+    return df
+
+
+# --------------------------------------------------------------------------------------------
+# Validation and resolution
+
+
+def load_sweep_config(source) -> SweepConfig:
+    """Validated sweep config from a YAML path or a mapping (raises ``ConfigError``)."""
+    if isinstance(source, Mapping):
+        return parse_section(SweepConfig, source)
+    data = cfgmod._read_yaml(source)
+    if not isinstance(data, Mapping):
+        got = "an empty file" if data is None else type(data).__name__
+        raise ConfigError("", f"{os.fspath(source)}: top level must be a mapping, got {got}")
+    return parse_section(SweepConfig, data)
+
+
+def _plain(leaf):
+    if isinstance(leaf, Fixed):
+        return leaf.value
+    if isinstance(leaf, Grid):
+        return list(leaf.values)
+    if isinstance(leaf, RandomLeaf):
+        return {leaf.dist: [leaf.a, leaf.b]}
+    if isinstance(leaf, dict):
+        return _plain(leaf["all"]) if "all" in leaf else {a: _plain(leaf[a]) for a in AXES}
+    return leaf
+
+
+def resolved(cfg: SweepConfig) -> dict:
+    """The config with every default filled in, as JSON data (grids written out as lists)."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            out[f.name] = {g.name: _plain(getattr(v, g.name)) for g in dataclasses.fields(v)}
+        else:
+            out[f.name] = _plain(v)
+    return out
+
+
+def config_hash(cfg: SweepConfig) -> str:
+    """Hash of what determines the results (everything but the name), and the precision."""
+    data = resolved(cfg)
+    data.pop("name")
+    data["precision"] = _precision()
+    blob = json.dumps(data, sort_keys=True).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def _precision() -> str:
+    import jax
+
+    return "float64" if jax.config.jax_enable_x64 else "float32"
+
+
+# --------------------------------------------------------------------------------------------
+# Chunks
+
+
+class Chunk(NamedTuple):
+    """A batch of rollouts with the same static settings."""
+
+    index: int
+    support: str
+    cam_enabled: bool
+    cases: np.ndarray  # (<= batch_size,) int64, rows of the expansion
+
+
+def plan_chunks(df: pd.DataFrame, batch_size: int) -> list[Chunk]:
+    """Group by the static settings (in order of first appearance), then cut into chunks."""
+    chunks: list[Chunk] = []
+    for (support, cam), g in df.groupby(["support", "cam_enabled"], sort=False):
+        cases = g["case"].to_numpy()
+        for s in range(0, len(cases), batch_size):
+            chunks.append(Chunk(len(chunks), str(support), bool(cam), cases[s : s + batch_size]))
+    return chunks
+
+
+def _plant_variation(df: pd.DataFrame) -> bool:
+    return bool(((df["mass_scale"] != 1.0) | (df["friction"] != 1.0)).any())
+
+
+class ChunkRunner:
+    """Builds (once per static group) and runs the jitted, vmapped rollout of a chunk."""
+
+    def __init__(self, horizon_s: float, batch_size: int, plant_variation: bool, devices=None):
+        import jax
+
+        self.horizon_s = horizon_s
+        self.plant_variation = plant_variation
+        self.devices = list(devices) if devices is not None else jax.local_devices()
+        n_dev = len(self.devices)
+        # The padded batch: a multiple of the device count, so it shards evenly.
+        self.batch = max(n_dev, math.ceil(batch_size / n_dev) * n_dev)
+        self._compiled: dict[tuple[str, bool], tuple] = {}
+
+    def _get(self, support: str, cam: bool):
+        import jax
+
+        from cam_push import rollout
+
+        key = (support, cam)
+        if key not in self._compiled:
+            rcfg = rollout.RolloutConfig(
+                support=support,
+                horizon_s=self.horizon_s,
+                cam_enabled=cam,
+                plant_variation=self.plant_variation,
+            )
+            sim = rollout.make_simulator(rcfg)
+            base = rollout.default_params(sim)
+
+            def one(theta, push_p, plant):
+                p = base._replace(push=push_p, plant=plant)
+                res = sim.rollout(rollout.apply_design(sim, p, theta))
+                return res.metrics, res.summary
+
+            fn = jax.vmap(one)
+            sharding = None
+            if len(self.devices) > 1:
+                from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+                mesh = Mesh(np.array(self.devices), ("batch",))
+                spec = PartitionSpec("batch")
+                sharding = NamedSharding(mesh, spec)
+                # shard_map, not the automatic partitioner: each device runs the single-device
+                # program on its block of rollouts, with no collectives and nothing
+                # re-partitioned. (A row's result still changes at round-off level, ~1e-14,
+                # with the batch per device: kernels split their work by size.)
+                fn = jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+            self._compiled[key] = (sim, jax.jit(fn), sharding)
+        return self._compiled[key]
+
+    def run(self, df: pd.DataFrame, chunk: Chunk) -> pd.DataFrame:
+        """Outcome columns for the rows ``chunk.cases`` of the expansion ``df``."""
+        import jax
+        import jax.numpy as jnp
+
+        from cam_push import push, rollout
+
+        sim, fn, sharding = self._get(chunk.support, chunk.cam_enabled)
+        rows = df.set_index("case").loc[chunk.cases]
+        n = len(rows)
+        pad = np.concatenate([np.arange(n), np.full(self.batch - n, n - 1)])
+        dt = sim.total_mass.dtype
+
+        def col(name):
+            return jnp.asarray(rows[name].to_numpy(np.float64)[pad], dt)
+
+        theta = rollout.Design(
+            alpha=jnp.stack([col(f"alpha_{a}") for a in AXES], axis=-1),
+            beta=jnp.stack([col(f"beta_{a}") for a in AXES], axis=-1),
+            kp=col("kp"),
+            ql=col("ql"),
+            qp=col("qp"),
+            ka=col("ka"),
+            mu=col("mu"),
+        )
+        push_p = push.PushParams(
+            impulse_Ns=col("impulse_Ns"),
+            direction_deg=col("direction_deg"),
+            duration_s=col("duration_s"),
+            start_s=col("start_s"),
+            height_offset_m=col("height_offset_m") + col("push_height_offset_m"),
+        )
+        plant = rollout.PlantParams(mass_scale=col("mass_scale"), friction=col("friction"))
+        args = (theta, push_p, plant)
+        if sharding is not None:
+            args = jax.device_put(args, sharding)
+        m, s = jax.tree.map(np.asarray, fn(*args))
+        return outcome_frame(m, s, n, chunk.cases, chunk.index)
+
+
+_STATUS = {0: "recovered", 1: "fell", 2: "diverged", 3: "not_settled"}
+
+
+def outcome_frame(m, s, n: int, cases: np.ndarray, chunk: int) -> pd.DataFrame:
+    """The outcome columns of the first ``n`` rollouts of a batch (metrics ``m``, summary ``s``)."""
+    status = m.status[:n].astype(np.int64)
+    margin = m.margin[:n].astype(np.float64)
+    # Never count a non-finite rollout as recovered (metrics marks it diverged already; this
+    # guards the table against any NaN that slipped past).
+    bad = ~np.isfinite(margin)
+    status = np.where(bad, 2, status)
+    recovered = m.recovered[:n].astype(bool) & ~bad & (status == 0)
+    out = {
+        "case": cases,
+        "recovered": recovered,
+        "margin": margin,
+        "status": pd.Categorical([_STATUS[int(k)] for k in status], categories=_STATUS.values()),
+        "fall_time_s": m.fall_time_s[:n].astype(np.float64),
+    }
+    for k, a in enumerate(AXES):
+        out[f"cam_peak_{a}_Nms"] = s.cam_peak[:n, k].astype(np.float64)
+    out["hip_torque_peak_Nm"] = s.hip_torque_peak[:n].astype(np.float64)
+    out["cop_margin_min_m"] = s.cop_margin_min[:n].astype(np.float64)
+    out["joint_limit_usage_max"] = s.joint_limit_usage_max[:n].astype(np.float64)
+    out["chunk"] = np.full(n, chunk, np.int64)
+    return pd.DataFrame(out)
+
+
+# --------------------------------------------------------------------------------------------
+# The run
+
+
+def _chunk_path(out: Path, index: int) -> Path:
+    return out / "chunks" / f"chunk_{index:05d}.parquet"
+
+
+def _write_parquet(path: Path, df: pd.DataFrame) -> None:
+    from cam_push.simulate import _atomic_write
+
+    _atomic_write(path, lambda p: df.to_parquet(p, index=False))
+
+
+def _write_json(path: Path, data: dict) -> None:
+    from cam_push.simulate import _atomic_write
+
+    _atomic_write(path, lambda p: Path(p).write_text(json.dumps(data, indent=2) + "\n"))
+
+
+def _git_commit() -> str | None:
+    try:
+        root = Path(__file__).resolve().parent.parent
+        r = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+        return r.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def _versions() -> dict[str, str]:
+    from importlib import metadata
+
+    out = {}
+    for p in ("cam-push", "jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy", "pandas"):
+        try:
+            out[p] = metadata.version(p)
+        except metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def prepare_dir(out: Path, cfg: SweepConfig, fresh: bool) -> dict:
+    """Create or reopen ``out`` for ``cfg``: refuse another config's results unless ``fresh``.
+
+    Returns the meta data to write (start time kept from the first attempt).
+    """
+    h = config_hash(cfg)
+    meta_path = out / "meta.json"
+    old = None
+    if meta_path.exists():
+        try:
+            old = json.loads(meta_path.read_text())
+        except (OSError, json.JSONDecodeError):
+            old = None
+    has_results = (out / "chunks").exists() or (out / "results.parquet").exists()
+    if has_results and (old is None or old.get("config_hash") != h):
+        if not fresh:
+            what = "a different config" if old is not None else "results of unknown origin"
+            raise SweepError(
+                f"--out: {out} holds {what} (hash {old.get('config_hash') if old else '?'}, "
+                f"this config {h}); use another --out or --fresh to discard them"
+            )
+        shutil.rmtree(out / "chunks", ignore_errors=True)
+        (out / "results.parquet").unlink(missing_ok=True)
+        old = None
+    import jax
+
+    meta = {
+        "config": resolved(cfg),
+        "config_hash": h,
+        "n_rollouts": cfg.n_rollouts,
+        "precision": _precision(),
+        "git_commit": _git_commit(),
+        "versions": _versions(),
+        "device": str(jax.devices()[0]),
+        "devices": len(jax.local_devices()),
+        "start": (old or {}).get("start") or time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "end": None,
+        "status": "running",
+    }
+    (out / "chunks").mkdir(parents=True, exist_ok=True)
+    _write_json(meta_path, meta)
+    return meta
+
+
+class Progress:
+    """Rollouts done / total, rollouts per second and ETA: a bar on a terminal, else log lines."""
+
+    def __init__(self, total: int, done: int, log: Callable[[str], None], stream=None):
+        self.total, self.done, self.log = total, done, log
+        self.stream = stream if stream is not None else sys.stderr
+        self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
+        self.t0, self.new = time.perf_counter(), 0
+
+    def update(self, n: int) -> None:
+        self.done += n
+        self.new += n
+        rate = self.new / max(time.perf_counter() - self.t0, 1e-9)
+        eta = (self.total - self.done) / rate if rate > 0 else float("inf")
+        eta_s = time.strftime("%H:%M:%S", time.gmtime(eta)) if math.isfinite(eta) else "?"
+        pct = self.done / max(self.total, 1)
+        text = f"{self.done}/{self.total} rollouts, {rate:.1f} rollouts/s, ETA {eta_s}"
+        if self.tty:
+            bar = "#" * int(30 * pct)
+            self.stream.write(f"\r[{bar:<30}] {100 * pct:5.1f}% {text}")
+            self.stream.flush()
+            if self.done >= self.total:
+                self.stream.write("\n")
+        else:
+            self.log(text)
+
+
+# Chunk runners of this process, by (horizon, batch size, plant variation, devices, precision):
+# tracing and lowering the closed loop takes seconds even when the persistent cache then has
+# the executable, so repeated sweeps in one process (notebooks, tests) reuse them.
+_RUNNERS: dict[tuple, ChunkRunner] = {}
+
+
+def runner_for(horizon_s: float, batch_size: int, plant_variation: bool, devices=None):
+    """The (cached) ``ChunkRunner`` of these static settings."""
+    import jax
+
+    devs = tuple(devices) if devices is not None else tuple(jax.local_devices())
+    key = (horizon_s, batch_size, plant_variation, devs, _precision())
+    if key not in _RUNNERS:
+        _RUNNERS[key] = ChunkRunner(horizon_s, batch_size, plant_variation, devs)
+    return _RUNNERS[key]
+
+
+def _run_local(df, todo, cfg, out, progress, plant_variation, devices):
+    runner = runner_for(cfg.horizon_s, cfg.batch_size, plant_variation, devices)
+    for chunk in todo:
+        res = runner.run(df, chunk)
+        _write_parquet(_chunk_path(out, chunk.index), res)
+        progress.update(len(chunk.cases))
+
+
+def _run_ray(df, todo, cfg, out, progress, plant_variation, address):
+    from cam_push import _ray_backend
+
+    for chunk, res in _ray_backend.run_chunks(df, todo, cfg, plant_variation, address):
+        _write_parquet(_chunk_path(out, chunk.index), res)
+        progress.update(len(chunk.cases))
+
+
+def run_sweep(
+    cfg: SweepConfig,
+    out: Path,
+    log: Callable[[str], None] = print,
+    fresh: bool = False,
+    backend: str = "local",
+    ray_address: str | None = None,
+    devices=None,
+    stream=None,
+) -> pd.DataFrame:
+    """Run (or resume) the sweep into ``out``; returns the consolidated table.
+
+    Args:
+        devices: local JAX devices to shard each chunk over (default: all of the default
+            backend's).
+        stream: where the progress bar goes on a terminal (default stderr).
+    """
+    out = Path(out)
+    df = expand(cfg)
+    chunks = plan_chunks(df, cfg.batch_size)
+    meta = prepare_dir(out, cfg, fresh)
+    todo = [c for c in chunks if not _chunk_path(out, c.index).exists()]
+    done = sum(len(c.cases) for c in chunks if c not in todo)
+    log(
+        f"{cfg.name}: {len(df)} rollouts in {len(chunks)} chunks of <= {cfg.batch_size}; "
+        f"{len(chunks) - len(todo)} chunks already done, {len(todo)} to run ({backend})"
+    )
+    progress = Progress(len(df), done, log, stream)
+    pv = _plant_variation(df)
+    if todo:
+        if backend == "ray":
+            _run_ray(df, todo, cfg, out, progress, pv, ray_address)
+        else:
+            _run_local(df, todo, cfg, out, progress, pv, devices)
+    table = consolidate(out, df, chunks, cfg.seed)
+    meta |= {"end": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "status": "complete"}
+    _write_json(out / "meta.json", meta)
+    write_figure(out, table, cfg.name)
+    return table
+
+
+def consolidate(out: Path, df: pd.DataFrame, chunks: list[Chunk], seed: int) -> pd.DataFrame:
+    """Join the chunk files with the expansion into ``out/results.parquet`` (ordered by case)."""
+    parts = [pd.read_parquet(_chunk_path(out, c.index)) for c in chunks]
+    res = pd.concat(parts, ignore_index=True)
+    if len(res) != len(df) or res["case"].duplicated().any():
+        raise SweepError(f"{out}/chunks: {len(res)} rows for {len(df)} rollouts (corrupted?)")
+    table = df.merge(res, on="case", validate="one_to_one").sort_values("case")
+    table["seed"] = np.int64(seed)
+    table = table.reset_index(drop=True)
+    _write_parquet(out / "results.parquet", table)
+    return table
+
+
+def boundary(df: pd.DataFrame, by: list[str]) -> pd.DataFrame:
+    """Largest impulse of each group below which every simulated impulse recovered.
+
+    ``max_impulse_Ns`` is NaN if the smallest impulse already fell; ``bracket_Ns`` is the next
+    impulse of the grid (the first failure), NaN if every impulse recovered.
+    """
+    rows = []
+    for key, g in df.groupby(by, sort=True, observed=True):
+        g = g.sort_values("impulse_Ns")
+        imp, rec = g["impulse_Ns"].to_numpy(), g["recovered"].to_numpy()
+        fail = np.flatnonzero(~rec)
+        first = fail[0] if len(fail) else len(imp)
+        key = key if isinstance(key, tuple) else (key,)
+        rows.append(
+            {
+                **dict(zip(by, key, strict=True)),
+                "max_impulse_Ns": float(imp[first - 1]) if first > 0 else float("nan"),
+                "bracket_Ns": float(imp[first]) if first < len(imp) else float("nan"),
+                "recovered_share": float(rec.mean()),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def write_figure(out: Path, table: pd.DataFrame, title: str) -> None:
+    """``out/stability.png``: recovered (filled) vs fell (open) pushes in the direction-impulse
+    plane, a polar panel per (support, CAM) setting; or recovered share vs impulse if the sweep
+    has a single direction."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from cam_push.simulate import _atomic_write
+
+    groups = list(table.groupby(["support", "cam_enabled"], sort=True))
+    polar = table["direction_deg"].nunique() > 1
+    n = len(groups)
+    kw = {"projection": "polar"} if polar else {}
+    fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 4.4), subplot_kw=kw, squeeze=False)
+    for ax, ((support, cam), g) in zip(axes[0], groups, strict=True):
+        label = f"{support}, CAM {'on' if cam else 'off'}"
+        if polar:
+            th = np.deg2rad(g["direction_deg"].to_numpy())
+            r = g["impulse_Ns"].to_numpy()
+            ok = g["recovered"].to_numpy()
+            ax.scatter(th[ok], r[ok], s=9, c="tab:green", label="recovered")
+            ax.scatter(th[~ok], r[~ok], s=9, facecolors="none", edgecolors="tab:red", label="fell")
+            ax.set_theta_zero_location("N")
+            ax.set_title(f"{label}\nimpulse (N s) vs push direction", fontsize=9)
+        else:
+            share = g.groupby("impulse_Ns")["recovered"].mean()
+            ax.plot(share.index, share.to_numpy(), marker="o", ms=3)
+            ax.set_xlabel("impulse (N s)")
+            ax.set_ylabel("recovered share")
+            ax.set_ylim(-0.05, 1.05)
+            ax.set_title(label, fontsize=9)
+            ax.grid(alpha=0.3)
+    axes[0][0].legend(loc="lower left", fontsize=7) if polar else None
+    fig.suptitle(f"{title}: {len(table)} rollouts", fontsize=10)
+    fig.tight_layout()
+    _atomic_write(out / "stability.png", lambda p: fig.savefig(p, dpi=110, format="png"))
+    plt.close(fig)
+
+
+def main(cfg: SweepConfig, out: Path, args, log: Callable[[str], None]) -> int:
+    """``cam-push sweep``: run and report."""
+    t0 = time.perf_counter()
+    table = run_sweep(
+        cfg,
+        out,
+        log=log,
+        fresh=args.fresh,
+        backend=args.backend,
+        ray_address=args.ray_address,
+    )
+    dt = time.perf_counter() - t0
+    share = float(table["recovered"].mean()) if len(table) else float("nan")
+    log(
+        f"wrote {out}/results.parquet ({len(table)} rows, {100 * share:.1f} % recovered), "
+        f"meta.json, stability.png in {dt:.0f} s"
+    )
+    return 0

@@ -1,0 +1,307 @@
+"""Sweeps: grid expansion, validation, chunked execution, resume, sharding and the Ray backend.
+
+Every run here uses the same tiny rollout shape (``SMALL``: 0.4 s, chunks of 2, CAM off), so the
+closed loop compiles once for the whole file (and not at all with a warm persistent cache).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from cam_push import cli, sweep
+from cam_push.config import ConfigError
+
+SMALL = {
+    "name": "small",
+    "horizon_s": 0.4,
+    "batch_size": 2,
+    "push": {
+        "start_s": 0.1,
+        "duration_s": 0.1,
+        "impulse_Ns": [4.0, 60.0],
+        "direction_deg": {"min": 0.0, "max": 180.0, "num": 2},
+    },
+}
+
+
+def assert_same_table(a: pd.DataFrame, b: pd.DataFrame) -> None:
+    """Identical parameters, verdicts, statuses and chunks; floats to round-off.
+
+    Bitwise equality across device counts is not what XLA promises: how a CPU or GPU kernel
+    splits its work depends on the batch per device and the thread count, which changes the
+    rounding (measured: margins differ by ~1e-14 between 1 and 2 host devices).
+    """
+    assert list(a.columns) == list(b.columns) and len(a) == len(b)
+    floats = [c for c in a.columns if a[c].dtype.kind == "f"]
+    exact = [c for c in a.columns if c not in floats]
+    pd.testing.assert_frame_equal(a[exact], b[exact])
+    pd.testing.assert_frame_equal(a[floats], b[floats], check_exact=False, rtol=1e-9, atol=1e-12)
+
+
+def _cfg(**over) -> sweep.SweepConfig:
+    data = json.loads(json.dumps(SMALL))
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(data.get(k), dict):
+            data[k] |= v
+        else:
+            data[k] = v
+    return sweep.load_sweep_config(data)
+
+
+# --------------------------------------------------------------------------------------------
+# Expansion and validation (no simulation)
+
+
+def test_grid_is_the_cartesian_product_in_order():
+    cfg = sweep.load_sweep_config(
+        {
+            "support": ["double", "single_right"],
+            "push": {"impulse_Ns": {"min": 10, "max": 30, "num": 3}, "direction_deg": [0, 90]},
+            "controller": {"cam_enabled": [False, True], "alpha": {"y": [0.5, 0.9]}, "kp": 2.0},
+        }
+    )
+    df = sweep.expand(cfg)
+    assert cfg.n_rollouts == len(df) == 2 * 3 * 2 * 2 * 2
+    assert list(df.columns[1:]) == list(sweep.PARAM_COLUMNS)
+    # Every combination exactly once.
+    key = ["support", "impulse_Ns", "direction_deg", "cam_enabled", "alpha_y"]
+    assert not df.duplicated(key).any()
+    assert sorted(df.impulse_Ns.unique()) == [10.0, 20.0, 30.0]
+    # The first leaf (support) varies slowest, the last grid leaf (alpha.y) fastest.
+    assert (df.support.iloc[: len(df) // 2] == "double").all()
+    assert df.alpha_y.iloc[:4].tolist() == [0.5, 0.9, 0.5, 0.9]
+    # Fixed and default values fill the other columns; alpha x/z keep the paper's 0.9.
+    assert (df.kp == 2.0).all() and (df.alpha_x == 0.9).all() and (df.beta_z == 0.4).all()
+    assert df.case.tolist() == list(range(len(df)))
+
+
+def test_joint_per_axis_leaf_sets_all_axes():
+    df = sweep.expand(sweep.load_sweep_config({"controller": {"beta": [0.2, 0.6]}}))
+    assert len(df) == 2
+    for a in "xyz":
+        assert df[f"beta_{a}"].tolist() == [0.2, 0.6]
+
+
+def test_random_leaves_are_seeded_in_range_and_times_the_grid():
+    data = {
+        "samples": 50,
+        "seed": 3,
+        "push": {"direction_deg": [0, 180]},
+        "model": {"mass_scale": {"normal": [1.0, 0.6]}, "friction": {"uniform": [0.4, 0.9]}},
+    }
+    a = sweep.expand(sweep.load_sweep_config(data))
+    b = sweep.expand(sweep.load_sweep_config(data))
+    c = sweep.expand(sweep.load_sweep_config(data | {"seed": 4}))
+    assert len(a) == 100
+    pd.testing.assert_frame_equal(a, b)
+    assert not np.allclose(a.mass_scale, c.mass_scale)
+    # Truncated normal: sd 0.6 puts many raw draws outside [0.5, 2]; none survive.
+    assert a.mass_scale.between(0.5, 2.0).all() and a.mass_scale.std() > 0.2
+    assert a.friction.between(0.4, 0.9).all()
+    # The same draws for each grid point (each draw sets all random leaves together).
+    np.testing.assert_array_equal(a.mass_scale[:50], a.mass_scale[50:])
+
+
+@pytest.mark.parametrize(
+    ("data", "field"),
+    [
+        ({"push": {"impulse_Ns": -1}}, "push.impulse_Ns"),
+        ({"push": {"impulse_Ns": [1, "x"]}}, "push.impulse_Ns[1]"),
+        ({"push": {"impulse_Ns": {"min": 0, "max": 10}}}, "push.impulse_Ns.num"),
+        ({"push": {"impulse_Ns": {"min": 10, "max": 0, "num": 3}}}, "push.impulse_Ns"),
+        ({"push": {"impulse_Ns": {"uniform": [1]}}, "samples": 2}, "push.impulse_Ns.uniform"),
+        ({"push": {"impuls": 3}}, "push.impuls"),
+        ({"controller": {"alpha": {"x": 1.5}}}, "controller.alpha.x"),
+        ({"controller": {"alpha": {"w": 0.5}}}, "controller.alpha.w"),
+        ({"controller": {"alpha": {"normal": [0.5, 0.1]}}}, "samples"),
+        ({"controller": {"cam_enabled": [True, 1]}}, "controller.cam_enabled[1]"),
+        ({"controller": {"kp": 0}}, "controller.kp"),
+        ({"model": {"mass_scale": 3}}, "model.mass_scale"),
+        (
+            {"model": {"friction": {"normal": [1.0, -0.1]}}, "samples": 2},
+            "model.friction.normal[1]",
+        ),
+        ({"support": ["double", "left"]}, "support[1]"),
+        ({"batch_size": 0}, "batch_size"),
+        ({"batch_size": 2.5}, "batch_size"),
+        ({"samples": 4}, "samples"),
+        ({"horizon_s": 1.0, "push": {"start_s": 0.95}}, "push.start_s"),
+        ({"sweeps": 1}, "sweeps"),
+    ],
+)
+def test_bad_configs_name_the_field(data, field):
+    with pytest.raises(ConfigError) as e:
+        sweep.load_sweep_config(data)
+    assert e.value.field == field
+    assert "\n" not in str(e.value)
+
+
+def test_cli_bad_config_exit_2_one_line_no_files(tmp_path, capsys):
+    path = tmp_path / "bad.yaml"
+    path.write_text("push:\n  direction_deg: {min: 0, max: 90}\n")
+    out = tmp_path / "out"
+    assert cli.main(["sweep", str(path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "push.direction_deg.num" in err[0]
+    assert not out.exists()
+
+
+def test_boundary_of_an_impulse_grid():
+    df = pd.DataFrame(
+        {
+            "direction_deg": [0, 0, 0, 0, 90, 90, 90, 90],
+            "impulse_Ns": [10, 20, 30, 40, 10, 20, 30, 40],
+            # direction 0: an isolated recovery above the first failure does not count
+            "recovered": [True, True, False, True, True, True, True, True],
+        }
+    )
+    b = sweep.boundary(df, ["direction_deg"]).set_index("direction_deg")
+    assert b.loc[0, "max_impulse_Ns"] == 20 and b.loc[0, "bracket_Ns"] == 30
+    assert b.loc[90, "max_impulse_Ns"] == 40 and np.isnan(b.loc[90, "bracket_Ns"])
+
+
+def test_progress_bar_on_a_terminal_and_lines_otherwise():
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    tty, lines = Tty(), []
+    p = sweep.Progress(10, 2, lines.append, tty)
+    p.update(4)
+    p.update(4)
+    text = tty.getvalue()
+    assert "\r[" in text and "10/10 rollouts" in text and "rollouts/s" in text and "ETA" in text
+    assert not lines
+    p = sweep.Progress(10, 0, lines.append, io.StringIO())
+    p.update(5)
+    assert lines == [lines[0]] and lines[0].startswith("5/10 rollouts")
+
+
+# --------------------------------------------------------------------------------------------
+# Running
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> pd.DataFrame:
+    """An uninterrupted run of SMALL (2 chunks of 2 rollouts)."""
+    out = tmp_path_factory.mktemp("ref")
+    return sweep.run_sweep(_cfg(), out, log=lambda m: None)
+
+
+def test_results_table_columns_and_physics(reference):
+    t = reference
+    assert len(t) == 4 and t.case.tolist() == [0, 1, 2, 3]
+    for col in (*sweep.PARAM_COLUMNS, "recovered", "margin", "status", "fall_time_s", "chunk"):
+        assert col in t.columns
+    for col in ("cam_peak_x_Nms", "hip_torque_peak_Nm", "cop_margin_min_m", "seed"):
+        assert col in t.columns
+    assert t.chunk.tolist() == [0, 0, 1, 1]
+    # 4 N s is recovered; 60 N s is not (0.2 s after the push the robot is still falling, or
+    # already down); the verdict agrees with the margin's sign.
+    small = t[t.impulse_Ns == 4.0]
+    big = t[t.impulse_Ns == 60.0]
+    assert small.recovered.all() and (small.status == "recovered").all()
+    assert not big.recovered.any() and big.status.isin(["fell", "not_settled"]).all()
+    assert ((t.margin > 0) == t.recovered).all()
+    # A push from behind (0 deg) leans the robot forwards: the CoP moves towards the toes.
+    assert (t.cop_margin_min_m < 0.1).all() and t.joint_limit_usage_max.between(0, 2).all()
+
+
+def test_resume_after_a_crash_and_identical_results(tmp_path, reference, monkeypatch):
+    out = tmp_path / "run"
+    real = sweep.ChunkRunner.run
+    calls = []
+
+    def crash_on_second(self, df, chunk):
+        calls.append(chunk.index)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # stands for kill -9 between chunks
+        return real(self, df, chunk)
+
+    monkeypatch.setattr(sweep.ChunkRunner, "run", crash_on_second)
+    with pytest.raises(KeyboardInterrupt):
+        sweep.run_sweep(_cfg(), out, log=lambda m: None)
+    assert sorted(p.name for p in (out / "chunks").iterdir()) == ["chunk_00000.parquet"]
+    assert not (out / "results.parquet").exists()
+    assert json.loads((out / "meta.json").read_text())["status"] == "running"
+    monkeypatch.setattr(sweep.ChunkRunner, "run", real)
+    logs = []
+    table = sweep.run_sweep(_cfg(), out, log=logs.append)
+    assert "1 chunks already done, 1 to run" in logs[0]
+    pd.testing.assert_frame_equal(table, reference)
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "results.parquet"), reference)
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["status"] == "complete" and meta["config_hash"] == sweep.config_hash(_cfg())
+    assert meta["n_rollouts"] == 4 and meta["versions"]["jax"] and meta["end"]
+    assert (out / "stability.png").stat().st_size > 1000
+
+
+def test_changed_config_is_refused_unless_fresh(tmp_path, reference, capsys):
+    out = tmp_path / "run"
+    sweep.run_sweep(_cfg(), out, log=lambda m: None)
+    other = tmp_path / "other.yaml"
+    data = json.loads(json.dumps(SMALL))
+    data["push"]["impulse_Ns"] = [4.0, 50.0]
+    import yaml
+
+    other.write_text(yaml.safe_dump(data))
+    assert cli.main(["sweep", str(other), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "different config" in err[0] and "--fresh" in err[0]
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "results.parquet"), reference)
+    assert cli.main(["sweep", str(other), "--out", str(out), "--fresh"]) == 0
+    t = pd.read_parquet(out / "results.parquet")
+    assert sorted(t.impulse_Ns.unique()) == [4.0, 50.0]
+
+
+_SHARD_SCRIPT = textwrap.dedent(
+    """
+    import json, sys
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    from cam_push import sweep
+    from cam_push._cache import enable_compilation_cache
+    enable_compilation_cache()
+    assert len(jax.devices()) == 2, jax.devices()
+    data = json.loads(sys.argv[1])
+    cfg = sweep.load_sweep_config(data)
+    a = sweep.run_sweep(cfg, sys.argv[2] + "/one", log=lambda m: None, devices=jax.devices()[:1])
+    b = sweep.run_sweep(cfg, sys.argv[2] + "/two", log=lambda m: None)
+    a.to_parquet(sys.argv[2] + "/one.parquet")
+    b.to_parquet(sys.argv[2] + "/two.parquet")
+    """
+)
+
+
+def test_sharded_over_two_host_devices_matches_unsharded(tmp_path):
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env["JAX_PLATFORMS"] = "cpu"
+    p = subprocess.run(
+        [sys.executable, "-c", _SHARD_SCRIPT, json.dumps(SMALL), str(tmp_path)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=900,
+    )
+    assert p.returncode == 0, p.stderr[-3000:]
+    one = pd.read_parquet(tmp_path / "one.parquet")
+    two = pd.read_parquet(tmp_path / "two.parquet")
+    assert len(two) == 4
+    assert_same_table(one, two)
+
+
+@pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")  # Ray starts its daemons
+def test_ray_backend_matches_default_backend(tmp_path, reference):
+    out = tmp_path / "ray"
+    table = sweep.run_sweep(_cfg(), out, log=lambda m: None, backend="ray")
+    assert_same_table(table, reference)
+    assert json.loads((out / "meta.json").read_text())["status"] == "complete"
