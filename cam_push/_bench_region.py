@@ -1,0 +1,233 @@
+"""Time to a stability map: the batched multisection search of ``cam_push.region``.
+
+``cam-push bench region [--directions 72] [--resolution 0.5] [--horizon 3.0] [--batch 4096]
+[--cam] [--json OUT]`` (also ``benchmarks/region_bench.py``). One (support, CAM) map: the
+largest recoverable impulse (0.1 s half-sine at hip height) for ``--directions`` evenly spaced
+push directions, searched over ``0 .. --max-impulse`` N s to ``--resolution`` N s with
+``--horizon`` s rollouts, as ``cam-push region`` does it.
+
+The batched rollout is compiled ahead of time (``jit(...).lower(...).compile()``, reported as
+``compile_seconds``, persistent cache included); ``map_seconds`` is the wall time of the search
+alone. ``rollouts`` counts the rollouts the search asked for; ``simulated_rollouts`` includes
+the padding of the last call of each round (every call has the compiled batch shape).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+# Issue 9's target: 72 directions at 0.5 N s with 3 s rollouts in <= 30 s on one GPU.
+TARGET_MAP_SECONDS = 30.0
+# Push start when --push-start is not given: 1 s as configs/region.yaml, earlier for short
+# horizons so that the push (and some time after it) fits.
+DEFAULT_PUSH_START_S = 1.0
+SHORT_HORIZON_START_FRACTION = 1.0 / 3.0
+
+
+def _log(msg: str) -> None:
+    print(f"cam-push bench region: {msg}", file=sys.stderr, flush=True)
+
+
+# JAX monitoring events (jax/_src/compiler.py, compilation_cache.py, dispatch.py) -> our names.
+_CACHE_EVENTS = {
+    "/jax/compilation_cache/compile_requests_use_cache": "cache_requests",
+    "/jax/compilation_cache/cache_hits": "cache_hits",
+    "/jax/compilation_cache/cache_misses": "cache_writes",  # recorded when it writes an entry
+}
+_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
+
+
+class CompileStats:
+    """This process's compiles, from JAX's monitoring events, while the ``with`` block runs.
+
+    ``as_dict()``: ``cache_requests`` (compiles that consulted the persistent cache),
+    ``cache_hits`` (loaded from it), ``compiled`` (= requests - hits, compiled by XLA),
+    ``cache_writes`` (entries written) and ``backend_compile_seconds`` (s, XLA compile or cache
+    load, summed). A second process start with a warm cache has ``compiled == 0`` when every
+    program is cached (``--cache-all``; by default programs that compile in under 0.5 s are not
+    written, see ``cam_push._cache``).
+    """
+
+    def __enter__(self) -> CompileStats:
+        from jax import monitoring
+
+        self.counts = dict.fromkeys(_CACHE_EVENTS.values(), 0)
+        self.seconds = 0.0
+        monitoring.register_event_listener(self._event)
+        monitoring.register_event_duration_secs_listener(self._duration)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        from jax import monitoring
+
+        monitoring.unregister_event_listener(self._event)
+        monitoring.unregister_event_duration_listener(self._duration)
+
+    def _event(self, event: str, **kw) -> None:
+        if event in _CACHE_EVENTS:
+            self.counts[_CACHE_EVENTS[event]] += 1
+
+    def _duration(self, event: str, duration_secs: float, **kw) -> None:
+        if event == _COMPILE_EVENT:
+            self.seconds += duration_secs
+
+    def as_dict(self) -> dict:
+        c = self.counts
+        return c | {
+            "compiled": c["cache_requests"] - c["cache_hits"],
+            "backend_compile_seconds": self.seconds,
+        }
+
+
+def device_info() -> dict:
+    """``device`` (platform:kind), versions and date, as the other benchmarks report them."""
+    import mujoco
+
+    dev = jax.devices()[0]
+    return {
+        "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
+        "dtype": "float64" if jax.config.jax_enable_x64 else "float32",
+        "jax_version": jax.__version__,
+        "mujoco_version": mujoco.__version__,
+        "python": platform.python_version(),
+        "date": time.strftime("%Y-%m-%d"),
+    }
+
+
+def bench(args: argparse.Namespace) -> dict:
+    """Compile, then time one stability map; returns the result row (see the module doc)."""
+    from cam_push import region
+
+    start = args.push_start
+    if start is None:
+        start = min(DEFAULT_PUSH_START_S, SHORT_HORIZON_START_FRACTION * args.horizon)
+    directions = [float(d) for d in np.linspace(0.0, 360.0, args.directions, endpoint=False)]
+    cfg = region.load_region_config(
+        {
+            "name": "bench_region",
+            "support": args.support,
+            "horizon_s": args.horizon,
+            "resolution_Ns": args.resolution,
+            "batch_size": args.batch,
+            "search": args.search,
+            "push": {
+                "start_s": start,
+                "impulse_Ns": {"min": 0.0, "max": args.max_impulse},
+                "direction_deg": directions,
+            },
+            "controller": {"cam_enabled": args.cam},
+        }
+    )
+    c = cfg.controller
+    cases = [(c.alpha[0], c.beta[0], d) for d in directions]
+    plan = region.plan_search(
+        len(cases), cfg.push.impulse_Ns, cfg.resolution_Ns, cfg.batch_size, cfg.search, args.points
+    )
+    t0 = time.perf_counter()
+    runner = region.make_runner(args.support, cfg.horizon_s, args.cam)
+    build_s = time.perf_counter() - t0
+    sim = runner.sim
+    warm = region._params_batch(
+        sim, cfg, [cases[i % len(cases)] for i in range(plan.batch)], np.zeros(plan.batch)
+    )
+    t0 = time.perf_counter()
+    compiled = runner.run.lower(warm).compile()
+    compile_s = time.perf_counter() - t0
+    _log(f"built in {build_s:.1f} s, compiled batch {plan.batch} in {compile_s:.1f} s")
+    res = region.search_cases(
+        cfg,
+        args.support,
+        args.cam,
+        cases,
+        _log,
+        region.Runner(sim, compiled),
+        points=args.points,
+    )
+    rows = region.case_rows(args.support, args.cam, cases, res, cfg.resolution_Ns)
+    status = [r["status"] for r in rows]
+    ok = np.array([r["max_impulse_Ns"] for r in rows if r["status"] == "ok"])
+    simulated = res.calls * plan.batch
+    return {
+        "map_seconds": res.seconds,
+        "compile_seconds": compile_s,
+        "build_seconds": build_s,
+        "rollouts": res.rollouts,
+        "rollouts_per_s": res.rollouts / res.seconds,
+        "simulated_rollouts": simulated,
+        "steps_per_s": simulated * sim.n_steps / res.seconds,
+        "seconds_per_call": res.seconds / res.calls,
+        "calls": res.calls,
+        "directions": len(cases),
+        "resolution_Ns": cfg.resolution_Ns,
+        "impulse_range_Ns": list(cfg.push.impulse_Ns),
+        "horizon_s": cfg.horizon_s,
+        "steps_per_rollout": sim.n_steps,
+        "push_start_s": cfg.push.start_s,
+        "support": args.support,
+        "cam_enabled": args.cam,
+        "batch_size": cfg.batch_size,
+        "search": plan.method,
+        "points_per_round": plan.points,
+        "rounds": plan.rounds,
+        "compiled_batch": plan.batch,
+        "target_map_seconds": TARGET_MAP_SECONDS,
+        "status_counts": {s: status.count(s) for s in sorted(set(status))},
+        "max_impulse_Ns_min": float(ok.min()) if ok.size else None,
+        "max_impulse_Ns_max": float(ok.max()) if ok.size else None,
+        "boundary": [
+            {k: r[k] for k in ("direction_deg", "max_impulse_Ns", "upper_bracket_Ns", "status")}
+            for r in rows
+        ],
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="cam-push bench region", description=__doc__.splitlines()[0])
+    ap.add_argument("--directions", type=int, default=72, help="evenly spaced from 0 deg")
+    ap.add_argument("--resolution", type=float, default=0.5, help="N s, bracket width")
+    ap.add_argument("--horizon", type=float, default=3.0, help="s, simulated time per rollout")
+    ap.add_argument("--batch", type=int, default=4096, help="rollouts per call, at most")
+    ap.add_argument("--cam", action="store_true", help="with the CAM hip strategy")
+    ap.add_argument("--max-impulse", type=float, default=64.0, help="N s, top of the range")
+    ap.add_argument("--support", default="double", choices=["double", "single_right"])
+    ap.add_argument("--search", default="multisection", choices=["multisection", "bisection"])
+    ap.add_argument("--points", type=int, default=None, help="force impulses per case and round")
+    ap.add_argument("--push-start", type=float, default=None, help="s (default min(1, T/3))")
+    ap.add_argument("--json", default=None, help="write the result here")
+    ap.add_argument(
+        "--cache-all",
+        action="store_true",
+        help="write every compiled program to the persistent cache, also those under 0.5 s",
+    )
+    args = ap.parse_args(argv)
+    from cam_push.config import ConfigError
+
+    if args.cache_all:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+    if args.directions < 1 or args.batch < 1 or (args.points is not None and args.points < 1):
+        _log("error: --directions, --batch and --points must be >= 1")
+        return 2
+    try:
+        with CompileStats() as stats:
+            row = bench(args)
+    except ConfigError as e:
+        _log(f"error: {e}")
+        return 2
+    out = device_info() | row | {"process_compiles": stats.as_dict()}
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2))
+    print(json.dumps({k: v for k, v in out.items() if k != "boundary"}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
