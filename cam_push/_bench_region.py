@@ -108,7 +108,8 @@ def bench(args: argparse.Namespace) -> dict:
 
     start = args.push_start
     if start is None:
-        start = min(DEFAULT_PUSH_START_S, SHORT_HORIZON_START_FRACTION * args.horizon)
+        # rounded to 1 us: 0.3 / 3 is 0.09999999999999999 in floats
+        start = round(min(DEFAULT_PUSH_START_S, SHORT_HORIZON_START_FRACTION * args.horizon), 6)
     directions = [float(d) for d in np.linspace(0.0, 360.0, args.directions, endpoint=False)]
     cfg = region.load_region_config(
         {

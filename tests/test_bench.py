@@ -1,0 +1,138 @@
+"""`cam-push bench region` and `cam-push bench grad` on tiny CPU problems, and the persistent
+compile cache across process starts.
+
+Shapes are shared with tests/test_region.py (0.3 s horizon, CAM off, batch 8), so the closed
+loop compiles once for both files (and not at all with a warm persistent cache).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cam_push import cli
+from cam_push._cache import cache_dir
+
+# 0.3 s rollouts, push 0.1-0.2 s, 0 .. 60 N s at 5 N s: 2 directions x 4 impulses = batch 8.
+TINY_REGION = ["--horizon", "0.3", "--resolution", "5", "--max-impulse", "60", "--batch", "8"]
+REGION_KEYS = (
+    "map_seconds",
+    "compile_seconds",
+    "rollouts",
+    "rollouts_per_s",
+    "directions",
+    "resolution_Ns",
+    "device",
+    "dtype",
+    "jax_version",
+    "date",
+)
+GRAD_KEYS = ("primal_s", "tangent_1_s", "tangent_8_s", "ratio_1", "ratio_8", "device", "batch")
+
+
+def _bench(tmp_path: Path, name: str, *args: str) -> dict:
+    out = tmp_path / f"{name}.json"
+    assert cli.main(["bench", name, *args, "--json", str(out)]) == 0
+    return json.loads(out.read_text())
+
+
+@pytest.fixture(scope="module")
+def region_runs(tmp_path_factory):
+    """The multisection on 2 directions (0, 180 deg) and the bisection on 8 (0, 45, .. deg):
+    both with compiled batch 8."""
+    tmp = tmp_path_factory.mktemp("bench_region")
+    multi = _bench(tmp, "region", "--directions", "2", *TINY_REGION)
+    bis = _bench(tmp, "region", "--directions", "8", "--search", "bisection", *TINY_REGION)
+    return multi, bis
+
+
+def test_bench_region_json(region_runs):
+    multi, _ = region_runs
+    for k in REGION_KEYS:
+        assert k in multi, k
+    assert (multi["directions"], multi["resolution_Ns"], multi["dtype"]) == (2, 5.0, "float64")
+    # 60 / 3 = 20 N s after round 1, / 5 = 4 N s after round 2; the auto plan takes all 4
+    # impulses per case that a batch of 8 allows (3 would need a third round)
+    assert (multi["search"], multi["points_per_round"], multi["rounds"]) == ("multisection", 4, 2)
+    assert multi["compiled_batch"] == 8 and multi["calls"] <= multi["rounds"]
+    for k in ("map_seconds", "compile_seconds", "rollouts_per_s", "steps_per_s"):
+        assert math.isfinite(multi[k]) and multi[k] > 0, k
+    assert multi["rollouts"] <= multi["simulated_rollouts"] == multi["calls"] * 8
+    assert sum(multi["process_compiles"][k] for k in ("cache_hits", "compiled")) > 0
+    assert len(multi["boundary"]) == 2
+
+
+def test_bench_region_multisection_equals_bisection(region_runs):
+    """Same status and overlapping brackets of at most 5 N s for the shared directions."""
+    multi, bis = region_runs
+    assert (bis["search"], bis["rounds"], bis["compiled_batch"]) == ("bisection", 6, 8)
+    by_dir = {b["direction_deg"]: b for b in bis["boundary"]}
+    for m in multi["boundary"]:
+        b = by_dir[m["direction_deg"]]
+        assert m["status"] == b["status"]
+        if m["status"] == "ok":
+            for r in (m, b):
+                assert r["upper_bracket_Ns"] - r["max_impulse_Ns"] <= 5.0 + 1e-9
+            lo = max(m["max_impulse_Ns"], b["max_impulse_Ns"])
+            assert lo < min(m["upper_bracket_Ns"], b["upper_bracket_Ns"])
+    assert any(m["status"] == "ok" for m in multi["boundary"])
+
+
+def test_bench_grad_json(tmp_path):
+    r = _bench(tmp_path, "grad", "--batch", "4", "--steps", "50", "--tangents", "1,8")
+    for k in GRAD_KEYS:
+        assert k in r, k
+    assert (r["batch"], r["steps"], r["cam_enabled"]) == (4, 50, True)
+    for k in ("primal_s", "tangent_1_s", "tangent_8_s", "ratio_1", "ratio_8"):
+        assert math.isfinite(r[k]) and r[k] > 0, k
+    for k in (1, 8):
+        assert r[f"tangent_{k}_finite_fraction"] == 1.0
+        # the jvp's primal output is the primal
+        assert r[f"tangent_{k}_primal_max_abs_diff"] <= 1e-9
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["region", "--directions", "0"],
+        ["region", "--resolution", "0"],
+        ["grad", "--tangents", "9"],
+        ["grad", "--tangents", "one"],
+        ["grad", "--batch", "0"],
+    ],
+)
+def test_bench_bad_arguments_exit_2(argv, capsys):
+    assert cli.main(["bench", *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "error" in err[0]
+
+
+@pytest.mark.slow
+def test_second_process_start_compiles_nothing(tmp_path):
+    """Two process starts of `cam-push bench region` on the same persistent cache: the second
+    compiles no program at all (every one is loaded from the cache; ``--cache-all`` writes
+    also the programs that compile in under 0.5 s). Asserted from JAX's cache events, not from
+    wall time. The cache directory persists between test sessions (cold: one closed-loop
+    compile, about a minute on CPU)."""
+    env = dict(os.environ, CAM_PUSH_CACHE_DIR=str(cache_dir()) + "_cache_check")
+    env.setdefault("JAX_PLATFORMS", "cpu")
+    runs = []
+    for i in range(2):
+        out = tmp_path / f"run{i}.json"
+        argv = ["bench", "region", "--directions", "2", *TINY_REGION, "--cache-all"]
+        cmd = [sys.executable, "-m", "cam_push.cli", *argv, "--json", str(out)]
+        p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+        assert p.returncode == 0, p.stderr[-2000:]
+        runs.append(json.loads(out.read_text()))
+    first, second = (r["process_compiles"] for r in runs)
+    assert first["cache_requests"] > 0
+    assert second["compiled"] == 0 and second["cache_writes"] == 0, second
+    assert second["cache_hits"] == second["cache_requests"] > 0
+    np.testing.assert_equal(runs[0]["boundary"], runs[1]["boundary"])
