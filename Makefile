@@ -30,7 +30,7 @@ test: $(STAMP) lint
 
 quickstart: $(STAMP)
 	$(VENV)/bin/cam-push model --check
-	$(VENV)/bin/cam-push simulate configs/quickstart.yaml --out runs/quickstart
+	$(VENV)/bin/cam-push sweep configs/quickstart.yaml --out runs/quickstart
 
 clean-venv:
 	rm -rf $(VENV)

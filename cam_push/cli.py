@@ -198,7 +198,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     pw.add_argument("--backend", choices=("local", "ray"), default="local", help="where chunks run")
     pw.add_argument("--ray-address", default=None, help="Ray cluster address (default: local)")
-    pw.add_argument("--max-chunks", type=int, default=None, help=argparse.SUPPRESS)
     pw.set_defaults(func=_cmd_sweep)
     pg = sub.add_parser("grad", help="forward-mode gradient of the recovery margin")
     pg.add_argument("config", help="YAML config (see configs/grad.yaml)")

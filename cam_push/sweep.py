@@ -515,6 +515,7 @@ class ChunkRunner:
 
     def _get(self, support: str, cam: bool):
         import jax
+        import jax.numpy as jnp
 
         from cam_push import rollout
 
@@ -526,7 +527,8 @@ class ChunkRunner:
                 cam_enabled=cam,
                 plant_variation=self.plant_variation,
             )
-            sim = rollout.make_simulator(rcfg)
+            x64 = jax.config.jax_enable_x64
+            sim = rollout.make_simulator(rcfg, dtype=jnp.float64 if x64 else jnp.float32)
             base = rollout.default_params(sim)
 
             def one(theta, push_p, plant):

@@ -12,6 +12,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -305,3 +306,14 @@ def test_ray_backend_matches_default_backend(tmp_path, reference):
     table = sweep.run_sweep(_cfg(), out, log=lambda m: None, backend="ray")
     assert_same_table(table, reference)
     assert json.loads((out / "meta.json").read_text())["status"] == "complete"
+
+
+@pytest.mark.parametrize(
+    "name", ["quickstart", "paper_ds", "paper_ss", "alpha_beta_grid", "robustness"]
+)
+def test_shipped_sweep_configs_validate(name):
+    root = Path(__file__).resolve().parent.parent
+    cfg = sweep.load_sweep_config(root / "configs" / f"{name}.yaml")
+    df = sweep.expand(cfg)
+    assert len(df) == cfg.n_rollouts >= 24
+    assert not df.duplicated([c for c in df.columns if c != "case"]).any()
