@@ -226,6 +226,9 @@ def _configure_precision() -> None:
     if precision not in ("float32", "float64"):
         raise UsageError(f"CAM_PUSH_PRECISION: must be float32 or float64, got {precision!r}")
     jax.config.update("jax_enable_x64", precision == "float64")
+    # Full float32 matmuls everywhere (the GPU default is TensorFloat-32, too coarse for the
+    # dynamics and the QPs; see Simulator.rollout).
+    jax.config.update("jax_default_matmul_precision", "highest")
 
 
 def main(argv: list[str] | None = None) -> int:
