@@ -582,7 +582,9 @@ def gradient_report(cfg: GradConfig, fd: bool, log=print) -> dict:
     pushes = jax.tree.map(lambda x: jnp.reshape(x, (1,)), params.push)
     names = cfg.grad.params
     t0 = time.perf_counter()
-    g = jax.tree.map(np.asarray, make_margin_grad(sim, params, names)(theta, pushes))
+    g = jax.tree.map(
+        np.asarray, make_margin_grad(sim, params, names, wrt_impulse=True)(theta, pushes)
+    )
     t_ad = time.perf_counter() - t0
     log(f"margin {float(g.margin[0]):.6f}, forward-mode gradient of {len(names)} in {t_ad:.1f} s")
     out: dict[str, Any] = {
@@ -591,6 +593,7 @@ def gradient_report(cfg: GradConfig, fd: bool, log=print) -> dict:
     }
     for j, n in enumerate(names):
         out[n] = {"ad": float(g.dtheta[0, j])}
+    out["impulse_Ns"] = {"ad": float(g.dimpulse[0])}  # dm/dI, 1/(N s)
     meta = {
         "cam_smoothing_Nm": cfg.grad.cam_smoothing,
         "theta": dict(zip(NAMES, map(float, np.asarray(theta)), strict=True)),
@@ -773,8 +776,9 @@ class Tuner:
         # end checks for softmin_istar, the push batch else.
         chunk = n * (cfg.istar.points + 2) if istar else n
         self.margin_batch = make_margin_batch(self.sim, self.base, chunk=chunk)
-        istar = cfg.objective == "softmin_istar"
-        self.margin_grad = make_margin_grad(self.sim, self.base, self.names, wrt_impulse=istar)
+        # dm/dI is needed by softmin_istar only; computed always (one tangent more) so that every
+        # objective shares one compiled program (and the tests' persistent-cache entries).
+        self.margin_grad = make_margin_grad(self.sim, self.base, self.names, wrt_impulse=True)
         self.last_istar: np.ndarray | None = None
 
     def pushes(self, rng: np.random.Generator) -> push_mod.PushParams:
@@ -842,7 +846,7 @@ class Tuner:
         if with_grad:
             g = jax.tree.map(np.asarray, self.margin_grad(theta, pushes))
             m, dm = g.margin, g.dtheta
-            rollouts, tangents = b, b * k
+            rollouts, tangents = b, b * (k + 1)
         else:
             m, _ = self.margin_batch(theta, pushes)
             m, dm = np.asarray(m), None

@@ -1,0 +1,315 @@
+"""Gradients of the recovery margin, the boundary gradient and the tuner (issue #7), on the CPU.
+
+The closed-loop checks share one simulator (double support, CAM on, a short horizon with the
+push early) and one compiled primal and one compiled forward-mode function of fixed batch shape
+(module-scoped fixtures); the CLI tests run configs of the same shapes, so they hit the
+persistent compilation cache.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+
+from cam_push import cli, config, rollout, tune
+from cam_push import push as push_mod
+
+HORIZON = 1.0  # s
+START = 0.3  # s, push start
+B = 10  # pushes of the AD-vs-FD check (fixed batch shape)
+FD_NAMES = tune.NAMES  # every design parameter
+FD_REL = 1e-4
+IMPULSE = 16.0  # N s, recovered in every direction, CAM active (I* >= 22 N s here)
+REPORT = os.environ.get("CAM_PUSH_TUNE_REPORT")  # a JSON path: the measured numbers go there
+
+
+def _report(key, value):
+    if not REPORT:
+        return
+    data = json.loads(Path(REPORT).read_text()) if Path(REPORT).exists() else {}
+    data[key] = value
+    Path(REPORT).write_text(json.dumps(data, indent=1))
+
+
+def _pushes(impulses, directions, dtype=jnp.float64) -> push_mod.PushParams:
+    n = len(impulses)
+    return push_mod.PushParams(
+        impulse_Ns=jnp.asarray(impulses, dtype),
+        direction_deg=jnp.asarray(directions, dtype),
+        duration_s=jnp.full(n, 0.1, dtype),
+        start_s=jnp.full(n, START, dtype),
+        height_offset_m=jnp.zeros(n, dtype),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Cheap: transforms, soft-min, Adam, configs
+
+
+def test_transforms_keep_ranges_and_invert():
+    rng = np.random.default_rng(0)
+    u = jnp.asarray(rng.normal(0, 30, (200, tune.N_THETA)))
+    th = np.asarray(jax.vmap(tune.from_unconstrained)(u))
+    assert np.all((th[:, :3] > 0) & (th[:, :3] < 1))  # alpha in [0, 1]
+    assert np.all((th[:, 3:6] > 0) & (th[:, 3:6] <= 1))  # beta in (0, 1]
+    assert np.all(th[:, 6:10] > 0)  # gains
+    assert np.all((th[:, 10] > 0) & (th[:, 10] <= 2))  # mu in (0, 2]
+    theta = tune.design_to_vector(rollout.default_design())
+    back = tune.from_unconstrained(tune.to_unconstrained(theta))
+    np.testing.assert_allclose(np.asarray(back), np.asarray(theta), rtol=1e-12)
+    # the transform's derivative is what the tuner's chain rule uses: check it
+    u0 = tune.to_unconstrained(theta)
+    d = tune._du_dtheta_jac(u0)
+    h = 1e-6
+    fd = (tune.from_unconstrained(u0 + h) - tune.from_unconstrained(u0 - h)) / (2 * h)
+    np.testing.assert_allclose(d, np.asarray(fd), rtol=1e-6)
+
+
+def test_design_vector_roundtrip_names():
+    d = rollout.default_design()._replace(kp=jnp.asarray(2.5), mu=jnp.asarray(0.7))
+    v = tune.design_to_vector(d)
+    assert v.shape == (11,)
+    named = dict(zip(tune.NAMES, map(float, v), strict=True))
+    assert named == pytest.approx(rollout.design_of(d))
+    assert jax.tree.all(jax.tree.map(jnp.array_equal, tune.design_from_vector(v), d))
+
+
+def test_softmin_between_min_and_mean_and_weights():
+    x = jnp.array([1.0, 2.0, 5.0])
+    for k in (0.01, 0.5, 10.0):
+        s = float(tune.softmin(x, k))
+        assert 1.0 - 1e-12 <= s <= float(x.mean()) + 1e-12
+    assert float(tune.softmin(x, 1e-3)) == pytest.approx(1.0, abs=2e-3)
+    w = tune.softmin_weights(x, 0.5)
+    g = jax.grad(lambda y: tune.softmin(y, 0.5))(x)
+    np.testing.assert_allclose(w, np.asarray(g), rtol=1e-12)
+
+
+def test_adam_converges_on_a_quadratic():
+    c = jnp.array([1.0, -2.0, 0.5, 3.0])
+    scale = jnp.array([1.0, 10.0, 0.1, 3.0])  # ill-conditioned on purpose
+
+    def f(x):
+        return -jnp.sum(scale * (x - c) ** 2)  # maximized at c
+
+    s = tune.AdamSettings(lr=0.05)
+
+    @jax.jit
+    def run(x):
+        def body(_, c):
+            x, st = c
+            return tune.adam_step(s, st, x, jax.grad(f)(x), maximize=True)
+
+        return jax.lax.fori_loop(0, 2000, body, (x, tune.adam_init(x)))[0]
+
+    x = run(jnp.zeros(4))
+    np.testing.assert_allclose(np.asarray(x), np.asarray(c), atol=1e-3)
+    # minimization mode goes the other way
+    x2, _ = tune.adam_step(s, tune.adam_init(x), jnp.zeros(4), jnp.ones(4), maximize=False)
+    assert np.all(np.asarray(x2) < 0)
+
+
+def test_tuned_yaml_is_a_valid_simulate_config():
+    cfg = tune.load_tune_config(
+        {"name": "t", "params": ["alpha_x", "kp"], "pushes": {"impulse_Ns": [20.0]}}
+    )
+    theta = np.array(tune.design_to_vector(rollout.default_design()))
+    theta[6] = 500.0  # above the config's range: clipped to 100
+    theta[0] = 0.37
+    text = tune.tuned_yaml(cfg, theta, note="test")
+    sim = config.load_config(yaml.safe_load(text))
+    assert sim.controller.cam_enabled
+    assert sim.controller.kp == 100.0
+    assert sim.controller.alpha == pytest.approx((0.37, 0.9, 0.9))
+    assert set(yaml.safe_load(text)["controller"]) == {
+        "cam_enabled",
+        "alpha",
+        "beta",
+        "kp",
+        "ql",
+        "qp",
+        "ka",
+        "mu",
+    }
+
+
+@pytest.mark.parametrize(
+    ("bad", "field"),
+    [
+        ({"grad": {"params": ["alpha_q"]}}, "grad.params[0]"),
+        ({"grad": {"cam_smoothing": -1.0}}, "grad.cam_smoothing"),
+        ({"grad": {"fd_rel_step": 0.5}}, "grad.fd_rel_step"),
+        ({"push": {"impulse_Ns": -1.0}}, "push.impulse_Ns"),
+        ({"horizon_s": 0.5, "push": {"start_s": 0.45}}, "push.start_s"),
+        ({"grad": {"nope": 1}}, "grad.nope"),
+    ],
+)
+def test_bad_grad_config_names_the_field(bad, field):
+    with pytest.raises(config.ConfigError) as e:
+        tune.load_grad_config(bad)
+    assert e.value.field == field
+    assert "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize(
+    ("bad", "field"),
+    [
+        ({"method": "sgd"}, "method"),
+        ({"objective": "max_margin"}, "objective"),
+        ({"params": []}, "params"),
+        ({"init": {"alpha": 1.5}}, "init.alpha"),
+        ({"init": {"cam_enabled": False}}, "init.cam_enabled"),
+        ({"adam": {"lr": 0}}, "adam.lr"),
+        ({"pushes": {"impulse_Ns": []}}, "pushes.impulse_Ns"),
+        ({"istar": {"min_Ns": 50.0, "max_Ns": 40.0}}, "istar.min_Ns"),
+    ],
+)
+def test_bad_tune_config_names_the_field(bad, field):
+    with pytest.raises(config.ConfigError) as e:
+        tune.load_tune_config(bad)
+    assert e.value.field == field
+
+
+@pytest.mark.parametrize("command", ["grad", "tune"])
+def test_bad_config_exits_2_and_writes_nothing(tmp_path, capsys, command):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("horizon_s: -1\n")
+    out = tmp_path / "out"
+    assert cli.main([command, str(bad), "--out", str(out)]) == 2
+    assert not out.exists()
+    err = capsys.readouterr().err
+    assert "horizon_s" in err and len(err.strip().splitlines()) == 1
+
+
+# --------------------------------------------------------------------------------------------
+# Closed loop: shared simulator and compiled functions
+
+
+@pytest.fixture(scope="module")
+def loop():
+    sim = rollout.make_simulator(
+        rollout.RolloutConfig("double", horizon_s=HORIZON, cam_enabled=True)
+    )
+    base = rollout.default_params(sim)
+    theta = tune.design_to_vector(rollout.default_design())
+    return {
+        "sim": sim,
+        "base": base,
+        "theta": theta,
+        "margin": tune.make_margin_batch(sim, base, chunk=B),
+        "grad": tune.make_margin_grad(sim, base, FD_NAMES, wrt_impulse=True),
+    }
+
+
+@pytest.fixture(scope="module")
+def ad_fd(loop):
+    """Forward-mode gradient and central differences on B pushes (recovered, CAM active)."""
+    directions = np.arange(B) * 360.0 / B
+    impulses = np.full(B, IMPULSE)
+    pushes = _pushes(impulses, directions)
+    g = jax.tree.map(np.asarray, loop["grad"](loop["theta"], pushes))
+    fd = tune.fd_gradient(loop["margin"], loop["theta"], pushes, FD_NAMES, FD_REL)
+    return g, fd, directions
+
+
+def test_ad_matches_central_differences_on_ten_pushes(ad_fd):
+    g, fd, directions = ad_fd
+    assert np.all(g.recovered) and np.all(g.margin > 0)
+    ad = g.dtheta
+    assert np.all(np.isfinite(ad))
+    cos = np.sum(ad * fd, 1) / (np.linalg.norm(ad, axis=1) * np.linalg.norm(fd, axis=1))
+    rel = np.linalg.norm(ad - fd, axis=1) / np.linalg.norm(fd, axis=1)
+    report = {float(d): (float(c), float(r)) for d, c, r in zip(directions, cos, rel, strict=True)}
+    _report(
+        "ad_fd",
+        {
+            "directions_deg": directions.tolist(),
+            "impulse_Ns": IMPULSE,
+            "margin": g.margin.tolist(),
+            "cosine": cos.tolist(),
+            "rel_err": rel.tolist(),
+            "ad": ad.tolist(),
+            "fd": fd.tolist(),
+            "names": list(FD_NAMES),
+            "fd_rel_step": FD_REL,
+        },
+    )
+    assert np.all(cos >= 0.95), report
+    assert np.all(rel <= 0.10), report
+    # the gradient is not trivially zero: the CAM parameters matter at these pushes
+    assert np.all(np.linalg.norm(ad[:, :6], axis=1) > 0)
+
+
+def test_boundary_gradient_matches_fd_of_bisected_istar(loop):
+    """dI*/dkp by the IFT vs central differences of I* searched to ~2e-3 N s (direction 0)."""
+    j = FD_NAMES.index("kp")
+    theta = np.array(loop["theta"])
+    h = 0.1
+    thetas = np.repeat(theta[None], 3, 0)
+    thetas[1, tune.NAMES.index("kp")] += h
+    thetas[2, tune.NAMES.index("kp")] -= h
+    pushes = _pushes(np.zeros(3), np.zeros(3))
+    # 3 designs x 3 impulses per round = 9 rollouts (one chunk of B); width 30 / 4^7
+    br = tune.bisect_istar(
+        loop["margin"], jnp.asarray(thetas), pushes, 10.0, 40.0, rounds=7, points=3
+    )
+    assert np.all(br.status == 0), br
+    res = float(np.max(br.hi - br.lo))
+    assert res < 2e-3
+    i0, ip, im = br.lo
+    fd = (ip - im) / (2 * h)
+    pb = _pushes(np.full(B, i0), np.zeros(B))
+    g = loop["grad"](loop["theta"], pb)
+    dm_di = float(g.dimpulse[0])
+    assert dm_di < 0 and float(g.margin[0]) >= 0
+    ift = -float(g.dtheta[0, j]) / dm_di
+    _report("boundary", {"istar": i0, "ift": ift, "fd": fd, "h": h, "resolution": res})
+    assert abs(ift - fd) <= 0.15 * abs(fd) + 2 * res / h, (ift, fd, i0)
+
+
+def test_grad_cli_writes_gradient_json(tmp_path):
+    cfg = {
+        "name": "g",
+        "horizon_s": HORIZON,
+        "push": {"start_s": START, "impulse_Ns": 12.0, "direction_deg": 0.0},
+        "controller": {"cam_enabled": True},
+        "grad": {"params": list(tune.NAMES)},
+    }
+    path = tmp_path / "g.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    out = tmp_path / "out"
+    assert cli.main(["grad", str(path), "--out", str(out)]) == 0
+    rep = json.loads((out / "gradient.json").read_text())
+    assert rep["margin"] > 0
+    for n in rollout.DESIGN_NAMES:
+        assert np.isfinite(rep[n]["ad"])
+    assert any(abs(rep[n]["ad"]) > 0 for n in ("alpha_x", "alpha_y", "beta_x", "beta_y"))
+
+
+def test_tune_quick_config_runs_and_writes_outputs(tmp_path):
+    """configs/tune_quick.yaml: the fixture's shapes (B pushes, every name), two Adam steps."""
+    cfg = tune.load_tune_config("configs/tune_quick.yaml")
+    assert len(cfg.pushes.directions_deg) * len(cfg.pushes.impulse_Ns) == B
+    assert cfg.horizon_s == HORIZON and cfg.pushes.start_s == START
+    out = tmp_path / "out"
+    assert cli.main(["tune", "configs/tune_quick.yaml", "--out", str(out)]) == 0
+    hist = pd.read_parquet(out / "history.parquet")
+    assert list(hist.iteration) == [0, 1]
+    for col in ("objective", "grad_norm", "rollouts", "tangents", "cost", *tune.NAMES):
+        assert col in hist and np.all(np.isfinite(hist[col]))
+    assert hist.grad_norm.iloc[0] > 0
+    assert hist.rollouts.iloc[-1] == 2 * B and hist.tangents.iloc[-1] == 2 * B * 12
+    # the first Adam step moves the tuned parameters (by about lr in u where the gradient is not 0)
+    names = list(cfg.params)
+    assert np.any(hist[names].iloc[1].to_numpy() != hist[names].iloc[0].to_numpy())
+    tuned = config.load_config(out / "tuned.yaml")
+    assert tuned.controller.cam_enabled
+    assert (out / "convergence.png").stat().st_size > 0
