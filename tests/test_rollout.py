@@ -75,3 +75,13 @@ def test_single_support_holds_stand_right():
     sim = rollout.make_simulator(rollout.RolloutConfig("single_right", horizon_s=2.0))
     res = rollout.to_numpy(jax.jit(sim.rollout)(rollout.default_params(sim)))
     assert bool(res.metrics.recovered) and res.metrics.margin > 0.5
+
+
+def test_every_matmul_is_traced_at_full_precision():
+    """On GPUs JAX would run float32 matmuls in TF32 by default (too coarse: rollouts fell on an
+    H100 that recover on a CPU); the rollout traces every dot at HIGHEST precision."""
+    sim = rollout.make_simulator(rollout.RolloutConfig(horizon_s=0.002, cam_enabled=True))
+    text = jax.jit(sim.rollout).lower(rollout.default_params(sim)).as_text()
+    n_dots = text.count("stablehlo.dot_general")
+    assert n_dots > 50
+    assert text.count("precision = [HIGHEST, HIGHEST]") == n_dots
