@@ -225,11 +225,30 @@ def make_margin_batch(sim: rollout.Simulator, base: rollout.RolloutParams, chunk
     return call
 
 
-def make_margin_grad(sim: rollout.Simulator, base: rollout.RolloutParams, names, wrt_impulse=False):
+def _map_pushes_default() -> bool:
+    """True on the CPU backend (resolved at trace time): see ``make_margin_grad``."""
+    return jax.default_backend() == "cpu"
+
+
+def make_margin_grad(
+    sim: rollout.Simulator,
+    base: rollout.RolloutParams,
+    names,
+    wrt_impulse=False,
+    map_pushes: bool | None = None,
+):
     """Jitted ``(theta (11,), pushes (B,)) -> MarginGrad`` by forward mode.
 
     One ``jax.jvp`` per basis vector of the differentiated ``names`` (and of the impulse when
-    ``wrt_impulse``), ``vmap``-ed over the basis (primal not batched) and over the pushes.
+    ``wrt_impulse``), ``vmap``-ed over the basis (the primal is not batched) and over the pushes.
+
+    ``map_pushes`` (default: on the CPU backend) runs the pushes one after the other
+    (``lax.map``) instead of ``vmap``: with jaxlib 0.10.2 on CPU, batched LAPACK calls
+    (``ParallelBatchMap``) that the thunk executor runs concurrently, as the primal and tangent
+    branches of a jvp do, deadlock XLA:CPU's intra-op pool when it has few threads (measured
+    here: a (10 pushes x 12 tangents) jvp of the closed loop hung with both pool threads in
+    ``lapack_dtrsm_ffi``; jaxlib 0.11.2 compiles that parallel path out). With the pushes
+    mapped, the primal's LAPACK calls have batch 1 (run inline).
     """
     names = tuple(names)
     f = make_margin_fn(sim, base)
@@ -256,7 +275,15 @@ def make_margin_grad(sim: rollout.Simulator, base: rollout.RolloutParams, names,
         dimp = dm[k] if wrt_impulse else jnp.zeros((), dt)
         return MarginGrad(margin=m[0], dtheta=dm[:k], dimpulse=dimp, recovered=rec[0])
 
-    return jax.jit(jax.vmap(one, in_axes=(None, 0)))
+    mapped = _map_pushes_default() if map_pushes is None else map_pushes
+    if not mapped:
+        return jax.jit(jax.vmap(one, in_axes=(None, 0)))
+
+    @jax.jit
+    def run(theta, pushes):
+        return jax.lax.map(lambda p: one(theta, p), pushes)
+
+    return run
 
 
 def fd_steps(theta, names, rel_step: float) -> np.ndarray:

@@ -5,12 +5,16 @@
 # at ~22.5 N s with the paper's design, dominates), by Adam on its boundary gradient
 # dI*/dtheta = -(dm/dtheta)/(dm/dI) (docs/tuning.md).
 #
-# Cost per iteration (16 directions): one search batch of 16 x (15 + 2) = 272 rollouts (I* to
-# 4/16 = 0.25 N s in a +-2 N s warm bracket, both ends checked) and one forward-mode batch of 16
-# rollouts x 11 tangents (10 parameters + the impulse). At the measured H100 rates (CAM on,
-# float32, ~390k steps/s at batch 4096; a tangent ~1.5 primal rollouts more) that is
-# (272 + 16 * 11 * 1.5) * 2500 steps ~ 1.3e6 rollout-steps, ~5-10 s (small batches run below
-# the batch-4096 rate); 24 iterations + the first full-range search + two compiles ~ 4-6 min.
+# Cost per iteration (16 directions), two device calls: one search batch of 16 x (15 + 2) = 272
+# rollouts (I* to 4/16 = 0.25 N s inside a +-2 N s warm bracket, both ends checked) and one
+# forward-mode batch of 16 rollouts x 11 tangents (the 10 parameters and the impulse, for the
+# boundary gradient). In primal-rollout equivalents (a tangent ~1.5 primal:
+# one jvp ~2.5x the primal) that is 272 + 16 x (1 + 1.5 x 11) = 552 rollouts x 2500 steps =
+# 1.4e6 steps: 3.5 s at the batch-4096 rate (CAM on, float32, ~390k steps/s), more at these
+# small batches (latency-bound, bounded by ~2 calls x 2500 steps x 6 ms = 30 s). 12 iterations +
+# the first full-range search + two compiles (~0.5-1.5 min): 1.5 to 7.5 min on one H100, an
+# estimate from the rates above (not measured). history.parquet and tuned.yaml are rewritten after every iteration, so a run cut
+# short still leaves valid results.
 name: paper_ds
 support: double
 horizon_s: 2.5             # s; push at 0.5 s, so 2 s after the push as in configs/region.yaml
@@ -18,7 +22,7 @@ method: adam               # adam | random (same budget: set budget_rollouts, se
 objective: softmin_istar   # mean_margin | softmin_margin | softmin_istar
 params: [alpha_x, alpha_y, alpha_z, beta_x, beta_y, beta_z, kp, ql, qp, ka]
 softmin_temperature: 1.0   # N s: the soft-min weights directions within ~1 N s of the worst
-iterations: 24
+iterations: 12
 budget_rollouts: 0         # 0: no limit (random search: set it to the Adam run's final cost)
 tangent_cost: 1.5          # one tangent ~ 1.5 rollouts (jvp ~ 2.5x the primal)
 cam_smoothing: 0.0         # N m; exact phase logic (docs/tuning.md: measured bias)
