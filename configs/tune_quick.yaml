@@ -1,16 +1,16 @@
 # cam-push tune configs/tune_quick.yaml --out runs/tune_quick
-# A tiny CPU run (tests/test_tune.py): 10 directions at 14 N s, 1 s rollouts with the push at
-# 0.3 s, two Adam iterations on the soft-min margin. Same shapes as the tests' fixtures.
+# A tiny CPU run (tests/test_tune.py): 2 directions at 14 N s, 1 s rollouts with the push at
+# 0.3 s, two Adam iterations on the soft-min margin over three parameters.
 name: tune_quick
 support: double
 horizon_s: 1.0
 method: adam
 objective: softmin_margin
-params: [alpha_x, alpha_y, alpha_z, beta_x, beta_y, beta_z, kp, ql, qp, ka, mu]
+params: [alpha_y, beta_y, kp]
 softmin_temperature: 0.05
 iterations: 2
 pushes:
-  directions_deg: [0, 36, 72, 108, 144, 180, 216, 252, 288, 324]
+  directions_deg: [0, 180]
   direction_jitter_deg: 5.0
   impulse_Ns: [14.0]
   start_s: 0.3

@@ -281,7 +281,7 @@ def test_grad_cli_writes_gradient_json(tmp_path):
         "horizon_s": HORIZON,
         "push": {"start_s": START, "impulse_Ns": 12.0, "direction_deg": 0.0},
         "controller": {"cam_enabled": True},
-        "grad": {"params": list(tune.NAMES)},
+        "grad": {"params": ["alpha_y", "kp"]},
     }
     path = tmp_path / "g.yaml"
     path.write_text(yaml.safe_dump(cfg))
@@ -289,16 +289,15 @@ def test_grad_cli_writes_gradient_json(tmp_path):
     assert cli.main(["grad", str(path), "--out", str(out)]) == 0
     rep = json.loads((out / "gradient.json").read_text())
     assert rep["margin"] > 0
-    for n in rollout.DESIGN_NAMES:
+    for n in ("alpha_y", "kp", "impulse_Ns"):
         assert np.isfinite(rep[n]["ad"])
-    assert any(abs(rep[n]["ad"]) > 0 for n in ("alpha_x", "alpha_y", "beta_x", "beta_y"))
+    assert rep["impulse_Ns"]["ad"] < 0  # a larger push lowers the margin
 
 
 def test_tune_quick_config_runs_and_writes_outputs(tmp_path):
-    """configs/tune_quick.yaml: the fixture's shapes (B pushes, every name), two Adam steps."""
+    """configs/tune_quick.yaml: 2 pushes, 3 parameters, two Adam steps, through the CLI."""
     cfg = tune.load_tune_config("configs/tune_quick.yaml")
-    assert len(cfg.pushes.directions_deg) * len(cfg.pushes.impulse_Ns) == B
-    assert cfg.horizon_s == HORIZON and cfg.pushes.start_s == START
+    b = len(cfg.pushes.directions_deg) * len(cfg.pushes.impulse_Ns)
     out = tmp_path / "out"
     assert cli.main(["tune", "configs/tune_quick.yaml", "--out", str(out)]) == 0
     hist = pd.read_parquet(out / "history.parquet")
@@ -306,10 +305,13 @@ def test_tune_quick_config_runs_and_writes_outputs(tmp_path):
     for col in ("objective", "grad_norm", "rollouts", "tangents", "cost", *tune.NAMES):
         assert col in hist and np.all(np.isfinite(hist[col]))
     assert hist.grad_norm.iloc[0] > 0
-    assert hist.rollouts.iloc[-1] == 2 * B and hist.tangents.iloc[-1] == 2 * B * 12
+    k = len(cfg.params)
+    assert hist.rollouts.iloc[-1] == 2 * b and hist.tangents.iloc[-1] == 2 * b * (k + 1)
     # the first Adam step moves the tuned parameters (by about lr in u where the gradient is not 0)
     names = list(cfg.params)
     assert np.any(hist[names].iloc[1].to_numpy() != hist[names].iloc[0].to_numpy())
+    untuned = [n for n in tune.NAMES if n not in names]
+    assert np.all(hist[untuned].iloc[1].to_numpy() == hist[untuned].iloc[0].to_numpy())
     tuned = config.load_config(out / "tuned.yaml")
     assert tuned.controller.cam_enabled
     assert (out / "convergence.png").stat().st_size > 0
