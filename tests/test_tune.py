@@ -206,13 +206,17 @@ def loop():
         "theta": theta,
         "margin": tune.make_margin_batch(sim, base, chunk=B),
         "grad": tune.make_margin_grad(sim, base, FD_NAMES, wrt_impulse=True),
+        # one push, two names: the boundary check (a B-push jvp costs minutes on a CPU)
+        "grad1": tune.make_margin_grad(sim, base, ("alpha_y", "kp"), wrt_impulse=True),
     }
 
 
 @pytest.fixture(scope="module")
 def ad_fd(loop):
     """Forward-mode gradient and central differences on B pushes (recovered, CAM active)."""
-    directions = np.arange(B) * 360.0 / B
+    # Sagittal pushes (within 20 deg of 0 and 180): the y-axis CAM activates at 16 N s. Lateral
+    # ones do not (measured: every CAM derivative exactly 0 there, AD and FD alike).
+    directions = np.array([0.0, 10.0, 20.0, 340.0, 350.0, 160.0, 170.0, 180.0, 190.0, 200.0])
     impulses = np.full(B, IMPULSE)
     pushes = _pushes(impulses, directions)
     g = jax.tree.map(np.asarray, loop["grad"](loop["theta"], pushes))
@@ -250,7 +254,6 @@ def test_ad_matches_central_differences_on_ten_pushes(ad_fd):
 
 def test_boundary_gradient_matches_fd_of_bisected_istar(loop):
     """dI*/dkp by the IFT vs central differences of I* searched to ~2e-3 N s (direction 0)."""
-    j = FD_NAMES.index("kp")
     theta = np.array(loop["theta"])
     h = 0.1
     thetas = np.repeat(theta[None], 3, 0)
@@ -266,11 +269,10 @@ def test_boundary_gradient_matches_fd_of_bisected_istar(loop):
     assert res < 2e-3
     i0, ip, im = br.lo
     fd = (ip - im) / (2 * h)
-    pb = _pushes(np.full(B, i0), np.zeros(B))
-    g = loop["grad"](loop["theta"], pb)
+    g = loop["grad1"](loop["theta"], _pushes([i0], [0.0]))
     dm_di = float(g.dimpulse[0])
     assert dm_di < 0 and float(g.margin[0]) >= 0
-    ift = -float(g.dtheta[0, j]) / dm_di
+    ift = -float(g.dtheta[0, 1]) / dm_di
     _report("boundary", {"istar": i0, "ift": ift, "fd": fd, "h": h, "resolution": res})
     assert abs(ift - fd) <= 0.15 * abs(fd) + 2 * res / h, (ift, fd, i0)
 
