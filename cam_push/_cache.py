@@ -22,7 +22,9 @@ def enable_compilation_cache() -> Path:
     path = cache_dir()
     path.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(path))
-    # Cache everything that takes noticeable time to compile; tiny kernels are not worth a file.
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    # Cache every program, however small: with a 0.5 s threshold a second CLI start still
+    # compiled ~140 small programs (6 s, measured by `cam-push bench region`); with 0 it
+    # compiles none.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return path
