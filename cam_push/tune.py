@@ -930,7 +930,7 @@ def tune(cfg: TuneConfig, log=print, on_iteration=None) -> tuple[pd.DataFrame, n
     rng = np.random.default_rng(cfg.seed)
     dt = tuner.dtype
     theta0 = design_to_vector(simulate.design_from_config(cfg.init, dt))
-    u = np.asarray(to_unconstrained(theta0), float)
+    u = np.array(to_unconstrained(theta0), float)  # a writable copy
     idx = tuner.idx
     state = adam_init(jnp.asarray(u[idx]))
     rows: list[dict] = []
@@ -938,7 +938,7 @@ def tune(cfg: TuneConfig, log=print, on_iteration=None) -> tuple[pd.DataFrame, n
     t0 = time.perf_counter()
     for it in range(cfg.iterations):
         pushes = tuner.pushes(rng)
-        theta = np.asarray(from_unconstrained(jnp.asarray(u)))
+        theta = np.array(from_unconstrained(jnp.asarray(u)))
         theta[np.setdiff1d(np.arange(N_THETA), idx)] = np.asarray(theta0)[
             np.setdiff1d(np.arange(N_THETA), idx)
         ]
