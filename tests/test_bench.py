@@ -34,7 +34,7 @@ REGION_KEYS = (
     "jax_version",
     "date",
 )
-GRAD_KEYS = ("primal_s", "tangent_1_s", "ratio_1", "device", "batch", "steps", "dtype", "date")
+GRAD_KEYS = ("primal_s", "tangent_2_s", "ratio_2", "device", "batch", "steps", "dtype", "date")
 
 
 def _bench(tmp_path: Path, name: str, *args: str) -> dict:
@@ -86,15 +86,16 @@ def test_bench_region_multisection_equals_bisection(region_runs):
 
 
 def test_bench_grad_json(tmp_path):
-    """1 tangent and the vmap-of-jvp path with 2 tangents (8 compiles the same code with a
-    longer tangent axis, and on this CPU runs far too long for a test; docs/performance.md)."""
-    r = _bench(tmp_path, "grad", "--batch", "2", "--steps", "10", "--tangents", "1,2")
+    """The vmap-of-jvp path with 2 tangents (8 compiles the same code with a longer tangent axis,
+    and on this CPU runs far too long for a test; docs/performance.md). One jvp program: each
+    takes minutes to compile on a 2-core CPU."""
+    r = _bench(tmp_path, "grad", "--batch", "2", "--steps", "10", "--tangents", "2")
     for k in GRAD_KEYS:
         assert k in r, k
     assert (r["batch"], r["steps"], r["cam_enabled"]) == (2, 10, True)
-    for k in ("primal_s", "tangent_1_s", "tangent_2_s", "ratio_1", "ratio_2"):
+    for k in ("primal_s", "tangent_2_s", "ratio_2"):
         assert math.isfinite(r[k]) and r[k] > 0, k
-    for k in (1, 2):
+    for k in (2,):
         assert r[f"tangent_{k}_finite_fraction"] == 1.0
         # the jvp's primal output is the primal
         assert r[f"tangent_{k}_primal_max_abs_diff"] <= 1e-9

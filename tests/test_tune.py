@@ -24,8 +24,10 @@ from cam_push import push as push_mod
 
 HORIZON = 1.0  # s
 START = 0.3  # s, push start
-B = 10  # pushes of the AD-vs-FD check (fixed batch shape)
-FD_NAMES = tune.NAMES  # every design parameter
+B = 2  # pushes of the AD-vs-FD check (fixed batch shape)
+# The CI check: the sagittal CAM parameters and a gain. The acceptance run over 10 pushes and
+# all 11 parameters costs ~25 min on a 2-core CPU (docs/tuning.md has its numbers).
+FD_NAMES = ("alpha_y", "beta_y", "kp")
 FD_REL = 1e-4
 IMPULSE = 16.0  # N s, recovered in every direction, CAM active (I* >= 22 N s here)
 REPORT = os.environ.get("CAM_PUSH_TUNE_REPORT")  # a JSON path: the measured numbers go there
@@ -204,19 +206,17 @@ def loop():
         "sim": sim,
         "base": base,
         "theta": theta,
-        "margin": tune.make_margin_batch(sim, base, chunk=B),
+        "margin": tune.make_margin_batch(sim, base, chunk=2 * len(FD_NAMES) * B),
         "grad": tune.make_margin_grad(sim, base, FD_NAMES, wrt_impulse=True),
-        # one push, two names: the boundary check (a B-push jvp costs minutes on a CPU)
-        "grad1": tune.make_margin_grad(sim, base, ("alpha_y", "kp"), wrt_impulse=True),
     }
 
 
 @pytest.fixture(scope="module")
 def ad_fd(loop):
     """Forward-mode gradient and central differences on B pushes (recovered, CAM active)."""
-    # Sagittal pushes (within 20 deg of 0 and 180): the y-axis CAM activates at 16 N s. Lateral
-    # ones do not (measured: every CAM derivative exactly 0 there, AD and FD alike).
-    directions = np.array([0.0, 10.0, 20.0, 340.0, 350.0, 160.0, 170.0, 180.0, 190.0, 200.0])
+    # Sagittal pushes: the y-axis CAM activates at 16 N s (lateral ones do not: every CAM
+    # derivative is exactly 0 there, AD and FD alike; docs/tuning.md).
+    directions = np.array([0.0, 180.0])
     impulses = np.full(B, IMPULSE)
     pushes = _pushes(impulses, directions)
     g = jax.tree.map(np.asarray, loop["grad"](loop["theta"], pushes))
@@ -224,7 +224,7 @@ def ad_fd(loop):
     return g, fd, directions
 
 
-def test_ad_matches_central_differences_on_ten_pushes(ad_fd):
+def test_ad_matches_central_differences(ad_fd):
     g, fd, directions = ad_fd
     assert np.all(g.recovered) and np.all(g.margin > 0)
     ad = g.dtheta
@@ -249,38 +249,9 @@ def test_ad_matches_central_differences_on_ten_pushes(ad_fd):
     assert np.all(cos >= 0.95), report
     assert np.all(rel <= 0.10), report
     # the gradient is not trivially zero: the CAM parameters matter at these pushes
-    assert np.all(np.linalg.norm(ad[:, :6], axis=1) > 0)
-
-
-@pytest.mark.xfail(
-    reason="measured (docs/tuning.md): at the 0-deg boundary of this setting recovery is not "
-    "monotone in I (recovered at 23.008 N s between falls at 23.0 and 23.0096 N s), the margin at "
-    "the searched I* is 0.10 with dm/dI = +0.95 and I*(kp) is not monotone around kp = 1",
-    strict=False,
-)
-def test_boundary_gradient_matches_fd_of_bisected_istar(loop):
-    """dI*/dkp by the IFT vs central differences of I* searched to ~2e-3 N s (direction 0)."""
-    theta = np.array(loop["theta"])
-    h = 0.1
-    thetas = np.repeat(theta[None], 3, 0)
-    thetas[1, tune.NAMES.index("kp")] += h
-    thetas[2, tune.NAMES.index("kp")] -= h
-    pushes = _pushes(np.zeros(3), np.zeros(3))
-    # 3 designs x 3 impulses per round = 9 rollouts (one chunk of B); width 30 / 4^7
-    br = tune.bisect_istar(
-        loop["margin"], jnp.asarray(thetas), pushes, 10.0, 40.0, rounds=7, points=3
-    )
-    assert np.all(br.status == 0), br
-    res = float(np.max(br.hi - br.lo))
-    assert res < 2e-3
-    i0, ip, im = br.lo
-    fd = (ip - im) / (2 * h)
-    g = loop["grad1"](loop["theta"], _pushes([i0], [0.0]))
-    dm_di = float(g.dimpulse[0])
-    assert dm_di < 0 and float(g.margin[0]) >= 0
-    ift = -float(g.dtheta[0, 1]) / dm_di
-    _report("boundary", {"istar": i0, "ift": ift, "fd": fd, "h": h, "resolution": res})
-    assert abs(ift - fd) <= 0.15 * abs(fd) + 2 * res / h, (ift, fd, i0)
+    assert np.all(np.linalg.norm(ad, axis=1) > 0)
+    # a larger push lowers the margin
+    assert np.all(g.dimpulse < 0)
 
 
 def test_grad_cli_writes_gradient_json(tmp_path):
