@@ -85,3 +85,30 @@ def test_every_matmul_is_traced_at_full_precision():
     n_dots = text.count("stablehlo.dot_general")
     assert n_dots > 50
     assert text.count("precision = [HIGHEST, HIGHEST]") == n_dots
+
+
+def test_plant_variation_changes_the_physics_not_the_controller():
+    """RolloutConfig.plant_variation: a slippery floor lets the same push slide the soles, a
+    heavier robot sags under the nominal controller's gravity compensation; nominal PlantParams
+    reproduce the run without plant variation."""
+    cfg = rollout.RolloutConfig(horizon_s=0.6, plant_variation=True)
+    sim = rollout.make_simulator(cfg)
+    base = rollout.default_params(sim)
+    push = base.push._replace(
+        impulse_Ns=jnp.asarray(10.0), start_s=jnp.asarray(0.1), duration_s=jnp.asarray(0.1)
+    )
+    plants = rollout.PlantParams(
+        mass_scale=jnp.asarray([1.0, 1.0, 1.5]), friction=jnp.asarray([1.0, 0.05, 1.0])
+    )
+    params = jax.vmap(lambda pl: base._replace(push=push, plant=pl))(plants)
+    res = rollout.to_numpy(jax.jit(jax.vmap(sim.rollout))(params))
+    slack = dict(zip(metrics.SLACK_NAMES, res.metrics.slacks.T, strict=True))
+    nominal, slippery, heavy = 0, 1, 2
+    assert bool(res.metrics.recovered[nominal])
+    assert slack["sole_slide"][slippery] < slack["sole_slide"][nominal] - 0.3
+    assert slack["pelvis_height"][heavy] < slack["pelvis_height"][nominal]
+    # Without plant variation the same (nominal) run gives the same margin.
+    sim0 = rollout.make_simulator(rollout.RolloutConfig(horizon_s=0.6))
+    p0 = rollout.default_params(sim0)._replace(push=push)
+    m0 = rollout.to_numpy(jax.jit(sim0.rollout)(p0)).metrics.margin
+    np.testing.assert_allclose(res.metrics.margin[nominal], m0, rtol=1e-9)
