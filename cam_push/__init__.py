@@ -9,6 +9,8 @@ Modules follow the paper (Schuller et al., RA-L 2021):
 * ``cam_reference``: three-phase CAM reference (Sec. III-C).
 * ``motion_opt``: CAM motion optimization (Sec. III-A).
 * ``push``, ``rollout``, ``metrics``: the push, the closed loop in MJX, recovery and margin.
+* ``sweep``: chunked, resumable parameter sweeps (local devices or Ray).
+* ``tune``: forward-mode margin gradients, the boundary gradient, Adam and random search.
 * ``config``, ``simulate``, ``region``, ``cli``: validated configs and the ``cam-push`` command.
 """
 
