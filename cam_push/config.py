@@ -62,9 +62,11 @@ __all__ = [
     "SimConfig",
     "Spec",
     "Text",
+    "check_push_ends",
     "load_config",
     "option",
     "parse_section",
+    "read_mapping",
     "section",
     "to_dict",
 ]
@@ -423,6 +425,34 @@ def _read_yaml(path: str | os.PathLike) -> Any:
         raise ConfigError("", f"{os.fspath(path)}: YAML syntax error{where}: {problem}") from None
 
 
+def read_mapping(source: str | os.PathLike | Mapping) -> Mapping:
+    """The top-level mapping of a config given as a YAML file path or as a mapping.
+
+    Raises:
+        ConfigError: the file is missing or unreadable, its YAML is malformed, or the top level
+            is not a mapping (one line).
+    """
+    if isinstance(source, Mapping):
+        return source
+    if not isinstance(source, str | os.PathLike):
+        raise ConfigError("", f"top level must be a mapping, got {_kind(source)}")
+    data = _read_yaml(source)
+    if not isinstance(data, Mapping):
+        got = "an empty file" if data is None else _kind(data)
+        raise ConfigError("", f"{os.fspath(source)}: top level must be a mapping, got {got}")
+    return data
+
+
+def check_push_ends(start_s: float, duration_s: float, horizon_s: float, field: str) -> None:
+    """A push must end within the simulated time (raises ``ConfigError`` naming ``field``)."""
+    if start_s + duration_s > horizon_s:
+        raise ConfigError(
+            field,
+            f"the push must end within horizon_s = {horizon_s:g} s, got start {start_s:g} s "
+            f"+ duration {duration_s:g} s",
+        )
+
+
 def load_config(source: str | os.PathLike | Mapping) -> SimConfig:
     """Load and validate a simulate configuration from a YAML file path or a mapping.
 
@@ -430,13 +460,7 @@ def load_config(source: str | os.PathLike | Mapping) -> SimConfig:
         ConfigError: one line naming the field, the bad value and what is allowed (or the file
             problem: missing, unreadable, YAML syntax, top level not a mapping).
     """
-    if not isinstance(source, str | os.PathLike):
-        return parse_section(SimConfig, source)  # a mapping (anything else: top-level error)
-    data = _read_yaml(source)
-    if not isinstance(data, Mapping):
-        got = "an empty file" if data is None else _kind(data)
-        raise ConfigError("", f"{os.fspath(source)}: top level must be a mapping, got {got}")
-    return parse_section(SimConfig, data)
+    return parse_section(SimConfig, read_mapping(source))
 
 
 def to_dict(cfg: Any) -> dict:

@@ -167,22 +167,14 @@ class RegionConfig:
     seed: int = option(0, Integer(lo=0), "random seed")
 
     def __post_init__(self):
-        if self.push.start_s + self.push.duration_s > self.horizon_s:
-            raise ConfigError(
-                "push.start_s",
-                f"the push must end within horizon_s = {self.horizon_s:g} s, "
-                f"got start {self.push.start_s:g} s + duration {self.push.duration_s:g} s",
-            )
+        cfgmod.check_push_ends(
+            self.push.start_s, self.push.duration_s, self.horizon_s, "push.start_s"
+        )
 
 
 def load_region_config(source) -> RegionConfig:
     """Validated region config from a YAML path or a mapping (raises ``ConfigError``)."""
-    if isinstance(source, Mapping):
-        return parse_section(RegionConfig, source)
-    data = cfgmod._read_yaml(source)
-    if not isinstance(data, Mapping):
-        raise ConfigError("", f"{source}: top level must be a mapping")
-    return parse_section(RegionConfig, data)
+    return parse_section(RegionConfig, cfgmod.read_mapping(source))
 
 
 def _params_batch(sim: rollout.Simulator, cfg: RegionConfig, cases, impulses):

@@ -71,7 +71,6 @@ import hashlib
 import itertools
 import json
 import math
-import os
 import shutil
 import subprocess
 import sys
@@ -293,12 +292,7 @@ class SweepConfig:
         if not random and self.samples > 0:
             raise ConfigError("samples", "must be 0 when no leaf is random ({uniform:}/{normal:})")
         starts, durations = _values(leaves["push.start_s"]), _values(leaves["push.duration_s"])
-        if max(starts) + max(durations) > self.horizon_s:
-            raise ConfigError(
-                "push.start_s",
-                f"every push must end within horizon_s = {self.horizon_s:g} s, got start "
-                f"{max(starts):g} s + duration {max(durations):g} s",
-            )
+        cfgmod.check_push_ends(max(starts), max(durations), self.horizon_s, "push.start_s")
         n = self.n_rollouts
         if n > 50_000_000:
             raise ConfigError("", f"the sweep expands to {n} rollouts (at most 50,000,000)")
@@ -424,13 +418,7 @@ def expand(cfg: SweepConfig) -> pd.DataFrame:
 
 def load_sweep_config(source) -> SweepConfig:
     """Validated sweep config from a YAML path or a mapping (raises ``ConfigError``)."""
-    if isinstance(source, Mapping):
-        return parse_section(SweepConfig, source)
-    data = cfgmod._read_yaml(source)
-    if not isinstance(data, Mapping):
-        got = "an empty file" if data is None else type(data).__name__
-        raise ConfigError("", f"{os.fspath(source)}: top level must be a mapping, got {got}")
-    return parse_section(SweepConfig, data)
+    return parse_section(SweepConfig, cfgmod.read_mapping(source))
 
 
 def _plain(leaf):

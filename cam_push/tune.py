@@ -45,7 +45,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -547,18 +546,6 @@ class NumberList(Spec):
         return (self.inner.parse(value, path, None),)
 
 
-def _read_mapping(source) -> Mapping:
-    if isinstance(source, Mapping):
-        return source
-    if not isinstance(source, str | os.PathLike):
-        raise ConfigError("", f"top level must be a mapping, got {type(source).__name__}")
-    data = cfgmod._read_yaml(source)
-    if not isinstance(data, Mapping):
-        got = "an empty file" if data is None else type(data).__name__
-        raise ConfigError("", f"{os.fspath(source)}: top level must be a mapping, got {got}")
-    return data
-
-
 # --------------------------------------------------------------------------------------------
 # `cam-push grad`
 
@@ -582,16 +569,11 @@ class GradConfig(NamedTuple):
 def load_grad_config(source) -> GradConfig:
     """The simulate schema (``config.SimConfig``) plus an optional ``grad:`` section
     (``GradOptions``). Raises ``ConfigError`` (one line naming the field)."""
-    data = dict(_read_mapping(source))
+    data = dict(cfgmod.read_mapping(source))
     g = data.pop("grad", {})
     sim = parse_section(cfgmod.SimConfig, data)
     opts = parse_section(GradOptions, g, "grad")
-    if sim.push.start_s + sim.push.duration_s > sim.horizon_s:
-        raise ConfigError(
-            "push.start_s",
-            f"the push must end within horizon_s = {sim.horizon_s:g} s, got start "
-            f"{sim.push.start_s:g} s + duration {sim.push.duration_s:g} s",
-        )
+    cfgmod.check_push_ends(sim.push.start_s, sim.push.duration_s, sim.horizon_s, "push.start_s")
     return GradConfig(sim=sim, grad=opts)
 
 
@@ -746,7 +728,7 @@ class TuneConfig:
 
 def load_tune_config(source) -> TuneConfig:
     """Validated tune config from a YAML path or mapping (raises ``ConfigError``)."""
-    data = dict(_read_mapping(source))
+    data = dict(cfgmod.read_mapping(source))
     if "init" in data and isinstance(data["init"], Mapping) and "cam_enabled" not in data["init"]:
         data["init"] = {**data["init"], "cam_enabled": True}
     cfg = parse_section(TuneConfig, data)
@@ -755,12 +737,7 @@ def load_tune_config(source) -> TuneConfig:
             "init.cam_enabled", "must be true (the design parameters act through the CAM strategy)"
         )
     p = cfg.pushes
-    if p.start_s + p.duration_s > cfg.horizon_s:
-        raise ConfigError(
-            "pushes.start_s",
-            f"the push must end within horizon_s = {cfg.horizon_s:g} s, got start "
-            f"{p.start_s:g} s + duration {p.duration_s:g} s",
-        )
+    cfgmod.check_push_ends(p.start_s, p.duration_s, cfg.horizon_s, "pushes.start_s")
     if not cfg.istar.min_Ns < cfg.istar.max_Ns:
         raise ConfigError(
             "istar.min_Ns",
