@@ -49,7 +49,7 @@ import numpy as np
 import pandas as pd
 
 from cam_push import config as cfgmod
-from cam_push import rollout
+from cam_push import motion_opt, rollout
 from cam_push.config import (
     Boolean,
     Choice,
@@ -144,6 +144,12 @@ class RegionController:
         "eq. (27), grid axis",
     )
     mu: float = option(0.5, Number(lo=0.0, hi=2.0, lo_open=True), "friction coefficient")
+    # Scalings of the motion optimization's diagonal weights (not grid axes): what `cam-push
+    # tune` writes in tuned.yaml, so a tuned design's map can be searched independently.
+    kp: float = option(1.0, cfgmod.GAIN_SCALE, "scaling of K_p (eq. 16)")
+    ql: float = option(1.0, cfgmod.GAIN_SCALE, "scaling of Q_l (eq. 13)")
+    qp: float = option(1.0, cfgmod.GAIN_SCALE, "scaling of Q_p (eq. 13)")
+    ka: float = option(1.0, cfgmod.GAIN_SCALE, "scaling of K_a (eq. 17)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -193,8 +199,16 @@ def _params_batch(sim: rollout.Simulator, cfg: RegionConfig, cases, impulses):
         start_s=jnp.full(n, cfg.push.start_s, dt),
         height_offset_m=jnp.full(n, cfg.push.height_offset_m, dt),
     )
-    bal = p.balancer._replace(mu=jnp.full(n, cfg.controller.mu, dt))
-    return p._replace(push=push, balancer=bal, cam=p.cam._replace(alpha=alpha, beta=beta))
+    c = cfg.controller
+    bal = p.balancer._replace(mu=jnp.full(n, c.mu, dt))
+    m = motion_opt.default_params(sim.layout, dt)
+    motion = jax.tree.map(
+        lambda x: jnp.broadcast_to(x, (n, *x.shape)),
+        m._replace(ql=m.ql * c.ql, qp=m.qp * c.qp, kp=m.kp * c.kp, ka=m.ka * c.ka),
+    )
+    return p._replace(
+        push=push, balancer=bal, cam=p.cam._replace(alpha=alpha, beta=beta), motion=motion
+    )
 
 
 # Relative slack when comparing a bracket width with the resolution (float round-off of the
@@ -443,7 +457,10 @@ def run_region(cfg: RegionConfig, log=print) -> pd.DataFrame:
     for support, cam in itertools.product(cfg.support, c.cam_enabled):
         res = search_cases(cfg, support, cam, cases, log)
         rows += case_rows(support, cam, cases, res, cfg.resolution_Ns)
-    return pd.DataFrame(rows)
+    df = pd.DataFrame(rows)
+    for k in ("kp", "ql", "qp", "ka", "mu"):  # the design's scalars, same on every row
+        df[k] = float(getattr(c, k))
+    return df
 
 
 def plot_region(df: pd.DataFrame, path: str, title: str) -> None:

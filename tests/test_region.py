@@ -4,6 +4,7 @@ multisection search (same boundary as the bisection, fewer rounds)."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -33,6 +34,8 @@ SMALL = {
         ({"push": {"start_s": 5.0}}, "push.start_s"),
         ({"resolution_Ns": 0}, "resolution_Ns"),
         ({"search": "ternary"}, "search"),
+        ({"controller": {"kp": 0}}, "controller.kp"),
+        ({"controller": {"ka": [1.0, 2.0]}}, "controller.ka"),
     ],
 )
 def test_bad_region_config_names_the_field(bad, field):
@@ -211,3 +214,76 @@ def test_multisection_matches_bisection_simulated(runner_03):
     ok = bis.ok_min & ~bis.ok_max
     assert ok.sum() >= 4, (bis.lo, bis.hi)  # the boundary lies inside the range mostly
     _check_same_boundary(bis, mul, 5.0)
+
+
+def test_gain_scalings_reach_the_motion_optimization(runner_03):
+    """kp/ql/qp/ka (what tuned.yaml holds) scale motion_opt's defaults on every row."""
+    from cam_push import motion_opt
+
+    cfg = region.load_region_config(
+        {"controller": {"kp": 2.0, "ql": 0.5, "qp": 3.0, "ka": 1.5, "mu": 0.7}}
+    )
+    sim = runner_03.sim
+    cases = [((0.9, 0.9, 0.9), (0.4, 0.4, 0.4), 0.0), ((0.8, 0.7, 0.6), (0.3, 0.2, 0.1), 90.0)]
+    p = region._params_batch(sim, cfg, cases, np.array([10.0, 20.0]))
+    base = motion_opt.default_params(sim.layout, sim.total_mass.dtype)
+    for row in range(2):
+        np.testing.assert_allclose(p.motion.kp[row], 2.0 * base.kp)
+        np.testing.assert_allclose(p.motion.ql[row], 0.5 * base.ql)
+        np.testing.assert_allclose(p.motion.qp[row], 3.0 * base.qp)
+        np.testing.assert_allclose(p.motion.ka[row], 1.5 * base.ka)
+    np.testing.assert_allclose(p.balancer.mu, [0.7, 0.7])
+    np.testing.assert_allclose(p.cam.alpha[1], [0.8, 0.7, 0.6])
+    np.testing.assert_allclose(p.push.impulse_Ns, [10.0, 20.0])
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load_script(name):
+    import importlib.util
+
+    path = ROOT / "sweeps" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_tuned_region_config_carries_the_tuned_design(tmp_path):
+    """sweeps/tuned_region.py: tuned.yaml's controller replaces the template's, validated."""
+    from cam_push import tune
+
+    template = str(ROOT / "configs/region_tune_check.yaml")
+
+    cfg = tune.load_tune_config(str(ROOT / "configs/tune_quick.yaml"))
+    theta = np.array([0.8, 0.7, 0.85, 0.3, 0.35, 0.45, 1.3, 0.6, 2.0, 1.1, 0.5])
+    (tmp_path / "tuned.yaml").write_text(tune.tuned_yaml(cfg, theta))
+    out = tmp_path / "r.yaml"
+    mod = _load_script("tuned_region")
+    assert mod.main([str(tmp_path / "tuned.yaml"), template, "--out", str(out)]) == 0
+    r = region.load_region_config(str(out))
+    paper = region.load_region_config(template)
+    assert r.controller.alpha == ((0.8, 0.7, 0.85),) and r.controller.beta == ((0.3, 0.35, 0.45),)
+    assert (r.controller.kp, r.controller.ql, r.controller.qp, r.controller.ka) == (
+        1.3,
+        0.6,
+        2.0,
+        1.1,
+    )
+    assert r.controller.cam_enabled == (True,)
+    assert r.push == paper.push and r.horizon_s == paper.horizon_s and r.name.endswith("_tuned")
+    # a tuned.yaml without a controller: one line naming it, exit 2, nothing written
+    (tmp_path / "bad.yaml").write_text("name: x\n")
+    assert (
+        mod.main(
+            [
+                str(tmp_path / "bad.yaml"),
+                template,
+                "--out",
+                str(tmp_path / "b.yaml"),
+            ]
+        )
+        == 2
+    )
+    assert not (tmp_path / "b.yaml").exists()

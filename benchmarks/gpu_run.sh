@@ -1,0 +1,122 @@
+#!/usr/bin/env bash
+# The GPU runs behind the figures in docs/ and results/ (one GPU, float32 unless a step says
+# otherwise; matmuls at full precision through the CLI). Usage:
+#
+#     benchmarks/gpu_run.sh OUTDIR STEP [STEP ...]
+#
+# Steps (each writes OUTDIR/<step>/ and OUTDIR/<step>.log; timings go to OUTDIR/timings.txt):
+#   tune          configs/tune_paper_ds.yaml (Adam) and configs/tune_paper_ds_random.yaml
+#                 (random search, same budget), both in the background; `wait_tune` joins them
+#   sweeps        configs/alpha_beta_grid.yaml, configs/robustness.yaml
+#   grad_check    sweeps/grad_check.py on 42 sagittal pushes, float64
+#   paper_ds      configs/paper_ds.yaml killed (-9) after its first chunk, then resumed
+#   tune_check    cam-push region on configs/region_tune_check.yaml, paper vs tuned design
+#                 (needs results/tuning/paper_ds/tuned.yaml)
+#   bench_rollout bench_region bench_grad bench_qp   the `cam-push bench` benchmarks
+#
+# Every step's outputs except sweep chunk files are also packed into $OUT/all.tgz (when $OUT is
+# set, as on the lent device) after each step and every 60 s, so a run cut short still returns.
+set -u
+R=${1:?usage: gpu_run.sh OUTDIR STEP...}
+shift
+mkdir -p "$R"
+export CAM_PUSH_PRECISION=${CAM_PUSH_PRECISION:-float32}
+export XLA_PYTHON_CLIENT_PREALLOCATE=false # several processes may share the GPU
+export JAX_DEFAULT_MATMUL_PRECISION=highest # scripts outside the CLI too (no TF32)
+CP=${CP:-"python3 -m cam_push.cli"}
+
+stamp() { date +%s.%N; }
+note() { echo "[$(date +%T)] $*" | tee -a "$R/timings.txt"; }
+pack() {
+  [ -n "${OUT:-}" ] || return 0
+  tar czf "$OUT/.all.$BASHPID.tgz" -C "$(dirname "$R")" --exclude=chunks "$(basename "$R")" 2>/dev/null &&
+    mv "$OUT/.all.$BASHPID.tgz" "$OUT/all.tgz"
+}
+timed() { # name, command...: run it, log its wall time and exit status
+  local name=$1
+  shift
+  local t0
+  t0=$(stamp)
+  "$@" >"$R/$name.log" 2>&1
+  local rc=$?
+  note "$name: rc $rc, $(awk "BEGIN{printf \"%.1f\", $(stamp) - $t0}") s wall"
+  pack
+  return $rc
+}
+
+step_tune() {
+  note "tune: start (background)"
+  (timed tune_adam $CP tune configs/tune_paper_ds.yaml --out "$R/tune_adam") &
+  TUNE_PIDS="$!"
+  (timed tune_random $CP tune configs/tune_paper_ds_random.yaml --out "$R/tune_random") &
+  TUNE_PIDS="$TUNE_PIDS $!"
+}
+step_wait_tune() { [ -n "${TUNE_PIDS:-}" ] && wait $TUNE_PIDS; }
+step_sweeps() {
+  timed alpha_beta $CP sweep configs/alpha_beta_grid.yaml --out "$R/alpha_beta"
+  timed robustness $CP sweep configs/robustness.yaml --out "$R/robustness"
+}
+step_grad_check() {
+  CAM_PUSH_PRECISION=float64 timed grad_check python3 sweeps/grad_check.py configs/grad.yaml \
+    --directions 0,15,30,45,135,150,165,180,195,210,225,315,330,345 --impulses 14,16,18 \
+    --out "$R/grad_check"
+}
+step_paper_ds() {
+  local t0 pid
+  t0=$(stamp)
+  $CP sweep configs/paper_ds.yaml --out "$R/paper_ds" >"$R/paper_ds_run1.log" 2>&1 &
+  pid=$!
+  # kill -9 as soon as the first chunk file is on disk (a crash mid-run)
+  while kill -0 $pid 2>/dev/null; do
+    if compgen -G "$R/paper_ds/chunks/*.parquet" >/dev/null; then
+      sleep 1
+      kill -9 $pid
+      break
+    fi
+    sleep 0.5
+  done
+  wait $pid 2>/dev/null
+  note "paper_ds run 1: killed after $(awk "BEGIN{printf \"%.1f\", $(stamp) - $t0}") s with $(ls "$R/paper_ds/chunks" | wc -l) chunk file(s)"
+  timed paper_ds_run2 $CP sweep configs/paper_ds.yaml --out "$R/paper_ds"
+}
+step_tune_check() {
+  timed tune_check_paper $CP region configs/region_tune_check.yaml --out "$R/tune_check_paper"
+  python3 sweeps/tuned_region.py results/tuning/paper_ds/tuned.yaml \
+    configs/region_tune_check.yaml --out "$R/tune_check_tuned.yaml" &&
+    timed tune_check_tuned $CP region "$R/tune_check_tuned.yaml" --out "$R/tune_check_tuned"
+}
+step_bench_rollout() {
+  timed bench_rollout $CP bench rollout --batch 1024,4096,16384 --steps 500 \
+    --json "$R/bench_rollout.json"
+  timed bench_rollout_cam $CP bench rollout --batch 4096,16384 --steps 500 --cam \
+    --json "$R/bench_rollout_cam.json"
+}
+step_bench_region() {
+  timed bench_region $CP bench region --directions 72 --resolution 0.5 --horizon 3.0 \
+    --batch 4096 --json "$R/bench_region.json"
+  timed bench_region_cam $CP bench region --directions 72 --resolution 0.5 --horizon 3.0 \
+    --batch 4096 --cam --json "$R/bench_region_cam.json"
+}
+step_bench_grad() {
+  timed bench_grad $CP bench grad --batch 4096 --steps 1000 --tangents 1,8 \
+    --json "$R/bench_grad.json"
+}
+step_bench_qp() {
+  timed bench_qp python3 benchmarks/qp_bench.py --dtype float32,float64 --reps 5 --budget 3 \
+    --jaxopt-max-seconds 4 --no-cpu-solvers --refs .whl/qp_refs.npz --json "$R/qp_gpu.json"
+}
+
+(while sleep 60; do pack; done) &
+PACKER=$!
+trap 'kill $PACKER 2>/dev/null' EXIT
+{ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null ||
+  echo "no nvidia-smi"; } >"$R/device.txt"
+python3 -c "import jax; print(jax.__version__, jax.devices())" >>"$R/device.txt" 2>&1
+note "device: $(head -1 "$R/device.txt")"
+for s in "$@"; do
+  note "step $s"
+  "step_$s"
+done
+pack
+note "done"
+pack

@@ -1,0 +1,58 @@
+"""A region config for a tuned design: a template region config with its ``controller:``
+replaced by the one of ``cam-push tune``'s ``tuned.yaml``.
+
+    python sweeps/tuned_region.py results/tuning/paper_ds/tuned.yaml \
+        configs/region_tune_check.yaml --out runs/tune_check_tuned.yaml
+    cam-push region runs/tune_check_tuned.yaml --out runs/tune_check_tuned
+
+The result is validated with ``region.load_region_config`` before it is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import yaml
+
+from cam_push import config, region
+
+KEYS = ("alpha", "beta", "mu", "kp", "ql", "qp", "ka")
+
+
+def tuned_region(tuned: dict, template: dict) -> dict:
+    """``template`` with ``controller`` = the tuned design (CAM on) and ``name`` + ``_tuned``."""
+    ctrl = tuned.get("controller")
+    if not isinstance(ctrl, dict):
+        raise config.ConfigError("controller", "tuned.yaml has no controller: mapping")
+    out = dict(template)
+    out["name"] = f"{template.get('name', 'region')}_tuned"
+    out["controller"] = {"cam_enabled": True} | {k: ctrl[k] for k in KEYS if k in ctrl}
+    region.load_region_config(out)  # raises ConfigError naming the field
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("tuned", help="tuned.yaml written by cam-push tune")
+    ap.add_argument("template", help="a region config (configs/region_tune_check.yaml)")
+    ap.add_argument("--out", required=True, help="the region config to write")
+    a = ap.parse_args(argv)
+    try:
+        doc = tuned_region(
+            config.read_mapping(Path(a.tuned)), config.read_mapping(Path(a.template))
+        )
+    except config.ConfigError as e:
+        print(f"tuned_region: error: {e}", file=sys.stderr)
+        return 2
+    Path(a.out).write_text(
+        f"# from {a.tuned} and {a.template} (sweeps/tuned_region.py)\n"
+        + yaml.safe_dump(doc, sort_keys=False)
+    )
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
