@@ -11,7 +11,7 @@
 #   grad_check    sweeps/grad_check.py on 42 sagittal pushes, float64
 #   paper_ds      configs/paper_ds.yaml killed (-9) after its first chunk, then resumed
 #   tune_check    cam-push region on configs/region_tune_check.yaml, paper vs tuned design
-#                 (needs results/tuning/paper_ds/tuned.yaml)
+#                 ($TUNED, default results/tuning/paper_ds/tuned.yaml)
 #   bench_rollout bench_region bench_grad bench_qp   the `cam-push bench` benchmarks
 #
 # Every step's outputs except sweep chunk files are also packed into $OUT/all.tgz (when $OUT is
@@ -81,7 +81,7 @@ step_paper_ds() {
 }
 step_tune_check() {
   timed tune_check_paper $CP region configs/region_tune_check.yaml --out "$R/tune_check_paper"
-  python3 sweeps/tuned_region.py results/tuning/paper_ds/tuned.yaml \
+  python3 sweeps/tuned_region.py "${TUNED:-results/tuning/paper_ds/tuned.yaml}" \
     configs/region_tune_check.yaml --out "$R/tune_check_tuned.yaml" &&
     timed tune_check_tuned $CP region "$R/tune_check_tuned.yaml" --out "$R/tune_check_tuned"
 }

@@ -50,6 +50,7 @@ import pandas as pd
 
 from cam_push import config as cfgmod
 from cam_push import motion_opt, rollout
+from cam_push._search import first_failure_bracket, interior_points
 from cam_push.config import (
     Boolean,
     Choice,
@@ -302,19 +303,6 @@ def make_runner(support: str, horizon_s: float, cam: bool) -> Runner:
     return Runner(sim, rollout.batched(sim))
 
 
-def _first_failure_bracket(pts: np.ndarray, ok: np.ndarray, lo: np.ndarray, hi: np.ndarray):
-    """New brackets from one round: ``pts``, ``ok`` (na, m) sorted impulses strictly inside the
-    brackets ``lo``, ``hi`` (na,) and whether each recovered. Returns ``(lo, hi)``: the last
-    recovered impulse before the first failure and that failure (``lo`` / ``hi`` when every /
-    no impulse recovered)."""
-    if pts.shape[1] == 0:  # round 1 of a 2-impulse plan: the range ends only
-        return lo, hi
-    rows = np.arange(len(pts))
-    first = np.where((~ok).any(axis=1), (~ok).argmax(axis=1), pts.shape[1])
-    ext = np.concatenate([lo[:, None], pts, hi[:, None]], axis=1)
-    return ext[rows, first], ext[rows, first + 1]
-
-
 def search_cases(
     cfg: RegionConfig,
     support: str,
@@ -370,9 +358,9 @@ def search_cases(
         for r in range(3, plan.rounds + 1):
             act = np.flatnonzero(active)
             if len(act):
-                mid = 0.5 * (lo[act] + hi[act])
-                ok = recovered(act, mid)
-                lo[act], hi[act] = np.where(ok, mid, lo[act]), np.where(ok, hi[act], mid)
+                mid = interior_points(lo[act], hi[act], 1)
+                ok = recovered(act, mid[:, 0])[:, None]
+                lo[act], hi[act] = first_failure_bracket(mid, ok, lo[act], hi[act])
             progress(r)
     else:
         m = plan.points
@@ -382,16 +370,13 @@ def search_cases(
         active = ok_min & ~ok_max
         act = np.flatnonzero(active)
         pts = np.broadcast_to(grid, (len(act), m))
-        lo[act], hi[act] = _first_failure_bracket(
-            pts[:, 1:-1], ok[act, 1:-1], pts[:, 0], pts[:, -1]
-        )
+        lo[act], hi[act] = first_failure_bracket(pts[:, 1:-1], ok[act, 1:-1], pts[:, 0], pts[:, -1])
         progress(1)
-        frac = np.arange(1, m + 1) / (m + 1)
         for r in range(2, plan.rounds + 1):
             if len(act):
-                pts = lo[act, None] + (hi[act] - lo[act])[:, None] * frac
+                pts = interior_points(lo[act], hi[act], m)
                 ok = recovered(np.repeat(act, m), pts.ravel()).reshape(len(act), m)
-                lo[act], hi[act] = _first_failure_bracket(pts, ok, lo[act], hi[act])
+                lo[act], hi[act] = first_failure_bracket(pts, ok, lo[act], hi[act])
             progress(r)
     wide = active & (hi - lo > cfg.resolution_Ns * (1 + _WIDTH_RTOL))
     if wide.any():  # the plan's round count is wrong: a bug, not a property of the cases

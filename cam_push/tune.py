@@ -59,6 +59,7 @@ import yaml
 from cam_push import config as cfgmod
 from cam_push import push as push_mod
 from cam_push import rollout, simulate
+from cam_push._search import first_failure_bracket, interior_points
 from cam_push.config import (
     Choice,
     ConfigError,
@@ -390,9 +391,8 @@ def bisect_istar(
         return np.asarray(r, bool).reshape(b, n)
 
     status = np.zeros(b, int)
-    frac = np.arange(1, points + 1) / (points + 1)
     for r in range(rounds):
-        x = lo[:, None] + (hi - lo)[:, None] * frac[None]
+        x = interior_points(lo, hi, points)
         if r == 0 and check_ends:
             ok = rec(np.concatenate([lo[:, None], hi[:, None], x], axis=1))
             status = np.where(~ok[:, 0], 1, np.where(ok[:, 1], 2, 0))
@@ -400,12 +400,8 @@ def bisect_istar(
         else:
             ok = rec(x)
         active = status == 0
-        # First failing point j (points if none): the bracket becomes [x_{j-1}, x_j].
-        first_fail = np.where(ok.all(axis=1), points, np.argmin(ok, axis=1))
-        xs = np.concatenate([lo[:, None], x, hi[:, None]], axis=1)
-        rows = np.arange(b)
-        lo = np.where(active, xs[rows, first_fail], lo)
-        hi = np.where(active, xs[rows, first_fail + 1], hi)
+        new_lo, new_hi = first_failure_bracket(x, ok, lo, hi)
+        lo, hi = np.where(active, new_lo, lo), np.where(active, new_hi, hi)
     if rounds == 0 and check_ends:
         ok = rec(np.stack([lo, hi], axis=1))
         status = np.where(~ok[:, 0], 1, np.where(ok[:, 1], 2, 0))
