@@ -294,3 +294,78 @@ def test_tune_quick_config_runs_and_writes_outputs(tmp_path):
     tuned = config.load_config(out / "tuned.yaml")
     assert tuned.controller.cam_enabled
     assert (out / "convergence.png").stat().st_size > 0
+
+
+# ---------------------------------------------------------------------------------------------
+# I* search and the IFT boundary gradient on a synthetic margin (exact answers, no rollout)
+
+
+def _synthetic(theta_slope=5.0):
+    """m(theta, I) = I*(theta, direction) - I with I* = 20 + slope theta_0 + direction / 90:
+    recovered iff m >= 0, dm/dI = -1, dI*/dtheta_0 = slope."""
+
+    def istar(theta, pushes):
+        th = np.asarray(theta)
+        th0 = th[..., 0] if th.ndim == 2 else th[0]
+        return 20.0 + theta_slope * th0 + np.asarray(pushes.direction_deg) / 90.0
+
+    def margin_batch(theta, pushes):
+        m = istar(theta, pushes) - np.asarray(pushes.impulse_Ns)
+        return m, m >= 0
+
+    def margin_grad(theta, pushes):
+        b = len(pushes.impulse_Ns)
+        m, r = margin_batch(theta, pushes)
+        return tune.MarginGrad(
+            margin=m, dtheta=np.full((b, 1), theta_slope), dimpulse=-np.ones(b), recovered=r
+        )
+
+    return istar, margin_batch, margin_grad
+
+
+def _pushes(directions):
+    from cam_push import push
+
+    d = jnp.asarray(directions, jnp.float64)
+    z = jnp.zeros_like(d)
+    return push.PushParams(
+        impulse_Ns=z, direction_deg=d, duration_s=z + 0.1, start_s=z + 0.5, height_offset_m=z
+    )
+
+
+@pytest.mark.parametrize("points", [1, 3])
+def test_bisect_istar_brackets_a_synthetic_boundary(points):
+    istar, mb, _ = _synthetic()
+    theta = np.full(11, 0.5)
+    pushes = _pushes([0.0, 90.0, 270.0, 6000.0, -3000.0])  # the last two: above / below range
+    br = tune.bisect_istar(mb, theta, pushes, 0.0, 64.0, rounds=6, points=points)
+    np.testing.assert_array_equal(br.status, [0, 0, 0, 2, 1])
+    truth = istar(theta, pushes)
+    ok = br.status == 0
+    assert np.all((br.lo[ok] <= truth[ok]) & (truth[ok] < br.hi[ok]))
+    np.testing.assert_allclose(br.hi[ok] - br.lo[ok], 64.0 / (points + 1) ** 6)
+    np.testing.assert_allclose(br.lo[~ok], 0.0)  # out of range: the brackets stay put
+    np.testing.assert_allclose(br.hi[~ok], 64.0)
+    assert br.rollouts == 5 * (2 + 6 * points)  # the ends in round 1, then points per round
+
+
+def test_boundary_gradient_is_the_implicit_function_derivative():
+    _, mb, mg = _synthetic(theta_slope=5.0)
+    theta = np.full(11, 0.5)
+    pushes = _pushes([0.0, 180.0, -3000.0])
+    bg = tune.boundary_gradient(mb, mg, theta, pushes, 0.0, 64.0, rounds=10, points=1)
+    np.testing.assert_array_equal(bg.status, [0, 0, 1])
+    # dI*/dtheta = -(dm/dtheta) / (dm/dI) = -5 / -1; nothing below range
+    np.testing.assert_allclose(bg.dtheta[:, 0], [5.0, 5.0, 0.0])
+    assert np.isnan(bg.istar[2]) and np.all(np.isfinite(bg.istar[:2]))
+    np.testing.assert_allclose(bg.istar[:2], [22.5, 24.5], atol=64.0 / 2**10)
+    assert bg.tangents == 3 * 2 and bg.rollouts == 3 * (2 + 10) + 3
+    # a non-negative dm/dI (no regular crossing) gives no gradient rather than a division by ~0
+    _, mb2, mg2 = _synthetic()
+
+    def flat(theta, pushes):
+        g = mg2(theta, pushes)
+        return g._replace(dimpulse=np.zeros_like(g.dimpulse))
+
+    bg2 = tune.boundary_gradient(mb2, flat, theta, pushes, 0.0, 64.0, rounds=4)
+    np.testing.assert_array_equal(bg2.dtheta, 0.0)
