@@ -176,6 +176,7 @@ class Record(NamedTuple):
     xdot_opt: jax.Array  # (T, k) optimized velocities (zeros with CAM off)
     xdot_lo: jax.Array  # (T, k) their bounds (eq. 17)
     xdot_hi: jax.Array  # (T, k)
+    motion_q: jax.Array  # (T, k) linear term of the motion-optimization QP (13) (zeros, CAM off)
 
 
 class RolloutResult(NamedTuple):
@@ -436,6 +437,7 @@ def _rollout(sim: Simulator, params: RolloutParams) -> RolloutResult:
                 xdot_hi=zk,
                 l_cmd=jnp.zeros(3, frame.com.dtype),
                 qp_status=jnp.zeros((), jnp.int32),
+                qp_q=zk,
             )
         wstate, out = wbc.balance(
             params.balancer,
@@ -487,6 +489,7 @@ def _rollout(sim: Simulator, params: RolloutParams) -> RolloutResult:
                 xdot_opt=mout.xdot_opt,
                 xdot_lo=mout.xdot_lo,
                 xdot_hi=mout.xdot_hi,
+                motion_q=mout.qp_q,
             )
         dx = _physics_after_control(mp, dx)
         new = _Carry(

@@ -1,9 +1,11 @@
-"""The QP solver on the project's own wrench-distribution problems, sampled from simulation.
+"""The QP solver on the project's own wrench-distribution and motion-optimization problems,
+sampled from simulation.
 
 A pushed closed-loop rollout (double support, 20 N s from behind, the CoP reaches the sole edge)
 is recorded; at 40 of its ticks the wrench QP is rebuilt from the recorded state and desired CoM
 wrench and compared with qpsolvers' quadprog and daqp, both as solved afresh with the default
-settings and as solved inside the loop (warm-started, the controller's budget).
+settings and as solved inside the loop (warm-started, the controller's budget). Likewise the
+motion optimization's box QP (13)-(17) along a pushed CAM rollout.
 """
 
 from __future__ import annotations
@@ -78,3 +80,68 @@ def test_samples_include_active_cop_constraints(sampled_problems):
     ax = np.einsum("bmn,bn->bm", prob.A, x_loop)
     active = np.isclose(ax, prob.u, atol=1e-3)[:, 5:9]  # CoP rows of the right sole
     assert active.any()
+
+
+# ---------------------------------------------------------------------------------------------
+# The motion optimization's box QP (13)-(17), sampled from a CAM rollout
+
+
+@pytest.fixture(scope="module")
+def sampled_motion_problems(toro_model):
+    """A pushed CAM rollout (28 N s from the front: the y-axis reference runs phases 1-3, some
+    velocity bounds become active); the box
+    QP of every sampled tick is rebuilt from the recorded state (A_a), the weights and the
+    recorded q and bounds."""
+    from cam_push import motion_opt
+
+    sim = rollout.make_simulator(
+        rollout.RolloutConfig("double", horizon_s=1.5, cam_enabled=True, record=True)
+    )
+    p = rollout.default_params(sim)
+    push = p.push._replace(
+        impulse_Ns=jnp.asarray(28.0), direction_deg=jnp.asarray(180.0), start_s=jnp.asarray(0.3)
+    )
+    res = rollout.to_numpy(jax.jit(sim.rollout)(p._replace(push=push)))
+    rec = res.record
+    active = np.flatnonzero((rec.phase != 0).any(axis=1))
+    assert len(active) > 100  # the hip strategy ran
+    steps = np.unique(np.r_[active[:: max(1, len(active) // 30)], [0, 200]]).astype(int)
+    datas = []
+    for k in steps:
+        d = mujoco.MjData(toro_model)
+        d.qpos[:], d.qvel[:] = rec.qpos[k], rec.qvel[k]
+        datas.append(mjx.put_data(toro_model, d, impl="jax"))
+    batch = jax.tree.map(lambda *xs: jnp.stack(xs), *datas)
+    task = np.array(sim.layout.task)
+    w = motion_opt.default_params(sim.layout)
+
+    @jax.jit
+    @jax.vmap
+    def hessian(dx):
+        dx = mjx.fwd_position(sim.mx, dx)
+        frame = dynamics.centroidal_frame(sim.mx, dx, sim.idx)
+        pd = dynamics.paper_dynamics(frame, dynamics.inertia_matrix(sim.mx, dx), sim.idx)
+        a_a = pd.a_bar[:, task]
+        return a_a.T @ (w.ql[:, None] * a_a) + jnp.diag(w.qp)
+
+    P = np.array(hessian(batch))
+    q, lo, hi = (np.array(a[steps]) for a in (rec.motion_q, rec.xdot_lo, rec.xdot_hi))
+    return P, q, lo, hi, np.array(rec.xdot_opt[steps])
+
+
+def test_motion_qps_from_simulation_match_quadprog(sampled_motion_problems):
+    """Fresh solves (``solve_box_qp``, default settings) and the controller's warm-started
+    in-loop solutions match quadprog on the box QPs the CAM rollout posed."""
+    from cam_push import qp
+
+    P, q, lo, hi, x_loop = sampled_motion_problems
+    n = q.shape[1]
+    eye = np.broadcast_to(np.eye(n), (len(q), n, n))
+    sol = jax.jit(jax.vmap(qp.solve_box_qp))(P, q, lo, hi)
+    assert np.all(np.asarray(sol.status) == 0)
+    errs = assert_matches_reference(P, q, eye, lo, hi, x=np.asarray(sol.x), tol=1e-6)
+    assert max(float(np.max(e)) for e in errs.values()) < 1e-6
+    errs = assert_matches_reference(P, q, eye, lo, hi, x=x_loop, tol=1e-4, references=("quadprog",))
+    # the sample is not trivial: some ticks have velocity bounds active
+    at_bound = np.isclose(x_loop, lo, atol=1e-9) | np.isclose(x_loop, hi, atol=1e-9)
+    assert at_bound.any()
