@@ -49,7 +49,7 @@ import numpy as np
 import pandas as pd
 
 from cam_push import config as cfgmod
-from cam_push import motion_opt, rollout
+from cam_push import rollout
 from cam_push._search import first_failure_bracket, interior_points
 from cam_push.config import (
     Boolean,
@@ -185,31 +185,26 @@ def load_region_config(source) -> RegionConfig:
 
 
 def _params_batch(sim: rollout.Simulator, cfg: RegionConfig, cases, impulses):
-    """RolloutParams for ``cases`` (alpha, beta, direction) at ``impulses`` (batch axis 0)."""
+    """RolloutParams for ``cases`` (alpha, beta, direction) at ``impulses`` (batch axis 0), with
+    the config's ``mu`` and gain scalings (``rollout.apply_design`` per row)."""
     dt = sim.total_mass.dtype
     n = len(cases)
     base = rollout.default_params(sim)
     p = jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *x.shape)), base)
-    alpha = jnp.asarray([c[0] for c in cases], dt)
-    beta = jnp.asarray([c[1] for c in cases], dt)
-    direction = jnp.asarray([c[2] for c in cases], dt)
     push = p.push._replace(
         impulse_Ns=jnp.asarray(impulses, dt),
-        direction_deg=direction,
+        direction_deg=jnp.asarray([c[2] for c in cases], dt),
         duration_s=jnp.full(n, cfg.push.duration_s, dt),
         start_s=jnp.full(n, cfg.push.start_s, dt),
         height_offset_m=jnp.full(n, cfg.push.height_offset_m, dt),
     )
     c = cfg.controller
-    bal = p.balancer._replace(mu=jnp.full(n, c.mu, dt))
-    m = motion_opt.default_params(sim.layout, dt)
-    motion = jax.tree.map(
-        lambda x: jnp.broadcast_to(x, (n, *x.shape)),
-        m._replace(ql=m.ql * c.ql, qp=m.qp * c.qp, kp=m.kp * c.kp, ka=m.ka * c.ka),
+    design = rollout.Design(
+        alpha=jnp.asarray([k[0] for k in cases], dt),
+        beta=jnp.asarray([k[1] for k in cases], dt),
+        **{k: jnp.full(n, getattr(c, k), dt) for k in ("kp", "ql", "qp", "ka", "mu")},
     )
-    return p._replace(
-        push=push, balancer=bal, cam=p.cam._replace(alpha=alpha, beta=beta), motion=motion
-    )
+    return jax.vmap(lambda pi, di: rollout.apply_design(sim, pi, di))(p._replace(push=push), design)
 
 
 # Relative slack when comparing a bracket width with the resolution (float round-off of the

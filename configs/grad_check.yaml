@@ -1,5 +1,5 @@
-# python sweeps/grad_check.py configs/grad_check.yaml --directions 0,10,20,40,140,160,180,190,200,220,320,340 \
-#     --impulses 16 --out results/tuning/grad_check
+# python sweeps/grad_check.py configs/grad_check.yaml --impulses 16 --out results/tuning/grad_check \
+#     --directions 0,5,10,15,20,25,30,40,140,150,155,160,165,170,175,180,185,190,195,200,205,210,220,320,330,335,340,345,350,355
 # The AD-vs-FD acceptance of docs/tuning.md (float64): forward-mode d margin / d theta vs central
 # differences at h and 2 h on pushes around the sagittal axis (where the y-axis CAM phase 1
 # starts at 16 N s). 1 s rollouts with the push at 0.3 s keep it to ~25 min on a 2-core CPU.
