@@ -23,6 +23,16 @@ from cam_push import dynamics, rollout, wbc
 N_SAMPLES = 40
 
 
+def _recorded_states(toro_model, rec, steps) -> mjx.Data:
+    """The recorded (qpos, qvel) of ``steps`` as a batch of MJX data (positions not computed)."""
+    datas = []
+    for k in steps:
+        d = mujoco.MjData(toro_model)
+        d.qpos[:], d.qvel[:] = rec.qpos[k], rec.qvel[k]
+        datas.append(mjx.put_data(toro_model, d, impl="jax"))
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *datas)
+
+
 @pytest.fixture(scope="module")
 def sampled_problems(toro_model):
     sim = rollout.make_simulator(rollout.RolloutConfig("double", horizon_s=2.0, record=True))
@@ -35,12 +45,7 @@ def sampled_problems(toro_model):
     steps = np.unique(
         np.r_[np.linspace(0, 1999, N_SAMPLES // 2), np.linspace(500, 900, N_SAMPLES // 2)]
     ).astype(int)
-    datas = []
-    for k in steps:
-        d = mujoco.MjData(toro_model)
-        d.qpos[:], d.qvel[:] = rec.qpos[k], rec.qvel[k]
-        datas.append(mjx.put_data(toro_model, d, impl="jax"))
-    batch = jax.tree.map(lambda *xs: jnp.stack(xs), *datas)
+    batch = _recorded_states(toro_model, rec, steps)
     bal = p.balancer
 
     @jax.jit
@@ -106,12 +111,7 @@ def sampled_motion_problems(toro_model):
     active = np.flatnonzero((rec.phase != 0).any(axis=1))
     assert len(active) > 100  # the hip strategy ran
     steps = np.unique(np.r_[active[:: max(1, len(active) // 30)], [0, 200]]).astype(int)
-    datas = []
-    for k in steps:
-        d = mujoco.MjData(toro_model)
-        d.qpos[:], d.qvel[:] = rec.qpos[k], rec.qvel[k]
-        datas.append(mjx.put_data(toro_model, d, impl="jax"))
-    batch = jax.tree.map(lambda *xs: jnp.stack(xs), *datas)
+    batch = _recorded_states(toro_model, rec, steps)
     task = np.array(sim.layout.task)
     w = motion_opt.default_params(sim.layout)
 
