@@ -164,7 +164,7 @@ class MotionOptOutput(NamedTuple):
     xdot_hi: jax.Array  # (k,) upper bounds of eq. (17)
     l_cmd: jax.Array  # (3,) N m s, commanded CAM A_a xdot_opt + A_u xdot_u^ref
     qp_status: jax.Array  # () int32
-    qp_q: jax.Array  # (k,) linear term q of QP (13) (with P from A_a and the weights: the QP)
+    qp_q: jax.Array  # (k,) linear term q of QP (13); with P = A_a^T Q_l A_a + Q_p, the whole QP
 
 
 def init_state(ref: Command, lay: Layout, cfg: MotionOptConfig) -> MotionOptState:
