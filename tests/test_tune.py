@@ -323,21 +323,12 @@ def _synthetic(theta_slope=5.0):
     return istar, margin_batch, margin_grad
 
 
-def _pushes(directions):
-    from cam_push import push
-
-    d = jnp.asarray(directions, jnp.float64)
-    z = jnp.zeros_like(d)
-    return push.PushParams(
-        impulse_Ns=z, direction_deg=d, duration_s=z + 0.1, start_s=z + 0.5, height_offset_m=z
-    )
-
-
 @pytest.mark.parametrize("points", [1, 3])
 def test_bisect_istar_brackets_a_synthetic_boundary(points):
     istar, mb, _ = _synthetic()
     theta = np.full(11, 0.5)
-    pushes = _pushes([0.0, 90.0, 270.0, 6000.0, -3000.0])  # the last two: above / below range
+    # the last two directions put I* above / below the range
+    pushes = _pushes(np.zeros(5), [0.0, 90.0, 270.0, 6000.0, -3000.0])
     br = tune.bisect_istar(mb, theta, pushes, 0.0, 64.0, rounds=6, points=points)
     np.testing.assert_array_equal(br.status, [0, 0, 0, 2, 1])
     truth = istar(theta, pushes)
@@ -352,7 +343,7 @@ def test_bisect_istar_brackets_a_synthetic_boundary(points):
 def test_boundary_gradient_is_the_implicit_function_derivative():
     _, mb, mg = _synthetic(theta_slope=5.0)
     theta = np.full(11, 0.5)
-    pushes = _pushes([0.0, 180.0, -3000.0])
+    pushes = _pushes(np.zeros(3), [0.0, 180.0, -3000.0])
     bg = tune.boundary_gradient(mb, mg, theta, pushes, 0.0, 64.0, rounds=10, points=1)
     np.testing.assert_array_equal(bg.status, [0, 0, 1])
     # dI*/dtheta = -(dm/dtheta) / (dm/dI) = -5 / -1; nothing below range
