@@ -532,7 +532,7 @@ def run(which: str, out: Path, log: Callable[[str], None] = lambda s: None) -> d
     if which == "fig3":
         variants = fig3_variants()
         log(f"fig3: {len(variants)} variants in one batch, {exp.horizon_s:g} s each ...")
-        res = rollout.to_numpy(jax.jit(jax.vmap(sim.rollout))(fig3_params(sim, variants)))
+        res = rollout.to_numpy(rollout.batched(sim)(fig3_params(sim, variants)))
         wall = time.perf_counter() - t0
         recs, runs = {}, []
         for b, v in enumerate(variants):

@@ -548,12 +548,48 @@ def _update_summary(sim, s: RolloutSummary, cam, tau_hip, cop, fz, qpos) -> Roll
     )
 
 
+# Rows per block of ``vmap_blocks`` on the CPU backend. jaxlib 0.10.2's batched LAPACK kernels
+# (potrf, syevd, trsm: the QPs' factorizations) split a large batch over XLA:CPU's intra-op
+# pool and wait for it; when two such kernels run at once on a 2-core machine both pool workers
+# wait and nothing runs (measured: ``batched`` at 256 CAM rollouts hung with both workers in
+# ``jax::ParallelBatchMap``, gdb). Blocks of 16 rows have never hung here (the test suite and
+# 1 320 finite-difference rollouts in blocks of 16).
+CPU_BLOCK = 16
+
+
+def vmap_blocks(fn, block: int | None = None):
+    """``jax.vmap(fn)`` over axis 0 of every argument, run as ``lax.map`` over blocks of
+    ``block`` rows when the batch is larger (padded with the last row; results trimmed).
+
+    ``block=None``: ``CPU_BLOCK`` on the CPU backend, unblocked elsewhere (decided at trace
+    time). Same results as ``jax.vmap(fn)`` row by row; one compiled program for any batch.
+    """
+    v = jax.vmap(fn)
+
+    def run(*args):
+        b = jax.tree.leaves(args)[0].shape[0]
+        size = block if block is not None else (CPU_BLOCK if jax.default_backend() == "cpu" else 0)
+        if size <= 0 or b <= size:
+            return v(*args)
+        nb = -(-b // size)
+
+        def split(x):
+            x = jnp.concatenate([x, jnp.repeat(x[-1:], nb * size - b, axis=0)])
+            return x.reshape(nb, size, *x.shape[1:])
+
+        out = jax.lax.map(lambda a: v(*a), jax.tree.map(split, args))
+        return jax.tree.map(lambda y: y.reshape(nb * size, *y.shape[2:])[:b], out)
+
+    return run
+
+
 def batched(sim: Simulator):
-    """A jitted ``vmap`` of ``sim.rollout`` over a leading batch axis of ``params``.
+    """A jitted ``vmap`` of ``sim.rollout`` over a leading batch axis of ``params`` (in blocks
+    on the CPU: ``vmap_blocks``).
 
     Build it once and reuse it: each new batch shape compiles once.
     """
-    return jax.jit(jax.vmap(sim.rollout))
+    return jax.jit(vmap_blocks(sim.rollout))
 
 
 def to_numpy(tree):

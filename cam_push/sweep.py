@@ -524,7 +524,7 @@ class ChunkRunner:
                 res = sim.rollout(rollout.apply_design(sim, p, theta))
                 return res.metrics, res.summary
 
-            fn = jax.vmap(one)
+            fn = rollout.vmap_blocks(one)  # blocks of rows on the CPU (see CPU_BLOCK)
             sharding = None
             if len(self.devices) > 1:
                 from jax.sharding import Mesh, NamedSharding, PartitionSpec

@@ -203,7 +203,7 @@ def make_margin_batch(sim: rollout.Simulator, base: rollout.RolloutParams, chunk
 
     @jax.jit
     def run(theta, pushes):
-        m = jax.vmap(f)(theta, pushes)
+        m = rollout.vmap_blocks(f)(theta, pushes)  # blocks of rows on the CPU
         return m.margin, m.recovered
 
     def call(theta, pushes):

@@ -81,10 +81,7 @@ def main(argv=None) -> int:
     g = jax.tree.map(np.asarray, tune.make_margin_grad(sim, base, names)(theta, pushes))
     t_ad = time.perf_counter() - t0
     print(f"forward mode: {b} pushes x {len(names)} tangents in {t_ad:.1f} s", flush=True)
-    # On the CPU, calls of at most 16 rollouts: jaxlib 0.10.2's batched LAPACK kernels can
-    # deadlock XLA:CPU's intra-op pool when two run at once on large batches (seen here with
-    # 264 rollouts per call; see tune.make_margin_grad).
-    mb = tune.make_margin_batch(sim, base, chunk=16 if jax.default_backend() == "cpu" else 0)
+    mb = tune.make_margin_batch(sim, base)  # in blocks on the CPU (rollout.CPU_BLOCK)
     t0 = time.perf_counter()
     step = cfg.grad.fd_rel_step
     fd1 = tune.fd_gradient(mb, theta, pushes, names, step)

@@ -112,3 +112,25 @@ def test_plant_variation_changes_the_physics_not_the_controller():
     p0 = rollout.default_params(sim0)._replace(push=push)
     m0 = rollout.to_numpy(jax.jit(sim0.rollout)(p0)).metrics.margin
     np.testing.assert_allclose(res.metrics.margin[nominal], m0, rtol=1e-9)
+
+
+def test_vmap_blocks_matches_vmap():
+    """Blocks of rows (the CPU's guard against the LAPACK-pool deadlock) change nothing."""
+
+    def fn(x, t):
+        return {"a": jnp.sin(x) * t[0], "b": x.sum() + t[1]}
+
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.standard_normal((7, 3)))
+    t = (jnp.asarray(rng.standard_normal(7)), jnp.asarray(rng.standard_normal(7)))
+    ref = jax.vmap(fn)(x, t)
+    for block in (None, 1, 3, 7, 16):
+        out = jax.jit(rollout.vmap_blocks(fn, block))(x, t)
+        np.testing.assert_array_equal(out["a"], ref["a"])
+        np.testing.assert_array_equal(out["b"], ref["b"])
+    # on the CPU backend the default runs blocks of CPU_BLOCK rows one after another
+    big = jnp.zeros((3 * rollout.CPU_BLOCK + 1, 3))
+    tb = (jnp.zeros(len(big)), jnp.zeros(len(big)))
+    blocked = str(jax.make_jaxpr(rollout.vmap_blocks(fn))(big, tb))
+    assert ("scan" in blocked) == (jax.default_backend() == "cpu")
+    assert "scan" not in str(jax.make_jaxpr(rollout.vmap_blocks(fn))(x, t))
