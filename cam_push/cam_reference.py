@@ -56,6 +56,20 @@ ticks that start before ``t2 + T`` (``ceil(T / dt)``, up to rounding of the accu
 the last of which gives exactly ``l_ref = ldot_ref = 0``. T is clamped to ``>= dt`` (degenerate
 ``l2 = 0`` or ``ldot_max = 0``, e.g. ``beta = 0``): phase 2 then lasts one tick.
 
+Storage bound (not in the paper). The paper's phase 1 lasts as long as the ankle torque stays
+past the threshold, however much CAM that asks for; but the trunk and arms can hold only so
+much within their velocity and position limits, and once the motion optimization cannot follow,
+the commanded CAM falls back at a rate the support cannot carry (docs/cam.md measures this for
+pushes from behind). With
+``CamRefParams.l_max`` set, phase 1 also ends on the tick its ``|l_ref|`` reaches ``l_max``
+(clipped there; the tick's ``ldot_ref`` is the rate actually realized, which phase 2 continues
+C1 from), and phase 2 starts on the next tick even though the ankle torque may still be past
+the threshold. The axis is then disarmed: no phase 1 starts again until ``tau_ankle`` has been
+back inside the band once. The bound applies to phase 1: phase 2's cubic, starting with the
+outward rate ``ldot2``, peaks at ``phase2_overshoot_factor(r) l_max`` (``r = ldot2 T / l2 <= 1.5 /
+beta`` here, e.g. factor 1.38 for r = 3.75). ``l_max = None`` (the default) or ``inf`` is the
+paper's generator exactly.
+
 Everything is pure ``jnp`` and branch-free (``jnp.where`` per axis): ``step`` can be ``jit``-ed,
 ``vmap``-ed over parameters and states, scanned, and differentiated in forward mode w.r.t.
 ``alpha``, ``beta`` and the torques. The derivative is that of the active phase's formula; it
@@ -79,6 +93,7 @@ __all__ = [
     "CamRefParams",
     "CamRefState",
     "init_state",
+    "phase2_overshoot_factor",
     "phase2_peak_rate_factor",
     "rollout",
     "step",
@@ -97,18 +112,23 @@ class CamRefParams(NamedTuple):
             strategy starts when ``tau_ankle`` passes ``alpha tau_max`` or ``alpha tau_min``.
         beta: (3,) reduction-speed factor of eq. (27), in (0, 1] (paper: 0.3-0.5); larger beta,
             shorter phase 2.
+        l_max: (3,) N m s, > 0, or None (the default: the paper's generator, no bound). Not in
+            the paper: the |l_ref| at which phase 1 ends (see "Storage bound" in the module
+            docstring). ``inf`` entries leave their axis unbounded.
     """
 
     alpha: jax.Array
     beta: jax.Array
+    l_max: jax.Array | None = None
 
     @classmethod
-    def make(cls, alpha=0.9, beta=0.4, dtype=None) -> CamRefParams:
+    def make(cls, alpha=0.9, beta=0.4, l_max=None, dtype=None) -> CamRefParams:
         """From numbers or (3,) arrays; scalars apply to all axes (paper, Sec. IV: 0.9, 0.4)."""
         dtype = jnp.result_type(float) if dtype is None else dtype
         return cls(
             alpha=jnp.broadcast_to(jnp.asarray(alpha, dtype), (3,)),
             beta=jnp.broadcast_to(jnp.asarray(beta, dtype), (3,)),
+            l_max=None if l_max is None else jnp.broadcast_to(jnp.asarray(l_max, dtype), (3,)),
         )
 
 
@@ -126,6 +146,9 @@ class CamRefState(NamedTuple):
         ldot2: N m, last phase-1 ldot_ref (initial slope of the cubic, C1).
         ldot_peak: N m, running max |ldot_ref| of the current (or last) phase 1 (eq. 27 before
             the factor beta); reset when a new phase 1 starts.
+        armed: bool, whether an excursion past the threshold may start phase 1. False from the
+            tick a storage bound (``CamRefParams.l_max``) ended phase 1 until ``tau_ankle`` is
+            back inside the band; always True without a bound.
     """
 
     phase: jax.Array
@@ -136,6 +159,7 @@ class CamRefState(NamedTuple):
     l2: jax.Array
     ldot2: jax.Array
     ldot_peak: jax.Array
+    armed: jax.Array
 
 
 class CamRefOutput(NamedTuple):
@@ -165,6 +189,7 @@ def init_state(dtype=None) -> CamRefState:
         l2=z,
         ldot2=z,
         ldot_peak=z,
+        armed=jnp.ones(3, bool),
     )
 
 
@@ -207,6 +232,16 @@ def phase2_peak_rate_factor(r):
     ``r >= -3/2``; 1 for ``r = 0``.
     """
     return 2.0 * (r + 3.0) ** 2 / (9.0 * (r + 2.0))
+
+
+def phase2_overshoot_factor(r):
+    """Peak |l_ref| of the phase-2 cubic over |l2|: ``(1 - s)^2 (1 + (2 + r) s)`` at
+    ``s = r / (3 (2 + r))`` for ``r > 0`` (the last phase-1 rate still drives ``l_ref`` outward),
+    1 for ``r <= 0``; ``r = ldot2 T / l2`` as in ``phase2_peak_rate_factor``.
+    """
+    r = jnp.maximum(jnp.asarray(r), 0.0)
+    s = r / (3.0 * (2.0 + r))
+    return (1.0 - s) ** 2 * (1.0 + (2.0 + r) * s)
 
 
 def _phase2_duration(l2, ldot_peak, beta, dt):
@@ -276,14 +311,28 @@ def step(
     # Phase 1 (eqs. 23, 24): excursion past the threshold on either side.
     thr_max, thr_min = alpha * tau_max, alpha * tau_min
     above, below = tau_ankle > thr_max, tau_ankle < thr_min
-    push = above | below
+    outside = above | below
+    bounded = params.l_max is not None  # static: the paper's generator has no storage bound
+    push = outside & state.armed if bounded else outside
     thres = jnp.where(above, thr_max, thr_min)
     ldot1 = thres - tau_ankle
     if smoothing > 0:
         d_hi, d_lo = tau_ankle - thr_max, thr_min - tau_ankle
         ldot1 = _soft_hinge(d_lo, smoothing) - _soft_hinge(d_hi, smoothing)
         weight = jax.nn.sigmoid(jnp.maximum(d_hi, d_lo) / smoothing)
+        if bounded:
+            weight = jnp.where(state.armed, weight, 0.0)  # disarmed: no phase-1 contribution
     l1 = state.l_ref + dt * ldot1  # explicit Euler from the current l_ref (also on a restart)
+    armed = state.armed
+    if bounded:
+        # Storage bound: phase 1 stops building CAM at |l_ref| = l_max, and this is its last
+        # tick; the rate reported is the one realized (the C1 slope phase 2 starts from).
+        hit = push & (jnp.abs(l1) >= params.l_max)
+        l1 = jnp.clip(l1, -params.l_max, params.l_max)
+        ldot1 = jnp.where(hit, (l1 - state.l_ref) / dt, ldot1)  # dt > 0
+        # Disarmed until the ankle torque is back inside the band, so that the excursion that
+        # hit the bound does not restart phase 1 on the next tick.
+        armed = jnp.where(hit, False, jnp.where(outside, state.armed, True))
     peak1 = jnp.where(
         prev == GENERATION, jnp.maximum(state.ldot_peak, jnp.abs(ldot1)), jnp.abs(ldot1)
     )
@@ -335,6 +384,7 @@ def step(
         l2=l2,
         ldot2=ldot2,
         ldot_peak=jnp.where(push, peak1, state.ldot_peak),
+        armed=armed,
     )
     return new, CamRefOutput(l_ref=l_ref, ldot_ref=ldot_ref, phase=phase)
 

@@ -334,6 +334,10 @@ def parse_section(cls: type, value: Any, path: str = "") -> Any:
 
 # Scalings of the motion optimization's diagonal gain and weight matrices (1 = hand-tuned default).
 GAIN_SCALE = Number(lo=0.0, hi=100.0, lo_open=True)
+# The CAM storage bound of the reference generator (cam_reference, "Storage bound"; not in the
+# paper), per axis; 0 = no bound, the paper's generator.
+STORAGE_BOUND = PerAxis(Number(lo=0.0, hi=100.0))
+STORAGE_BOUND_DOC = "N m s, bound on |l_ref| per axis (not in the paper); 0: none"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -356,6 +360,7 @@ class ControllerConfig:
     alpha: eq. (23), tau_thres = alpha tau_min/max (hip strategy activation threshold).
     beta: eq. (27), ldot_max = beta max |ldot_ref| (speed of the CAM reduction phase).
     mu: Coulomb friction coefficient of the wrench distribution QP (Sec. II-B, after eq. (8)).
+    l_max: the CAM storage bound of the reference generator (not in the paper; docs/cam.md).
     """
 
     cam_enabled: bool = option(False, Boolean(), "CAM-based hip strategy on/off")
@@ -370,6 +375,7 @@ class ControllerConfig:
     ql: float = option(1.0, GAIN_SCALE, "scaling of Q_l (eq. 13)")
     qp: float = option(1.0, GAIN_SCALE, "scaling of Q_p (eq. 13)")
     ka: float = option(1.0, GAIN_SCALE, "scaling of K_a (eq. 17)")
+    l_max: tuple[float, float, float] = option((0.0, 0.0, 0.0), STORAGE_BOUND, STORAGE_BOUND_DOC)
 
 
 @dataclasses.dataclass(frozen=True)

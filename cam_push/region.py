@@ -151,6 +151,11 @@ class RegionController:
     ql: float = option(1.0, cfgmod.GAIN_SCALE, "scaling of Q_l (eq. 13)")
     qp: float = option(1.0, cfgmod.GAIN_SCALE, "scaling of Q_p (eq. 13)")
     ka: float = option(1.0, cfgmod.GAIN_SCALE, "scaling of K_a (eq. 17)")
+    l_max: tuple[tuple[float, float, float], ...] = option(
+        ((0.0, 0.0, 0.0),),
+        OneOrList(cfgmod.STORAGE_BOUND),
+        cfgmod.STORAGE_BOUND_DOC + "; grid axis (CAM on only)",
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -204,7 +209,10 @@ def _params_batch(sim: rollout.Simulator, cfg: RegionConfig, cases, impulses):
         beta=jnp.asarray([k[1] for k in cases], dt),
         **{k: jnp.full(n, getattr(c, k), dt) for k in ("kp", "ql", "qp", "ka", "mu")},
     )
-    return jax.vmap(lambda pi, di: rollout.apply_design(sim, pi, di))(p._replace(push=push), design)
+    if len(c.l_max) != 1:
+        raise ValueError("_params_batch needs one l_max (run_region loops over its grid axis)")
+    p = rollout.with_storage_bound(p._replace(push=push), c.l_max[0])
+    return jax.vmap(lambda pi, di: rollout.apply_design(sim, pi, di))(p, design)
 
 
 # Relative slack when comparing a bracket width with the resolution (float round-off of the
@@ -435,8 +443,14 @@ def run_region(cfg: RegionConfig, log=print) -> pd.DataFrame:
     cases = list(itertools.product(c.alpha, c.beta, cfg.push.direction_deg))
     rows = []
     for support, cam in itertools.product(cfg.support, c.cam_enabled):
-        res = search_cases(cfg, support, cam, cases, log)
-        rows += case_rows(support, cam, cases, res, cfg.resolution_Ns)
+        # The storage bound acts on the hip strategy only: CAM off is searched once, unbounded.
+        for lm in c.l_max if cam else ((0.0, 0.0, 0.0),):
+            one = dataclasses.replace(cfg, controller=dataclasses.replace(c, l_max=(lm,)))
+            res = search_cases(one, support, cam, cases, log)
+            new = case_rows(support, cam, cases, res, cfg.resolution_Ns)
+            for row in new:  # 0: no bound (the paper's generator)
+                row.update({f"l_max_{a}": float(v) for a, v in zip("xyz", lm, strict=True)})
+            rows += new
     df = pd.DataFrame(rows)
     for k in ("kp", "ql", "qp", "ka", "mu"):  # the design's scalars, same on every row
         df[k] = float(getattr(c, k))
@@ -453,6 +467,8 @@ def plot_region(df: pd.DataFrame, path: str, title: str) -> None:
     fig = plt.figure(figsize=(6.5, 6.5))
     ax = fig.add_subplot(projection="polar")
     keys = ["support", "cam_enabled", "alpha_y", "beta_y"]
+    if "l_max_y" in df and df.l_max_y.nunique() > 1:
+        keys.append("l_max_y")
     for key, g in df.groupby(keys):
         g = g.sort_values("direction_deg")
         th = np.deg2rad(g.direction_deg.to_numpy())
@@ -460,6 +476,8 @@ def plot_region(df: pd.DataFrame, path: str, title: str) -> None:
         if len(th) > 2 and np.isclose((th[-1] - th[0]) % (2 * np.pi), 2 * np.pi - (th[1] - th[0])):
             th, r = np.r_[th, th[0]], np.r_[r, r[0]]  # close a full circle
         label = f"{key[0]}, CAM {'on' if key[1] else 'off'}, a_y {key[2]:g}, b_y {key[3]:g}"
+        if len(key) > 4 and key[1]:
+            label += f", l_max,y {key[4]:g}" if key[4] > 0 else ", no l_max"
         ax.plot(th, r, marker="o", ms=3, label=label)
     ax.set_theta_zero_location("N")  # 0 deg (push from behind, +x) at the top
     ax.set_title(f"{title}\nmax recoverable impulse (N s) vs push direction (deg)", fontsize=10)

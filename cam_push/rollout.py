@@ -46,6 +46,7 @@ __all__ = [
     "default_params",
     "design_of",
     "make_simulator",
+    "with_storage_bound",
 ]
 
 
@@ -144,6 +145,9 @@ class RolloutSummary(NamedTuple):
     cop_margin_min: jax.Array  # () m, min over ticks with contact of the measured CoP's signed
     # distance to the edge of the support rectangle (negative: outside); +inf without contact
     joint_limit_usage_max: jax.Array  # () max_t, joints |q - mid| / half-range (1: at a limit)
+    # The joints the motion optimization moves (motion_opt.layout; eqs. 15, 17 bound them):
+    opt_joint_usage_max: jax.Array  # () max_t, those joints' |q - mid| / half-range (measured q)
+    opt_speed_usage_max: jax.Array  # () max_t, their |qdot| / velocity limit (measured qdot)
 
 
 class Record(NamedTuple):
@@ -317,7 +321,9 @@ def default_params(sim: Simulator, push_params: push.PushParams | None = None) -
     return RolloutParams(
         balancer=wbc.default_balancer_params(sim.idx, dt),
         push=push_params,
-        cam=cam_reference.CamRefParams(alpha=jnp.full(3, 0.9, dt), beta=jnp.full(3, 0.4, dt)),
+        cam=cam_reference.CamRefParams(
+            alpha=jnp.full(3, 0.9, dt), beta=jnp.full(3, 0.4, dt), l_max=jnp.full(3, jnp.inf, dt)
+        ),
         motion=motion_opt.default_params(sim.layout, dt),
         plant=PlantParams(
             mass_scale=jnp.asarray(1.0, dt),
@@ -354,10 +360,23 @@ def apply_design(sim: Simulator, params: RolloutParams, design: Design) -> Rollo
         ka=base.ka * design.ka,
     )
     return params._replace(
-        cam=cam_reference.CamRefParams(alpha=design.alpha, beta=design.beta),
+        cam=params.cam._replace(alpha=design.alpha, beta=design.beta),  # keeps the bound l_max
         motion=motion,
         balancer=params.balancer._replace(mu=design.mu),
     )
+
+
+def with_storage_bound(params: RolloutParams, l_max) -> RolloutParams:
+    """``params`` with the CAM storage bound of the reference generator set (not in the paper;
+    ``cam_reference``'s "Storage bound").
+
+    Args:
+        l_max: (3,) or broadcastable, N m s, bound on |l_ref| per axis x, y, z; entries <= 0
+            mean no bound on that axis (the paper's generator), stored as +inf.
+    """
+    dt = params.cam.alpha.dtype
+    lm = jnp.broadcast_to(jnp.asarray(l_max, dt), params.cam.alpha.shape)
+    return params._replace(cam=params.cam._replace(l_max=jnp.where(lm > 0, lm, jnp.inf)))
 
 
 def design_of(design: Design) -> dict[str, float]:
@@ -458,7 +477,9 @@ def _rollout(sim: Simulator, params: RolloutParams) -> RolloutResult:
         dx = push.apply_push(mp, dx, params.push, sim.push_ids.body, sim.push_ids.site)
         mstate = metrics.update(criteria, carry.metrics, mp, dx, t)
         cop, fz = measured_cop(mp, dx)
-        summary = _update_summary(sim, carry.summary, frame.cam, out.tau_hip, cop, fz, dx.qpos)
+        summary = _update_summary(
+            sim, carry.summary, frame.cam, out.tau_hip, cop, fz, dx.qpos, dx.qvel
+        )
         rec = None
         if cfg.record:
             rec = Record(
@@ -518,6 +539,8 @@ def _rollout(sim: Simulator, params: RolloutParams) -> RolloutResult:
             hip_torque_peak=jnp.zeros((), dtype),
             cop_margin_min=jnp.asarray(jnp.inf, dtype),
             joint_limit_usage_max=jnp.zeros((), dtype),
+            opt_joint_usage_max=jnp.zeros((), dtype),
+            opt_speed_usage_max=jnp.zeros((), dtype),
         ),
     )
     carry, rec = jax.lax.scan(step, carry0, jnp.arange(sim.n_steps))
@@ -528,7 +551,7 @@ def _rollout(sim: Simulator, params: RolloutParams) -> RolloutResult:
     return RolloutResult(metrics=result, summary=carry.summary, record=rec)
 
 
-def _update_summary(sim, s: RolloutSummary, cam, tau_hip, cop, fz, qpos) -> RolloutSummary:
+def _update_summary(sim, s: RolloutSummary, cam, tau_hip, cop, fz, qpos, qvel) -> RolloutSummary:
     """Fold one tick into the running peaks (see ``RolloutSummary``)."""
     lo = sim.support_center + sim.cop_box[0]
     hi = sim.support_center + sim.cop_box[1]
@@ -537,6 +560,14 @@ def _update_summary(sim, s: RolloutSummary, cam, tau_hip, cop, fz, qpos) -> Roll
     edge = jnp.where(fz > 0.1 * sim.total_mass * (-sim.gravity[2]), edge, jnp.inf)
     q = qpos[np.array(sim.joint_qpos)]
     usage = jnp.max(jnp.abs(q - sim.joint_mid) / sim.joint_half)
+    slots = np.array(sim.layout.joint_slots)  # the optimized joints, motion_opt.limits order
+    lim = sim.limits
+    q_opt = qpos[np.array(sim.idx.joint_qpos)[slots]]
+    qd_opt = qvel[np.array(sim.idx.joint_dofs)[slots]]
+    opt_usage = jnp.max(
+        jnp.abs(q_opt - 0.5 * (lim.q_hi + lim.q_lo)) / (0.5 * (lim.q_hi - lim.q_lo))
+    )
+    opt_speed = jnp.max(jnp.abs(qd_opt) / lim.qd_max)
     # Double where: the norm's gradient at tau_hip = 0 would be NaN.
     sq = jnp.sum(tau_hip**2)
     hip = jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
@@ -545,6 +576,8 @@ def _update_summary(sim, s: RolloutSummary, cam, tau_hip, cop, fz, qpos) -> Roll
         hip_torque_peak=jnp.maximum(s.hip_torque_peak, hip),
         cop_margin_min=jnp.minimum(s.cop_margin_min, edge),
         joint_limit_usage_max=jnp.maximum(s.joint_limit_usage_max, usage),
+        opt_joint_usage_max=jnp.maximum(s.opt_joint_usage_max, opt_usage),
+        opt_speed_usage_max=jnp.maximum(s.opt_speed_usage_max, opt_speed),
     )
 
 

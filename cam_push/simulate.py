@@ -70,6 +70,7 @@ def rollout_params(sim: rollout.Simulator, cfg: config_mod.SimConfig) -> rollout
             friction=jnp.asarray(cfg.model.friction, dt),
         )
     )
+    base = rollout.with_storage_bound(base, cfg.controller.l_max)
     return rollout.apply_design(sim, base, design_from_config(cfg.controller, dt))
 
 
@@ -142,6 +143,8 @@ def run(cfg: config_mod.SimConfig) -> tuple[dict, pd.DataFrame, dict[str, float]
         "hip_torque_peak_Nm": float(peaks.hip_torque_peak),
         "cop_margin_min_m": float(peaks.cop_margin_min),
         "joint_limit_usage_max": float(peaks.joint_limit_usage_max),
+        "opt_joint_usage_max": float(peaks.opt_joint_usage_max),
+        "opt_speed_usage_max": float(peaks.opt_speed_usage_max),
     }
     return summary, trajectory_frame(res.record), support_polygon(sim)
 

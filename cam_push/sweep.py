@@ -15,7 +15,8 @@ Config (extends the ``simulate`` schema, ``cam_push.config``)::
     push:                         # start_s, impulse_Ns, direction_deg, duration_s, height_offset_m
       impulse_Ns: {min: 0, max: 60, num: 61}
       direction_deg: [0, 90, 180, 270]
-    controller:                   # cam_enabled, alpha, beta (per axis), kp, ql, qp, ka, mu
+    controller:                   # cam_enabled, alpha, beta, l_max (per axis), kp, ql, qp, ka,
+                                  # mu
       cam_enabled: [false, true]
       alpha: {x: 0.9, y: [0.8, 0.9], z: 0.9}
     model:                        # mass_scale, friction, push_height_offset_m (robustness)
@@ -29,7 +30,8 @@ Every numeric leaf under ``push``, ``controller`` and ``model`` is one of
 * ``{uniform: [lo, hi]}`` or ``{normal: [mean, sd]}``: a random leaf, drawn ``samples`` times.
   Normal draws outside the field's allowed range are redrawn (a truncated normal).
 
-``alpha`` and ``beta`` take these forms for all three axes at once, or a mapping
+``alpha``, ``beta`` and ``l_max`` (the CAM storage bound, N m s, not in the paper; 0 = none,
+docs/cam.md) take these forms for all three axes at once, or a mapping
 ``{x: .., y: .., z: ..}`` of them (one axis each). ``cam_enabled`` and ``support`` are a value
 or a list. The rollouts are the Cartesian product of the grid axes with the ``samples`` draws
 (each draw sets all random leaves at once). Unknown keys, values out of range and wrong types
@@ -57,11 +59,13 @@ lost, nothing duplicated). A different config against an existing DIR is refused
 
 Columns: the parameters (``impulse_Ns``, ``direction_deg``, ``duration_s``, ``start_s``,
 ``height_offset_m``, ``support``, ``cam_enabled``, ``alpha_x`` .. ``beta_z``, ``kp``, ``ql``,
-``qp``, ``ka``, ``mu``, ``mass_scale``, ``friction``, ``push_height_offset_m``); the outcomes
-(``recovered``, ``margin``, ``status`` (recovered | fell | diverged | not_settled),
-``fall_time_s``, ``cam_peak_{x,y,z}_Nms``, ``hip_torque_peak_Nm``, ``cop_margin_min_m``,
-``joint_limit_usage_max``); and ``case`` (row of the expansion), ``chunk``, ``seed``. A rollout
-that diverged or produced NaN has status ``diverged`` and is never ``recovered``.
+``qp``, ``ka``, ``mu``, ``l_max_x`` .. ``l_max_z``, ``mass_scale``, ``friction``,
+``push_height_offset_m``); the outcomes (``recovered``, ``margin``, ``status`` (recovered |
+fell | diverged | not_settled), ``fall_time_s``, ``cam_peak_{x,y,z}_Nms``,
+``hip_torque_peak_Nm``, ``cop_margin_min_m``, ``joint_limit_usage_max``,
+``opt_joint_usage_max``, ``opt_speed_usage_max``); and ``case`` (row of the expansion),
+``chunk``, ``seed``. A rollout that diverged or produced NaN has status ``diverged`` and is
+never ``recovered``.
 """
 
 from __future__ import annotations
@@ -234,6 +238,7 @@ class SweepPush:
     height_offset_m: Fixed | Grid | RandomLeaf = _leaf(0.0, Number(lo=-0.3, hi=0.3), "m")
 
 
+_PER_AXIS = ("alpha", "beta", "l_max")  # the controller's per-axis (x, y, z) leaves
 _ALPHA = Number(lo=0.0, hi=1.0)
 _BETA = Number(lo=0.0, hi=1.0, lo_open=True)
 
@@ -248,10 +253,13 @@ class SweepController:
     qp: Fixed | Grid | RandomLeaf = _leaf(1.0, GAIN_SCALE, "scaling of Q_p (eq. 13)")
     ka: Fixed | Grid | RandomLeaf = _leaf(1.0, GAIN_SCALE, "scaling of K_a (eq. 17)")
     mu: Fixed | Grid | RandomLeaf = _leaf(0.5, Number(lo=0.0, hi=2.0, lo_open=True), "friction")
+    l_max: dict = option(
+        (0.0, 0.0, 0.0), AxisLeaf(cfgmod.STORAGE_BOUND.inner), cfgmod.STORAGE_BOUND_DOC
+    )
 
     def __post_init__(self):
         # Defaults of the per-axis fields are plain tuples; normalise them to the parsed form.
-        for name in ("alpha", "beta"):
+        for name in _PER_AXIS:
             v = getattr(self, name)
             if isinstance(v, tuple):
                 object.__setattr__(self, name, {a: Fixed(x) for a, x in zip(AXES, v, strict=True)})
@@ -330,6 +338,7 @@ _COLUMN_LEAVES = (
     ("qp", "controller.qp"),
     ("ka", "controller.ka"),
     ("mu", "controller.mu"),
+    *((f"l_max_{a}", f"controller.l_max.{a}") for a in AXES),
     ("mass_scale", "model.mass_scale"),
     ("friction", "model.friction"),
     ("push_height_offset_m", "model.push_height_offset_m"),
@@ -399,7 +408,7 @@ def expand(cfg: SweepConfig) -> pd.DataFrame:
         else:
             cols[k] = np.tile(draws[k], len(grid))
     # A joint per-axis leaf sets all three components.
-    for sec in ("alpha", "beta"):
+    for sec in _PER_AXIS:
         key = f"controller.{sec}"
         if key in cols:
             v = cols.pop(key)
@@ -519,8 +528,8 @@ class ChunkRunner:
             sim = rollout.make_simulator(rcfg, dtype=jnp.float64 if x64 else jnp.float32)
             base = rollout.default_params(sim)
 
-            def one(theta, push_p, plant):
-                p = base._replace(push=push_p, plant=plant)
+            def one(theta, push_p, plant, l_max):
+                p = rollout.with_storage_bound(base._replace(push=push_p, plant=plant), l_max)
                 res = sim.rollout(rollout.apply_design(sim, p, theta))
                 return res.metrics, res.summary
 
@@ -573,7 +582,8 @@ class ChunkRunner:
             height_offset_m=col("height_offset_m") + col("push_height_offset_m"),
         )
         plant = rollout.PlantParams(mass_scale=col("mass_scale"), friction=col("friction"))
-        args = (theta, push_p, plant)
+        l_max = jnp.stack([col(f"l_max_{a}") for a in AXES], axis=-1)  # 0: no bound
+        args = (theta, push_p, plant, l_max)
         if sharding is not None:
             args = jax.device_put(args, sharding)
         m, s = jax.tree.map(np.asarray, fn(*args))
@@ -604,6 +614,8 @@ def outcome_frame(m, s, n: int, cases: np.ndarray, chunk: int) -> pd.DataFrame:
     out["hip_torque_peak_Nm"] = s.hip_torque_peak[:n].astype(np.float64)
     out["cop_margin_min_m"] = s.cop_margin_min[:n].astype(np.float64)
     out["joint_limit_usage_max"] = s.joint_limit_usage_max[:n].astype(np.float64)
+    out["opt_joint_usage_max"] = s.opt_joint_usage_max[:n].astype(np.float64)
+    out["opt_speed_usage_max"] = s.opt_speed_usage_max[:n].astype(np.float64)
     out["chunk"] = np.full(n, chunk, np.int64)
     return pd.DataFrame(out)
 

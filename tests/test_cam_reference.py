@@ -433,3 +433,90 @@ def test_smoothing_makes_l_ref_continuous_in_alpha_at_the_crossing():
     d_fd = (l_end(a0 + h) - l_end(a0 - h)) / (2 * h)
     assert np.isfinite(float(d_ad)) and abs(float(d_ad)) > 0
     assert float(d_ad) == pytest.approx(float(d_fd), rel=1e-4)
+
+
+# --------------------------------------------------------------------------------------------
+# Storage bound (``CamRefParams.l_max``; not in the paper, docs/cam.md)
+
+
+def _long_push_y():
+    """On y: 1.2 tau_min for 0.5 s (excess 0.4 |tau_min| = 43.68 N m past alpha = 0.8), then a
+    0.1 s repeat at 0.9 s."""
+    tau = np.zeros((N, 3))
+    tau[(T_GRID >= 0.1) & (T_GRID < 0.6), 1] = 1.2 * TAU_MIN[1]
+    tau[(T_GRID >= 0.9) & (T_GRID < 1.0), 1] = 1.2 * TAU_MIN[1]
+    return tau
+
+
+def test_storage_bound_inf_is_the_paper_generator():
+    tau = _bump(0.2, 0.3, 1.25 * TAU_MAX[0], 0)
+    tau = _bump(0.35, 0.25, 1.3 * TAU_MIN[1], 1, tau)
+    _, ref = _run_np(_params(0.8, 0.4), tau)
+    _, out = _run_np(cr.CamRefParams.make(0.8, 0.4, l_max=np.inf), tau)
+    for name in ("l_ref", "ldot_ref", "phase"):
+        np.testing.assert_array_equal(getattr(out, name), getattr(ref, name))
+
+
+def test_storage_bound_ends_phase1_and_waits_for_the_band():
+    alpha, beta, lm = 0.8, 0.4, 2.0
+    tau = _long_push_y()
+    rate = alpha * TAU_MIN[1] - tau[200, 1]  # eq. (24): 43.68 N m, l_ref rising
+    _, paper = _run_np(_params(alpha, beta), tau)
+    # The paper's phase 1 lasts the whole push, and its long phase 2 the second push interrupts.
+    assert _segments(paper.phase[:, 1])[:4] == [
+        (0, 0, 100),
+        (1, 100, 600),
+        (2, 600, 900),
+        (1, 900, 1000),
+    ]
+
+    st, out = _run_np(cr.CamRefParams.make(alpha, beta, l_max=(np.inf, lm, np.inf)), tau)
+    l, ldot = out.l_ref[:, 1], out.ldot_ref[:, 1]
+    segs = _segments(out.phase[:, 1])
+    assert [s[0] for s in segs] == [0, 1, 2, 3, 1, 2, 3]
+    _, p1a, p2a, p3a, p1b, p2b, _ = segs
+    # Phase 1 builds CAM at the rate of eq. (24) until |l_ref| reaches l_max, then ends.
+    n1 = int(np.ceil(lm / (rate * DT) - 1e-9))
+    assert p1a == (1, 100, 100 + n1)
+    np.testing.assert_allclose(ldot[p1a[1] : p1a[2] - 1], rate, rtol=1e-12)
+    assert l[p1a[2] - 1] == lm and np.max(np.abs(l[: p1a[2]])) == lm
+    assert 0 < ldot[p1a[2] - 1] <= rate  # the rate realized on the last tick: the C1 slope
+    # Phase 2 is eqs. (25)-(27) from there, although the ankle torque is still past the
+    # threshold; no phase 1 restarts until the torque has been back inside the band.
+    T, l2, ldot2, *_ = _check_phase2(out, 1, p1a, p2a, beta)
+    # ... whose C1 continuation overshoots the bound by the documented factor
+    g = float(cr.phase2_overshoot_factor(ldot2 * T / l2))
+    assert 1.1 < g < 1.4
+    assert lm * g * (1 - 1e-4) <= np.max(l[p2a[1] : p2a[2]]) <= lm * g * (1 + 1e-12)
+    assert p2a[2] < 600 and p3a[2] == 900
+    assert np.all(l[p3a[1] : p3a[2]] == 0.0)
+    # A new excursion (0.9 s) starts phase 1 again and meets the bound again.
+    assert p1b[1] == 900 and l[p1b[2] - 1] == lm
+    _check_phase2(out, 1, p1b, p2b, beta)
+    assert bool(np.all(np.asarray(st.armed)))  # re-armed once the torque came back
+    # The other axes: no torque, nothing happens.
+    assert np.all(out.phase[:, [0, 2]] == 0) and np.all(out.l_ref[:, [0, 2]] == 0.0)
+
+
+def test_storage_bound_under_vmap_and_jvp():
+    tau = jnp.asarray(_long_push_y())
+    lms = jnp.array([[np.inf, 1.0, np.inf], [np.inf, 3.0, np.inf]])
+    batch = cr.CamRefParams(alpha=jnp.full((2, 3), 0.8), beta=jnp.full((2, 3), 0.4), l_max=lms)
+    _, out = _run_batch(batch, tau, TAU_MIN, TAU_MAX, DT)
+    for b in range(2):
+        _, one = _run_np(cr.CamRefParams.make(0.8, 0.4, l_max=lms[b]), tau)
+        np.testing.assert_array_equal(np.asarray(out.l_ref[b]), one.l_ref)
+        np.testing.assert_array_equal(np.asarray(out.phase[b]), one.phase)
+    assert (
+        np.abs(np.asarray(out.l_ref[0, :, 1])).max() < np.abs(np.asarray(out.l_ref[1, :, 1])).max()
+    )
+
+    def peak_time_integral(lm):
+        p = cr.CamRefParams.make(0.8, 0.4, l_max=(np.inf, lm, np.inf))
+        return jnp.sum(cr.rollout(p, tau, TAU_MIN, TAU_MAX, DT)[1].l_ref[:, 1]) * DT
+
+    _, d_ad = jax.jvp(peak_time_integral, (2.0,), (1.0,))
+    h = 1e-6
+    d_fd = (peak_time_integral(2.0 + h) - peak_time_integral(2.0 - h)) / (2 * h)
+    assert np.isfinite(float(d_ad)) and float(d_ad) > 0
+    assert float(d_ad) == pytest.approx(float(d_fd), rel=1e-3)

@@ -95,6 +95,10 @@ def test_per_axis_gains():
             "controller.beta.z: must be a number in (0, 1], got 0.0",
         ),
         ({"controller": {"mu": 2.5}}, "controller.mu: must be a number in (0, 2], got 2.5"),
+        (
+            {"controller": {"l_max": {"y": -1}}},
+            "controller.l_max.y: must be a number in [0, 100], got -1",
+        ),
         ({"push": {"duration_s": 0}}, "push.duration_s: must be a number > 0, got 0"),
         ({"push": {"start_s": -0.1}}, "push.start_s: must be a number >= 0, got -0.1"),
         (
@@ -168,7 +172,8 @@ def test_yaml_exponent_hint():
         ),
         (
             {"controller": {"gain": 1}},
-            "controller.gain: unknown key (allowed: cam_enabled, alpha, beta, mu, kp, ql, qp, ka)",
+            "controller.gain: unknown key (allowed: cam_enabled, alpha, beta, mu, kp, ql, qp, ka, "
+            "l_max)",
         ),
         ({"push": [18.0]}, "push: must be a mapping of settings, got a list"),
         ({"controller": 3}, "controller: must be a mapping of settings, got int"),

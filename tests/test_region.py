@@ -221,7 +221,7 @@ def test_gain_scalings_reach_the_motion_optimization(runner_03):
     from cam_push import motion_opt
 
     cfg = region.load_region_config(
-        {"controller": {"kp": 2.0, "ql": 0.5, "qp": 3.0, "ka": 1.5, "mu": 0.7}}
+        {"controller": {"kp": 2.0, "ql": 0.5, "qp": 3.0, "ka": 1.5, "mu": 0.7, "l_max": {"y": 8}}}
     )
     sim = runner_03.sim
     cases = [((0.9, 0.9, 0.9), (0.4, 0.4, 0.4), 0.0), ((0.8, 0.7, 0.6), (0.3, 0.2, 0.1), 90.0)]
@@ -234,6 +234,14 @@ def test_gain_scalings_reach_the_motion_optimization(runner_03):
         np.testing.assert_allclose(p.motion.ka[row], 1.5 * base.ka)
     np.testing.assert_allclose(p.balancer.mu, [0.7, 0.7])
     np.testing.assert_allclose(p.cam.alpha[1], [0.8, 0.7, 0.6])
+    # the storage bound on y only; 0 (no bound) becomes inf, which leaves the paper's generator
+    np.testing.assert_array_equal(p.cam.l_max, [[np.inf, 8.0, np.inf]] * 2)
+    # `cam-push simulate` configs take the same key
+    from cam_push import config as cfgmod
+    from cam_push import simulate
+
+    one = simulate.rollout_params(sim, cfgmod.load_config({"controller": {"l_max": {"x": 5}}}))
+    np.testing.assert_array_equal(one.cam.l_max, [5.0, np.inf, np.inf])
     np.testing.assert_allclose(p.push.impulse_Ns, [10.0, 20.0])
 
 
@@ -287,3 +295,38 @@ def test_tuned_region_config_carries_the_tuned_design(tmp_path):
         == 2
     )
     assert not (tmp_path / "b.yaml").exists()
+
+
+def test_storage_bound_is_a_grid_axis_of_the_hip_strategy(monkeypatch):
+    """``controller.l_max`` may be a list: CAM-on pairs are searched once per bound, CAM off
+    once and unbounded; every row carries its bound (0: none, the paper's generator)."""
+    cfg = region.load_region_config(
+        {
+            "push": {"direction_deg": [0, 180]},
+            "controller": {"cam_enabled": [False, True], "l_max": [0, 8, {"y": 6}]},
+        }
+    )
+    assert cfg.controller.l_max == ((0.0,) * 3, (8.0,) * 3, (0.0, 6.0, 0.0))
+    seen = []
+
+    def fake_search(one, support, cam, cases, log):
+        (lm,) = one.controller.l_max  # one bound per search
+        seen.append((cam, lm))
+        lo = np.full(len(cases), 20.0 + lm[1])
+        ok = np.ones(len(cases), bool)
+        return region.SearchResult(lo, lo + 0.5, ok, ~ok, None, 0, 0, 0.0)
+
+    monkeypatch.setattr(region, "search_cases", fake_search)
+    df = region.run_region(cfg, log=lambda _: None)
+    assert seen == [
+        (False, (0.0,) * 3),
+        (True, (0.0,) * 3),
+        (True, (8.0,) * 3),
+        (True, (0.0, 6.0, 0.0)),
+    ]
+    assert len(df) == 2 * len(seen)
+    on = df[df.cam_enabled]
+    np.testing.assert_array_equal(on.l_max_y, [0, 0, 8, 8, 6, 6])
+    np.testing.assert_array_equal(on.l_max_x, [0, 0, 8, 8, 0, 0])
+    np.testing.assert_array_equal(on.max_impulse_Ns, 20.0 + on.l_max_y)
+    assert (df[~df.cam_enabled].l_max_y == 0).all()

@@ -8,10 +8,11 @@ import math
 from types import SimpleNamespace
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cam_push import cli, reproduce, rollout
+from cam_push import cli, metrics, reproduce, rollout
 
 
 def test_paper_push_parameters():
@@ -150,3 +151,35 @@ def test_short_exp1_goes_through_phases_1_2_3(sim_ds):
     s = reproduce.summarize(reproduce.EXP1, res.metrics, res.record)
     assert s["phase_sequence"]["y"] == seq
     assert s["peak_abs_cam_Nms"]["l_ref"]["y"] > 1.0  # the hip strategy was asked for CAM
+    # The optimized joints' measured peaks (RolloutSummary) against the record, and #5's
+    # acceptance: their position and velocity limits are never exceeded.
+    slots = np.array(sim_ds.layout.joint_slots)
+    lim = jax.tree.map(np.asarray, sim_ds.limits)
+    q = res.record.qpos[:, np.array(sim_ds.idx.joint_qpos)[slots]]
+    qd = res.record.qvel[:, np.array(sim_ds.idx.joint_dofs)[slots]]
+    mid, half = 0.5 * (lim.q_hi + lim.q_lo), 0.5 * (lim.q_hi - lim.q_lo)
+    usage = np.abs(q - mid) / half
+    speed = np.abs(qd) / lim.qd_max
+    # the record holds the state at each step's start; the summary folds the same states
+    assert float(res.summary.opt_joint_usage_max) == pytest.approx(usage.max(), rel=1e-9)
+    assert float(res.summary.opt_speed_usage_max) == pytest.approx(speed.max(), rel=1e-9)
+    assert 0.05 < speed.max() <= 1.0 and usage.max() <= 1.0
+
+
+def test_storage_bound_keeps_up_the_push_from_behind_the_paper_generator_drops(sim_ds):
+    """docs/cam.md: 28 N s (0.1 s) from behind. The paper's phase 1 builds more CAM than the
+    trunk and arms can hold within their limits, the commanded CAM falls back and a sole tilts;
+    with the storage bound ``l_max = 8 N m s`` phase 1 ends there and the robot stays up (no
+    fall in 2.5 s)."""
+    base = rollout.default_params(sim_ds)
+    p = base._replace(
+        push=base.push._replace(impulse_Ns=jnp.asarray(28.0, base.push.start_s.dtype))
+    )
+    run = jax.jit(sim_ds.rollout)
+    paper = rollout.to_numpy(run(p))
+    bounded = rollout.to_numpy(run(rollout.with_storage_bound(p, 8.0)))
+    assert int(paper.metrics.status) == metrics.STATUS_FELL
+    assert int(bounded.metrics.status) in (metrics.STATUS_RECOVERED, metrics.STATUS_NOT_SETTLED)
+    in1 = bounded.record.phase[:, 1] == 1
+    assert np.abs(bounded.record.l_ref[in1, 1]).max() == pytest.approx(8.0, rel=1e-12)
+    assert np.abs(paper.record.l_ref[paper.record.phase[:, 1] == 1, 1]).max() > 10.0

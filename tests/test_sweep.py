@@ -90,6 +90,9 @@ def test_joint_per_axis_leaf_sets_all_axes():
     assert len(df) == 2
     for a in "xyz":
         assert df[f"beta_{a}"].tolist() == [0.2, 0.6]
+        assert df[f"l_max_{a}"].tolist() == [0.0, 0.0]  # default: no storage bound
+    df = sweep.expand(sweep.load_sweep_config({"controller": {"l_max": {"y": [0, 8]}}}))
+    assert df.l_max_y.tolist() == [0.0, 8.0] and (df.l_max_x == 0.0).all()
 
 
 def test_random_leaves_are_seeded_in_range_and_times_the_grid():
@@ -215,6 +218,8 @@ def test_results_table_columns_and_physics(reference):
     assert ((t.margin > 0) == t.recovered).all()
     # A push from behind (0 deg) leans the robot forwards: the CoP moves towards the toes.
     assert (t.cop_margin_min_m < 0.1).all() and t.joint_limit_usage_max.between(0, 2).all()
+    assert (t.opt_joint_usage_max <= t.joint_limit_usage_max).all()
+    assert t.opt_speed_usage_max.between(0, 2).all()
 
 
 def test_resume_after_a_crash_and_identical_results(tmp_path, reference, monkeypatch):
