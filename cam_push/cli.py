@@ -165,7 +165,10 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     from cam_push import tune
 
     cfg, out = _prepare(args, tune.load_tune_config)
-    return int(tune.tune_main(cfg, out, args, log=_log))
+    try:
+        return int(tune.tune_main(cfg, out, args, log=_log))
+    except tune.TuneError as e:
+        raise UsageError(str(e)) from None
 
 
 def _log(msg: str) -> None:
@@ -206,7 +209,12 @@ def build_parser() -> argparse.ArgumentParser:
     pg.set_defaults(func=_cmd_grad)
     pt = sub.add_parser("tune", help="gradient-based tuning of the design parameters")
     pt.add_argument("config", help="YAML config (see configs/tune_paper_ds.yaml)")
-    pt.add_argument("--out", required=True, help="output directory")
+    pt.add_argument(
+        "--out", required=True, help="output directory (resumes a run of the same config)"
+    )
+    pt.add_argument(
+        "--fresh", action="store_true", help="start over in a DIR that holds another run"
+    )
     pt.set_defaults(func=_cmd_tune)
     pb = sub.add_parser("bench", help="benchmarks (" + ", ".join(BENCHMARKS) + ")")
     pb.add_argument("what", help="which benchmark: " + " | ".join(BENCHMARKS))

@@ -80,7 +80,9 @@ __all__ = [
     "GradConfig",
     "GradOptions",
     "MarginGrad",
+    "TuneCheckpoint",
     "TuneConfig",
+    "TuneError",
     "adam_init",
     "adam_step",
     "bisect_istar",
@@ -90,13 +92,16 @@ __all__ = [
     "fd_gradient",
     "from_unconstrained",
     "grad_main",
+    "load_checkpoint",
     "load_grad_config",
     "load_tune_config",
     "make_margin_fn",
     "make_margin_grad",
+    "save_checkpoint",
     "softmin",
     "to_unconstrained",
     "tune",
+    "tune_config_hash",
     "tune_main",
 ]
 
@@ -891,15 +896,104 @@ def _du_dtheta_jac(u) -> np.ndarray:
     return np.asarray(t)
 
 
-def tune(cfg: TuneConfig, log=print, on_iteration=None) -> tuple[pd.DataFrame, np.ndarray]:
+class TuneCheckpoint(NamedTuple):
+    """Everything ``tune`` carries from one iteration to the next, after iteration
+    ``iteration``: resuming from it gives the same history as the uninterrupted run."""
+
+    config_hash: str  # tune_config_hash of the run's config
+    iteration: int  # the last completed iteration
+    u: np.ndarray  # (11,) unconstrained design after that iteration's update
+    adam: AdamState  # moments of the tuned entries (numpy arrays)
+    rng_state: dict  # numpy Generator.bit_generator.state before the next iteration
+    rollouts: float
+    tangents: float
+    seconds: float  # wall time spent so far (the history's `seconds` continues from it)
+    last_istar: np.ndarray | None  # softmin_istar's warm bracket centres
+    history: pd.DataFrame  # rows 0 .. iteration
+
+
+def tune_config_hash(cfg: TuneConfig) -> str:
+    """Hash of what determines a tuning run (everything but the name), and the precision."""
+    import hashlib
+
+    data = cfgmod.to_dict(cfg)
+    data.pop("name")
+    data["precision"] = "float64" if jax.config.jax_enable_x64 else "float32"
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def save_checkpoint(path: Path, ck: TuneCheckpoint) -> None:
+    """``ck`` as one ``.npz``: arrays (the history's columns too) exact, the scalars and the rng
+    state (integers) as JSON."""
+    meta = {
+        "config_hash": ck.config_hash,
+        "iteration": ck.iteration,
+        "rng_state": ck.rng_state,
+        "rollouts": ck.rollouts,
+        "tangents": ck.tangents,
+        "seconds": ck.seconds,
+        "history_columns": list(ck.history.columns),
+    }
+    arrays = {"u": ck.u, "m": ck.adam.m, "v": ck.adam.v, "t": ck.adam.t}
+    for k, c in enumerate(ck.history.columns):
+        col = ck.history[c]
+        # text columns (``method``) as fixed-width unicode: no pickled objects in the file
+        num = pd.api.types.is_numeric_dtype(col) or pd.api.types.is_bool_dtype(col)
+        arrays[f"h{k}"] = col.to_numpy() if num else np.asarray(col.astype(str).tolist(), str)
+    if ck.last_istar is not None:
+        arrays["last_istar"] = ck.last_istar
+
+    def write(p):
+        with open(p, "wb") as f:  # a file object: np.savez would append ".npz" to a name
+            np.savez(f, meta=np.asarray(json.dumps(meta)), **arrays)
+
+    simulate._atomic_write(path, write)
+
+
+def load_checkpoint(path: Path) -> TuneCheckpoint:
+    """The checkpoint ``save_checkpoint`` wrote (raises on a file that is not one)."""
+    with np.load(path, allow_pickle=False) as z:
+        meta = json.loads(str(z["meta"]))
+        arr = {k: np.array(z[k]) for k in z.files if k != "meta"}
+    cols = meta["history_columns"]
+    hist = pd.DataFrame(
+        {
+            c: (a.tolist() if a.dtype.kind == "U" else a)  # text back as Python str
+            for c, a in ((c, arr.pop(f"h{k}")) for k, c in enumerate(cols))
+        }
+    )
+    return TuneCheckpoint(
+        config_hash=meta["config_hash"],
+        iteration=int(meta["iteration"]),
+        u=arr["u"],
+        adam=AdamState(m=arr["m"], v=arr["v"], t=arr["t"]),
+        rng_state=meta["rng_state"],
+        rollouts=float(meta["rollouts"]),
+        tangents=float(meta["tangents"]),
+        seconds=float(meta["seconds"]),
+        last_istar=arr.get("last_istar"),
+        history=hist,
+    )
+
+
+def tune(
+    cfg: TuneConfig,
+    log=print,
+    on_iteration=None,
+    resume: TuneCheckpoint | None = None,
+    tuner: Tuner | None = None,
+) -> tuple[pd.DataFrame, np.ndarray]:
     """Run the configured optimizer; returns (history, one row per iteration; final u (11,)).
 
-    ``on_iteration(history_df, u)`` is called after every iteration (incremental writing).
+    ``on_iteration(history_df, u, checkpoint)`` is called after every iteration (incremental
+    writing; ``checkpoint`` is a ``TuneCheckpoint``). ``resume``: continue after the
+    checkpoint's iteration with its state (same config: the caller checks the hash).
+    ``tuner``: the compiled functions (default ``Tuner(cfg)``).
     Columns: iteration, objective, every theta name, grad_norm (of d objective / d theta over
     the tuned entries; NaN for random search), rollouts, tangents, cost (cumulative rollouts +
     tangent_cost tangents), seconds.
     """
-    tuner = Tuner(cfg)
+    tuner = Tuner(cfg) if tuner is None else tuner
     rng = np.random.default_rng(cfg.seed)
     dt = tuner.dtype
     theta0 = design_to_vector(simulate.design_from_config(cfg.init, dt))
@@ -908,8 +1002,21 @@ def tune(cfg: TuneConfig, log=print, on_iteration=None) -> tuple[pd.DataFrame, n
     state = adam_init(jnp.asarray(u[idx]))
     rows: list[dict] = []
     cost = rollouts = tangents = 0.0
-    t0 = time.perf_counter()
-    for it in range(cfg.iterations):
+    first, spent = 0, 0.0
+    if resume is not None:
+        first, spent = resume.iteration + 1, resume.seconds
+        u = np.array(resume.u, float)
+        state = AdamState(*(jnp.asarray(x) for x in resume.adam))
+        rng.bit_generator.state = resume.rng_state
+        rollouts, tangents = resume.rollouts, resume.tangents
+        tuner.last_istar = None if resume.last_istar is None else np.array(resume.last_istar)
+        rows = resume.history.to_dict("records")
+        cost = rollouts + cfg.tangent_cost * tangents
+    chash = tune_config_hash(cfg)
+    t0 = time.perf_counter() - spent
+    for it in range(first, cfg.iterations):
+        if cfg.budget_rollouts > 0 and cost >= cfg.budget_rollouts:
+            break  # a resumed run whose budget was spent
         pushes = tuner.pushes(rng)
         theta = np.array(from_unconstrained(jnp.asarray(u)))
         theta[np.setdiff1d(np.arange(N_THETA), idx)] = np.asarray(theta0)[
@@ -964,7 +1071,19 @@ def tune(cfg: TuneConfig, log=print, on_iteration=None) -> tuple[pd.DataFrame, n
         )
         hist = pd.DataFrame(rows)
         if on_iteration is not None:
-            on_iteration(hist, u)
+            ck = TuneCheckpoint(
+                config_hash=chash,
+                iteration=it,
+                u=np.array(u),
+                adam=AdamState(*(np.asarray(x) for x in state)),
+                rng_state=rng.bit_generator.state,
+                rollouts=rollouts,
+                tangents=tangents,
+                seconds=row["seconds"],
+                last_istar=None if tuner.last_istar is None else np.array(tuner.last_istar),
+                history=hist,
+            )
+            on_iteration(hist, u, ck)
         if cfg.budget_rollouts > 0 and cost >= cfg.budget_rollouts:
             log(f"budget of {cfg.budget_rollouts:g} rollouts spent")
             break
@@ -1039,23 +1158,52 @@ def plot_convergence(hist: pd.DataFrame, path: str, title: str) -> None:
     plt.close(fig)
 
 
+class TuneError(Exception):
+    """A tuning run that cannot start as asked (e.g. DIR holds a different run's checkpoint)."""
+
+
+CHECKPOINT = "checkpoint.npz"
+
+
 def tune_main(cfg: TuneConfig, out: Path, args, log=print) -> int:
-    """``cam-push tune CONFIG --out DIR``: history.parquet (every iteration), tuned.yaml,
-    convergence.png, meta.json."""
+    """``cam-push tune CONFIG --out DIR [--fresh]``: history.parquet, tuned.yaml and
+    checkpoint.npz after every iteration, then convergence.png, meta.json.
+
+    A DIR with the checkpoint of the same config (and precision) resumes after its last
+    iteration (the same history as an uninterrupted run); one of a different config is refused
+    (``TuneError``) unless ``--fresh``, which starts over.
+    """
+    resume = None
+    ck_path = out / CHECKPOINT
+    if getattr(args, "fresh", False):
+        ck_path.unlink(missing_ok=True)  # start over: the old run's state must not come back
+    elif ck_path.exists():
+        try:
+            resume = load_checkpoint(ck_path)
+        except (OSError, ValueError, KeyError) as e:
+            msg = f"--out: {ck_path} is not a readable checkpoint ({e}); use --fresh"
+            raise TuneError(msg) from None
+        if resume.config_hash != tune_config_hash(cfg):
+            raise TuneError(
+                f"--out: {out} holds a tuning run of a different config or precision "
+                "(use another DIR, or --fresh to start over)"
+            )
     out.mkdir(parents=True, exist_ok=True)
     w = simulate._atomic_write
     start = time.strftime("%Y-%m-%dT%H:%M:%S")
 
-    def write(hist, u):
+    def write(hist, u, ck):
         w(out / "history.parquet", lambda p: hist.to_parquet(p, index=False))
         th = final_theta(cfg, u)
         w(out / "tuned.yaml", lambda p: Path(p).write_text(tuned_yaml(cfg, th)))
+        save_checkpoint(ck_path, ck)  # last: a crash before it repeats this iteration
 
     log(
         f"tuning {cfg.name}: {cfg.method}, objective {cfg.objective}, {len(cfg.params)} "
         f"parameters, {cfg.iterations} iterations at most"
+        + (f"; resuming after iteration {resume.iteration}" if resume is not None else "")
     )
-    hist, u = tune(cfg, log=log, on_iteration=write)
+    hist, u = tune(cfg, log=log, on_iteration=write, resume=resume)
     th = final_theta(cfg, u)
     note = (
         f"final objective on its last batch {hist['objective'].iloc[-1]:.4f} "

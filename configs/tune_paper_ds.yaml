@@ -11,9 +11,10 @@
 # (10 parameters + the impulse), 48 x (1 + 1.5 x 11) = 840 primal-rollout equivalents of 2500
 # steps (2.1e6 steps): 5.4 s at the batch-4096 rate (CAM on, float32, ~390k steps/s; a tangent
 # ~1.5 primal, one jvp ~2.5x), up to ~15 s if this small batch runs latency-bound (~6 ms per
-# step). 20 iterations + one compile (~1 min): ~3 to 6 min on one H100 (an estimate, not
-# measured). history.parquet and tuned.yaml are rewritten after every iteration, so a run cut
-# short still leaves valid results.
+# step). Measured on one H100 (2026-12-13, docs/tuning.md): ~45 s per iteration with the
+# random-search baseline sharing the card, 170 s to the end of iteration 0 (compile included).
+# history.parquet, tuned.yaml and checkpoint.npz are rewritten after every iteration: a run
+# cut short leaves valid results, and the same command on the same DIR resumes it.
 name: paper_ds
 support: double
 horizon_s: 2.5             # s; push at 0.5 s, so 2 s after the push as in configs/region.yaml

@@ -294,6 +294,11 @@ def test_tune_quick_config_runs_and_writes_outputs(tmp_path):
     tuned = config.load_config(out / "tuned.yaml")
     assert tuned.controller.cam_enabled
     assert (out / "convergence.png").stat().st_size > 0
+    # The same command again resumes from the checkpoint: nothing left to run, same history.
+    assert tune.load_checkpoint(out / tune.CHECKPOINT).iteration == 1
+    assert cli.main(["tune", "configs/tune_quick.yaml", "--out", str(out)]) == 0
+    again = pd.read_parquet(out / "history.parquet")
+    pd.testing.assert_frame_equal(again, hist, check_exact=True)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -360,3 +365,103 @@ def test_boundary_gradient_is_the_implicit_function_derivative():
 
     bg2 = tune.boundary_gradient(mb2, flat, theta, pushes, 0.0, 64.0, rounds=4)
     np.testing.assert_array_equal(bg2.dtheta, 0.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Checkpoint and resume (a synthetic objective: what ``tune`` needs of a Tuner, no rollout)
+
+
+class _FakeTuner:
+    """A concave quadratic in the tuned theta whose optimum moves with the push draws, so that
+    a resumed run matches only if it restores the random state too."""
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+        self.dtype = jnp.float64
+        self.idx = np.array([tune.NAMES.index(n) for n in cfg.params], int)
+        self.last_istar = None
+
+    def pushes(self, rng):
+        return rng.uniform(-1.0, 1.0, 4)
+
+    def evaluate(self, theta, pushes, with_grad):
+        target = 0.6 + 0.05 * float(np.mean(pushes))
+        d = np.asarray(theta)[self.idx] - target
+        grad = -2.0 * d if with_grad else None
+        n = len(pushes)
+        return tune.Evaluation(-float(d @ d), grad, np.zeros(n), n, n * len(self.idx) * with_grad)
+
+    def evaluate_many(self, thetas, pushes):
+        return [self.evaluate(t, pushes, False) for t in thetas]
+
+
+class _Stop(Exception):
+    pass
+
+
+@pytest.mark.parametrize("method", ["adam", "random"])
+def test_resume_from_a_checkpoint_gives_the_uninterrupted_history(tmp_path, method):
+    cfg = tune.load_tune_config(
+        {
+            "method": method,
+            "iterations": 6,
+            "params": ["alpha_y", "kp"],
+            "random": {"population": 3},
+        }
+    )
+    full, u_full = tune.tune(cfg, log=lambda _: None, tuner=_FakeTuner(cfg))
+    assert len(full) == 6 and full.objective.iloc[-1] > full.objective.iloc[0]
+    path = tmp_path / "checkpoint.npz"
+
+    def crash_after_2(hist, u, ck):
+        tune.save_checkpoint(path, ck)
+        if ck.iteration == 2:
+            raise _Stop
+
+    with pytest.raises(_Stop):
+        tune.tune(cfg, log=lambda _: None, on_iteration=crash_after_2, tuner=_FakeTuner(cfg))
+    ck = tune.load_checkpoint(path)
+    assert ck.iteration == 2 and ck.config_hash == tune.tune_config_hash(cfg)
+    seen = []
+    res, u_res = tune.tune(
+        cfg,
+        log=lambda _: None,
+        on_iteration=lambda h, u, c: seen.append(c.iteration),
+        resume=ck,
+        tuner=_FakeTuner(cfg),
+    )
+    assert seen == [3, 4, 5]
+    np.testing.assert_array_equal(u_res, u_full)
+    cols = [c for c in full.columns if c != "seconds"]
+    pd.testing.assert_frame_equal(res[cols], full[cols], check_exact=True)
+    assert (np.diff(res.seconds) >= 0).all()  # the clock continues from the checkpoint
+
+
+def test_tune_refuses_a_dir_of_another_run(tmp_path, capsys):
+    """A DIR holding another config's checkpoint: one line, exit 2, nothing written; --fresh
+    discards it."""
+    out = tmp_path / "out"
+    out.mkdir()
+    cfg = tune.load_tune_config({"iterations": 1})
+    ck = tune.TuneCheckpoint(
+        config_hash="0" * 16,
+        iteration=0,
+        u=np.zeros(tune.N_THETA),
+        adam=tune.AdamState(m=np.zeros(1), v=np.zeros(1), t=np.zeros((), np.int32)),
+        rng_state=np.random.default_rng(0).bit_generator.state,
+        rollouts=1.0,
+        tangents=0.0,
+        seconds=1.0,
+        last_istar=None,
+        history=pd.DataFrame({"iteration": [0], "objective": [0.5]}),
+    )
+    tune.save_checkpoint(out / tune.CHECKPOINT, ck)
+    back = tune.load_checkpoint(out / tune.CHECKPOINT)
+    assert back.rng_state == ck.rng_state and back.history.equals(ck.history)
+    assert tune.tune_config_hash(cfg) != ck.config_hash
+    p = tmp_path / "t.yaml"
+    p.write_text("iterations: 1\n")
+    assert cli.main(["tune", str(p), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].count("--out") == 1 and "--fresh" in err[0], err
+    assert sorted(x.name for x in out.iterdir()) == [tune.CHECKPOINT]
