@@ -27,8 +27,9 @@ from cam_push import sweep
 
 
 def swept(table: pd.DataFrame) -> list[str]:
-    """Parameter columns that take more than one value in ``table``."""
-    return [c for c in sweep.PARAM_COLUMNS if table[c].nunique() > 1]
+    """Parameter columns that take more than one value in ``table`` (a table written before a
+    column existed simply lacks it)."""
+    return [c for c in sweep.PARAM_COLUMNS if c in table and table[c].nunique() > 1]
 
 
 def curate(src: Path, out: Path) -> dict:
