@@ -15,10 +15,20 @@ from collections.abc import Iterator
 
 import pandas as pd
 
+from cam_push import config as cfgmod
+
 __all__ = ["run_chunks"]
 
 
-def _task(rows: pd.DataFrame, chunk, horizon_s: float, batch_size: int, pv: bool, x64: bool):
+def _task(
+    rows: pd.DataFrame,
+    chunk,
+    horizon_s: float,
+    batch_size: int,
+    pv: bool,
+    x64: bool,
+    joint_share: tuple[float, float] = (1.0, 1.0),
+):
     """Run one chunk in a Ray worker; returns its outcome table."""
     import jax
 
@@ -30,7 +40,7 @@ def _task(rows: pd.DataFrame, chunk, horizon_s: float, batch_size: int, pv: bool
     enable_compilation_cache()
     # One device per task: Ray assigns the GPU (CUDA_VISIBLE_DEVICES) or a CPU. The worker
     # process keeps the runner for its later tasks.
-    runner = sweep.runner_for(horizon_s, batch_size, pv, jax.local_devices()[:1])
+    runner = sweep.runner_for(horizon_s, batch_size, pv, jax.local_devices()[:1], joint_share)
     return runner.run(rows, chunk)
 
 
@@ -72,7 +82,15 @@ def run_chunks(df: pd.DataFrame, todo, cfg, plant_variation: bool, address: str 
         pending = {}
         for c in todo:
             rows = by_case.loc[c.cases].reset_index(drop=True)
-            ref = task.remote(rows, c, cfg.horizon_s, cfg.batch_size, plant_variation, x64)
+            ref = task.remote(
+                rows,
+                c,
+                cfg.horizon_s,
+                cfg.batch_size,
+                plant_variation,
+                x64,
+                tuple(cfgmod.joint_share(cfg)),
+            )
             pending[ref] = c
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)

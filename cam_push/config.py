@@ -63,6 +63,7 @@ __all__ = [
     "Spec",
     "Text",
     "check_push_ends",
+    "joint_share",
     "load_config",
     "option",
     "parse_section",
@@ -338,6 +339,18 @@ GAIN_SCALE = Number(lo=0.0, hi=100.0, lo_open=True)
 # paper), per axis; 0 = no bound, the paper's generator.
 STORAGE_BOUND = PerAxis(Number(lo=0.0, hi=100.0))
 STORAGE_BOUND_DOC = "N m s, bound on |l_ref| per axis (not in the paper); 0: none"
+# motion_opt.JointLimitShare of the top-level joint_rate_fraction / joint_range_fraction
+# (static: a new value recompiles).
+JOINT_SHARE = Number(lo=0.0, hi=1.0, lo_open=True)
+JOINT_RATE_FRACTION_DOC = "share of the joint velocity limits eq. (17) lets the command use"
+JOINT_RANGE_FRACTION_DOC = "share of the joint position ranges eq. (17) lets the command use"
+
+
+def joint_share(cfg):
+    """``motion_opt.JointLimitShare`` of a simulate, region or sweep config."""
+    from cam_push.motion_opt import JointLimitShare
+
+    return JointLimitShare(rate=cfg.joint_rate_fraction, range=cfg.joint_range_fraction)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -401,6 +414,8 @@ class SimConfig:
     name: str = option("exp", Text(), "run name")
     support: str = option("double", Choice(("double", "single_right")), "support phase")
     horizon_s: float = option(3.0, Number(lo=0.0, lo_open=True), "s, simulated time")
+    joint_rate_fraction: float = option(1.0, JOINT_SHARE, JOINT_RATE_FRACTION_DOC)
+    joint_range_fraction: float = option(1.0, JOINT_SHARE, JOINT_RANGE_FRACTION_DOC)
     push: PushConfig = dataclasses.field(
         default_factory=PushConfig, metadata=section(PushConfig, "the push")
     )

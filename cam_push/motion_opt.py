@@ -38,6 +38,8 @@ from cam_push.wbc import Command, orientation_error
 
 __all__ = [
     "ADJUSTED_ARM_JOINTS",
+    "FULL_LIMITS",
+    "JointLimitShare",
     "Layout",
     "MotionLimits",
     "MotionOptConfig",
@@ -56,6 +58,18 @@ ADJUSTED_ARM_JOINTS = (*toro.JOINT_GROUPS["right_arm"][:4], *toro.JOINT_GROUPS["
 _ADJUSTED_JOINTS = (*toro.JOINT_GROUPS["waist"], *ADJUSTED_ARM_JOINTS)
 
 
+class JointLimitShare(NamedTuple):
+    """Shares of the model's joint limits that eq. (17) lets the commanded motion use (static,
+    hashable; 1, 1: the limits as in the paper). The balancer tracks the command through an
+    impedance and overshoots it, so below 1 leaves room for that (docs/cam.md, measured)."""
+
+    rate: float = 1.0  # of the joint velocity limits
+    range: float = 1.0  # of the joint position range, centred on its middle
+
+
+FULL_LIMITS = JointLimitShare()  # the paper: all of the model's limits
+
+
 @dataclasses.dataclass(frozen=True)
 class MotionOptConfig:
     """Static settings (hashable)."""
@@ -65,6 +79,8 @@ class MotionOptConfig:
     hip_rate_max: float = 2.0  # rad/s, velocity limit of the hip angular velocity
     swing_range_m: float = 0.10  # |swing sole - reference| per axis (single support)
     swing_rate_max: float = 1.0  # m/s
+    # Shares of the joint velocity and position limits that (17) lets the command use.
+    joint_share: JointLimitShare = FULL_LIMITS
     # Acceleration limits of the commanded motion. Not in the paper's eq. (17): without them the
     # box-QP solution jumps when a bound of (17) switches on, and its numerical derivative (the
     # feedforward of eqs. 8, 9, 20) spikes to hundreds of rad/s^2, saturating the motors.
@@ -243,9 +259,12 @@ def step(
 
     # Box (15) via (17): distances to the position limits, clipped by the velocity limits.
     hip = jnp.full(nh, cfg.hip_range_rad, dev.dtype)
-    dist_lo = [-hip - e_hip, lim.q_lo - state.q_joints]
-    dist_hi = [hip - e_hip, lim.q_hi - state.q_joints]
-    v_max = [jnp.full(nh, cfg.hip_rate_max, dev.dtype), lim.qd_max]
+    share = cfg.joint_share
+    # The position range shrunk about its middle to the configured share (1: unchanged).
+    inset = 0.5 * (1.0 - share.range) * (lim.q_hi - lim.q_lo)
+    dist_lo = [-hip - e_hip, lim.q_lo + inset - state.q_joints]
+    dist_hi = [hip - e_hip, lim.q_hi - inset - state.q_joints]
+    v_max = [jnp.full(nh, cfg.hip_rate_max, dev.dtype), share.rate * lim.qd_max]
     if ns:
         e_sw = state.swing_pos - ref.swing_pos
         rng = jnp.full(ns, cfg.swing_range_m, dev.dtype)

@@ -49,7 +49,7 @@ import numpy as np
 import pandas as pd
 
 from cam_push import config as cfgmod
-from cam_push import rollout
+from cam_push import motion_opt, rollout
 from cam_push._search import first_failure_bracket, interior_points
 from cam_push.config import (
     Boolean,
@@ -165,6 +165,8 @@ class RegionConfig:
         ("double",), OneOrList(Choice(("double", "single_right"))), "grid axis"
     )
     horizon_s: float = option(3.0, Number(lo=0.0, lo_open=True), "s, simulated time per rollout")
+    joint_rate_fraction: float = option(1.0, cfgmod.JOINT_SHARE, cfgmod.JOINT_RATE_FRACTION_DOC)
+    joint_range_fraction: float = option(1.0, cfgmod.JOINT_SHARE, cfgmod.JOINT_RANGE_FRACTION_DOC)
     resolution_Ns: float = option(0.5, Number(lo=0.0, lo_open=True), "N s, search stop")
     batch_size: int = option(256, Integer(lo=1), "rollouts per compiled batch")
     search: str = option(
@@ -296,13 +298,20 @@ def plan_search(
     return SearchPlan("multisection", m, fewest, min(batch_size, n_cases * m))
 
 
-def make_runner(support: str, horizon_s: float, cam: bool) -> Runner:
+def make_runner(
+    support: str,
+    horizon_s: float,
+    cam: bool,
+    joint_share: motion_opt.JointLimitShare = motion_opt.FULL_LIMITS,
+) -> Runner:
     """The simulator of one (support, CAM) pair in the current precision (float64 iff x64 is
     enabled) and ``rollout.batched`` of it (compiles on its first call)."""
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
-    sim = rollout.make_simulator(
-        rollout.RolloutConfig(support=support, horizon_s=horizon_s, cam_enabled=cam), dtype=dtype
+    motion = motion_opt.MotionOptConfig(support=support, joint_share=joint_share)
+    rcfg = rollout.RolloutConfig(
+        support=support, horizon_s=horizon_s, cam_enabled=cam, motion=motion
     )
+    sim = rollout.make_simulator(rcfg, dtype=dtype)
     return Runner(sim, rollout.batched(sim))
 
 
@@ -318,7 +327,7 @@ def search_cases(
     """Search one (support, cam) pair over ``cases`` = [(alpha3, beta3, direction)] with
     ``cfg.search`` (see the module docstring); ``runner`` reuses a built (or compiled) one,
     ``points`` forces the impulses per case and round (``plan_search``)."""
-    runner = runner or make_runner(support, cfg.horizon_s, cam)
+    runner = runner or make_runner(support, cfg.horizon_s, cam, cfgmod.joint_share(cfg))
     sim, run = runner
     n = len(cases)
     a, b = cfg.push.impulse_Ns

@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 
 from cam_push import config as config_mod
-from cam_push import metrics, push, rollout, toro
+from cam_push import metrics, motion_opt, push, rollout, toro
 
 __all__ = ["STATUS_NAMES", "run", "support_polygon", "trajectory_frame", "write_outputs"]
 
@@ -49,6 +49,9 @@ def rollout_config(cfg: config_mod.SimConfig, record: bool = True) -> rollout.Ro
         cam_enabled=cfg.controller.cam_enabled,
         record=record,
         plant_variation=not cfg.model.nominal,
+        motion=motion_opt.MotionOptConfig(
+            support=cfg.support, joint_share=config_mod.joint_share(cfg)
+        ),
     )
 
 

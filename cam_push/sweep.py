@@ -279,6 +279,8 @@ class SweepConfig:
     name: str = option("sweep", Text(), "run name")
     support: Fixed | Grid = _leaf("double", Choice(("double", "single_right")), "support")
     horizon_s: float = option(3.0, Number(lo=0.0, lo_open=True), "s per rollout")
+    joint_rate_fraction: float = option(1.0, cfgmod.JOINT_SHARE, cfgmod.JOINT_RATE_FRACTION_DOC)
+    joint_range_fraction: float = option(1.0, cfgmod.JOINT_SHARE, cfgmod.JOINT_RANGE_FRACTION_DOC)
     batch_size: int = option(256, Integer(lo=1, hi=1_000_000), "rollouts per chunk")
     samples: int = option(0, Integer(lo=0, hi=10_000_000), "draws of the random leaves")
     push: SweepPush = dataclasses.field(
@@ -499,10 +501,18 @@ def _plant_variation(df: pd.DataFrame) -> bool:
 class ChunkRunner:
     """Builds (once per static group) and runs the jitted, vmapped rollout of a chunk."""
 
-    def __init__(self, horizon_s: float, batch_size: int, plant_variation: bool, devices=None):
+    def __init__(
+        self,
+        horizon_s: float,
+        batch_size: int,
+        plant_variation: bool,
+        devices=None,
+        joint_share: tuple[float, float] = (1.0, 1.0),
+    ):
         import jax
 
         self.horizon_s = horizon_s
+        self.joint_share = tuple(joint_share)  # motion_opt.JointLimitShare (rate, range)
         self.plant_variation = plant_variation
         self.devices = list(devices) if devices is not None else jax.local_devices()
         n_dev = len(self.devices)
@@ -514,7 +524,7 @@ class ChunkRunner:
         import jax
         import jax.numpy as jnp
 
-        from cam_push import rollout
+        from cam_push import motion_opt, rollout
 
         key = (support, cam)
         if key not in self._compiled:
@@ -522,6 +532,9 @@ class ChunkRunner:
                 support=support,
                 horizon_s=self.horizon_s,
                 cam_enabled=cam,
+                motion=motion_opt.MotionOptConfig(
+                    support=support, joint_share=motion_opt.JointLimitShare(*self.joint_share)
+                ),
                 plant_variation=self.plant_variation,
             )
             x64 = jax.config.jax_enable_x64
@@ -743,19 +756,29 @@ class Progress:
 _RUNNERS: dict[tuple, ChunkRunner] = {}
 
 
-def runner_for(horizon_s: float, batch_size: int, plant_variation: bool, devices=None):
-    """The (cached) ``ChunkRunner`` of these static settings."""
+def runner_for(
+    horizon_s: float,
+    batch_size: int,
+    plant_variation: bool,
+    devices=None,
+    joint_share: tuple[float, float] = (1.0, 1.0),
+):
+    """The (cached) ``ChunkRunner`` of these static settings; ``joint_share``: the (rate,
+    range) shares of the joint limits (``motion_opt.JointLimitShare``)."""
     import jax
 
     devs = tuple(devices) if devices is not None else tuple(jax.local_devices())
-    key = (horizon_s, batch_size, plant_variation, devs, _precision())
+    share = tuple(float(v) for v in joint_share)
+    key = (horizon_s, batch_size, plant_variation, devs, _precision(), share)
     if key not in _RUNNERS:
-        _RUNNERS[key] = ChunkRunner(horizon_s, batch_size, plant_variation, devs)
+        _RUNNERS[key] = ChunkRunner(horizon_s, batch_size, plant_variation, devs, share)
     return _RUNNERS[key]
 
 
 def _run_local(df, todo, cfg, out, progress, plant_variation, devices):
-    runner = runner_for(cfg.horizon_s, cfg.batch_size, plant_variation, devices)
+    runner = runner_for(
+        cfg.horizon_s, cfg.batch_size, plant_variation, devices, cfgmod.joint_share(cfg)
+    )
     for chunk in todo:
         res = runner.run(df, chunk)
         _write_parquet(_chunk_path(out, chunk.index), res)

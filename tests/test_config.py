@@ -96,6 +96,14 @@ def test_per_axis_gains():
         ),
         ({"controller": {"mu": 2.5}}, "controller.mu: must be a number in (0, 2], got 2.5"),
         (
+            {"joint_rate_fraction": 0},
+            "joint_rate_fraction: must be a number in (0, 1], got 0",
+        ),
+        (
+            {"joint_range_fraction": 1.5},
+            "joint_range_fraction: must be a number in (0, 1], got 1.5",
+        ),
+        (
             {"controller": {"l_max": {"y": -1}}},
             "controller.l_max.y: must be a number in [0, 100], got -1",
         ),
@@ -163,8 +171,8 @@ def test_yaml_exponent_hint():
         ),
         (
             {"horizon": 3},
-            "horizon: unknown key (allowed: name, support, horizon_s, push, controller, model, "
-            "seed)",
+            "horizon: unknown key (allowed: name, support, horizon_s, joint_rate_fraction, "
+            "joint_range_fraction, push, controller, model, seed)",
         ),
         (
             {"controller": {"alpha": {"w": 0.5}}},
@@ -238,3 +246,35 @@ def test_spec_machinery_is_reusable():
     )
     with pytest.raises(ConfigError, match=r"^sweep\.num: must be an integer >= 1, got 0$"):
         config.parse_section(Grid, {"num": 0}, "sweep")
+
+
+def _shipped_configs():
+    """Every ``configs/*.yaml`` with the command its first lines name (``cam-push CMD`` or
+    ``sweeps/grad_check.py``, which reads a grad config)."""
+    import re
+    from pathlib import Path
+
+    out = []
+    for path in sorted((Path(__file__).parents[1] / "configs").glob("*.yaml")):
+        head = path.read_text()[:400]
+        m = re.search(r"cam-push (simulate|region|sweep|grad|tune)\b", head)
+        cmd = m.group(1) if m else ("grad" if "grad_check.py" in head else None)
+        out.append(pytest.param(path, cmd, id=path.name))
+    return out
+
+
+@pytest.mark.parametrize(("path", "cmd"), _shipped_configs())
+def test_every_shipped_config_validates(path, cmd):
+    """A shipped config that its own command would refuse (a renamed key, a range) fails here,
+    not in a user's run; its header says which command reads it."""
+    from cam_push import region, sweep, tune
+
+    loaders = {
+        "simulate": load_config,
+        "region": region.load_region_config,
+        "sweep": sweep.load_sweep_config,
+        "grad": tune.load_grad_config,
+        "tune": tune.load_tune_config,
+    }
+    assert cmd in loaders, f"{path.name}: its header names no command"
+    loaders[cmd](path)

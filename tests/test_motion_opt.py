@@ -8,6 +8,7 @@ numpy from ``PaperDynamics.a_bar`` and the parameters.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -357,6 +358,37 @@ def test_scan_stays_within_position_velocity_and_acceleration_limits(setup, trac
     assert np.sum(gap < 0.02) >= 3, gap
     assert np.abs(tr.e_hip[N_HOLD - 1]).max() > s.cfg.hip_range_rad - 0.02
     assert np.any(np.isclose(np.abs(tr.xdot[:N_HOLD]), _v_max(s), rtol=0, atol=1e-9))
+
+
+def test_joint_limit_share_shrinks_the_velocity_and_position_bounds(setup):
+    """``JointLimitShare`` (docs/cam.md: the measured overshoot of the limits) scales the
+    joints' velocity bounds of eq. (17) and shrinks their position ranges about the middle, and
+    nothing else; the large l_ref then runs the joints at the reduced rate into the reduced
+    range."""
+    s = setup
+    share = motion_opt.JointLimitShare(rate=0.5, range=0.8)  # stand: 0.69 at most
+    cfg = dataclasses.replace(s.cfg, joint_share=share)
+
+    @jax.jit
+    def run(params, state0, l_ref):
+        def body(state, _):
+            new, _, out = motion_opt.step(
+                params, cfg, s.sim.layout, s.sim.limits, state, s.pd, s.sim.cmd, l_ref, DT
+            )
+            return new, (out.xdot_opt, new.q_joints)
+
+        return jax.lax.scan(body, state0, None, length=N_HOLD)[1]
+
+    xdot, q = (np.asarray(v) for v in run(s.params, s.state0, jnp.asarray(L_LARGE)))
+    qd = _np(s.sim.limits.qd_max)
+    assert np.all(np.abs(xdot[:, 3:]) <= 0.5 * qd + 1e-12)
+    assert np.any(np.isclose(np.abs(xdot[:, 3:]), 0.5 * qd, rtol=0, atol=1e-9))
+    assert np.abs(xdot[:, :3]).max() > 0.5 * s.cfg.hip_rate_max  # the hip keeps its own limit
+    q_lo, q_hi = _np(s.sim.limits.q_lo), _np(s.sim.limits.q_hi)
+    mid, half = 0.5 * (q_lo + q_hi), 0.5 * (q_hi - q_lo)
+    usage = np.abs(q - mid) / half  # 1: at the model's limit
+    assert usage.max() <= 0.8 + 1e-9, usage.max()
+    assert np.sum(usage[-1] > 0.8 - 0.02) >= 3, usage[-1]  # the reduced range is reached
 
 
 def test_scan_posture_task_returns_to_reference(setup, trace):

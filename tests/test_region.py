@@ -330,3 +330,25 @@ def test_storage_bound_is_a_grid_axis_of_the_hip_strategy(monkeypatch):
     np.testing.assert_array_equal(on.l_max_x, [0, 0, 8, 8, 0, 0])
     np.testing.assert_array_equal(on.max_impulse_Ns, 20.0 + on.l_max_y)
     assert (df[~df.cam_enabled].l_max_y == 0).all()
+
+
+def test_joint_limit_shares_reach_every_rollout_config():
+    """The static ``joint_rate_fraction`` / ``joint_range_fraction`` of simulate, region and
+    sweep configs end up in the simulator's ``MotionOptConfig`` (building simulators only,
+    nothing compiles)."""
+    from cam_push import config as cfgmod
+    from cam_push import motion_opt, simulate, sweep
+
+    share = motion_opt.JointLimitShare(rate=0.85, range=0.97)
+    keys = {"joint_rate_fraction": 0.85, "joint_range_fraction": 0.97}
+    sim_cfg = cfgmod.load_config(keys)
+    assert simulate.rollout_config(sim_cfg).motion.joint_share == share
+    default = simulate.rollout_config(cfgmod.load_config({})).motion.joint_share
+    assert default == motion_opt.JointLimitShare(1.0, 1.0)
+    rc = region.load_region_config(keys)
+    runner = region.make_runner("double", 0.3, True, cfgmod.joint_share(rc))
+    assert runner.sim.cfg.motion.joint_share == share
+    sc = sweep.load_sweep_config(keys)
+    chunk_runner = sweep.runner_for(0.3, 2, False, None, cfgmod.joint_share(sc))
+    sim, _, _ = chunk_runner._get("double", True)
+    assert sim.cfg.motion.joint_share == share
