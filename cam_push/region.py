@@ -28,7 +28,8 @@ cases that recover at ``max`` get ``above_range``; both keep the bracket ``[min,
 methods give the same boundary (brackets that overlap, each at most ``resolution_Ns`` wide), on
 different impulse grids (tests/test_region.py).
 
-Writes ``DIR/boundary.parquet``, ``DIR/region.png`` (polar plot) and ``DIR/meta.json``.
+Writes ``DIR/boundary.parquet``, ``DIR/region.png`` (polar plot; bars below three directions)
+and ``DIR/meta.json``.
 """
 
 from __future__ import annotations
@@ -466,31 +467,62 @@ def run_region(cfg: RegionConfig, log=print) -> pd.DataFrame:
     return df
 
 
+def _setting_keys(df: pd.DataFrame) -> list[str]:
+    keys = ["support", "cam_enabled", "alpha_y", "beta_y"]
+    if "l_max_y" in df and df.l_max_y.nunique() > 1:
+        keys.append("l_max_y")
+    return keys
+
+
+def _setting_label(key: tuple) -> str:
+    label = f"{key[0]}, CAM {'on' if key[1] else 'off'}, a_y {key[2]:g}, b_y {key[3]:g}"
+    if len(key) > 4 and key[1]:
+        label += f", l_max,y {key[4]:g}" if key[4] > 0 else ", no l_max"
+    return label
+
+
 def plot_region(df: pd.DataFrame, path: str, title: str) -> None:
-    """Polar plot of the max recoverable impulse vs push direction, one line per setting."""
+    """Polar plot of the max recoverable impulse vs push direction, one line per setting; with
+    fewer than three directions (no curve to draw) a bar per setting and direction instead."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig = plt.figure(figsize=(6.5, 6.5))
-    ax = fig.add_subplot(projection="polar")
-    keys = ["support", "cam_enabled", "alpha_y", "beta_y"]
-    if "l_max_y" in df and df.l_max_y.nunique() > 1:
-        keys.append("l_max_y")
-    for key, g in df.groupby(keys):
-        g = g.sort_values("direction_deg")
-        th = np.deg2rad(g.direction_deg.to_numpy())
-        r = g.max_impulse_Ns.to_numpy()
-        if len(th) > 2 and np.isclose((th[-1] - th[0]) % (2 * np.pi), 2 * np.pi - (th[1] - th[0])):
-            th, r = np.r_[th, th[0]], np.r_[r, r[0]]  # close a full circle
-        label = f"{key[0]}, CAM {'on' if key[1] else 'off'}, a_y {key[2]:g}, b_y {key[3]:g}"
-        if len(key) > 4 and key[1]:
-            label += f", l_max,y {key[4]:g}" if key[4] > 0 else ", no l_max"
-        ax.plot(th, r, marker="o", ms=3, label=label)
-    ax.set_theta_zero_location("N")  # 0 deg (push from behind, +x) at the top
-    ax.set_title(f"{title}\nmax recoverable impulse (N s) vs push direction (deg)", fontsize=10)
-    ax.legend(loc="lower left", bbox_to_anchor=(-0.15, -0.18), fontsize=7)
+    keys = _setting_keys(df)
+    groups = list(df.groupby(keys))
+    dirs = np.sort(df.direction_deg.unique())
+    if len(dirs) < 3:
+        n = len(groups)
+        fig, ax = plt.subplots(figsize=(7.0, 1.2 + 0.32 * n * len(dirs)))
+        h = 0.8 / len(dirs)
+        for j, d in enumerate(dirs):
+            vals = [g.loc[g.direction_deg == d, "max_impulse_Ns"].max() for _, g in groups]
+            y = np.arange(n) + (j - (len(dirs) - 1) / 2) * h
+            bars = ax.barh(y, vals, h, label=f"push direction {d:g} deg")
+            ax.bar_label(bars, fmt="%.1f", fontsize=7, padding=2)
+        ax.set_yticks(np.arange(n), [_setting_label(k) for k, _ in groups], fontsize=7)
+        ax.invert_yaxis()  # the first setting on top
+        ax.set_xlim(0, 1.15 * np.nanmax(df.max_impulse_Ns.to_numpy()))  # room for the labels
+        ax.set_xlabel("max recoverable impulse (N s)")
+        ax.set_title(f"{title}\nmax recoverable impulse per setting", fontsize=10, pad=20)
+        # above the bars, under the title: nothing of the data is hidden
+        kw = dict(loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=len(dirs), frameon=False)
+        ax.legend(fontsize=7, **kw)
+    else:
+        fig = plt.figure(figsize=(6.5, 6.5))
+        ax = fig.add_subplot(projection="polar")
+        for key, g in groups:
+            g = g.sort_values("direction_deg")
+            th = np.deg2rad(g.direction_deg.to_numpy())
+            r = g.max_impulse_Ns.to_numpy()
+            full = np.isclose((th[-1] - th[0]) % (2 * np.pi), 2 * np.pi - (th[1] - th[0]))
+            if len(th) > 2 and full:
+                th, r = np.r_[th, th[0]], np.r_[r, r[0]]  # close a full circle
+            ax.plot(th, r, marker="o", ms=3, label=_setting_label(key))
+        ax.set_theta_zero_location("N")  # 0 deg (push from behind, +x) at the top
+        ax.set_title(f"{title}\nmax recoverable impulse (N s) vs push direction (deg)", fontsize=10)
+        ax.legend(loc="lower left", bbox_to_anchor=(-0.15, -0.18), fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120, format="png")
     plt.close(fig)

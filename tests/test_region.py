@@ -352,3 +352,28 @@ def test_joint_limit_shares_reach_every_rollout_config():
     chunk_runner = sweep.runner_for(0.3, 2, False, None, cfgmod.joint_share(sc))
     sim, _, _ = chunk_runner._get("double", True)
     assert sim.cfg.motion.joint_share == share
+
+
+def test_region_plot_is_polar_with_three_directions_and_bars_below(tmp_path, monkeypatch):
+    """A polar curve needs three directions at least; fewer (a sagittal pair, an alpha-beta
+    grid) are drawn as bars, one per setting and direction, each labelled with its I*."""
+    import matplotlib.pyplot as plt
+
+    def table(dirs, alphas):
+        rows = [
+            dict(support="double", cam_enabled=True, alpha_y=a, beta_y=0.4, l_max_y=0.0)
+            | dict(direction_deg=d, max_impulse_Ns=20.0 + a + d / 100)
+            for a in alphas
+            for d in dirs
+        ]
+        return pd.DataFrame(rows)
+
+    saved = []
+    monkeypatch.setattr(plt, "close", lambda fig: saved.append(fig))
+    region.plot_region(table([0.0, 90.0, 180.0, 270.0], [0.9]), str(tmp_path / "p.png"), "p")
+    region.plot_region(table([0.0, 180.0], [0.7, 0.9]), str(tmp_path / "b.png"), "b")
+    polar, bars = (fig.axes[0] for fig in saved)
+    assert polar.name == "polar" and bars.name == "rectilinear"
+    labels = sorted(t.get_text() for t in bars.texts)
+    assert labels == ["20.7", "20.9", "22.5", "22.7"]  # 2 settings x 2 directions
+    assert (tmp_path / "b.png").read_bytes()[:4] == b"\x89PNG"
