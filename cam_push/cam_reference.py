@@ -65,10 +65,10 @@ pushes from behind). With
 (clipped there; the tick's ``ldot_ref`` is the rate actually realized, which phase 2 continues
 C1 from), and phase 2 starts on the next tick even though the ankle torque may still be past
 the threshold. The axis is then disarmed: no phase 1 starts again until ``tau_ankle`` has been
-back inside the band once. The bound applies to phase 1: phase 2's cubic, starting with the
-outward rate ``ldot2``, peaks at ``phase2_overshoot_factor(r) l_max`` (``r = ldot2 T / l2 <= 1.5 /
-beta`` here, e.g. factor 1.38 for r = 3.75). ``l_max = None`` (the default) or ``inf`` is the
-paper's generator exactly.
+back inside the band once, and none while ``|l_ref| >= l_max`` (phase 2's overshoot, below).
+The bound applies to phase 1: phase 2's cubic, starting with the outward rate ``ldot2``, peaks
+at ``phase2_overshoot_factor(r) l_max`` (``r = ldot2 T / l2 <= 1.5 / beta`` here, e.g. factor
+1.38 for r = 3.75). ``l_max = None`` (the default) or ``inf`` is the paper's generator exactly.
 
 Everything is pure ``jnp`` and branch-free (``jnp.where`` per axis): ``step`` can be ``jit``-ed,
 ``vmap``-ed over parameters and states, scanned, and differentiated in forward mode w.r.t.
@@ -313,7 +313,14 @@ def step(
     above, below = tau_ankle > thr_max, tau_ankle < thr_min
     outside = above | below
     bounded = params.l_max is not None  # static: the paper's generator has no storage bound
-    push = outside & state.armed if bounded else outside
+    if bounded:
+        # A (re)start needs the axis armed and |l_ref| below the bound: inside phase 2's overshoot
+        # hump (up to phase2_overshoot_factor * l_max) a restart would clip l_ref back to l_max
+        # in one tick, a jump of up to 0.4 l_max (and a spike of its rate).
+        ready = state.armed & (jnp.abs(state.l_ref) < params.l_max)
+        push = outside & ready
+    else:
+        push = outside
     thres = jnp.where(above, thr_max, thr_min)
     ldot1 = thres - tau_ankle
     if smoothing > 0:
@@ -321,7 +328,7 @@ def step(
         ldot1 = _soft_hinge(d_lo, smoothing) - _soft_hinge(d_hi, smoothing)
         weight = jax.nn.sigmoid(jnp.maximum(d_hi, d_lo) / smoothing)
         if bounded:
-            weight = jnp.where(state.armed, weight, 0.0)  # disarmed: no phase-1 contribution
+            weight = jnp.where(ready, weight, 0.0)  # not ready: no phase-1 contribution
     l1 = state.l_ref + dt * ldot1  # explicit Euler from the current l_ref (also on a restart)
     armed = state.armed
     if bounded:

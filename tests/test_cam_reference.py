@@ -520,3 +520,26 @@ def test_storage_bound_under_vmap_and_jvp():
     d_fd = (peak_time_integral(2.0 + h) - peak_time_integral(2.0 - h)) / (2 * h)
     assert np.isfinite(float(d_ad)) and float(d_ad) > 0
     assert float(d_ad) == pytest.approx(float(d_fd), rel=1e-3)
+
+
+def test_storage_bound_no_restart_inside_the_phase2_overshoot():
+    """The torque dips into the band just after the bound ended phase 1 and leaves it again
+    while phase 2's C1 hump is above l_max: phase 1 must not restart there (it would clip l_ref
+    back to l_max in one tick, 0.6 N m s here, and spike its rate). It restarts once |l_ref| is
+    back below the bound."""
+    alpha, beta, lm = 0.8, 0.4, 2.0
+    tau = np.zeros((N, 3))
+    n1 = int(np.ceil(lm / ((1.2 - alpha) * -TAU_MIN[1] * DT) - 1e-9))  # ticks to the bound
+    on = (T_GRID >= 0.1) & (T_GRID < 0.6)
+    tau[on, 1] = 1.2 * TAU_MIN[1]
+    dip = 100 + n1 + 40  # 40 ms into phase 2, on the rise of the hump
+    tau[dip : dip + 3, 1] = 0.0
+    _, out = _run_np(cr.CamRefParams.make(alpha, beta, l_max=(np.inf, lm, np.inf)), tau)
+    l, ph = out.l_ref[:, 1], out.phase[:, 1]
+    assert np.abs(l[dip + 3]) > lm  # the hump is above the bound when the torque leaves again
+    step = np.abs(np.diff(l))
+    assert step.max() <= (1.2 - alpha) * -TAU_MIN[1] * DT * (1 + 1e-9), step.max()
+    segs = _segments(ph)
+    assert [s[0] for s in segs][:4] == [0, 1, 2, 1]  # phase 2 runs on through the hump ...
+    p2 = segs[2]
+    assert np.abs(l[p2[2] - 1]) < lm <= np.max(np.abs(l[p2[1] : p2[2]]))  # ... until below l_max
