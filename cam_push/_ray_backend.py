@@ -27,7 +27,7 @@ def _task(
     batch_size: int,
     pv: bool,
     x64: bool,
-    joint_share: tuple[float, float] = (1.0, 1.0),
+    joint_share=None,
 ):
     """Run one chunk in a Ray worker; returns its outcome table."""
     import jax
@@ -89,7 +89,7 @@ def run_chunks(df: pd.DataFrame, todo, cfg, plant_variation: bool, address: str 
                 cfg.batch_size,
                 plant_variation,
                 x64,
-                tuple(cfgmod.joint_share(cfg)),
+                cfgmod.joint_share(cfg),  # motion_opt.JointLimitShare (a NamedTuple)
             )
             pending[ref] = c
         while pending:

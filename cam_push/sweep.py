@@ -81,12 +81,15 @@ import sys
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import pandas as pd
 
 from cam_push import config as cfgmod
+
+if TYPE_CHECKING:  # annotations only: the module imports jax lazily
+    from cam_push import motion_opt
 from cam_push.config import (
     AXES,
     GAIN_SCALE,
@@ -507,12 +510,12 @@ class ChunkRunner:
         batch_size: int,
         plant_variation: bool,
         devices=None,
-        joint_share: tuple[float, float] = (1.0, 1.0),
+        joint_share: motion_opt.JointLimitShare | None = None,
     ):
         import jax
 
         self.horizon_s = horizon_s
-        self.joint_share = tuple(joint_share)  # motion_opt.JointLimitShare (rate, range)
+        self.joint_share = joint_share  # None: the model's full limits (motion_opt.FULL_LIMITS)
         self.plant_variation = plant_variation
         self.devices = list(devices) if devices is not None else jax.local_devices()
         n_dev = len(self.devices)
@@ -528,13 +531,12 @@ class ChunkRunner:
 
         key = (support, cam)
         if key not in self._compiled:
+            share = motion_opt.FULL_LIMITS if self.joint_share is None else self.joint_share
             rcfg = rollout.RolloutConfig(
                 support=support,
                 horizon_s=self.horizon_s,
                 cam_enabled=cam,
-                motion=motion_opt.MotionOptConfig(
-                    support=support, joint_share=motion_opt.JointLimitShare(*self.joint_share)
-                ),
+                motion=motion_opt.MotionOptConfig(support=support, joint_share=share),
                 plant_variation=self.plant_variation,
             )
             x64 = jax.config.jax_enable_x64
@@ -761,17 +763,16 @@ def runner_for(
     batch_size: int,
     plant_variation: bool,
     devices=None,
-    joint_share: tuple[float, float] = (1.0, 1.0),
+    joint_share: motion_opt.JointLimitShare | None = None,
 ):
-    """The (cached) ``ChunkRunner`` of these static settings; ``joint_share``: the (rate,
-    range) shares of the joint limits (``motion_opt.JointLimitShare``)."""
+    """The (cached) ``ChunkRunner`` of these static settings; ``joint_share``: the shares of
+    the joint limits eq. (17) uses (None: the full limits)."""
     import jax
 
     devs = tuple(devices) if devices is not None else tuple(jax.local_devices())
-    share = tuple(float(v) for v in joint_share)
-    key = (horizon_s, batch_size, plant_variation, devs, _precision(), share)
+    key = (horizon_s, batch_size, plant_variation, devs, _precision(), joint_share)
     if key not in _RUNNERS:
-        _RUNNERS[key] = ChunkRunner(horizon_s, batch_size, plant_variation, devs, share)
+        _RUNNERS[key] = ChunkRunner(horizon_s, batch_size, plant_variation, devs, joint_share)
     return _RUNNERS[key]
 
 
