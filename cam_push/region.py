@@ -516,8 +516,10 @@ def plot_region(df: pd.DataFrame, path: str, title: str) -> None:
             g = g.sort_values("direction_deg")
             th = np.deg2rad(g.direction_deg.to_numpy())
             r = g.max_impulse_Ns.to_numpy()
-            full = np.isclose((th[-1] - th[0]) % (2 * np.pi), 2 * np.pi - (th[1] - th[0]))
-            if len(th) > 2 and full:
+            # (a setting may have fewer directions than the map: check the count first)
+            if len(th) > 2 and np.isclose(
+                (th[-1] - th[0]) % (2 * np.pi), 2 * np.pi - (th[1] - th[0])
+            ):
                 th, r = np.r_[th, th[0]], np.r_[r, r[0]]  # close a full circle
             ax.plot(th, r, marker="o", ms=3, label=_setting_label(key))
         ax.set_theta_zero_location("N")  # 0 deg (push from behind, +x) at the top
