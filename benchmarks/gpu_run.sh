@@ -6,13 +6,20 @@
 #
 # Steps (each writes OUTDIR/<step>/ and OUTDIR/<step>.log; timings go to OUTDIR/timings.txt):
 #   tune          configs/tune_paper_ds.yaml (Adam) and configs/tune_paper_ds_random.yaml
-#                 (random search, same budget), both in the background; `wait_tune` joins them
+#                 (random search, same budget), both in the background; `wait_tune` joins them,
+#                 or stops them (SIGTERM) TUNE_DEADLINE_S seconds after this script started:
+#                 each writes its checkpoint every iteration, so the same step on the same
+#                 OUTDIR resumes them in a later call
 #   sweeps        configs/alpha_beta_grid.yaml, configs/robustness.yaml
 #   grad_check    sweeps/grad_check.py on 42 sagittal pushes, float64
 #   paper_ds      configs/paper_ds.yaml killed (-9) after its first chunk, then resumed
 #   tune_check    cam-push region on configs/region_tune_check.yaml, paper vs tuned design
-#                 ($TUNED, default results/tuning/paper_ds/tuned.yaml)
+#                 ($TUNED, default results/tuning/paper_ds/tuned.yaml); the two halves are
+#                 also the steps tune_check_paper, tune_check_tuned
+#   nb03_field    notebook 03's sections 1-2 (float64), headless, in the background: writes
+#                 results/tuning/gradient_field/ and OUTDIR/figures/; `wait_bg` joins it
 #   bench_rollout bench_region bench_grad bench_qp   the `cam-push bench` benchmarks
+#   bench_region_1round   the map as one round of 72 x 129 rollouts (--rounds 1 --batch auto)
 #
 # Every step's outputs except sweep chunk files are also packed into $OUT/all.tgz (when $OUT is
 # set, as on the lent device) after each step and every 60 s, so a run cut short still returns.
@@ -51,7 +58,27 @@ step_tune() {
   (timed tune_random $CP tune configs/tune_paper_ds_random.yaml --out "$R/tune_random") &
   TUNE_PIDS="$TUNE_PIDS $!"
 }
-step_wait_tune() { [ -n "${TUNE_PIDS:-}" ] && wait $TUNE_PIDS; }
+step_wait_tune() {
+  [ -n "${TUNE_PIDS:-}" ] || return 0
+  local deadline=${TUNE_DEADLINE_S:-}
+  while [ -n "$deadline" ] && kill -0 $TUNE_PIDS 2>/dev/null; do
+    if [ "$SECONDS" -ge "$deadline" ]; then
+      note "tune: deadline ${deadline} s reached, stopping (resumable from the checkpoints)"
+      pkill -TERM -f "cam_push.cli tune" 2>/dev/null
+      break
+    fi
+    sleep 2
+  done
+  wait $TUNE_PIDS
+}
+step_nb03_field() {
+  note "nb03_field: start (background)"
+  (CAM_PUSH_PRECISION=float64 CAM_PUSH_FIGURES_DIR="$R/figures" timed nb03_field \
+    python3 notebooks/run_headless.py notebooks/03_gradients_and_tuning.ipynb --stop-before "## 3." &&
+    cp -r results/tuning/gradient_field "$R/") &
+  BG_PIDS="${BG_PIDS:-} $!"
+}
+step_wait_bg() { [ -n "${BG_PIDS:-}" ] && wait $BG_PIDS; }
 step_sweeps() {
   timed alpha_beta $CP sweep configs/alpha_beta_grid.yaml --out "$R/alpha_beta"
   timed robustness $CP sweep configs/robustness.yaml --out "$R/robustness"
@@ -80,7 +107,13 @@ step_paper_ds() {
   timed paper_ds_run2 $CP sweep configs/paper_ds.yaml --out "$R/paper_ds"
 }
 step_tune_check() {
+  step_tune_check_paper
+  step_tune_check_tuned
+}
+step_tune_check_paper() {
   timed tune_check_paper $CP region configs/region_tune_check.yaml --out "$R/tune_check_paper"
+}
+step_tune_check_tuned() {
   python3 sweeps/tuned_region.py "${TUNED:-results/tuning/paper_ds/tuned.yaml}" \
     configs/region_tune_check.yaml --out "$R/tune_check_tuned.yaml" &&
     timed tune_check_tuned $CP region "$R/tune_check_tuned.yaml" --out "$R/tune_check_tuned"
@@ -96,6 +129,10 @@ step_bench_region() {
     --batch 4096 --json "$R/bench_region.json"
   timed bench_region_cam $CP bench region --directions 72 --resolution 0.5 --horizon 3.0 \
     --batch 4096 --cam --json "$R/bench_region_cam.json"
+}
+step_bench_region_1round() {
+  timed bench_region_1round $CP bench region --directions 72 --resolution 0.5 --horizon 3.0 \
+    --rounds 1 --batch auto --json "$R/bench_region_1round.json"
 }
 step_bench_grad() {
   timed bench_grad $CP bench grad --batch 4096 --steps 1000 --tangents 1,8 \

@@ -1,10 +1,23 @@
 """Time to a stability map: the batched multisection search of ``cam_push.region``.
 
 ``cam-push bench region [--directions 72] [--resolution 0.5] [--horizon 3.0] [--batch 4096]
-[--cam] [--json OUT]`` (also ``benchmarks/region_bench.py``). One (support, CAM) map: the
-largest recoverable impulse (0.1 s half-sine at hip height) for ``--directions`` evenly spaced
-push directions, searched over ``0 .. --max-impulse`` N s to ``--resolution`` N s with
+[--rounds R] [--cam] [--json OUT]`` (also ``benchmarks/region_bench.py``). One (support, CAM)
+map: the largest recoverable impulse (0.1 s half-sine at hip height) for ``--directions`` evenly
+spaced push directions, searched over ``0 .. --max-impulse`` N s to ``--resolution`` N s with
 ``--horizon`` s rollouts, as ``cam-push region`` does it.
+
+Schedule. By default the multisection takes the fewest rounds that ``--batch`` rollouts per
+call allow (``region.plan_search``). ``--rounds R`` (``rounds: R`` of the region config) takes
+instead the fewest impulses per direction that resolve the range in at most ``R`` rounds; a
+round larger than ``--batch`` runs as several calls. ``--batch auto`` (or ``0``) compiles the
+batch of a whole round, so every round is one call; without ``--rounds`` or ``--points`` that
+is one round. ``--rounds 1`` is a grid search: ``ceil(max / resolution) + 1`` evenly spaced
+impulses per direction from 0 to ``--max-impulse`` (72 x 129 = 9288 rollouts for 0 .. 64 N s at
+0.5 N s), and the bracket is the one every round of ``cam_push.region`` keeps: the last
+recovered impulse before the first failure along the grid, and that failure
+(``_search.first_failure_bracket``). Where recovery is monotone in the impulse it brackets the
+same boundary as the multi-round search, within the resolution (and identically where the two
+grids nest, as in tests/test_bench.py).
 
 The batched rollout is compiled ahead of time (``jit(...).lower(...).compile()``, reported as
 ``compile_seconds``, persistent cache included); ``map_seconds`` is the wall time of the search
@@ -15,6 +28,7 @@ the padding of the last call of each round (every call has the compiled batch sh
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import sys
@@ -102,6 +116,20 @@ def device_info() -> dict:
     }
 
 
+def batch_arg(text: str) -> int | None:
+    """``--batch``: a count >= 1, or ``auto`` / ``0`` (None: the batch of a whole round);
+    raises ``ValueError`` otherwise."""
+    if text.strip().lower() in ("auto", "0"):
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise ValueError(f"--batch must be an integer >= 1, 0 or auto, got {text!r}")
+    return value
+
+
 def bench(args: argparse.Namespace) -> dict:
     """Compile, then time one stability map; returns the result row (see the module doc)."""
     from cam_push import region
@@ -117,8 +145,9 @@ def bench(args: argparse.Namespace) -> dict:
             "support": args.support,
             "horizon_s": args.horizon,
             "resolution_Ns": args.resolution,
-            "batch_size": args.batch,
+            "batch_size": args.batch or 1,  # auto: replaced by the plan's batch below
             "search": args.search,
+            "rounds": args.rounds or 0,
             "push": {
                 "start_s": start,
                 "impulse_Ns": {"min": 0.0, "max": args.max_impulse},
@@ -130,8 +159,16 @@ def bench(args: argparse.Namespace) -> dict:
     c = cfg.controller
     cases = [(c.alpha[0], c.beta[0], d) for d in directions]
     plan = region.plan_search(
-        len(cases), cfg.push.impulse_Ns, cfg.resolution_Ns, cfg.batch_size, cfg.search, args.points
+        len(cases),
+        cfg.push.impulse_Ns,
+        cfg.resolution_Ns,
+        args.batch,
+        cfg.search,
+        args.points,
+        args.rounds,
     )
+    if args.batch is None:  # auto: the whole round in one call
+        cfg = dataclasses.replace(cfg, batch_size=plan.batch)
     t0 = time.perf_counter()
     runner = region.make_runner(args.support, cfg.horizon_s, args.cam)
     build_s = time.perf_counter() - t0
@@ -152,6 +189,8 @@ def bench(args: argparse.Namespace) -> dict:
         region.Runner(sim, compiled),
         points=args.points,
     )
+    if res.plan != plan:  # the compiled shape must be the one the search calls
+        raise RuntimeError(f"search plan {res.plan} differs from the compiled plan {plan}")
     rows = region.case_rows(args.support, args.cam, cases, res, cfg.resolution_Ns)
     status = [r["status"] for r in rows]
     ok = np.array([r["max_impulse_Ns"] for r in rows if r["status"] == "ok"])
@@ -175,6 +214,8 @@ def bench(args: argparse.Namespace) -> dict:
         "support": args.support,
         "cam_enabled": args.cam,
         "batch_size": cfg.batch_size,
+        "batch_requested": "auto" if args.batch is None else args.batch,
+        "rounds_requested": args.rounds,
         "search": plan.method,
         "points_per_round": plan.points,
         "rounds": plan.rounds,
@@ -195,12 +236,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--directions", type=int, default=72, help="evenly spaced from 0 deg")
     ap.add_argument("--resolution", type=float, default=0.5, help="N s, bracket width")
     ap.add_argument("--horizon", type=float, default=3.0, help="s, simulated time per rollout")
-    ap.add_argument("--batch", type=int, default=4096, help="rollouts per call, at most")
+    ap.add_argument(
+        "--batch",
+        default="4096",
+        help="rollouts per call, at most; auto or 0: a whole round per call",
+    )
     ap.add_argument("--cam", action="store_true", help="with the CAM hip strategy")
     ap.add_argument("--max-impulse", type=float, default=64.0, help="N s, top of the range")
     ap.add_argument("--support", default="double", choices=["double", "single_right"])
     ap.add_argument("--search", default="multisection", choices=["multisection", "bisection"])
     ap.add_argument("--points", type=int, default=None, help="force impulses per case and round")
+    ap.add_argument(
+        "--rounds",
+        type=int,
+        default=None,
+        help="multisection in at most this many rounds (1: a grid at the resolution)",
+    )
     ap.add_argument("--push-start", type=float, default=None, help="s (default min(1, T/3))")
     ap.add_argument("--json", default=None, help="write the result here")
     ap.add_argument(
@@ -214,8 +265,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.cache_all:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
-    if args.directions < 1 or args.batch < 1 or (args.points is not None and args.points < 1):
-        _log("error: --directions, --batch and --points must be >= 1")
+    try:
+        args.batch = batch_arg(args.batch)
+    except ValueError as e:
+        _log(f"error: {e}")
+        return 2
+    if args.directions < 1 or any(v is not None and v < 1 for v in (args.points, args.rounds)):
+        _log("error: --directions, --points and --rounds must be >= 1")
+        return 2
+    if args.rounds is not None and (args.points is not None or args.search != "multisection"):
+        _log("error: --rounds needs --search multisection and no --points")
         return 2
     try:
         with CompileStats() as stats:

@@ -20,6 +20,13 @@ rounds sets the time to a map.
   rounds ``batch_size`` allows (fewer rollouts, same number of rounds). With
   ``batch_size < 2 n_cases`` it is the bisection. The new bracket is ``[last recovered impulse
   before the first failure, first failure]``: with one interior point that is the bisection step.
+* ``rounds: R`` (multisection only; default 0: as above) fixes the number of rounds instead:
+  ``m`` is the smallest count that resolves the range in at most ``R`` rounds, whatever
+  ``batch_size`` (a round that does not fit it takes several calls). ``rounds: 1`` is a grid
+  search: ``m = ceil((max - min) / resolution_Ns) + 1`` evenly spaced impulses from ``min`` to
+  ``max``, and the bracket is the same first failure along that grid, so with a monotone
+  recovery it brackets the same boundary as more rounds (exactly the same bracket where the
+  grids nest, e.g. 0 .. 40 N s at 5 N s in 1 round of 9 or 2 rounds of 3 impulses).
 
 Either way ``max_impulse_Ns`` is the bracket's ``lo``: an impulse that was simulated and
 recovered, within ``resolution_Ns`` of the boundary, and ``upper_bracket_Ns`` the simulated
@@ -173,6 +180,9 @@ class RegionConfig:
     search: str = option(
         "multisection", Choice(SEARCH_METHODS), "impulses per case and round: batch/cases, or 1"
     )
+    rounds: int = option(
+        0, Integer(lo=0), "multisection: at most this many rounds (0: the fewest batch_size allows)"
+    )
     push: RegionPush = dataclasses.field(
         default_factory=RegionPush, metadata=section(RegionPush, "the push")
     )
@@ -185,6 +195,8 @@ class RegionConfig:
         cfgmod.check_push_ends(
             self.push.start_s, self.push.duration_s, self.horizon_s, "push.start_s"
         )
+        if self.rounds and self.search != "multisection":
+            raise ConfigError("rounds", "only with search: multisection (or rounds: 0)")
 
 
 def load_region_config(source) -> RegionConfig:
@@ -271,32 +283,66 @@ def _multisection_rounds(ratio: float, points: int) -> int:
     return rounds
 
 
+def _points_for_rounds(ratio: float, rounds: int) -> int:
+    """The smallest ``points >= 2`` whose schedule resolves ``ratio`` resolutions in at most
+    ``rounds`` rounds (``_multisection_rounds`` does not grow with ``points``; one round always
+    suffices with ``ceil(ratio) + 1``, every resolution step from min to max)."""
+    lo, hi = 2, max(2, math.ceil(ratio) + 1)
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if _multisection_rounds(ratio, mid) <= rounds:
+            hi = mid
+        else:
+            lo = mid + 1
+    return lo
+
+
 def plan_search(
     n_cases: int,
     impulse_range: tuple[float, float],
     resolution: float,
-    batch_size: int,
+    batch_size: int | None,
     method: str = "multisection",
     points: int | None = None,
+    rounds: int | None = None,
 ) -> SearchPlan:
     """The schedule of a search over ``n_cases`` cases (``impulse_range`` and ``resolution`` in
     N s). ``points`` forces the impulses per case and round of a multisection (tests,
     benchmarks); by default it is the smallest count that needs no more rounds than
-    ``batch_size // n_cases`` would."""
+    ``batch_size // n_cases`` would. ``rounds`` (multisection, not with ``points``) instead
+    takes the smallest count that needs at most ``rounds`` rounds, whatever ``batch_size``.
+    ``batch_size = None``: no limit, every round is one call (without ``points`` or ``rounds``
+    that is one round)."""
     if method not in SEARCH_METHODS:
         raise ValueError(f"method must be one of {SEARCH_METHODS}, got {method!r}")
     if points is not None and points < 1:
         raise ValueError(f"points must be >= 1, got {points}")
+    if rounds is not None and (rounds < 1 or method != "multisection" or points is not None):
+        raise ValueError(f"rounds must be >= 1, for a multisection without points, got {rounds}")
+    if batch_size is not None and batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1 or None, got {batch_size}")
     ratio = (impulse_range[1] - impulse_range[0]) / resolution
-    m_max = points if points is not None else batch_size // n_cases
+
+    def batch(rollouts_per_round: int) -> int:
+        return rollouts_per_round if batch_size is None else min(batch_size, rollouts_per_round)
+
+    if rounds is not None:
+        m = _points_for_rounds(ratio, rounds)
+        return SearchPlan("multisection", m, _multisection_rounds(ratio, m), batch(n_cases * m))
+    if points is not None:
+        m_max = points
+    elif batch_size is None:
+        m_max = _points_for_rounds(ratio, 1)
+    else:
+        m_max = batch_size // n_cases
     if method == "bisection" or m_max < 2:
         rounds = 2 + max(0, math.ceil(math.log2(ratio)))  # the range ends, then midpoints
-        return SearchPlan("bisection", 1, rounds, min(batch_size, n_cases))
+        return SearchPlan("bisection", 1, rounds, batch(n_cases))
     fewest = _multisection_rounds(ratio, m_max)
     m = m_max
     if points is None:
         m = next(k for k in range(2, m_max + 1) if _multisection_rounds(ratio, k) == fewest)
-    return SearchPlan("multisection", m, fewest, min(batch_size, n_cases * m))
+    return SearchPlan("multisection", m, fewest, batch(n_cases * m))
 
 
 def make_runner(
@@ -326,13 +372,16 @@ def search_cases(
     points: int | None = None,
 ) -> SearchResult:
     """Search one (support, cam) pair over ``cases`` = [(alpha3, beta3, direction)] with
-    ``cfg.search`` (see the module docstring); ``runner`` reuses a built (or compiled) one,
-    ``points`` forces the impulses per case and round (``plan_search``)."""
+    ``cfg.search`` and ``cfg.rounds`` (see the module docstring); ``runner`` reuses a built (or
+    compiled) one, ``points`` forces the impulses per case and round (``plan_search``; not with
+    ``cfg.rounds``)."""
     runner = runner or make_runner(support, cfg.horizon_s, cam, cfgmod.joint_share(cfg))
     sim, run = runner
     n = len(cases)
     a, b = cfg.push.impulse_Ns
-    plan = plan_search(n, (a, b), cfg.resolution_Ns, cfg.batch_size, cfg.search, points)
+    plan = plan_search(
+        n, (a, b), cfg.resolution_Ns, cfg.batch_size, cfg.search, points, cfg.rounds or None
+    )
     bs = plan.batch
     counts = {"rollouts": 0, "calls": 0}
 

@@ -299,24 +299,31 @@ def fd_steps(theta, names, rel_step: float) -> np.ndarray:
 
 def fd_gradient(margin_batch, theta, pushes, names, rel_step: float) -> np.ndarray:
     """Central differences ``(m(theta + h e_i) - m(theta - h e_i)) / (2 h)`` through the same
-    rollout, for every push and name: (B, k). One batch of ``2 k B`` rollouts.
+    rollout, for every push and name: (B, k), or (P, B, k) for a stack of P designs ``theta``
+    (P, 11) (a gradient field: every design's steps in the same call). One batch of
+    ``2 k B`` (``2 k B P``) rollouts.
 
-    ``margin_batch`` is ``make_margin_batch``'s function; ``pushes`` a (B,) ``PushParams``.
+    ``margin_batch`` is ``make_margin_batch``'s function; ``pushes`` a (B,) ``PushParams``;
+    ``h = fd_steps(theta_p, names, rel_step)`` per design.
     """
     th = np.asarray(theta, float)
-    h = fd_steps(th, names, rel_step)
+    single = th.ndim == 1
+    th = np.atleast_2d(th)  # (P, 11)
+    n_designs = th.shape[0]
+    h = np.stack([fd_steps(t, names, rel_step) for t in th])  # (P, k)
     k = len(names)
     b = int(np.shape(pushes.impulse_Ns)[0])
-    thetas = np.repeat(th[None], 2 * k, axis=0)
+    thetas = np.repeat(th[:, None], 2 * k, axis=1)  # (P, 2k, 11)
     for j, n in enumerate(names):
-        thetas[2 * j, _IDX[n]] += h[j]
-        thetas[2 * j + 1, _IDX[n]] -= h[j]
-    th_b = np.repeat(thetas, b, axis=0)  # (2k B, 11): candidate-major
-    pu = jax.tree.map(lambda x: jnp.tile(jnp.asarray(x), 2 * k), pushes)
+        thetas[:, 2 * j, _IDX[n]] += h[:, j]
+        thetas[:, 2 * j + 1, _IDX[n]] -= h[:, j]
+    th_b = np.repeat(thetas.reshape(-1, N_THETA), b, axis=0)  # (P 2k B, 11): candidate-major
+    pu = jax.tree.map(lambda x: jnp.tile(jnp.asarray(x), 2 * k * n_designs), pushes)
     dt = jnp.asarray(theta).dtype
     m, _ = margin_batch(jnp.asarray(th_b, dt), pu)
-    m = np.asarray(m).reshape(2 * k, b)
-    return ((m[0::2] - m[1::2]) / (2.0 * h[:, None])).T
+    m = np.asarray(m).reshape(n_designs, 2 * k, b)
+    d = np.swapaxes((m[:, 0::2] - m[:, 1::2]) / (2.0 * h[:, :, None]), 1, 2)  # (P, B, k)
+    return d[0] if single else d
 
 
 # --------------------------------------------------------------------------------------------

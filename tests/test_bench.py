@@ -17,8 +17,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cam_push import cli
+from cam_push import cli, region
+from cam_push._bench_region import batch_arg
 from cam_push._cache import cache_dir
+from cam_push.config import ConfigError
 
 # 0.3 s rollouts, push 0.1-0.2 s, 0 .. 60 N s at 5 N s: 2 directions x 4 impulses = batch 8.
 TINY_REGION = ["--horizon", "0.3", "--resolution", "5", "--max-impulse", "60", "--batch", "8"]
@@ -34,6 +36,14 @@ REGION_KEYS = (
     "jax_version",
     "date",
 )
+# 0 .. 60 N s at 4 N s, 2 directions, batch 8 (the shapes above): the default plan takes 4
+# impulses per case in 2 rounds (0, 20, 40, 60, then 4 N s steps inside the bracket), --rounds 1
+# the 16 impulses 0, 4, .., 60 per case (32 rollouts in 4 calls of 8). The grids nest (and
+# are exact in floats), so a monotone boundary gives both the same brackets.
+GRID_REGION = [
+    *("--directions", "2", "--horizon", "0.3", "--resolution", "4", "--max-impulse", "60"),
+    *("--batch", "8"),
+]
 GRAD_KEYS = ("primal_s", "tangent_2_s", "ratio_2", "device", "batch", "steps", "dtype", "date")
 
 
@@ -85,6 +95,45 @@ def test_bench_region_multisection_equals_bisection(region_runs):
     assert any(m["status"] == "ok" for m in multi["boundary"])
 
 
+def test_bench_region_one_round_equals_multi_round(tmp_path):
+    """``--rounds 1`` (a grid search at the resolution, first failure along the grid) and the
+    default multi-round search on the same tiny problem: the same brackets and statuses."""
+    multi = _bench(tmp_path, "region", *GRID_REGION)
+    one = _bench(tmp_path, "region", *GRID_REGION, "--rounds", "1")
+    assert (multi["points_per_round"], multi["rounds"], multi["rounds_requested"]) == (4, 2, None)
+    assert multi["compiled_batch"] == 8 and multi["calls"] <= 2
+    assert (one["search"], one["points_per_round"], one["rounds"]) == ("multisection", 16, 1)
+    assert (one["rounds_requested"], one["batch_requested"], one["compiled_batch"]) == (1, 8, 8)
+    assert (one["rollouts"], one["calls"], one["simulated_rollouts"]) == (32, 4, 32)
+    assert one["boundary"] == multi["boundary"]
+    assert any(b["status"] == "ok" for b in one["boundary"]), one["boundary"]
+    for b in one["boundary"]:
+        if b["status"] == "ok":
+            assert b["upper_bracket_Ns"] - b["max_impulse_Ns"] == 4.0
+
+
+def test_bench_region_rounds_plan():
+    """What ``--rounds`` and ``--batch auto`` plan (no rollout): the GPU map's one round is
+    every 0.5 N s step of 0 .. 64 N s, 72 x 129 rollouts in one call."""
+    assert batch_arg("auto") is None and batch_arg("0") is None and batch_arg("4096") == 4096
+    plan = region.plan_search
+    one = region.SearchPlan("multisection", 129, 1, 72 * 129)
+    assert plan(72, (0.0, 64.0), 0.5, None, rounds=1) == one
+    assert plan(72, (0.0, 64.0), 0.5, None) == one  # auto batch alone: one round
+    # a batch of 4096: the same round in 3 calls
+    assert plan(72, (0.0, 64.0), 0.5, 4096, rounds=1) == one._replace(batch=4096)
+    # 2 rounds: the default plan of batch 4096 (64 / 11 / 13 = 0.45 N s); 3 rounds: 5 impulses
+    assert plan(72, (0.0, 64.0), 0.5, None, rounds=2) == plan(72, (0.0, 64.0), 0.5, 4096)
+    assert plan(72, (0.0, 64.0), 0.5, None, rounds=3) == region.SearchPlan(
+        "multisection", 5, 3, 360
+    )
+    assert plan(2, (0.0, 60.0), 4.0, 8, rounds=1) == region.SearchPlan("multisection", 16, 1, 8)
+    assert plan(2, (0.0, 60.0), 4.0, 8) == region.SearchPlan("multisection", 4, 2, 8)
+    with pytest.raises(ConfigError, match="rounds"):
+        region.load_region_config({"search": "bisection", "rounds": 1})
+    assert region.load_region_config({}).rounds == 0  # default: the batch-size plan
+
+
 def test_bench_grad_json(tmp_path):
     """The vmap-of-jvp path with 2 tangents (8 compiles the same code with a longer tangent axis,
     and on this CPU runs far too long for a test; docs/performance.md). One jvp program: each
@@ -106,6 +155,11 @@ def test_bench_grad_json(tmp_path):
     [
         ["region", "--directions", "0"],
         ["region", "--resolution", "0"],
+        ["region", "--batch", "-1"],
+        ["region", "--batch", "many"],
+        ["region", "--rounds", "0"],
+        ["region", "--rounds", "1", "--points", "3"],
+        ["region", "--rounds", "1", "--search", "bisection"],
         ["grad", "--tangents", "9"],
         ["grad", "--tangents", "one"],
         ["grad", "--batch", "0"],

@@ -95,6 +95,33 @@ def test_softmin_between_min_and_mean_and_weights():
     np.testing.assert_allclose(w, np.asarray(g), rtol=1e-12)
 
 
+def test_fd_gradient_of_a_design_stack_equals_one_call_per_design():
+    """Central differences of a known smooth 'margin' (no rollout): exact for a quadratic,
+    and a (P, 11) stack of designs gives each design's (B, k) block of the one-design call."""
+    rng = np.random.default_rng(3)
+    w = rng.normal(size=tune.N_THETA)
+    c = rng.normal(size=tune.N_THETA)
+
+    def margin_batch(theta, pushes):  # m = w.theta + I (theta - c)^2 / 2, per row
+        th = np.asarray(theta)
+        imp = np.asarray(pushes.impulse_Ns)
+        m = th @ w + 0.5 * imp * np.sum((th - c) ** 2, axis=1)
+        return m, m > 0
+
+    names = ("alpha_y", "beta_y", "kp")
+    idx = [tune.NAMES.index(n) for n in names]
+    pushes = _pushes(np.array([1.0, 2.0, 3.0]), np.zeros(3))
+    base = np.asarray(tune.design_to_vector(rollout.default_design()))
+    stack = base + 0.1 * rng.normal(size=(4, tune.N_THETA))
+    fd = tune.fd_gradient(margin_batch, stack, pushes, names, 1e-3)
+    assert fd.shape == (4, 3, 3)
+    for p_, th in enumerate(stack):
+        one = tune.fd_gradient(margin_batch, th, pushes, names, 1e-3)
+        np.testing.assert_allclose(fd[p_], one, rtol=1e-9, atol=1e-9)  # BLAS order
+        exact = w[idx][None] + np.asarray(pushes.impulse_Ns)[:, None] * (th - c)[idx][None]
+        np.testing.assert_allclose(one, exact, rtol=1e-7, atol=1e-9)
+
+
 def test_adam_converges_on_a_quadratic():
     c = jnp.array([1.0, -2.0, 0.5, 3.0])
     scale = jnp.array([1.0, 10.0, 0.1, 3.0])  # ill-conditioned on purpose
