@@ -167,7 +167,8 @@ def _timing_row(solver: str, dtype, B: int, t: float, t_first: float, x, refs) -
     }
 
 
-def _bench_ours(probs, batches, dtype, refs, reps, budget, log, **options):
+def _bench_ours(probs, batches, dtype, refs, reps, budget, log, label_tol=None, **options):
+    """Our solver's rows; the name carries ``eps=...`` when ``eps_abs`` is not ``label_tol``."""
     import jax
     import jax.numpy as jnp
 
@@ -181,8 +182,11 @@ def _bench_ours(probs, batches, dtype, refs, reps, budget, log, **options):
         sol = jax.block_until_ready(f(*args))
         t_first = time.perf_counter() - t0
         t = _time(lambda args=args: jax.block_until_ready(f(*args)), reps, budget)
-        row = _timing_row("cam_push.solve_qp", dtype, B, t, t_first, sol.x, refs)
+        eps = options.get("eps_abs")
+        name = "cam_push.solve_qp" + (f" eps={eps:g}" if eps not in (None, label_tol) else "")
+        row = _timing_row(name, dtype, B, t, t_first, sol.x, refs)
         row.update(
+            eps=eps,
             iterations_mean=float(np.mean(np.asarray(sol.iterations))),
             iterations_max=int(np.max(np.asarray(sol.iterations))),
             solved_fraction=float(np.mean(np.asarray(sol.status) == 0)),
@@ -300,6 +304,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--reps", type=int, default=10)
     p.add_argument("--budget", type=float, default=10.0, help="seconds of timing per row")
     p.add_argument("--tol", type=float, default=1e-6, help="eps_abs = eps_rel for all solvers")
+    p.add_argument(
+        "--our-tols",
+        default=None,
+        help="comma list of eps_abs = eps_rel for our solver's rows (default: --tol); looser"
+        " ones measure our throughput at jaxopt's accuracy (the polish restores most digits)",
+    )
     p.add_argument("--no-jaxopt", action="store_true")
     p.add_argument("--jaxopt-variants", default="lu,cg", help="BoxOSQP eq_qp_solve values")
     p.add_argument(
@@ -335,6 +345,12 @@ def main(argv: list[str] | None = None) -> int:
         args.cpu_count = min(args.cpu_count, 50)
         args.ref_count = min(args.ref_count, 64)
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
+    try:
+        our_tols = [float(v) for v in (args.our_tols or str(args.tol)).split(",") if v.strip()]
+    except ValueError:
+        p.error(f"--our-tols: comma list of positive numbers, got {args.our_tols!r}")
+    if not our_tols or min(our_tols) <= 0:
+        p.error(f"--our-tols: comma list of positive numbers, got {args.our_tols!r}")
     dtypes = [d.strip() for d in args.dtype.split(",") if d.strip()]
     dev = jax.devices()[0]
     results = {
@@ -383,9 +399,19 @@ def main(argv: list[str] | None = None) -> int:
                 stored[key] = np.stack(refs)
                 np.savez(args.refs, **stored)
         for dt in dtypes:
-            _bench_ours(
-                probs, batches, dt, refs, reps, budget, log, eps_abs=args.tol, eps_rel=args.tol
-            )
+            for tol in our_tols:
+                _bench_ours(
+                    probs,
+                    batches,
+                    dt,
+                    refs,
+                    reps,
+                    budget,
+                    log,
+                    label_tol=args.tol,
+                    eps_abs=tol,
+                    eps_rel=tol,
+                )
             if not args.no_jaxopt:
                 _bench_jaxopt(
                     probs,
