@@ -140,7 +140,8 @@ step_bench_grad() {
 }
 step_bench_qp() {
   timed bench_qp python3 benchmarks/qp_bench.py --dtype float32,float64 --reps 5 --budget 3 \
-    --jaxopt-max-seconds 4 --no-cpu-solvers --refs .whl/qp_refs.npz --json "$R/qp_gpu.json"
+    --jaxopt-max-seconds 4 --no-cpu-solvers --refs .whl/qp_refs.npz --json "$R/qp_gpu.json" \
+    ${QP_ARGS:-} # e.g. QP_ARGS="--our-tols 1e-6,1e-4" (later options override earlier ones)
 }
 
 (while sleep 60; do pack; done) &
