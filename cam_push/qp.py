@@ -26,7 +26,9 @@ Method (see docs/qp.md for the derivation and the measured accuracy):
   always finite.
 * Polish: with the active set guessed from the ADMM iterate, one solve of the equality-constrained
   KKT system (regularized, with iterative refinement) gives ``x`` to machine precision; it is
-  accepted only where it does not worsen the residuals.
+  accepted only where it does not worsen the residuals. Optionally (``polish_active_set_iter``)
+  single-row corrections of the guessed set follow, kept only where they reach a KKT point;
+  with them a loose ADMM tolerance (1e-3) still gives the exact solution on most problems.
 * Derivatives: implicit differentiation of the KKT conditions at the final active set with
   :func:`jax.custom_jvp` (forward mode native, reverse mode by JAX's transposition of the linear
   tangent map). The ADMM loop itself is never differentiated.
@@ -93,6 +95,12 @@ class QPSettings:
       scaling_iter: Ruiz equilibration passes (0 disables scaling).
       polish: solve the KKT system at the guessed active set after ADMM.
       polish_refine_iter: iterative-refinement steps of the (regularized) polish solve.
+      polish_active_set_iter: active-set corrections after the first polish solve (0: OSQP's
+        single guess). Each drops one active row whose dual has the wrong sign or else adds one
+        row the polished x violates (chosen by ratio tests from the ADMM iterate) and
+        re-solves; a corrected solution is used only when it satisfies the KKT conditions.
+        With a loose ADMM tolerance (1e-3, 1e-4) the guess is often a row or two off, and 4-8
+        corrections recover the exact solution (see docs/qp.md).
       delta: regularization of the active-set KKT system (polish and derivatives), relative to
         the dtype (``delta * 1`` for float64, ``sqrt(delta)`` floor for float32, see
         :meth:`delta_for`).
@@ -121,6 +129,7 @@ class QPSettings:
     scaling_iter: int = 10
     polish: bool = True
     polish_refine_iter: int = 3
+    polish_active_set_iter: int = 0
     delta: float = 1e-9
     linear_solver: str = "inverse"
     dtype: str | None = None
@@ -494,10 +503,9 @@ def _kkt_matrix_exact(P, A, active):
     return _kkt_matrix(P, A, active, 0.0)
 
 
-def _polish(x_admm, z_admm, y_admm, sc: _Scaled, s: QPSettings, delta):
-    """Solve the KKT system at the ADMM active set (scaled problem)."""
+def _polish_solve(lower, upper, sc: _Scaled, s: QPSettings, delta):
+    """x, y of the KKT system with the rows ``lower`` / ``upper`` at their bounds (scaled)."""
     n = sc.P.shape[0]
-    lower, upper = _active_sets(z_admm, y_admm, sc.l, sc.u, sc.l_inf, sc.u_inf)
     active = lower | upper
     b = jnp.where(lower, sc.l, jnp.where(upper, sc.u, 0.0))
     rhs = jnp.concatenate([-sc.q, b])
@@ -508,8 +516,107 @@ def _polish(x_admm, z_admm, y_admm, sc: _Scaled, s: QPSettings, delta):
     for _ in range(s.polish_refine_iter):
         sol = sol + lu_solve(lu, rhs - K @ sol)
     xp, yp = sol[:n], sol[n:]
-    yp = jnp.where(active, yp, 0.0)
-    return xp, yp, lower, upper
+    return xp, jnp.where(active, yp, 0.0)
+
+
+def _tree_where(c, a, b):
+    return jax.tree_util.tree_map(lambda u, v: jnp.where(c, u, v), a, b)
+
+
+def _polish_kkt_tol(dt) -> float:
+    """KKT tolerance of an active-set candidate (scaled, normalized units; see _kkt_errors)."""
+    return 1e-9 if jnp.dtype(dt) == jnp.float64 else 1e-5
+
+
+def _kkt_errors(xp, yp, lower, upper, sc: _Scaled):
+    """Per-row KKT errors of the exact solution ``(xp, yp)`` for the set ``lower`` / ``upper``.
+
+    Returns ``(v_lo, v_up, r_act, w)``: bound violations of the rows outside the set (lower /
+    upper side), ``|a_i x - b_i|`` of the rows in it (nonzero when the set's rows are
+    inconsistent) and the wrong-sign parts of the duals (``y > 0`` on a lower-active row,
+    ``y < 0`` on an upper-active one; equality rows have no sign). Primal terms are relative to
+    ``1 + |b_i|``, dual ones to ``1 + |q|_inf`` (scaled problem).
+    """
+    ax = sc.A @ xp
+    act = lower | upper
+    lf = jnp.where(sc.l_inf, 0.0, sc.l)
+    uf = jnp.where(sc.u_inf, 0.0, sc.u)
+    nb = 1.0 + jnp.maximum(jnp.abs(lf), jnp.abs(uf))
+    v_lo = jnp.where(act | sc.l_inf, 0.0, jnp.maximum(lf - ax, 0.0)) / nb
+    v_up = jnp.where(act | sc.u_inf, 0.0, jnp.maximum(ax - uf, 0.0)) / nb
+    r_act = jnp.where(act, jnp.abs(ax - jnp.where(lower, lf, uf)), 0.0) / nb
+    w = jnp.where(lower & ~sc.eq, jnp.maximum(yp, 0.0), 0.0)
+    w = w + jnp.where(upper & ~sc.eq, jnp.maximum(-yp, 0.0), 0.0)
+    return v_lo, v_up, r_act, w / (1.0 + _inf_norm(sc.q))
+
+
+def _polish(x_admm, z_admm, y_admm, sc: _Scaled, s: QPSettings, delta):
+    """Solve the KKT system at the ADMM active set (scaled problem), then up to
+    ``polish_active_set_iter`` single-row corrections of that set.
+
+    Each correction changes one row and re-solves: while some active row's dual has the wrong
+    sign, it drops one; otherwise, while some row outside the set is violated, it adds one.
+    Which one is decided by ratio tests from the ADMM iterate (which is close to optimal, with
+    duals of the right sign): the row dropped is the one whose dual, moving from ADMM's
+    ``y`` towards the solved ``y``, crosses zero first (``|y_admm| / wrong part`` smallest); the
+    row added is the one that, moving from ADMM's ``Ax`` towards the solved ``Ax``, leaves its
+    bound first (``slack_admm / violation`` smallest). With a loose ADMM tolerance the guessed
+    set typically holds the optimal one plus a row or two that are nearly active (more rows than
+    variables: the KKT system is singular and its duals are huge along the rows' dependency);
+    the dual ratio test is then the dual simplex step and drops exactly the extra row.
+    Changing every flagged row at once (plain PDAS) cycles on such sets.
+
+    A candidate is returned only when it is KKT-optimal (every error of :func:`_kkt_errors`
+    below :func:`_polish_kkt_tol`); otherwise the first solve is returned, so the result with
+    corrections differs from the one without only where a verified optimum was found.
+    """
+    lower, upper = _active_sets(z_admm, y_admm, sc.l, sc.u, sc.l_inf, sc.u_inf)
+    xp, yp = _polish_solve(lower, upper, sc, s, delta)
+    if s.polish_active_set_iter <= 0 or sc.l.shape[0] == 0:
+        return xp, yp, lower, upper
+    dt = sc.P.dtype
+    tol = _polish_kkt_tol(dt)
+    tiny = jnp.finfo(dt).tiny
+    rows = jnp.arange(sc.l.shape[0])
+    # ADMM references for the ratio tests: dual magnitude on its side, slack to each bound.
+    ax_admm = sc.A @ x_admm
+    nb = 1.0 + jnp.maximum(
+        jnp.abs(jnp.where(sc.l_inf, 0.0, sc.l)), jnp.abs(jnp.where(sc.u_inf, 0.0, sc.u))
+    )
+    slack_lo = jnp.maximum(ax_admm - sc.l, 0.0) / nb
+    slack_up = jnp.maximum(sc.u - ax_admm, 0.0) / nb
+    ny = 1.0 + _inf_norm(sc.q)
+    y_lo = jnp.maximum(-y_admm, 0.0) / ny  # lower side: y <= 0
+    y_up = jnp.maximum(y_admm, 0.0) / ny
+
+    def errors(xp, yp, lower, upper):
+        v_lo, v_up, r_act, w = _kkt_errors(xp, yp, lower, upper, sc)
+        finite = jnp.all(jnp.isfinite(xp)) & jnp.all(jnp.isfinite(yp))
+        err = jnp.max(jnp.maximum(jnp.maximum(v_lo, v_up), jnp.maximum(r_act, w)), initial=0.0)
+        return v_lo, v_up, w, finite & (err <= tol)
+
+    first = (xp, yp, lower, upper)
+    cur = first
+    v_lo, v_up, w, done = errors(*cur)
+    for _ in range(s.polish_active_set_iter):
+        _, _, lower, upper = cur
+        # drop: the wrong-sign row whose dual crosses zero first (ties: the larger wrong part)
+        y_ref = jnp.where(lower, y_lo, y_up)
+        t_drop = jnp.where(w > tol, (y_ref + tol) / jnp.maximum(w, tiny), jnp.inf)
+        drop = jnp.any(w > tol) & (rows == jnp.argmin(t_drop))
+        # add: the violated row that leaves its bound first (ties: the larger violation)
+        v = jnp.maximum(v_lo, v_up)
+        s_ref = jnp.where(v_lo > 0.0, slack_lo, slack_up)
+        t_add = jnp.where(v > tol, (s_ref + tol) / jnp.maximum(v, tiny), jnp.inf)
+        add = ~jnp.any(w > tol) & jnp.any(v > tol) & (rows == jnp.argmin(t_add))
+        lo = (lower & ~drop) | (add & (v_lo > 0.0))
+        up = (upper & ~drop) | (add & (v_up > 0.0))
+        xn, yn = _polish_solve(lo, up, sc, s, delta)
+        # a KKT-optimal candidate is kept (frozen) for the remaining steps
+        cur = _tree_where(done, cur, (xn, yn, lo, up))
+        v_lo, v_up, w, ok = errors(*cur)
+        done = done | ok
+    return _tree_where(done, cur, first)
 
 
 def _finite_or(v, fallback):

@@ -214,6 +214,42 @@ def test_float32_accuracy(random_sets):
     print(f"float32 rel. error: median {med:.1e} p99 {p99:.1e}")
 
 
+def test_polish_active_set_iter_recovers_loose_admm(random_sets):
+    """ADMM at eps 1e-3 stops early; OSQP's active-set guess is then often a row or two off
+    (mostly the optimal set plus nearly active rows: a singular KKT system), and the polish
+    alone is rejected. The single-row corrections recover the exact solution."""
+    loose = {"eps_abs": 1e-3, "eps_rel": 1e-3}
+    probs, _, _ = random_sets[1]  # (40, 80) bucket: n 13..40
+
+    def solve(k, dtype=jnp.float64, probs=probs):
+        f = jax.jit(jax.vmap(lambda *a: solve_qp(*a, polish_active_set_iter=k, **loose)))
+        sol = f(*(jnp.asarray(a, dtype) for a in probs))
+        assert np.all(np.isfinite(np.asarray(sol.x))) and np.all(np.isfinite(np.asarray(sol.y)))
+        return sol
+
+    rates, sols = {}, {}
+    for k in (0, 8):
+        sols[k] = sol = solve(k)
+        errs = assert_matches_reference(*probs, x=np.asarray(sol.x), min_pass_rate=0.0)
+        rates[k] = min(float(np.mean(e <= 1e-4)) for e in errs.values())
+    print("pass rate at eps 1e-3, polish_active_set_iter 0 / 8:", rates)
+    assert rates[8] >= 0.96 and rates[8] > rates[0]
+    # post-processing only: the same ADMM run, and the residuals reported are the returned point's
+    assert np.array_equal(np.asarray(sols[0].iterations), np.asarray(sol.iterations))
+    P, q, A, _, _ = probs
+    x, y = np.asarray(sol.x), np.asarray(sol.y)
+    dual = np.einsum("bij,bj->bi", P, x) + q + np.einsum("bji,bj->bi", A, y)
+    np.testing.assert_allclose(
+        np.abs(dual).max(axis=1), np.asarray(sol.dual_residual), rtol=1e-3, atol=1e-9
+    )
+    # float32 too (small bucket)
+    probs32, _, _ = random_sets[0]
+    sol = solve(8, jnp.float32, probs32)
+    assert_matches_reference(
+        *probs32, x=np.asarray(sol.x), min_pass_rate=0.96, references=("quadprog",)
+    )
+
+
 def test_unconstrained_and_no_rows():
     rng = np.random.default_rng(5)
     P, q, _, _, _ = random_feasible_qp(rng, 12, 4)
