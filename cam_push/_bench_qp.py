@@ -184,9 +184,12 @@ def _bench_ours(probs, batches, dtype, refs, reps, budget, log, label_tol=None, 
         t = _time(lambda args=args: jax.block_until_ready(f(*args)), reps, budget)
         eps = options.get("eps_abs")
         name = "cam_push.solve_qp" + (f" eps={eps:g}" if eps not in (None, label_tol) else "")
+        k = options.get("polish_active_set_iter", 0)
+        name += f" as={k}" if k else ""
         row = _timing_row(name, dtype, B, t, t_first, sol.x, refs)
         row.update(
             eps=eps,
+            polish_active_set_iter=k,
             iterations_mean=float(np.mean(np.asarray(sol.iterations))),
             iterations_max=int(np.max(np.asarray(sol.iterations))),
             solved_fraction=float(np.mean(np.asarray(sol.status) == 0)),
@@ -310,6 +313,12 @@ def main(argv: list[str] | None = None) -> int:
         help="comma list of eps_abs = eps_rel for our solver's rows (default: --tol); looser"
         " ones measure our throughput at jaxopt's accuracy (the polish restores most digits)",
     )
+    p.add_argument(
+        "--our-active-set-iter",
+        type=int,
+        default=0,
+        help="polish_active_set_iter of our solver's rows (0: the default single polish)",
+    )
     p.add_argument("--no-jaxopt", action="store_true")
     p.add_argument("--jaxopt-variants", default="lu,cg", help="BoxOSQP eq_qp_solve values")
     p.add_argument(
@@ -349,6 +358,8 @@ def main(argv: list[str] | None = None) -> int:
         our_tols = [float(v) for v in (args.our_tols or str(args.tol)).split(",") if v.strip()]
     except ValueError:
         p.error(f"--our-tols: comma list of positive numbers, got {args.our_tols!r}")
+    if args.our_active_set_iter < 0:
+        p.error(f"--our-active-set-iter: an integer >= 0, got {args.our_active_set_iter}")
     if not our_tols or min(our_tols) <= 0:
         p.error(f"--our-tols: comma list of positive numbers, got {args.our_tols!r}")
     dtypes = [d.strip() for d in args.dtype.split(",") if d.strip()]
@@ -411,6 +422,7 @@ def main(argv: list[str] | None = None) -> int:
                     label_tol=args.tol,
                     eps_abs=tol,
                     eps_rel=tol,
+                    polish_active_set_iter=args.our_active_set_iter,
                 )
             if not args.no_jaxopt:
                 _bench_jaxopt(
