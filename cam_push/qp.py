@@ -595,6 +595,9 @@ def _polish(x_admm, z_admm, y_admm, sc: _Scaled, s: QPSettings, delta):
         err = jnp.max(jnp.maximum(jnp.maximum(v_lo, v_up), jnp.maximum(r_act, w)), initial=0.0)
         return v_lo, v_up, w, finite & (err <= tol)
 
+    # Every factorization here depends on the previous solve (one chain): with jaxlib 0.10.2
+    # on CPU, a vmapped program holding a batched lu_factor and an independent batched
+    # cho_factor was seen to hang in block_until_ready (5 of 8 runs of a small repro).
     first = (xp, yp, lower, upper)
     cur = first
     v_lo, v_up, w, done = errors(*cur)
