@@ -1,7 +1,10 @@
 # CAM_PUSH_PRECISION=float32 cam-push tune configs/tune_paper_ds_random.yaml --out results/tuning/paper_ds_random
 # The gradient-free baseline of configs/tune_paper_ds.yaml (below, unchanged but for method,
-# iterations and budget): a (1+8) random search with the Adam run's budget, 20 iterations x
-# 48 x (1 + 1.5 x 11) = 16 800 rollout equivalents (about 39 random-search iterations of 9 x 48).
+# iterations and budget): a (1+32) random search with the Adam run's budget, 20 iterations x
+# 48 x (1 + 1.5 x 11) = 16 800 rollout equivalents (about 10.6 random-search iterations of
+# 33 x 48). Why 32 candidates, not 8: on the GPU a batch below ~4096 rollouts runs latency-bound
+# (docs/performance.md), so an iteration of 33 x 48 costs about the wall time of one of 9 x 48;
+# with 8, the same budget needs ~39 sequential iterations, longer than the Adam run itself.
 # Tune the hip strategy's design parameters for double support (CAM on), starting from the
 # paper's alpha = 0.9, beta = 0.4, unit gain scalings. Objective: the soft-min, over push
 # directions every 22.5 deg (jittered) and three impulses just below the paper design's worst
@@ -49,7 +52,7 @@ adam:
   beta1: 0.9
   beta2: 0.999
 random:
-  population: 8
+  population: 32
   sigma: 0.3
 init:
   cam_enabled: true
