@@ -12,7 +12,8 @@
 # steps (2.1e6 steps): 5.4 s at the batch-4096 rate (CAM on, float32, ~390k steps/s; a tangent
 # ~1.5 primal, one jvp ~2.5x), up to ~15 s if this small batch runs latency-bound (~6 ms per
 # step). Measured on one H100 (2026-12-13, docs/tuning.md): ~45 s per iteration with the
-# random-search baseline sharing the card, 170 s to the end of iteration 0 (compile included).
+# random-search baseline sharing the card, 170 s to the end of iteration 0 (compile included);
+# hence 12 iterations at lr 0.1 (a 20 x 0.05 run did not fit one device call).
 # history.parquet, tuned.yaml and checkpoint.npz are rewritten after every iteration: a run
 # cut short leaves valid results, and the same command on the same DIR resumes it.
 name: paper_ds
@@ -22,7 +23,7 @@ method: adam               # adam | random (same budget: set budget_rollouts, se
 objective: softmin_margin  # mean_margin | softmin_margin | softmin_istar
 params: [alpha_x, alpha_y, alpha_z, beta_x, beta_y, beta_z, kp, ql, qp, ka]
 softmin_temperature: 0.05  # margin units: weights the pushes within ~0.05 of the worst
-iterations: 20
+iterations: 12              # with lr 0.1: fits one 10-minute device call with the region checks
 budget_rollouts: 0         # 0: no limit (random search: set it to the Adam run's final cost)
 tangent_cost: 1.5          # one tangent ~ 1.5 rollouts (jvp ~ 2.5x the primal)
 cam_smoothing: 0.0         # N m; exact phase logic (docs/tuning.md: measured bias)
@@ -43,7 +44,8 @@ istar:                     # used by objective softmin_istar only
   rounds: 1
   warm_halfwidth_Ns: 2.0
 adam:
-  lr: 0.05                 # in u: alpha, beta = sigmoid(u), gains = exp(u)
+  lr: 0.1                  # in u: alpha, beta = sigmoid(u), gains = exp(u); each parameter
+                           # moves up to ~0.1 per iteration (Adam's normalized step)
   beta1: 0.9
   beta2: 0.999
 random:

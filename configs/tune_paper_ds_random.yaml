@@ -1,7 +1,7 @@
 # CAM_PUSH_PRECISION=float32 cam-push tune configs/tune_paper_ds_random.yaml --out results/tuning/paper_ds_random
 # The gradient-free baseline of configs/tune_paper_ds.yaml (below, unchanged but for method,
-# iterations and budget): a (1+32) random search with the Adam run's budget, 20 iterations x
-# 48 x (1 + 1.5 x 11) = 16 800 rollout equivalents (about 10.6 random-search iterations of
+# iterations and budget): a (1+32) random search with the Adam run's budget, 12 iterations x
+# 48 x (1 + 1.5 x 11) = 10 080 rollout equivalents (about 6.4 random-search iterations of
 # 33 x 48). Why 32 candidates, not 8: on the GPU a batch below ~4096 rollouts runs latency-bound
 # (docs/performance.md), so an iteration of 33 x 48 costs about the wall time of one of 9 x 48;
 # with 8, the same budget needs ~39 sequential iterations, longer than the Adam run itself.
@@ -27,8 +27,8 @@ method: random
 objective: softmin_margin  # mean_margin | softmin_margin | softmin_istar
 params: [alpha_x, alpha_y, alpha_z, beta_x, beta_y, beta_z, kp, ql, qp, ka]
 softmin_temperature: 0.05  # margin units: weights the pushes within ~0.05 of the worst
-iterations: 1000
-budget_rollouts: 16800      # the Adam run's cost (20 x 840)
+iterations: 1000           # the budget ends it
+budget_rollouts: 10080      # the Adam run's cost (12 x 840)
 tangent_cost: 1.5          # one tangent ~ 1.5 rollouts (jvp ~ 2.5x the primal)
 cam_smoothing: 0.0         # N m; exact phase logic (docs/tuning.md: measured bias)
 pushes:
@@ -48,7 +48,7 @@ istar:                     # used by objective softmin_istar only
   rounds: 1
   warm_halfwidth_Ns: 2.0
 adam:
-  lr: 0.05                 # in u: alpha, beta = sigmoid(u), gains = exp(u)
+  lr: 0.1                  # (unused by random search; as in tune_paper_ds.yaml)
   beta1: 0.9
   beta2: 0.999
 random:
