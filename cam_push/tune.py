@@ -785,8 +785,15 @@ class Tuner:
         n = len(p.directions_deg) * (1 if istar else len(p.impulse_Ns))
         self.batch = n  # pushes per iteration
         # Every primal call runs in chunks of one size (one compile): a search round with its
-        # end checks for softmin_istar, the push batch else.
-        chunk = n * (cfg.istar.points + 2) if istar else n
+        # end checks for softmin_istar, a random-search iteration's candidates x pushes (one
+        # device call per iteration: in chunks of the push batch a (1+32) iteration on the GPU
+        # ran 33 latency-bound calls, ~500 s on an H100), the push batch else.
+        if istar:
+            chunk = n * (cfg.istar.points + 2)
+        elif cfg.method == "random":
+            chunk = n * (cfg.random.population + 1)
+        else:
+            chunk = n
         self.margin_batch = make_margin_batch(self.sim, self.base, chunk=chunk)
         # dm/dI is needed by softmin_istar only; computed always (one tangent more) so that every
         # objective shares one compiled program (and the tests' persistent-cache entries).

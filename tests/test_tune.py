@@ -492,3 +492,33 @@ def test_tune_refuses_a_dir_of_another_run(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].count("--out") == 1 and "--fresh" in err[0], err
     assert sorted(x.name for x in out.iterdir()) == [tune.CHECKPOINT]
+
+
+@pytest.mark.parametrize(
+    ("method", "objective", "per_push_batch"),
+    [("adam", "softmin_margin", 1), ("random", "softmin_margin", 4), ("adam", "softmin_istar", 7)],
+)
+def test_tuner_primal_chunk_is_one_iteration(monkeypatch, method, objective, per_push_batch):
+    """One device call per iteration: a random-search iteration's candidates x pushes (here
+    1 + 3 candidates), a softmin_istar search round (5 points + 2 end checks), else the pushes."""
+    seen = {}
+
+    def fake_batch(sim, base, chunk=0):
+        seen["chunk"] = chunk
+        return None
+
+    monkeypatch.setattr(tune, "make_margin_batch", fake_batch)
+    monkeypatch.setattr(tune, "make_margin_grad", lambda *a, **k: None)
+    cfg = tune.load_tune_config(
+        {
+            "method": method,
+            "objective": objective,
+            "random": {"population": 3},
+            "istar": {"points": 5},
+        }
+    )
+    tuner = tune.Tuner(cfg)
+    n_dirs = len(cfg.pushes.directions_deg)
+    n = n_dirs if objective == "softmin_istar" else n_dirs * len(cfg.pushes.impulse_Ns)
+    assert tuner.batch == n
+    assert seen["chunk"] == n * per_push_batch
