@@ -9,7 +9,8 @@
 #                 (random search, same budget), both in the background; `wait_tune` joins them,
 #                 or stops them (SIGTERM) TUNE_DEADLINE_S seconds after this script started:
 #                 each writes its checkpoint every iteration, so the same step on the same
-#                 OUTDIR resumes them in a later call; `tune_adam`, `tune_random` start one
+#                 OUTDIR resumes them in a later call; `tune_adam`, `tune_random` start one;
+#                 TUNE_CFG=tune_paper_ds_mu picks configs/tune_paper_ds_mu{,_random}.yaml
 #   sweeps        configs/alpha_beta_grid.yaml, configs/robustness.yaml
 #   grad_check    sweeps/grad_check.py on 42 sagittal pushes, float64
 #   paper_ds      configs/paper_ds.yaml killed (-9) after its first chunk, then resumed
@@ -57,12 +58,13 @@ step_tune() {
 }
 step_tune_adam() {
   note "tune_adam: start (background)"
-  (timed tune_adam $CP tune configs/tune_paper_ds.yaml --out "$R/tune_adam") &
+  (timed tune_adam $CP tune "configs/${TUNE_CFG:-tune_paper_ds}.yaml" --out "$R/tune_adam") &
   TUNE_PIDS="${TUNE_PIDS:-} $!"
 }
 step_tune_random() {
   note "tune_random: start (background)"
-  (timed tune_random $CP tune configs/tune_paper_ds_random.yaml --out "$R/tune_random") &
+  (timed tune_random $CP tune "configs/${TUNE_CFG:-tune_paper_ds}_random.yaml" \
+    --out "$R/tune_random") &
   TUNE_PIDS="${TUNE_PIDS:-} $!"
 }
 step_wait_tune() {

@@ -31,6 +31,11 @@ def _install_display_fallback() -> None:
         disp = types.ModuleType("IPython.display")
         disp.display = lambda *objs, **_: [print(o) for o in objs]
         ipy.display = disp
+        # matplotlib probes sys.modules["IPython"] when one is there: get_ipython() for a REPL
+        # display hook (None: no shell) and version_info (>= 8.24: it leaves the backend alone).
+        # Without them pyplot failed on the GPU machine.
+        ipy.get_ipython = lambda: None
+        ipy.version_info = (8, 24, 0, "final", 0)
         sys.modules["IPython"], sys.modules["IPython.display"] = ipy, disp
 
 

@@ -68,3 +68,48 @@ def test_runs_in_quick_mode(path, tmp_path, monkeypatch):
     prefix = path.name.split("_")[0] + "_"
     assert all(f.startswith(prefix) for f in figures), figures
     assert _results_snapshot() == before, "the notebook wrote under results/"
+
+
+def test_run_headless_without_ipython(tmp_path):
+    """``notebooks/run_headless.py`` on a machine without IPython (the GPU machine): pyplot and
+    ``IPython.display.display`` work through its fallback, and ``--stop-before`` stops there."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    # A package named IPython that cannot be imported: as if it were not installed.
+    (tmp_path / "IPython").mkdir()
+    (tmp_path / "IPython" / "__init__.py").write_text("raise ImportError('no IPython here')\n")
+    cells = [
+        ("code", "import matplotlib.pyplot as plt\nfrom IPython.display import display\n"),
+        ("code", "fig = plt.figure()\nplt.plot([0, 1])\nfig.savefig('fig.png')\n"),
+        ("code", "display('shown')\n"),
+        ("markdown", "## 3. not run"),
+        ("code", "raise RuntimeError('ran past --stop-before')\n"),
+    ]
+    nb = {
+        "cells": [
+            {"cell_type": t, "metadata": {}, "source": s}
+            | ({"outputs": [], "execution_count": None} if t == "code" else {})
+            for t, s in cells
+        ],
+        "metadata": {},
+        "nbformat": 4,
+        "nbformat_minor": 5,
+    }
+    path = tmp_path / "nb.ipynb"
+    path.write_text(json.dumps(nb))
+    env = os.environ | {"PYTHONPATH": str(tmp_path)}
+    env.pop("MPLBACKEND", None)
+    out = subprocess.run(
+        [sys.executable, str(NB_DIR / "run_headless.py"), str(path), "--stop-before", "## 3."],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    assert "shown" in out.stdout
+    assert "stopped before cell 3" in out.stdout
+    assert (tmp_path / "fig.png").stat().st_size > 0
