@@ -9,6 +9,12 @@ and reported separately):
   reference generator and motion optimization) at every step;
 * compile times and, on GPU, peak device memory.
 
+``--wrench-linear-solver cholesky`` and ``--motion-active-set-iter K`` time the closed loop
+with the wrench QP's ADMM on Cholesky solves instead of the explicit inverse (in float32 the
+inverse stalls the ADMM at its 200-iteration budget, the Cholesky solves converge in ~25;
+docs/performance.md) and the motion QP's box solver with K active-set steps first
+(``QPSettings.box_active_set_iter``).
+
 steps/s counts environment steps (batch x steps / wall time).
 """
 
@@ -42,12 +48,36 @@ def _time(fn, *args) -> tuple[float, float]:
     return compile_s, time.perf_counter() - t0
 
 
-def bench(batch: int, steps: int, cam: bool, dtype) -> dict:
+def bench(
+    batch: int,
+    steps: int,
+    cam: bool,
+    dtype,
+    wrench_linear_solver: str = "inverse",
+    motion_active_set_iter: int = 0,
+) -> dict:
+    import dataclasses
+
     from mujoco import mjx
 
-    from cam_push import rollout
+    from cam_push import motion_opt, rollout, wbc
 
-    cfg = rollout.RolloutConfig(support="double", horizon_s=steps * 1e-3, cam_enabled=cam)
+    w0, m0 = wbc.WbcConfig(), motion_opt.MotionOptConfig()
+    cfg = rollout.RolloutConfig(
+        support="double",
+        horizon_s=steps * 1e-3,
+        cam_enabled=cam,
+        wbc=dataclasses.replace(
+            w0,
+            qp_settings=dataclasses.replace(w0.qp_settings, linear_solver=wrench_linear_solver),
+        ),
+        motion=dataclasses.replace(
+            m0,
+            qp_settings=dataclasses.replace(
+                m0.qp_settings, box_active_set_iter=motion_active_set_iter
+            ),
+        ),
+    )
     sim = rollout.make_simulator(cfg, dtype=dtype)
     base = rollout.default_params(sim)
     params = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch, *x.shape)), base)
@@ -74,6 +104,8 @@ def bench(batch: int, steps: int, cam: bool, dtype) -> dict:
         "steps": steps,
         "cam_enabled": cam,
         "dtype": str(jnp.dtype(dtype)),
+        "wrench_linear_solver": wrench_linear_solver,
+        "motion_active_set_iter": motion_active_set_iter,
         "bare_steps_per_s": batch * steps / t_bare,
         "closed_loop_steps_per_s": batch * steps / t_closed,
         "closed_over_bare": t_bare / t_closed,
@@ -90,7 +122,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cam", action="store_true", help="closed loop with the CAM hip strategy")
     ap.add_argument("--dtype", default=None, choices=["float32", "float64"])
     ap.add_argument("--json", default=None, help="write the results here (incrementally)")
+    ap.add_argument(
+        "--wrench-linear-solver",
+        default="inverse",
+        choices=["inverse", "cholesky"],
+        help="the wrench QP's ADMM linear solves (default: the controller's, inverse)",
+    )
+    ap.add_argument(
+        "--motion-active-set-iter",
+        type=int,
+        default=0,
+        help="active-set steps of the motion QP's box solver before ADMM (default 0)",
+    )
     args = ap.parse_args(argv)
+    if args.motion_active_set_iter < 0:
+        ap.error("--motion-active-set-iter: must be >= 0")
     dtype = args.dtype or ("float64" if jax.config.jax_enable_x64 else "float32")
     if dtype == "float64":
         jax.config.update("jax_enable_x64", True)
@@ -109,7 +155,14 @@ def main(argv: list[str] | None = None) -> int:
     except ImportError:
         pass
     for b in [int(v) for v in args.batch.split(",")]:
-        r = bench(b, args.steps, args.cam, jnp.dtype(dtype))
+        r = bench(
+            b,
+            args.steps,
+            args.cam,
+            jnp.dtype(dtype),
+            args.wrench_linear_solver,
+            args.motion_active_set_iter,
+        )
         out["runs"].append(r)
         print(json.dumps(r), flush=True)
         if args.json:

@@ -180,6 +180,7 @@ class MotionOptOutput(NamedTuple):
     xdot_hi: jax.Array  # (k,) upper bounds of eq. (17)
     l_cmd: jax.Array  # (3,) N m s, commanded CAM A_a xdot_opt + A_u xdot_u^ref
     qp_status: jax.Array  # () int32
+    qp_iterations: jax.Array  # () int32, ADMM iterations of the box QP (0: solved by active sets)
     qp_q: jax.Array  # (k,) linear term q of QP (13); with P = A_a^T Q_l A_a + Q_p, the whole QP
 
 
@@ -316,6 +317,7 @@ def step(
         xdot_hi=hi,
         l_cmd=a_a @ xdot + a_u @ xdot_u_ref,
         qp_status=sol.status,
+        qp_iterations=sol.iterations,
         qp_q=q,
     )
     return new, cmd, out

@@ -101,6 +101,14 @@ class QPSettings:
         re-solves; a corrected solution is used only when it satisfies the KKT conditions.
         With a loose ADMM tolerance (1e-3, 1e-4) the guess is often a row or two off, and 4-8
         corrections recover the exact solution (see docs/qp.md).
+      box_active_set_iter: :func:`solve_box_qp` only: primal-dual active-set (semismooth
+        Newton) iterations before ADMM, from the warm start's active set (0: ADMM alone). Each
+        fixes the set's variables at their bounds, solves for the free ones and re-guesses the
+        set from the primal violations and dual signs; where an iterate satisfies the KKT
+        conditions the problem is solved exactly and runs no ADMM iteration (under ``vmap`` the
+        ADMM loop then only runs for the problems the active-set steps did not solve, starting
+        from their last iterate). On the controller's motion QP a warm set is usually right
+        after one or two steps (docs/qp.md).
       delta: regularization of the active-set KKT system (polish and derivatives), relative to
         the dtype (``delta * 1`` for float64, ``sqrt(delta)`` floor for float32, see
         :meth:`delta_for`).
@@ -130,6 +138,7 @@ class QPSettings:
     polish: bool = True
     polish_refine_iter: int = 3
     polish_active_set_iter: int = 0
+    box_active_set_iter: int = 0
     delta: float = 1e-9
     linear_solver: str = "inverse"
     dtype: str | None = None
@@ -144,6 +153,8 @@ class QPSettings:
             raise ValueError(f"alpha must be in (0, 2), got {self.alpha}")
         if self.max_iter < 1 or self.check_interval < 1:
             raise ValueError("max_iter and check_interval must be >= 1")
+        if self.polish_active_set_iter < 0 or self.box_active_set_iter < 0:
+            raise ValueError("polish_active_set_iter and box_active_set_iter must be >= 0")
 
     def eps_for(self, dtype) -> tuple[float, float]:
         """(eps_abs, eps_rel) actually used for inputs of ``dtype``."""
@@ -797,6 +808,74 @@ def solve_qp(
 # ---------------------------------------------------------------------------------------------
 
 
+class _BoxAS(NamedTuple):
+    """Carry of the box QP's active-set loop (scaled problem, one problem's shapes)."""
+
+    k: jax.Array  # () int32 steps taken
+    x: jax.Array  # (n,) solution of the equality-constrained problem of the current set
+    y: jax.Array  # (n,) its bound duals (OSQP sign; 0 off the set)
+    lower: jax.Array  # (n,) bool, at the lower bound
+    upper: jax.Array  # (n,) bool, at the upper bound
+    ok: jax.Array  # () bool, (x, y) satisfies the KKT conditions
+
+
+def _box_active_set(Ps, qs, ls, us, l_inf, u_inf, lower, upper, s: QPSettings):
+    """Primal-dual active-set method for ``min 1/2 x'Ps x + qs'x, ls <= x <= us`` (scaled).
+
+    Starting from the guessed sets ``lower`` / ``upper``, each step fixes their variables at
+    the bounds, solves ``Ps_FF x_F = -(qs + Ps x_A)_F`` for the free ones (one Cholesky of the
+    masked, regularized matrix, with refinement), takes the duals ``y_A = -(Ps x + qs)_A`` and
+    re-guesses the sets by the semismooth-Newton rule ``upper: y + (x - us) > 0``, ``lower:
+    y + (x - ls) < 0`` (equal weights: the problem is Jacobi-scaled). It stops at a KKT point
+    (free variables inside their bounds, duals of the right sign, to :func:`_polish_kkt_tol`) or
+    after ``box_active_set_iter`` steps. Finite termination holds for M-matrices; in general it
+    can cycle, hence the step budget and the ADMM fallback of :func:`_box_primal`.
+    """
+    dt = Ps.dtype
+    n = Ps.shape[0]
+    delta = s.delta_for(dt)
+    eye = jnp.eye(n, dtype=dt)
+    tol = _polish_kkt_tol(dt)
+    lf = jnp.where(l_inf, 0.0, ls)  # finite stand-ins: infinite bounds are never active
+    uf = jnp.where(u_inf, 0.0, us)
+    nb = 1.0 + jnp.maximum(jnp.abs(lf), jnp.abs(uf))
+    nq = 1.0 + _inf_norm(qs)
+
+    def solve(lower, upper):
+        act = lower | upper
+        fa = act.astype(dt)
+        xb = jnp.where(lower, lf, jnp.where(upper, uf, 0.0))
+        M = (1.0 - fa)[:, None] * Ps * (1.0 - fa)[None, :] + jnp.diag(fa)
+        rhs = (1.0 - fa) * (-qs - Ps @ xb) + fa * xb
+        cf = cho_factor(M + delta * eye, lower=True)
+        x = cho_solve(cf, rhs)
+        for _ in range(s.polish_refine_iter):
+            x = x + cho_solve(cf, rhs - M @ x)
+        x = jnp.where(act, xb, x)
+        y = jnp.where(act, -(Ps @ x + qs), 0.0)
+        return x, y
+
+    def kkt_ok(x, y, lower, upper):
+        act = lower | upper
+        viol = jnp.where(l_inf, 0.0, jnp.maximum(lf - x, 0.0))
+        viol = viol + jnp.where(u_inf, 0.0, jnp.maximum(x - uf, 0.0))
+        viol = jnp.where(act, 0.0, viol) / nb
+        wrong = jnp.where(lower, jnp.maximum(y, 0.0), 0.0)
+        wrong = wrong + jnp.where(upper, jnp.maximum(-y, 0.0), 0.0)
+        finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
+        return finite & (jnp.max(viol) <= tol) & (jnp.max(wrong) / nq <= tol)
+
+    def step(c: _BoxAS) -> _BoxAS:
+        upper = (~u_inf) & (c.y + (c.x - uf) > 0.0)
+        lower = (~l_inf) & (c.y + (c.x - lf) < 0.0) & ~upper
+        x, y = solve(lower, upper)
+        return _BoxAS(c.k + 1, x, y, lower, upper, kkt_ok(x, y, lower, upper))
+
+    x, y = solve(lower, upper)
+    c0 = _BoxAS(jnp.ones((), jnp.int32), x, y, lower, upper, kkt_ok(x, y, lower, upper))
+    return lax.while_loop(lambda c: (c.k < s.box_active_set_iter) & ~c.ok, step, c0)
+
+
 def _box_primal(P, q, lb, ub, init, s: QPSettings):
     """ADMM for min 1/2 x'Px + q'x, lb <= x <= ub with A = I, scalar rho adapted freely.
 
@@ -837,6 +916,16 @@ def _box_primal(P, q, lb, ub, init, s: QPSettings):
         rho0 = jnp.asarray(s.rho, dt) if init.rho is None else init.rho.astype(dt)
         rho0 = jnp.clip(_finite_or(rho0, s.rho), s.rho_min, s.rho_max)
     z0 = jnp.clip(x0, ls, us)
+    pre_solved = jnp.zeros((), bool)
+    if s.box_active_set_iter > 0:
+        # Exact active-set steps first; ADMM only continues (from their last iterate) where
+        # they did not reach a KKT point.
+        lo0, up0 = _active_sets(z0, y0, ls, us, l_inf, u_inf)
+        pre = _box_active_set(Ps, qs, ls, us, l_inf, u_inf, lo0, up0, s)
+        pre_solved = pre.ok & ~pinf
+        x0 = jnp.where(jnp.all(jnp.isfinite(pre.x)), pre.x, x0)
+        y0 = jnp.where(jnp.all(jnp.isfinite(pre.y)), pre.y, y0)
+        z0 = jnp.clip(x0, ls, us)
 
     def step(rho, c3):
         x, z, y = c3
@@ -907,6 +996,10 @@ def _box_primal(P, q, lb, ub, init, s: QPSettings):
             )
         return QPState(it, x, z, y, xp, yp, rp, rd, status, rho)
 
+    if s.box_active_set_iter > 0:
+        rp0, _, rd0, _, _, _ = residuals(x0, z0, y0)
+    else:
+        rp0 = rd0 = jnp.asarray(jnp.inf, dt)
     st0 = QPState(
         jnp.zeros((), jnp.int32),
         x0,
@@ -914,9 +1007,11 @@ def _box_primal(P, q, lb, ub, init, s: QPSettings):
         y0,
         x0,
         y0,
-        jnp.asarray(jnp.inf, dt),
-        jnp.asarray(jnp.inf, dt),
-        jnp.where(pinf, PRIMAL_INFEASIBLE, _RUNNING).astype(jnp.int32),
+        rp0,
+        rd0,
+        jnp.where(pinf, PRIMAL_INFEASIBLE, jnp.where(pre_solved, SOLVED, _RUNNING)).astype(
+            jnp.int32
+        ),
         rho0,
     )
     st = lax.while_loop(lambda st: st.status == _RUNNING, chunk, st0)
@@ -946,6 +1041,7 @@ def _box_primal(P, q, lb, ub, init, s: QPSettings):
         )
         good = ((status == SOLVED) | (status == MAX_ITER_REACHED)) & jnp.all(jnp.isfinite(xp_))
         good = good & (rdp <= jnp.maximum(rd, eps_abs)) & (sign_bad / c <= eps_abs + eps_rel * ndp)
+        good = good & ~pre_solved  # already exact
         xs = jnp.where(good, xp_, xs)
         zs = jnp.where(good, xp_, zs)
         ys = jnp.where(good, yp_, ys)

@@ -169,7 +169,8 @@ class Record(NamedTuple):
     push_force: jax.Array  # (T, 3) N
     tau: jax.Array  # (T, n) N m, commanded joint torques
     qp_status: jax.Array  # (T,) int32
-    qp_iterations: jax.Array  # (T,) int32
+    qp_iterations: jax.Array  # (T,) int32, wrench QP's ADMM iterations
+    motion_qp_iterations: jax.Array  # (T,) int32, motion QP's ADMM iterations (0 with CAM off)
     qpos: jax.Array  # (T, nq)
     qvel: jax.Array  # (T, nv)
     phase: jax.Array  # (T, 3) int32, CAM reference phase per axis (0 idle .. 3 recovery)
@@ -456,6 +457,7 @@ def _rollout(sim: Simulator, params: RolloutParams) -> RolloutResult:
                 xdot_hi=zk,
                 l_cmd=jnp.zeros(3, frame.com.dtype),
                 qp_status=jnp.zeros((), jnp.int32),
+                qp_iterations=jnp.zeros((), jnp.int32),
                 qp_q=zk,
             )
         wstate, out = wbc.balance(
@@ -500,6 +502,7 @@ def _rollout(sim: Simulator, params: RolloutParams) -> RolloutResult:
                 tau=out.tau,
                 qp_status=out.qp_status,
                 qp_iterations=out.qp_iterations,
+                motion_qp_iterations=mout.qp_iterations,
                 qpos=dx.qpos,
                 qvel=dx.qvel,
                 phase=cam_out.phase,

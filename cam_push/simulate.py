@@ -118,6 +118,7 @@ def trajectory_frame(rec: rollout.Record) -> pd.DataFrame:
         cols[f"push_f{ax}"] = r.push_force[:, k]
     cols["qp_status"] = r.qp_status
     cols["qp_iterations"] = r.qp_iterations
+    cols["motion_qp_iterations"] = r.motion_qp_iterations
     return pd.DataFrame(cols)
 
 

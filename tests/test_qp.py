@@ -527,3 +527,49 @@ def test_box_qp_gradients_and_infeasible(box_set):
     bad = _batched_box(*box_set[:2], box_set[3] + 1.0, box_set[3])
     assert np.all(np.asarray(bad.status) == PRIMAL_INFEASIBLE)
     assert np.all(np.isfinite(np.asarray(bad.x)))
+
+
+def test_box_active_set_iter_solves_exactly_without_admm(box_set):
+    """``box_active_set_iter``: active-set steps reach the exact solution (no ADMM iteration)
+    cold within 8 steps on these problems, warm (after a small change of q) within 2; the
+    derivatives are those of the ADMM path; an empty box is still flagged."""
+    P, q, lb, ub = box_set
+    s = QPSettings(box_active_set_iter=8)
+    solve = jax.jit(jax.vmap(lambda *a: solve_box_qp(*a, settings=s)))
+    sol = solve(P, q, lb, ub)
+    assert np.all(np.asarray(sol.status) == SOLVED)
+    assert np.all(np.asarray(sol.iterations) == 0)
+    eye = np.broadcast_to(np.eye(P.shape[1]), P.shape)
+    assert_matches_reference(P, q, eye, lb, ub, x=np.asarray(sol.x), tol=1e-8)
+    y_admm = np.asarray(_batched_box(P, q, lb, ub).y)
+    np.testing.assert_allclose(np.asarray(sol.y), y_admm, atol=1e-5)
+
+    q2 = q + 0.05 * np.random.default_rng(23).standard_normal(q.shape)
+    s2 = QPSettings(box_active_set_iter=2)
+    warm = jax.jit(
+        jax.vmap(lambda p, qq, lo, hi, init: solve_box_qp(p, qq, lo, hi, init=init, settings=s2))
+    )(P, q2, lb, ub, sol)
+    assert np.all(np.asarray(warm.iterations) == 0)
+    assert_matches_reference(P, q2, eye, lb, ub, x=np.asarray(warm.x), tol=1e-8)
+
+    # with one step only, most cold problems fall back to ADMM and still solve
+    s1 = QPSettings(box_active_set_iter=1)
+    one = jax.jit(jax.vmap(lambda *a: solve_box_qp(*a, settings=s1)))(P, q, lb, ub)
+    assert np.any(np.asarray(one.iterations) > 0)
+    assert_matches_reference(P, q, eye, lb, ub, x=np.asarray(one.x), tol=1e-6)
+
+    Pd, qd, lbd, ubd = (a[:6] for a in box_set)
+    rng = np.random.default_rng(24)
+    zero = np.zeros_like
+    dirs = (zero(Pd), rng.standard_normal(qd.shape), zero(lbd), zero(ubd))
+    fa = jax.vmap(lambda *a: solve_box_qp(*a, settings=s).x)
+    fb = jax.vmap(lambda *a: solve_box_qp(*a).x)
+    _, ta = jax.jit(lambda p, d: jax.jvp(fa, p, d))((Pd, qd, lbd, ubd), dirs)
+    _, tb = jax.jit(lambda p, d: jax.jvp(fb, p, d))((Pd, qd, lbd, ubd), dirs)
+    np.testing.assert_allclose(np.asarray(ta), np.asarray(tb), atol=1e-6)
+
+    bad = solve(P, q, ub + 1.0, ub)
+    assert np.all(np.asarray(bad.status) == PRIMAL_INFEASIBLE)
+    assert np.all(np.isfinite(np.asarray(bad.x)))
+    with pytest.raises(ValueError, match="box_active_set_iter"):
+        QPSettings(box_active_set_iter=-1)
