@@ -21,6 +21,8 @@
 #                 results/tuning/gradient_field/ and OUTDIR/figures/; `wait_bg` joins it
 #   bench_rollout bench_region bench_grad bench_qp   the `cam-push bench` benchmarks
 #   bench_region_1round   the map as one round of 72 x 129 rollouts (--rounds 1 --batch auto)
+#   bench_rollout_solvers CAM-on closed loop at 4096 with the wrench QP's inverse vs Cholesky
+#                 solves, and Cholesky plus the motion QP's active-set steps
 #
 # Every step's outputs except sweep chunk files are also packed into $OUT/all.tgz (when $OUT is
 # set, as on the lent device) after each step and every 60 s, so a run cut short still returns.
@@ -132,6 +134,15 @@ step_bench_rollout() {
     --json "$R/bench_rollout.json"
   timed bench_rollout_cam $CP bench rollout --batch 4096,16384 --steps 500 --cam \
     --json "$R/bench_rollout_cam.json"
+}
+step_bench_rollout_solvers() { # the controller's QP solver options, CAM on, batch 4096
+  timed bench_rollout_cam_inverse $CP bench rollout --batch 4096 --steps 500 --cam \
+    --json "$R/bench_rollout_cam_inverse.json"
+  timed bench_rollout_cam_cholesky $CP bench rollout --batch 4096 --steps 500 --cam \
+    --wrench-linear-solver cholesky --json "$R/bench_rollout_cam_cholesky.json"
+  timed bench_rollout_cam_cholesky_as8 $CP bench rollout --batch 4096 --steps 500 --cam \
+    --wrench-linear-solver cholesky --motion-active-set-iter 8 \
+    --json "$R/bench_rollout_cam_cholesky_as8.json"
 }
 step_bench_region() {
   timed bench_region $CP bench region --directions 72 --resolution 0.5 --horizon 3.0 \

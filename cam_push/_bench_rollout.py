@@ -125,8 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--wrench-linear-solver",
         default="inverse",
-        choices=["inverse", "cholesky"],
-        help="the wrench QP's ADMM linear solves (default: the controller's, inverse)",
+        help="inverse | cholesky: the wrench QP's ADMM linear solves (default: the controller's)",
     )
     ap.add_argument(
         "--motion-active-set-iter",
@@ -135,8 +134,17 @@ def main(argv: list[str] | None = None) -> int:
         help="active-set steps of the motion QP's box solver before ADMM (default 0)",
     )
     args = ap.parse_args(argv)
+    # one line and exit 2, as the other benchmarks (argparse's own errors print the usage too)
+    if args.wrench_linear_solver not in ("inverse", "cholesky"):
+        print(
+            f"error: --wrench-linear-solver: inverse or cholesky, not "
+            f"{args.wrench_linear_solver!r}",
+            file=sys.stderr,
+        )
+        return 2
     if args.motion_active_set_iter < 0:
-        ap.error("--motion-active-set-iter: must be >= 0")
+        print("error: --motion-active-set-iter: an integer >= 0", file=sys.stderr)
+        return 2
     dtype = args.dtype or ("float64" if jax.config.jax_enable_x64 else "float32")
     if dtype == "float64":
         jax.config.update("jax_enable_x64", True)
