@@ -11,7 +11,8 @@
 # (10 parameters + the impulse), 48 x (1 + 1.5 x 11) = 840 primal-rollout equivalents of 2500
 # steps (2.1e6 steps): 5.4 s at the batch-4096 rate (CAM on, float32, ~390k steps/s; a tangent
 # ~1.5 primal, one jvp ~2.5x), up to ~15 s if this small batch runs latency-bound (~6 ms per
-# step). Measured on one H100 (2026-12-13, docs/tuning.md): ~45 s per iteration with the
+# step). Measured on one H100 (2026-12-15, alone): 21 s per iteration after a 135 s iteration 0,
+# 12 iterations in 365 s (results/tuning/paper_ds). 2026-12-13: ~45 s per iteration with the
 # random-search baseline sharing the card, 170 s to the end of iteration 0 (compile included);
 # hence 12 iterations at lr 0.1 (a 20 x 0.05 run did not fit one device call).
 # history.parquet, tuned.yaml and checkpoint.npz are rewritten after every iteration: a run

@@ -17,9 +17,10 @@
 # (10 parameters + the impulse), 48 x (1 + 1.5 x 11) = 840 primal-rollout equivalents of 2500
 # steps (2.1e6 steps): 5.4 s at the batch-4096 rate (CAM on, float32, ~390k steps/s; a tangent
 # ~1.5 primal, one jvp ~2.5x), up to ~15 s if this small batch runs latency-bound (~6 ms per
-# step). 20 iterations + one compile (~1 min): ~3 to 6 min on one H100 (an estimate, not
-# measured). history.parquet and tuned.yaml are rewritten after every iteration, so a run cut
-# short still leaves valid results.
+# step). Measured for the Adam run (H100, 2026-12-15): 21 s per iteration after a 135 s first
+# one. A random-search iteration here is one call of 33 x 48 primal rollouts (not yet measured).
+# history.parquet and tuned.yaml are rewritten after every iteration, so a run cut short still
+# leaves valid results.
 name: paper_ds_random
 support: double
 horizon_s: 2.5             # s; push at 0.5 s, so 2 s after the push as in configs/region.yaml
