@@ -107,8 +107,8 @@ class QPSettings:
         set from the primal violations and dual signs; where an iterate satisfies the KKT
         conditions the problem is solved exactly and runs no ADMM iteration (under ``vmap`` the
         ADMM loop then only runs for the problems the active-set steps did not solve, starting
-        from their last iterate). On the controller's motion QP a warm set is usually right
-        after one or two steps (docs/qp.md).
+        from their last iterate). With 8 steps the controller's motion QP needed no ADMM
+        iteration on 99.9 % of its ticks (CPU measurement, docs/qp.md).
       delta: regularization of the active-set KKT system (polish and derivatives), relative to
         the dtype (``delta * 1`` for float64, ``sqrt(delta)`` floor for float32, see
         :meth:`delta_for`).

@@ -787,7 +787,8 @@ class Tuner:
         # Every primal call runs in chunks of one size (one compile): a search round with its
         # end checks for softmin_istar, a random-search iteration's candidates x pushes (one
         # device call per iteration: in chunks of the push batch a (1+32) iteration on the GPU
-        # ran 33 latency-bound calls, ~500 s on an H100), the push batch else.
+        # ran 33 latency-bound calls: 511 s for iteration 0 on an H100 shared with another
+        # job), the push batch else.
         if istar:
             chunk = n * (cfg.istar.points + 2)
         elif cfg.method == "random":
