@@ -3,7 +3,7 @@
 # iterations and budget): a (1+32) random search with the Adam run's budget, 12 iterations x
 # 48 x (1 + 1.5 x 11) = 10 080 rollout equivalents (about 6.4 random-search iterations of
 # 33 x 48). Why 32 candidates, not 8: on the GPU a batch below ~4096 rollouts runs latency-bound
-# (docs/performance.md), so an iteration of 33 x 48 costs about the wall time of one of 9 x 48;
+# (docs/performance.md), so an iteration of 33 x 48 should cost about the wall time of 9 x 48;
 # with 8, the same budget needs ~39 sequential iterations, longer than the Adam run itself.
 # Tune the hip strategy's design parameters for double support (CAM on), starting from the
 # paper's alpha = 0.9, beta = 0.4, unit gain scalings. Objective: the soft-min, over push
