@@ -7,8 +7,9 @@
 # the push, before the CAM reference ever triggers, identically with CAM on and off
 # (results/sweeps/paper_ds), so no CAM parameter reaches them. mu does: on the CPU (float32,
 # this config's push timing; docs/tuning.md) mu = 0.25 recovers 28-30 N s at 55-75 and 295 deg,
-# where 0.5 falls at 18 N s or below, and leaves 0 deg (22 N s) and 180 deg (>= 30 N s) as they were; near
-# 0.5 the margin at 65 deg, 20 N s falls with mu (-0.30, -0.53, -0.70 at 0.4, 0.5, 0.7).
+# where 0.5 falls at 18 N s or below, and leaves 0 deg (22 N s) and 180 deg (>= 30 N s) as
+# they were; near 0.5 the margin at 65 deg, 20 N s falls with mu (-0.30, -0.53, -0.70 at 0.4,
+# 0.5, 0.7).
 # Cost per iteration: 48 rollouts x 12 tangents (11 parameters + the impulse) = 48 x (1 + 1.5 x
 # 12) = 912 rollout equivalents; 12 iterations 10 944 (the random baseline's budget).
 name: paper_ds_mu
