@@ -808,6 +808,27 @@ def solve_qp(
 # ---------------------------------------------------------------------------------------------
 
 
+def _box_fixed_solve(Ps, qs, xb, act, s: QPSettings):
+    """x of ``min 1/2 x'Ps x + qs'x`` with the variables ``act`` fixed at ``xb`` (scaled box QP).
+
+    One SPD system ``M x = rhs``, ``M = F Ps F + diag(act)`` (F = diag(free)), regularized by
+    :meth:`QPSettings.delta_for` and refined ``polish_refine_iter`` times against the exact M;
+    shared by the polish and the active-set steps.
+    """
+    dt = Ps.dtype
+    eye = jnp.eye(Ps.shape[0], dtype=dt)
+    fa = act.astype(dt)
+    M = (1.0 - fa)[:, None] * Ps * (1.0 - fa)[None, :] + jnp.diag(fa)
+    M = M + s.delta_for(dt) * eye
+    rhs = (1.0 - fa) * (-qs - Ps @ xb) + fa * xb
+    cf = cho_factor(M, lower=True)
+    x = cho_solve(cf, rhs)
+    for _ in range(s.polish_refine_iter):
+        Mex = M - s.delta_for(dt) * eye
+        x = x + cho_solve(cf, rhs - Mex @ x)
+    return x
+
+
 class _BoxAS(NamedTuple):
     """Carry of the box QP's active-set loop (scaled problem, one problem's shapes)."""
 
@@ -831,11 +852,7 @@ def _box_active_set(Ps, qs, ls, us, l_inf, u_inf, lower, upper, s: QPSettings):
     after ``box_active_set_iter`` steps. Finite termination holds for M-matrices; in general it
     can cycle, hence the step budget and the ADMM fallback of :func:`_box_primal`.
     """
-    dt = Ps.dtype
-    n = Ps.shape[0]
-    delta = s.delta_for(dt)
-    eye = jnp.eye(n, dtype=dt)
-    tol = _polish_kkt_tol(dt)
+    tol = _polish_kkt_tol(Ps.dtype)
     lf = jnp.where(l_inf, 0.0, ls)  # finite stand-ins: infinite bounds are never active
     uf = jnp.where(u_inf, 0.0, us)
     nb = 1.0 + jnp.maximum(jnp.abs(lf), jnp.abs(uf))
@@ -843,15 +860,8 @@ def _box_active_set(Ps, qs, ls, us, l_inf, u_inf, lower, upper, s: QPSettings):
 
     def solve(lower, upper):
         act = lower | upper
-        fa = act.astype(dt)
         xb = jnp.where(lower, lf, jnp.where(upper, uf, 0.0))
-        M = (1.0 - fa)[:, None] * Ps * (1.0 - fa)[None, :] + jnp.diag(fa)
-        rhs = (1.0 - fa) * (-qs - Ps @ xb) + fa * xb
-        cf = cho_factor(M + delta * eye, lower=True)
-        x = cho_solve(cf, rhs)
-        for _ in range(s.polish_refine_iter):
-            x = x + cho_solve(cf, rhs - M @ x)
-        x = jnp.where(act, xb, x)
+        x = jnp.where(act, xb, _box_fixed_solve(Ps, qs, xb, act, s))
         y = jnp.where(act, -(Ps @ x + qs), 0.0)
         return x, y
 
@@ -1024,15 +1034,7 @@ def _box_primal(P, q, lb, ub, init, s: QPSettings):
         act = lower | upper
         fa = act.astype(dt)
         xb = jnp.where(lower, ls, jnp.where(upper, us, 0.0))
-        M = (1.0 - fa)[:, None] * Ps * (1.0 - fa)[None, :] + jnp.diag(fa)
-        M = M + s.delta_for(dt) * jnp.eye(n, dtype=dt)
-        rhs = (1.0 - fa) * (-qs - Ps @ xb) + fa * xb
-        cf = cho_factor(M, lower=True)
-        xp_ = cho_solve(cf, rhs)
-        for _ in range(s.polish_refine_iter):
-            Mex = M - s.delta_for(dt) * jnp.eye(n, dtype=dt)
-            xp_ = xp_ + cho_solve(cf, rhs - Mex @ xp_)
-        xp_ = jnp.clip(xp_, ls, us)
+        xp_ = jnp.clip(_box_fixed_solve(Ps, qs, xb, act, s), ls, us)
         yp_ = fa * (-(Ps @ xp_ + qs))
         rpp, _, rdp, ndp, _, _ = residuals(xp_, xp_, yp_)
         sign_bad = _inf_norm(
