@@ -548,17 +548,21 @@ def _kkt_errors(xp, yp, lower, upper, sc: _Scaled):
     ``y < 0`` on an upper-active one; equality rows have no sign). Primal terms are relative to
     ``1 + |b_i|``, dual ones to ``1 + |q|_inf`` (scaled problem).
     """
-    ax = sc.A @ xp
+    return _row_kkt_errors(sc.A @ xp, yp, lower, upper, sc.l, sc.u, sc.l_inf, sc.u_inf, sc.eq, sc.q)
+
+
+def _row_kkt_errors(ax, yp, lower, upper, l, u, l_inf, u_inf, eq, q):
+    """:func:`_kkt_errors` given the row values ``ax = A x`` (the box QP passes ``x``)."""
     act = lower | upper
-    lf = jnp.where(sc.l_inf, 0.0, sc.l)
-    uf = jnp.where(sc.u_inf, 0.0, sc.u)
+    lf = jnp.where(l_inf, 0.0, l)
+    uf = jnp.where(u_inf, 0.0, u)
     nb = 1.0 + jnp.maximum(jnp.abs(lf), jnp.abs(uf))
-    v_lo = jnp.where(act | sc.l_inf, 0.0, jnp.maximum(lf - ax, 0.0)) / nb
-    v_up = jnp.where(act | sc.u_inf, 0.0, jnp.maximum(ax - uf, 0.0)) / nb
+    v_lo = jnp.where(act | l_inf, 0.0, jnp.maximum(lf - ax, 0.0)) / nb
+    v_up = jnp.where(act | u_inf, 0.0, jnp.maximum(ax - uf, 0.0)) / nb
     r_act = jnp.where(act, jnp.abs(ax - jnp.where(lower, lf, uf)), 0.0) / nb
-    w = jnp.where(lower & ~sc.eq, jnp.maximum(yp, 0.0), 0.0)
-    w = w + jnp.where(upper & ~sc.eq, jnp.maximum(-yp, 0.0), 0.0)
-    return v_lo, v_up, r_act, w / (1.0 + _inf_norm(sc.q))
+    w = jnp.where(lower & ~eq, jnp.maximum(yp, 0.0), 0.0)
+    w = w + jnp.where(upper & ~eq, jnp.maximum(-yp, 0.0), 0.0)
+    return v_lo, v_up, r_act, w / (1.0 + _inf_norm(q))
 
 
 def _polish(x_admm, z_admm, y_admm, sc: _Scaled, s: QPSettings, delta):
@@ -855,8 +859,7 @@ def _box_active_set(Ps, qs, ls, us, l_inf, u_inf, lower, upper, s: QPSettings):
     tol = _polish_kkt_tol(Ps.dtype)
     lf = jnp.where(l_inf, 0.0, ls)  # finite stand-ins: infinite bounds are never active
     uf = jnp.where(u_inf, 0.0, us)
-    nb = 1.0 + jnp.maximum(jnp.abs(lf), jnp.abs(uf))
-    nq = 1.0 + _inf_norm(qs)
+    no_eq = jnp.zeros(l_inf.shape, bool)
 
     def solve(lower, upper):
         act = lower | upper
@@ -866,14 +869,9 @@ def _box_active_set(Ps, qs, ls, us, l_inf, u_inf, lower, upper, s: QPSettings):
         return x, y
 
     def kkt_ok(x, y, lower, upper):
-        act = lower | upper
-        viol = jnp.where(l_inf, 0.0, jnp.maximum(lf - x, 0.0))
-        viol = viol + jnp.where(u_inf, 0.0, jnp.maximum(x - uf, 0.0))
-        viol = jnp.where(act, 0.0, viol) / nb
-        wrong = jnp.where(lower, jnp.maximum(y, 0.0), 0.0)
-        wrong = wrong + jnp.where(upper, jnp.maximum(-y, 0.0), 0.0)
+        errs = _row_kkt_errors(x, y, lower, upper, ls, us, l_inf, u_inf, no_eq, qs)
         finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
-        return finite & (jnp.max(viol) <= tol) & (jnp.max(wrong) / nq <= tol)
+        return finite & (jnp.max(jnp.stack(errs)) <= tol)
 
     def step(c: _BoxAS) -> _BoxAS:
         upper = (~u_inf) & (c.y + (c.x - uf) > 0.0)
