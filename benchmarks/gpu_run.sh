@@ -16,7 +16,8 @@
 #   paper_ds      configs/paper_ds.yaml killed (-9) after its first chunk, then resumed
 #   tune_check    cam-push region on configs/region_tune_check.yaml, paper vs tuned design
 #                 ($TUNED, default results/tuning/paper_ds/tuned.yaml); the two halves are
-#                 also the steps tune_check_paper, tune_check_tuned
+#                 also the steps tune_check_paper, tune_check_tuned; tune_check_random checks
+#                 OUTDIR/tune_random/tuned.yaml the same way
 #   nb03_field    notebook 03's sections 1-2 (float64), headless, in the background: writes
 #                 results/tuning/gradient_field/ and OUTDIR/figures/; `wait_bg` joins it
 #   bench_rollout bench_region bench_grad bench_qp   the `cam-push bench` benchmarks
@@ -128,6 +129,11 @@ step_tune_check_tuned() {
   python3 sweeps/tuned_region.py "${TUNED:-results/tuning/paper_ds/tuned.yaml}" \
     configs/region_tune_check.yaml --out "$R/tune_check_tuned.yaml" &&
     timed tune_check_tuned $CP region "$R/tune_check_tuned.yaml" --out "$R/tune_check_tuned"
+}
+step_tune_check_random() { # the random-search baseline's result on the same independent check
+  python3 sweeps/tuned_region.py "$R/tune_random/tuned.yaml" configs/region_tune_check.yaml \
+    --out "$R/tune_check_random.yaml" &&
+    timed tune_check_random $CP region "$R/tune_check_random.yaml" --out "$R/tune_check_random"
 }
 step_bench_rollout() {
   timed bench_rollout $CP bench rollout --batch 1024,4096,16384 --steps 500 \
