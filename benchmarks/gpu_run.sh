@@ -22,6 +22,7 @@
 #                 results/tuning/gradient_field/ and OUTDIR/figures/; `wait_bg` joins it
 #   bench_rollout bench_region bench_grad bench_qp   the `cam-push bench` benchmarks
 #   bench_region_1round   the map as one round of 72 x 129 rollouts (--rounds 1 --batch auto)
+#   bench_region_cholesky the map (CAM off, then on) with the wrench QP's Cholesky solves
 #   bench_rollout_solvers CAM-on closed loop at 4096 with the wrench QP's inverse vs Cholesky
 #                 solves, and Cholesky plus the motion QP's active-set steps
 #
@@ -155,6 +156,13 @@ step_bench_region() {
     --batch 4096 --json "$R/bench_region.json"
   timed bench_region_cam $CP bench region --directions 72 --resolution 0.5 --horizon 3.0 \
     --batch 4096 --cam --json "$R/bench_region_cam.json"
+}
+step_bench_region_cholesky() { # the map with the wrench QP's Cholesky solves, CAM off and on
+  timed bench_region_cholesky $CP bench region --directions 72 --resolution 0.5 --horizon 3.0 \
+    --batch 4096 --wrench-linear-solver cholesky --json "$R/bench_region_cholesky.json"
+  timed bench_region_cam_cholesky $CP bench region --directions 72 --resolution 0.5 \
+    --horizon 3.0 --batch 4096 --cam --wrench-linear-solver cholesky \
+    --json "$R/bench_region_cam_cholesky.json"
 }
 step_bench_region_1round() {
   timed bench_region_1round $CP bench region --directions 72 --resolution 0.5 --horizon 3.0 \

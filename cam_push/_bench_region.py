@@ -170,7 +170,9 @@ def bench(args: argparse.Namespace) -> dict:
     if args.batch is None:  # auto: the whole round in one call
         cfg = dataclasses.replace(cfg, batch_size=plan.batch)
     t0 = time.perf_counter()
-    runner = region.make_runner(args.support, cfg.horizon_s, args.cam)
+    runner = region.make_runner(
+        args.support, cfg.horizon_s, args.cam, wrench_linear_solver=args.wrench_linear_solver
+    )
     build_s = time.perf_counter() - t0
     sim = runner.sim
     warm = region._params_batch(
@@ -213,6 +215,7 @@ def bench(args: argparse.Namespace) -> dict:
         "push_start_s": cfg.push.start_s,
         "support": args.support,
         "cam_enabled": args.cam,
+        "wrench_linear_solver": runner.sim.cfg.wbc.qp_settings.linear_solver,
         "batch_size": cfg.batch_size,
         "batch_requested": "auto" if args.batch is None else args.batch,
         "rounds_requested": args.rounds,
@@ -252,6 +255,11 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="multisection in at most this many rounds (1: a grid at the resolution)",
     )
+    ap.add_argument(
+        "--wrench-linear-solver",
+        default=None,
+        help="inverse | cholesky: the wrench QP's ADMM linear solves (default: the controller's)",
+    )
     ap.add_argument("--push-start", type=float, default=None, help="s (default min(1, T/3))")
     ap.add_argument("--json", default=None, help="write the result here")
     ap.add_argument(
@@ -269,6 +277,11 @@ def main(argv: list[str] | None = None) -> int:
         args.batch = batch_arg(args.batch)
     except ValueError as e:
         _log(f"error: {e}")
+        return 2
+    if args.wrench_linear_solver not in (None, "inverse", "cholesky"):
+        _log(
+            f"error: --wrench-linear-solver: inverse or cholesky, not {args.wrench_linear_solver!r}"
+        )
         return 2
     if args.directions < 1 or any(v is not None and v < 1 for v in (args.points, args.rounds)):
         _log("error: --directions, --points and --rounds must be >= 1")

@@ -57,7 +57,7 @@ import numpy as np
 import pandas as pd
 
 from cam_push import config as cfgmod
-from cam_push import motion_opt, rollout
+from cam_push import motion_opt, rollout, wbc
 from cam_push._search import first_failure_bracket, interior_points
 from cam_push.config import (
     Boolean,
@@ -350,13 +350,22 @@ def make_runner(
     horizon_s: float,
     cam: bool,
     joint_share: motion_opt.JointLimitShare = motion_opt.FULL_LIMITS,
+    wrench_linear_solver: str | None = None,
 ) -> Runner:
     """The simulator of one (support, CAM) pair in the current precision (float64 iff x64 is
-    enabled) and ``rollout.batched`` of it (compiles on its first call)."""
+    enabled) and ``rollout.batched`` of it (compiles on its first call).
+    ``wrench_linear_solver``: the wrench QP's ``QPSettings.linear_solver`` (None: the
+    controller's default), for benchmarks of the solver options."""
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     motion = motion_opt.MotionOptConfig(support=support, joint_share=joint_share)
+    w = None  # the rollout's default, WbcConfig(support)
+    if wrench_linear_solver is not None:
+        w = wbc.WbcConfig(support=support)
+        w = dataclasses.replace(
+            w, qp_settings=dataclasses.replace(w.qp_settings, linear_solver=wrench_linear_solver)
+        )
     rcfg = rollout.RolloutConfig(
-        support=support, horizon_s=horizon_s, cam_enabled=cam, motion=motion
+        support=support, horizon_s=horizon_s, cam_enabled=cam, motion=motion, wbc=w
     )
     sim = rollout.make_simulator(rcfg, dtype=dtype)
     return Runner(sim, rollout.batched(sim))

@@ -165,6 +165,7 @@ def test_bench_grad_json(tmp_path):
         ["grad", "--batch", "0"],
         ["rollout", "--motion-active-set-iter", "-1"],
         ["rollout", "--wrench-linear-solver", "lu"],
+        ["region", "--wrench-linear-solver", "lu"],
     ],
 )
 def test_bench_bad_arguments_exit_2(argv, capsys):

@@ -3,6 +3,7 @@ multisection search (same boundary as the bisection, fewer rounds)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -352,6 +353,19 @@ def test_joint_limit_shares_reach_every_rollout_config():
     chunk_runner = sweep.runner_for(0.3, 2, False, None, cfgmod.joint_share(sc))
     sim, _, _ = chunk_runner._get("double", True)
     assert sim.cfg.motion.joint_share == share
+
+
+def test_make_runner_wrench_linear_solver_keeps_the_support():
+    """``make_runner``'s ``wrench_linear_solver`` (for ``cam-push bench region``) reaches the
+    wrench QP's settings and keeps the support's ``WbcConfig`` (building only)."""
+    for support in ("double", "single_right"):
+        default = region.make_runner(support, 0.3, False).sim.cfg.wbc
+        w = region.make_runner(support, 0.3, False, wrench_linear_solver="cholesky").sim.cfg.wbc
+        assert w.support == default.support == support
+        assert w.qp_settings.linear_solver == "cholesky"
+        assert default.qp_settings.linear_solver == "inverse"
+        # nothing else of the balancer's settings changes
+        assert dataclasses.replace(w.qp_settings, linear_solver="inverse") == default.qp_settings
 
 
 def test_region_plot_is_polar_with_three_directions_and_bars_below(tmp_path, monkeypatch):
