@@ -23,6 +23,12 @@ The batched rollout is compiled ahead of time (``jit(...).lower(...).compile()``
 ``compile_seconds``, persistent cache included); ``map_seconds`` is the wall time of the search
 alone. ``rollouts`` counts the rollouts the search asked for; ``simulated_rollouts`` includes
 the padding of the last call of each round (every call has the compiled batch shape).
+
+Shared prefix (default; ``--no-share-prefix`` turns it off). The ticks before the push (1 s of
+the 3 s) are the same for every impulse of a direction, so they run once per direction
+(``Simulator.prefix``, ``prefix_calls`` calls of the compiled batch) and every impulse continues
+from there (``Simulator.rollout_from``): each round then simulates ``horizon - push start``.
+``prefix_steps`` reports the shared ticks (0: none).
 """
 
 from __future__ import annotations
@@ -148,6 +154,7 @@ def bench(args: argparse.Namespace) -> dict:
             "batch_size": args.batch or 1,  # auto: replaced by the plan's batch below
             "search": args.search,
             "rounds": args.rounds or 0,
+            "share_prefix": args.share_prefix,
             "push": {
                 "start_s": start,
                 "impulse_Ns": {"min": 0.0, "max": args.max_impulse},
@@ -171,7 +178,11 @@ def bench(args: argparse.Namespace) -> dict:
         cfg = dataclasses.replace(cfg, batch_size=plan.batch)
     t0 = time.perf_counter()
     runner = region.make_runner(
-        args.support, cfg.horizon_s, args.cam, wrench_linear_solver=args.wrench_linear_solver
+        args.support,
+        cfg.horizon_s,
+        args.cam,
+        wrench_linear_solver=args.wrench_linear_solver,
+        push_start_s=start if args.share_prefix else None,
     )
     build_s = time.perf_counter() - t0
     sim = runner.sim
@@ -179,7 +190,14 @@ def bench(args: argparse.Namespace) -> dict:
         sim, cfg, [cases[i % len(cases)] for i in range(plan.batch)], np.zeros(plan.batch)
     )
     t0 = time.perf_counter()
-    compiled = runner.run.lower(warm).compile()
+    if runner.prefix_steps:  # the programs the search calls: the prefix and its continuation
+        prefix = runner.prefix.lower(warm).compile()
+        states = jax.eval_shape(runner.prefix, warm)
+        runner = runner._replace(
+            prefix=prefix, run_from=runner.run_from.lower(warm, states).compile()
+        )
+    else:
+        runner = runner._replace(run=runner.run.lower(warm).compile())
     compile_s = time.perf_counter() - t0
     _log(f"built in {build_s:.1f} s, compiled batch {plan.batch} in {compile_s:.1f} s")
     res = region.search_cases(
@@ -188,7 +206,7 @@ def bench(args: argparse.Namespace) -> dict:
         args.cam,
         cases,
         _log,
-        region.Runner(sim, compiled),
+        runner,
         points=args.points,
     )
     if res.plan != plan:  # the compiled shape must be the one the search calls
@@ -204,9 +222,17 @@ def bench(args: argparse.Namespace) -> dict:
         "rollouts": res.rollouts,
         "rollouts_per_s": res.rollouts / res.seconds,
         "simulated_rollouts": simulated,
-        "steps_per_s": simulated * sim.n_steps / res.seconds,
-        "seconds_per_call": res.seconds / res.calls,
+        # ticks simulated (padding included): the continuations after a shared prefix are
+        # shorter by it
+        "steps_per_s": (
+            simulated * (sim.n_steps - res.prefix_steps)
+            + res.prefix_calls * plan.batch * res.prefix_steps
+        )
+        / res.seconds,
+        "seconds_per_call": res.seconds / (res.calls + res.prefix_calls),
         "calls": res.calls,
+        "prefix_steps": res.prefix_steps,
+        "prefix_calls": res.prefix_calls,
         "directions": len(cases),
         "resolution_Ns": cfg.resolution_Ns,
         "impulse_range_Ns": list(cfg.push.impulse_Ns),
@@ -261,6 +287,12 @@ def main(argv: list[str] | None = None) -> int:
         help="inverse | cholesky: the wrench QP's ADMM linear solves (default: the controller's)",
     )
     ap.add_argument("--push-start", type=float, default=None, help="s (default min(1, T/3))")
+    ap.add_argument(
+        "--share-prefix",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="simulate the ticks before the push once per direction (region's share_prefix)",
+    )
     ap.add_argument("--json", default=None, help="write the result here")
     ap.add_argument(
         "--cache-all",

@@ -183,6 +183,12 @@ class RegionConfig:
     rounds: int = option(
         0, Integer(lo=0), "multisection: at most this many rounds (0: the fewest batch_size allows)"
     )
+    share_prefix: bool = option(
+        True,
+        Boolean(),
+        "simulate the ticks before the push once per case, not once per impulse (when they "
+        "are at least MIN_PREFIX_STEPS = 200)",
+    )
     push: RegionPush = dataclasses.field(
         default_factory=RegionPush, metadata=section(RegionPush, "the push")
     )
@@ -261,15 +267,36 @@ class SearchResult(NamedTuple):
     rollouts: int
     calls: int
     seconds: float
+    prefix_steps: int = 0  # ticks simulated once per case (0: none shared)
+    prefix_calls: int = 0  # batched calls of ``plan.batch`` that simulated them
 
 
 class Runner(NamedTuple):
     """A simulator and its batched rollout ``run(params) -> RolloutResult`` (leading axis:
     ``SearchPlan.batch``); ``run`` may be ``rollout.batched(sim)`` or an AOT-compiled
-    executable of it."""
+    executable of it.
+
+    With ``prefix_steps > 0`` the search runs ``prefix(params) -> RolloutState`` once per case
+    (the ticks before the push, ``Simulator.prefix``) and ``run_from(params, state) ->
+    RolloutResult`` per impulse (``Simulator.rollout_from``) instead of ``run``.
+    """
 
     sim: rollout.Simulator
     run: Any
+    prefix: Any = None
+    run_from: Any = None
+    prefix_steps: int = 0
+
+
+@jax.jit
+def _take_rows(tree, rows):
+    """Rows ``rows`` of every leaf of ``tree`` (one dispatch, not one per leaf)."""
+    return jax.tree.map(lambda x: x[rows], tree)
+
+
+# The shortest shared prefix worth a second and third compiled program (the prefix and the
+# continuation instead of the whole rollout; ~20 s each on a CPU): 200 ticks (0.2 s).
+MIN_PREFIX_STEPS = 200
 
 
 def _multisection_rounds(ratio: float, points: int) -> int:
@@ -351,11 +378,14 @@ def make_runner(
     cam: bool,
     joint_share: motion_opt.JointLimitShare = motion_opt.FULL_LIMITS,
     wrench_linear_solver: str | None = None,
+    push_start_s: float | None = None,
 ) -> Runner:
     """The simulator of one (support, CAM) pair in the current precision (float64 iff x64 is
     enabled) and ``rollout.batched`` of it (compiles on its first call).
     ``wrench_linear_solver``: the wrench QP's ``QPSettings.linear_solver`` (None: the
-    controller's default), for benchmarks of the solver options."""
+    controller's default), for benchmarks of the solver options. ``push_start_s`` (s): share
+    the ticks before a push that starts then (``Runner.prefix``) when they are at least
+    ``MIN_PREFIX_STEPS``; None: never."""
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     motion = motion_opt.MotionOptConfig(support=support, joint_share=joint_share)
     w = None  # the rollout's default, WbcConfig(support)
@@ -368,7 +398,16 @@ def make_runner(
         support=support, horizon_s=horizon_s, cam_enabled=cam, motion=motion, wbc=w
     )
     sim = rollout.make_simulator(rcfg, dtype=dtype)
-    return Runner(sim, rollout.batched(sim))
+    k = 0 if push_start_s is None else rollout.quiet_steps(sim, push_start_s)
+    if k < MIN_PREFIX_STEPS:
+        return Runner(sim, rollout.batched(sim))
+    return Runner(
+        sim,
+        rollout.batched(sim),
+        prefix=jax.jit(rollout.vmap_blocks(lambda p: sim.prefix(p, k))),
+        run_from=jax.jit(rollout.vmap_blocks(lambda p, st: sim.rollout_from(p, st, k))),
+        prefix_steps=k,
+    )
 
 
 def search_cases(
@@ -384,15 +423,39 @@ def search_cases(
     ``cfg.search`` and ``cfg.rounds`` (see the module docstring); ``runner`` reuses a built (or
     compiled) one, ``points`` forces the impulses per case and round (``plan_search``; not with
     ``cfg.rounds``)."""
-    runner = runner or make_runner(support, cfg.horizon_s, cam, cfgmod.joint_share(cfg))
-    sim, run = runner
+    runner = runner or make_runner(
+        support,
+        cfg.horizon_s,
+        cam,
+        cfgmod.joint_share(cfg),
+        push_start_s=cfg.push.start_s if cfg.share_prefix else None,
+    )
+    sim, run = runner.sim, runner.run
     n = len(cases)
     a, b = cfg.push.impulse_Ns
     plan = plan_search(
         n, (a, b), cfg.resolution_Ns, cfg.batch_size, cfg.search, points, cfg.rounds or None
     )
     bs = plan.batch
-    counts = {"rollouts": 0, "calls": 0}
+    counts = {"rollouts": 0, "calls": 0, "prefix_calls": 0}
+    shared: list = []  # [RolloutState of every case], once the first round asks for it
+
+    def padded(idx: np.ndarray) -> np.ndarray:
+        return np.r_[idx, np.repeat(idx[-1:], bs - len(idx))]  # one compiled shape
+
+    def prefix_states():
+        """The state of every case before its push (``Runner.prefix``), in calls of ``bs``."""
+        if not shared:
+            parts = []
+            for s in range(0, n, bs):
+                ci = np.arange(s, min(s + bs, n))
+                # Any impulse: the force before the window is exactly 0 (Simulator.prefix).
+                p = _params_batch(sim, cfg, [cases[i] for i in padded(ci)], np.full(bs, a))
+                k = len(ci)
+                parts.append(jax.tree.map(lambda x, k=k: x[:k], runner.prefix(p)))
+                counts["prefix_calls"] += 1
+            shared.append(jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts))
+        return shared[0]
 
     def recovered(case_idx: np.ndarray, impulses: np.ndarray) -> np.ndarray:
         """Whether case ``case_idx[i]`` recovers at ``impulses[i]`` N s, in calls of ``bs``."""
@@ -400,10 +463,14 @@ def search_cases(
         for s in range(0, len(case_idx), bs):
             sl = slice(s, min(s + bs, len(case_idx)))
             ci, imp = case_idx[sl], impulses[sl]
-            pad = bs - len(ci)  # one compiled shape: pad with a repeat
-            ci_p, imp_p = np.r_[ci, np.repeat(ci[-1:], pad)], np.r_[imp, np.repeat(imp[-1:], pad)]
+            ci_p, imp_p = padded(ci), np.r_[imp, np.repeat(imp[-1:], bs - len(ci))]
             p = _params_batch(sim, cfg, [cases[i] for i in ci_p], imp_p)
-            out[sl] = np.asarray(run(p).metrics.recovered)[: len(ci)]
+            if runner.prefix_steps:
+                states = _take_rows(prefix_states(), jnp.asarray(ci_p))
+                res = runner.run_from(p, states)
+            else:
+                res = run(p)
+            out[sl] = np.asarray(res.metrics.recovered)[: len(ci)]
             counts["calls"] += 1
         counts["rollouts"] += len(case_idx)
         return out
@@ -411,6 +478,7 @@ def search_cases(
     log(
         f"{support}, CAM {'on' if cam else 'off'}: {n} cases, {plan.method}, "
         f"{plan.points} impulses per case and round, {plan.rounds} rounds of batch {bs}"
+        + (f", the first {runner.prefix_steps} ticks once per case" if runner.prefix_steps else "")
     )
     t0 = time.perf_counter()
     every = np.arange(n)
@@ -461,6 +529,8 @@ def search_cases(
         rollouts=counts["rollouts"],
         calls=counts["calls"],
         seconds=time.perf_counter() - t0,
+        prefix_steps=runner.prefix_steps,
+        prefix_calls=counts["prefix_calls"],
     )
 
 

@@ -38,6 +38,7 @@ __all__ = [
     "RolloutConfig",
     "RolloutParams",
     "RolloutResult",
+    "RolloutState",
     "RolloutSummary",
     "Simulator",
     "apply_design",
@@ -45,7 +46,9 @@ __all__ = [
     "default_design",
     "default_params",
     "design_of",
+    "initial_state",
     "make_simulator",
+    "quiet_steps",
     "with_storage_bound",
 ]
 
@@ -190,7 +193,10 @@ class RolloutResult(NamedTuple):
     record: Record | None
 
 
-class _Carry(NamedTuple):
+class RolloutState(NamedTuple):
+    """Everything one rollout carries from one 1 ms tick to the next (``lax.scan``'s carry);
+    ``Simulator.prefix`` returns it and ``Simulator.rollout_from`` continues from it."""
+
     dx: mjx.Data
     wbc: wbc.WbcState
     metrics: metrics.MetricsState
@@ -257,6 +263,40 @@ class Simulator(NamedTuple):
         """
         with jax.default_matmul_precision("highest"):
             return _rollout(self, params)
+
+    def prefix(self, params: RolloutParams, n_steps: int) -> RolloutState:
+        """The state after the first ``n_steps`` ticks (static) of ``rollout(params)``.
+
+        With ``n_steps <= quiet_steps(sim, start_s)`` the push has not acted yet, so one prefix
+        serves every impulse of a case: ``rollout_from(p, prefix(q, k), k)`` equals
+        ``rollout(p)`` for any ``p`` that differs from ``q`` in ``push.impulse_Ns`` only (the
+        force before the window is exactly 0 whatever the impulse). Not with ``record``.
+        """
+        if self.cfg.record:
+            raise ValueError("prefix: a recording rollout keeps its whole time series")
+        with jax.default_matmul_precision("highest"):
+            state, _ = _advance(self, params, initial_state(self), 0, n_steps)
+            return state
+
+    def rollout_from(
+        self, params: RolloutParams, state: RolloutState, first_step: int
+    ) -> RolloutResult:
+        """``rollout(params)`` continued from ``state`` = the state before tick ``first_step``
+        (static; e.g. ``prefix(params, first_step)``) to the horizon. Not with ``record``."""
+        if self.cfg.record:
+            raise ValueError("rollout_from: a recording rollout keeps its whole time series")
+        with jax.default_matmul_precision("highest"):
+            state, rec = _advance(self, params, state, first_step, self.n_steps - first_step)
+            return _finish(self, params, state, rec)
+
+
+def quiet_steps(sim: Simulator, start_s: float) -> int:
+    """Ticks before a push starting at ``start_s`` (s) can act: the largest ``k`` such that
+    ticks ``0 .. k - 1`` run at times below ``start_s`` (``push.push_force`` is exactly 0
+    there), at most the horizon. One tick of slack absorbs the round-off of ``k * dt``."""
+    dt = float(sim.mx.opt.timestep)
+    k = int(np.floor(start_s / dt)) - 1
+    return int(min(max(k, 0), sim.n_steps))
 
 
 def make_simulator(
@@ -411,14 +451,49 @@ def _physics_after_control(mx: mjx.Model, dx: mjx.Data) -> mjx.Data:
 
 
 def _rollout(sim: Simulator, params: RolloutParams) -> RolloutResult:
+    state, rec = _advance(sim, params, initial_state(sim), 0, sim.n_steps)
+    return _finish(sim, params, state, rec)
+
+
+def initial_state(sim: Simulator) -> RolloutState:
+    """The state before the first tick: the keyframe, controller states at rest."""
+    cfg, mx = sim.cfg, sim.mx
+    dtype = sim.total_mass.dtype
+    return RolloutState(
+        dx=sim.dx0,
+        wbc=wbc.init_state(cfg.wbc, dtype),
+        metrics=metrics.init(mx, sim.dx0, cfg.support),
+        cam=cam_reference.init_state(dtype),
+        motion=motion_opt.init_state(sim.cmd, sim.layout, cfg.motion),
+        tau_ankle=jnp.zeros(3, dtype),
+        f_vz=sim.total_mass * (-sim.gravity[2]),
+        summary=RolloutSummary(
+            cam_peak=jnp.zeros(3, dtype),
+            hip_torque_peak=jnp.zeros((), dtype),
+            cop_margin_min=jnp.asarray(jnp.inf, dtype),
+            joint_limit_usage_max=jnp.zeros((), dtype),
+            opt_joint_usage_max=jnp.zeros((), dtype),
+            opt_speed_usage_max=jnp.zeros((), dtype),
+        ),
+    )
+
+
+def _plant(sim: Simulator, params: RolloutParams) -> mjx.Model:
+    """The physics model; the controller always uses the nominal ``sim.mx``."""
+    return plant_model(sim.mx, params.plant) if sim.cfg.plant_variation else sim.mx
+
+
+def _advance(
+    sim: Simulator, params: RolloutParams, state: RolloutState, first_step: int, n_steps: int
+) -> tuple[RolloutState, Record | None]:
+    """Ticks ``first_step .. first_step + n_steps - 1`` (static) from ``state``."""
     cfg, mx, idx = sim.cfg, sim.mx, sim.idx
     dt = float(mx.opt.timestep)
     criteria = cfg.criteria
 
-    # The physics model; the controller always uses the nominal ``mx``.
-    mp = plant_model(mx, params.plant) if cfg.plant_variation else mx
+    mp = _plant(sim, params)
 
-    def step(carry: _Carry, k):
+    def step(carry: RolloutState, k):
         t = k * dt
         dx = mjx.fwd_position(mp, carry.dx)
         # What the controller believes: the nominal model's mass-dependent quantities (CoM,
@@ -516,7 +591,7 @@ def _rollout(sim: Simulator, params: RolloutParams) -> RolloutResult:
                 motion_q=mout.qp_q,
             )
         dx = _physics_after_control(mp, dx)
-        new = _Carry(
+        new = RolloutState(
             dx=dx,
             wbc=wstate,
             metrics=mstate,
@@ -528,30 +603,19 @@ def _rollout(sim: Simulator, params: RolloutParams) -> RolloutResult:
         )
         return new, rec
 
-    dtype = sim.total_mass.dtype
-    carry0 = _Carry(
-        dx=sim.dx0,
-        wbc=wbc.init_state(cfg.wbc, dtype),
-        metrics=metrics.init(mx, sim.dx0, cfg.support),
-        cam=cam_reference.init_state(dtype),
-        motion=motion_opt.init_state(sim.cmd, sim.layout, cfg.motion),
-        tau_ankle=jnp.zeros(3, dtype),
-        f_vz=sim.total_mass * (-sim.gravity[2]),
-        summary=RolloutSummary(
-            cam_peak=jnp.zeros(3, dtype),
-            hip_torque_peak=jnp.zeros((), dtype),
-            cop_margin_min=jnp.asarray(jnp.inf, dtype),
-            joint_limit_usage_max=jnp.zeros((), dtype),
-            opt_joint_usage_max=jnp.zeros((), dtype),
-            opt_speed_usage_max=jnp.zeros((), dtype),
-        ),
-    )
-    carry, rec = jax.lax.scan(step, carry0, jnp.arange(sim.n_steps))
-    final = mjx.fwd_position(mp, carry.dx)
+    return jax.lax.scan(step, state, jnp.arange(first_step, first_step + n_steps))
+
+
+def _finish(
+    sim: Simulator, params: RolloutParams, state: RolloutState, rec: Record | None
+) -> RolloutResult:
+    """The rollout's result from its state after the last tick."""
+    mp = _plant(sim, params)
+    final = mjx.fwd_position(mp, state.dx)
     com_ref = sim.cmd.com[:2]
     # final CoM via the whole-body subtree (metrics reads subtree_com[0])
-    result = metrics.finalize(criteria, carry.metrics, final, com_ref)
-    return RolloutResult(metrics=result, summary=carry.summary, record=rec)
+    result = metrics.finalize(sim.cfg.criteria, state.metrics, final, com_ref)
+    return RolloutResult(metrics=result, summary=state.summary, record=rec)
 
 
 def _update_summary(sim, s: RolloutSummary, cam, tau_hip, cop, fz, qpos, qvel) -> RolloutSummary:

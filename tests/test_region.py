@@ -7,6 +7,8 @@ import dataclasses
 import json
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 import pytest
@@ -37,6 +39,7 @@ SMALL = {
         ({"search": "ternary"}, "search"),
         ({"controller": {"kp": 0}}, "controller.kp"),
         ({"controller": {"ka": [1.0, 2.0]}}, "controller.ka"),
+        ({"share_prefix": 1}, "share_prefix"),
     ],
 )
 def test_bad_region_config_names_the_field(bad, field):
@@ -215,6 +218,71 @@ def test_multisection_matches_bisection_simulated(runner_03):
     ok = bis.ok_min & ~bis.ok_max
     assert ok.sum() >= 4, (bis.lo, bis.hi)  # the boundary lies inside the range mostly
     _check_same_boundary(bis, mul, 5.0)
+
+
+def test_quiet_steps_end_before_the_push_acts(runner_03):
+    """``rollout.quiet_steps``: every tick before it has exactly zero push force, and the push
+    acts within two ticks after it; clipped to [0, horizon]."""
+    from cam_push import push, rollout
+
+    sim = runner_03.sim
+    dt = float(sim.mx.opt.timestep)
+    base = rollout.default_params(sim).push
+    for start in (0.1, 0.1234, 0.05):
+        k = rollout.quiet_steps(sim, start)
+        p = base._replace(start_s=jnp.asarray(start), impulse_Ns=jnp.asarray(20.0))
+        f = np.array([np.asarray(push.push_force(p, j * dt)) for j in range(k + 3)])
+        assert np.all(f[:k] == 0.0) and np.any(f[k:] != 0.0), (start, k)
+    assert rollout.quiet_steps(sim, 0.0) == 0
+    assert rollout.quiet_steps(sim, 10.0) == sim.n_steps
+
+
+@pytest.fixture(scope="module")
+def prefix_runner_03(runner_03, monkeypatch_module):
+    """``runner_03``'s closed loop with the ticks before a 0.1 s push shared (the threshold
+    lowered so that this short horizon uses it)."""
+    monkeypatch_module.setattr(region, "MIN_PREFIX_STEPS", 50)
+    r = region.make_runner("double", 0.3, False, push_start_s=0.1)
+    assert r.prefix_steps == 99
+    return r
+
+
+@pytest.fixture(scope="module")
+def monkeypatch_module():
+    with pytest.MonkeyPatch.context() as mp:
+        yield mp
+
+
+def test_shared_prefix_continues_the_same_rollout(runner_03, prefix_runner_03):
+    """``Simulator.rollout_from(p, prefix(q))`` with ``q`` = ``p`` at another impulse equals
+    ``rollout(p)`` (float64, batch 8: pushes of 0-60 N s in 8 directions), and the search with
+    a shared prefix brackets the same boundary as without (same statuses and brackets)."""
+    dirs = [float(d) for d in range(0, 360, 45)]
+    cases = [((0.9,) * 3, (0.4,) * 3, d) for d in dirs]
+    cfg = _cfg("bisection", 0.0, 60.0, 5.0, 8, dirs)
+    sim = runner_03.sim
+    impulses = np.array([0.0, 5.0, 10.0, 15.0, 45.0, 50.0, 55.0, 60.0])
+    p = region._params_batch(sim, cfg, cases, impulses)
+    q = region._params_batch(sim, cfg, cases, np.zeros(8))
+    r = prefix_runner_03
+    full = runner_03.run(p)
+    cont = r.run_from(p, r.prefix(q))
+    assert 0 < int(np.sum(full.metrics.recovered)) < 8  # both outcomes among the pushes
+    np.testing.assert_array_equal(np.asarray(cont.metrics.recovered), full.metrics.recovered)
+    np.testing.assert_array_equal(np.asarray(cont.metrics.status), full.metrics.status)
+    # Not bitwise: the split scan is another XLA program, and the round-off of its fusions
+    # (~1e-15) grows while the robot falls (measured: margins 7.5e-4 apart at 50 N s, the
+    # same fall); the pushes it rides out keep every output at round-off.
+    gentle = impulses <= 15.0
+    for a, b in zip(jax.tree.leaves(cont), jax.tree.leaves(full), strict=True):
+        a, b = np.asarray(a), np.asarray(b)
+        np.testing.assert_allclose(a[gentle], b[gentle], rtol=1e-9, atol=1e-9)
+    with_prefix = region.search_cases(cfg, "double", False, cases, print, r)
+    without = region.search_cases(cfg, "double", False, cases, print, runner_03)
+    assert (with_prefix.prefix_steps, with_prefix.prefix_calls) == (99, 1)
+    assert (without.prefix_steps, without.prefix_calls) == (0, 0)
+    for k in ("lo", "hi", "ok_min", "ok_max"):
+        np.testing.assert_array_equal(getattr(with_prefix, k), getattr(without, k))
 
 
 def test_gain_scalings_reach_the_motion_optimization(runner_03):
