@@ -35,6 +35,14 @@ cases that recover at ``max`` get ``above_range``; both keep the bracket ``[min,
 methods give the same boundary (brackets that overlap, each at most ``resolution_Ns`` wide), on
 different impulse grids (tests/test_region.py).
 
+Shared prefix (``share_prefix: true``, default). Until the push starts, every impulse of a case
+runs the same rollout (the force is exactly 0 before its window), so the search simulates
+those ticks once per case in its first round (``rollout.Simulator.prefix``) and continues every
+impulse from that state (``Simulator.rollout_from``): each round then costs ``horizon - start``
+instead of the whole horizon. Only when the push starts at least ``MIN_PREFIX_STEPS`` ticks in:
+it compiles two programs instead of one. The continued rollouts agree with whole ones to
+round-off (docs/performance.md).
+
 Writes ``DIR/boundary.parquet``, ``DIR/region.png`` (polar plot; bars below three directions)
 and ``DIR/meta.json``.
 """
