@@ -302,8 +302,8 @@ def _take_rows(tree, rows):
     return jax.tree.map(lambda x: x[rows], tree)
 
 
-# The shortest shared prefix worth a second and third compiled program (the prefix and the
-# continuation instead of the whole rollout; ~20 s each on a CPU): 200 ticks (0.2 s).
+# The shortest shared prefix worth compiling two programs (the prefix and the continuation,
+# ~20-25 s each on a CPU) instead of the whole rollout's one: 200 ticks (0.2 s).
 MIN_PREFIX_STEPS = 200
 
 
@@ -439,6 +439,11 @@ def search_cases(
         push_start_s=cfg.push.start_s if cfg.share_prefix else None,
     )
     sim, run = runner.sim, runner.run
+    if runner.prefix_steps > rollout.quiet_steps(sim, cfg.push.start_s):
+        raise ValueError(
+            f"the runner shares {runner.prefix_steps} ticks, but the push starts at "
+            f"{cfg.push.start_s} s: build it with make_runner(push_start_s=...) of this config"
+        )
     n = len(cases)
     a, b = cfg.push.impulse_Ns
     plan = plan_search(

@@ -268,9 +268,10 @@ class Simulator(NamedTuple):
         """The state after the first ``n_steps`` ticks (static) of ``rollout(params)``.
 
         With ``n_steps <= quiet_steps(sim, start_s)`` the push has not acted yet, so one prefix
-        serves every impulse of a case: ``rollout_from(p, prefix(q, k), k)`` equals
-        ``rollout(p)`` for any ``p`` that differs from ``q`` in ``push.impulse_Ns`` only (the
-        force before the window is exactly 0 whatever the impulse). Not with ``record``.
+        serves every impulse of a case: ``rollout_from(p, prefix(q, k), k)`` is ``rollout(p)``
+        for any ``p`` that differs from ``q`` in ``push.impulse_Ns`` only (the force before the
+        window is exactly 0 whatever the impulse), up to round-off: the split scan compiles to
+        other fusions (tests/test_region.py measures it). Not with ``record``.
         """
         if self.cfg.record:
             raise ValueError("prefix: a recording rollout keeps its whole time series")
@@ -291,9 +292,10 @@ class Simulator(NamedTuple):
 
 
 def quiet_steps(sim: Simulator, start_s: float) -> int:
-    """Ticks before a push starting at ``start_s`` (s) can act: the largest ``k`` such that
-    ticks ``0 .. k - 1`` run at times below ``start_s`` (``push.push_force`` is exactly 0
-    there), at most the horizon. One tick of slack absorbs the round-off of ``k * dt``."""
+    """Ticks before a push starting at ``start_s`` (s) can act: ``k`` such that ticks
+    ``0 .. k - 1`` run at least one tick before ``start_s`` (``push.push_force`` is exactly 0
+    there; the tick of slack absorbs the round-off of the accumulated ``dx.time``), clipped
+    to ``[0, horizon]``."""
     dt = float(sim.mx.opt.timestep)
     k = int(np.floor(start_s / dt)) - 1
     return int(min(max(k, 0), sim.n_steps))

@@ -285,6 +285,16 @@ def test_shared_prefix_continues_the_same_rollout(runner_03, prefix_runner_03):
         np.testing.assert_array_equal(getattr(with_prefix, k), getattr(without, k))
 
 
+def test_shared_prefix_must_end_before_the_configs_push(prefix_runner_03):
+    """A runner whose prefix runs past the config's push start is refused (building only)."""
+    cfg = _cfg("bisection", 0.0, 60.0, 5.0, 8, [0.0])
+    early = dataclasses.replace(cfg, push=dataclasses.replace(cfg.push, start_s=0.05))
+    with pytest.raises(ValueError, match="shares 99 ticks"):
+        region.search_cases(
+            early, "double", False, [((0.9,) * 3, (0.4,) * 3, 0.0)], print, prefix_runner_03
+        )
+
+
 def test_gain_scalings_reach_the_motion_optimization(runner_03):
     """kp/ql/qp/ka (what tuned.yaml holds) scale motion_opt's defaults on every row."""
     from cam_push import motion_opt
