@@ -192,7 +192,7 @@ def bench(args: argparse.Namespace) -> dict:
     t0 = time.perf_counter()
     if runner.prefix_steps:  # the programs the search calls: the prefix and its continuation
         prefix = runner.prefix.lower(warm).compile()
-        states = jax.eval_shape(runner.prefix, warm)
+        states = prefix.out_info  # the RolloutState shapes the continuation takes
         runner = runner._replace(
             prefix=prefix, run_from=runner.run_from.lower(warm, states).compile()
         )
@@ -310,9 +310,12 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         _log(f"error: {e}")
         return 2
-    if args.wrench_linear_solver not in (None, "inverse", "cholesky"):
+    from cam_push.qp import LINEAR_SOLVERS
+
+    if args.wrench_linear_solver not in (None, *LINEAR_SOLVERS):
         _log(
-            f"error: --wrench-linear-solver: inverse or cholesky, not {args.wrench_linear_solver!r}"
+            f"error: --wrench-linear-solver: one of {', '.join(LINEAR_SOLVERS)}, not "
+            f"{args.wrench_linear_solver!r}"
         )
         return 2
     if args.directions < 1 or any(v is not None and v < 1 for v in (args.points, args.rounds)):

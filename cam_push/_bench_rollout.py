@@ -135,9 +135,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = ap.parse_args(argv)
     # one line and exit 2, as the other benchmarks (argparse's own errors print the usage too)
-    if args.wrench_linear_solver not in ("inverse", "cholesky"):
+    from cam_push.qp import LINEAR_SOLVERS
+
+    if args.wrench_linear_solver not in LINEAR_SOLVERS:
         print(
-            f"error: --wrench-linear-solver: inverse or cholesky, not "
+            f"error: --wrench-linear-solver: one of {', '.join(LINEAR_SOLVERS)}, not "
             f"{args.wrench_linear_solver!r}",
             file=sys.stderr,
         )

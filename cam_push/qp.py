@@ -49,6 +49,7 @@ from jax.scipy.linalg import cho_factor, cho_solve, lu_factor, lu_solve
 
 __all__ = [
     "DUAL_INFEASIBLE",
+    "LINEAR_SOLVERS",
     "MAX_ITER_REACHED",
     "PRIMAL_INFEASIBLE",
     "SOLVED",
@@ -73,6 +74,10 @@ _PRECISION = "highest"
 # Bounds beyond this magnitude are treated as infinite (OSQP uses 1e30; 1e20 stays finite after
 # scaling in float32 too).
 _INF = 1e20
+
+
+# ``QPSettings.linear_solver`` values (the benchmarks' ``--wrench-linear-solver`` too).
+LINEAR_SOLVERS = ("inverse", "cholesky")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,9 +150,9 @@ class QPSettings:
     f32_eps_floor: float = 1e-4
 
     def __post_init__(self):
-        if self.linear_solver not in ("inverse", "cholesky"):
+        if self.linear_solver not in LINEAR_SOLVERS:
             raise ValueError(
-                f"linear_solver must be 'inverse' or 'cholesky', got {self.linear_solver!r}"
+                f"linear_solver must be one of {LINEAR_SOLVERS}, got {self.linear_solver!r}"
             )
         if not 0.0 < self.alpha < 2.0:
             raise ValueError(f"alpha must be in (0, 2), got {self.alpha}")

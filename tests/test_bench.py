@@ -95,6 +95,20 @@ def test_bench_region_multisection_equals_bisection(region_runs):
     assert any(m["status"] == "ok" for m in multi["boundary"])
 
 
+def test_bench_region_shared_prefix_same_boundary(region_runs, tmp_path, monkeypatch):
+    """The bench's ahead-of-time compile of the shared prefix and its continuation (threshold
+    lowered so that the tiny map's 99 ticks before the push are shared): same plan, statuses
+    and brackets as the whole rollouts, one prefix call."""
+    multi, _ = region_runs
+    assert multi["prefix_steps"] == 0  # 99 ticks < MIN_PREFIX_STEPS: not shared by default
+    monkeypatch.setattr(region, "MIN_PREFIX_STEPS", 50)
+    shared = _bench(tmp_path, "region", "--directions", "2", *TINY_REGION)
+    assert (shared["prefix_steps"], shared["prefix_calls"]) == (99, 1)
+    for k in ("rounds", "points_per_round", "compiled_batch", "calls"):
+        assert shared[k] == multi[k], k
+    assert shared["boundary"] == multi["boundary"]
+
+
 def test_bench_region_one_round_equals_multi_round(tmp_path):
     """``--rounds 1`` (a grid search at the resolution, first failure along the grid) and the
     default multi-round search on the same tiny problem: the same brackets and statuses."""
