@@ -453,8 +453,8 @@ def search_cases(
     counts = {"rollouts": 0, "calls": 0, "prefix_calls": 0}
     shared: list = []  # [RolloutState of every case], once the first round asks for it
 
-    def padded(idx: np.ndarray) -> np.ndarray:
-        return np.r_[idx, np.repeat(idx[-1:], bs - len(idx))]  # one compiled shape
+    def padded(x: np.ndarray) -> np.ndarray:
+        return np.r_[x, np.repeat(x[-1:], bs - len(x))]  # one compiled shape: repeat the last
 
     def prefix_states():
         """The state of every case before its push (``Runner.prefix``), in calls of ``bs``."""
@@ -476,7 +476,7 @@ def search_cases(
         for s in range(0, len(case_idx), bs):
             sl = slice(s, min(s + bs, len(case_idx)))
             ci, imp = case_idx[sl], impulses[sl]
-            ci_p, imp_p = padded(ci), np.r_[imp, np.repeat(imp[-1:], bs - len(ci))]
+            ci_p, imp_p = padded(ci), padded(imp)
             p = _params_batch(sim, cfg, [cases[i] for i in ci_p], imp_p)
             if runner.prefix_steps:
                 states = _take_rows(prefix_states(), jnp.asarray(ci_p))
