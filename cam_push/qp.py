@@ -51,6 +51,7 @@ __all__ = [
     "DUAL_INFEASIBLE",
     "LINEAR_SOLVERS",
     "MAX_ITER_REACHED",
+    "METHODS",
     "PRIMAL_INFEASIBLE",
     "SOLVED",
     "QPSettings",
@@ -78,6 +79,8 @@ _INF = 1e20
 
 # ``QPSettings.linear_solver`` values (the benchmarks' ``--wrench-linear-solver`` too).
 LINEAR_SOLVERS = ("inverse", "cholesky")
+# ``QPSettings.method`` values.
+METHODS = ("admm", "ipm")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,6 +122,15 @@ class QPSettings:
         :meth:`delta_for`).
       linear_solver: ``"inverse"`` (explicit inverse of the reduced KKT matrix: one matvec per
         iteration, fastest on GPU) or ``"cholesky"`` (two triangular solves per iteration).
+      method: ``"admm"`` (the OSQP-style ADMM above; warm-startable, the controller's choice) or
+        ``"ipm"``: a primal-dual interior-point method (Mehrotra predictor-corrector on the
+        scaled problem, one m x m Cholesky factorization per iteration, at most ``ipm_max_iter``
+        iterations, no warm start). It needs 10-30 iterations where ADMM needs hundreds or
+        thousands, so a batch's time is not set by its slowest problem's ADMM tail. Problems
+        it does not solve (infeasible or unbounded ones among them) continue with the ADMM,
+        cold-started, which flags them with its certificates; the polish, status codes and
+        derivatives are those of the ADMM path (docs/qp.md).
+      ipm_max_iter: iteration budget of the interior-point method (static).
       dtype: ``None`` keeps the promoted input dtype; ``"float32"`` / ``"float64"`` casts.
       f32_eps_floor: float32 cannot reach tighter residuals reliably; eps_abs/eps_rel are raised
         to at least this value for float32 inputs.
@@ -146,6 +158,8 @@ class QPSettings:
     box_active_set_iter: int = 0
     delta: float = 1e-9
     linear_solver: str = "inverse"
+    method: str = "admm"
+    ipm_max_iter: int = 40
     dtype: str | None = None
     f32_eps_floor: float = 1e-4
 
@@ -154,6 +168,10 @@ class QPSettings:
             raise ValueError(
                 f"linear_solver must be one of {LINEAR_SOLVERS}, got {self.linear_solver!r}"
             )
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        if self.ipm_max_iter < 1:
+            raise ValueError(f"ipm_max_iter must be >= 1, got {self.ipm_max_iter}")
         if not 0.0 < self.alpha < 2.0:
             raise ValueError(f"alpha must be in (0, 2), got {self.alpha}")
         if self.max_iter < 1 or self.check_interval < 1:
@@ -185,7 +203,8 @@ class QPSolution(NamedTuple):
       status: () int32 status code (SOLVED, MAX_ITER_REACHED, PRIMAL_INFEASIBLE, DUAL_INFEASIBLE).
       primal_residual: () ``|Ax - z|_inf`` (unscaled).
       dual_residual: () ``|Px + q + A'y|_inf`` (unscaled).
-      iterations: () int32 ADMM iterations run.
+      iterations: () int32 iterations run (``method="ipm"``: interior-point iterations plus
+        those of the ADMM fallback, 0 where the interior-point method solved the problem).
       rho: () final scalar step size of the scaled problem (warm-start data).
     """
 
@@ -409,7 +428,10 @@ def _phase_end(p, s: QPSettings):
     return s.check_interval * 2**p
 
 
-def _admm(sc: _Scaled, x0, z0, y0, rho0, s: QPSettings, eps_abs, eps_rel):
+def _admm(sc: _Scaled, x0, z0, y0, rho0, s: QPSettings, eps_abs, eps_rel, status0=None):
+    """ADMM from (x0, z0, y0). ``status0`` (default running) other than ``_RUNNING`` freezes the
+    problem at its start point: the IPM path passes SOLVED for the problems it solved, so under
+    ``vmap`` only the others iterate."""
     dt = sc.P.dtype
     n_phases = 1
     while _phase_end(n_phases - 1, s) < s.max_iter:
@@ -426,7 +448,7 @@ def _admm(sc: _Scaled, x0, z0, y0, rho0, s: QPSettings, eps_abs, eps_rel):
         y_prev=y0,
         primal_residual=jnp.asarray(jnp.inf, dt),
         dual_residual=jnp.asarray(jnp.inf, dt),
-        status=jnp.asarray(_RUNNING, jnp.int32),
+        status=jnp.asarray(_RUNNING if status0 is None else status0, jnp.int32),
         rho=rho0,
     )
 
@@ -476,6 +498,301 @@ def _admm(sc: _Scaled, x0, z0, y0, rho0, s: QPSettings, eps_abs, eps_rel):
             lambda c: (c[1].status == _RUNNING) & (c[0] < n_phases), phase, carry
         )
     return state
+
+
+# ---------------------------------------------------------------------------------------------
+# Interior-point method (QPSettings.method = "ipm")
+# ---------------------------------------------------------------------------------------------
+
+
+class IPMState(NamedTuple):
+    """Primal-dual interior-point iterate of the scaled problem (one problem).
+
+    The rows' values are a variable ``w`` (``A x = w``, ``l <= w <= u``): a row with a finite
+    lower bound has the slack ``w - l > 0`` and its multiplier ``z_l > 0``, one with a finite upper
+    bound ``u - w > 0`` and ``z_u > 0``; ``y = z_u - z_l`` is then OSQP's dual. Equality rows hold
+    ``w = l`` (y free), free rows ``y = 0``.
+
+    Attributes:
+      iteration: () int32 iterations run.
+      x: (n,), w: (m,), y: (m,), z_l: (m,), z_u: (m,) (z_l, z_u are 0 on rows without that bound).
+      primal_residual, dual_residual: () unscaled residuals (as :func:`_residuals`).
+      complementarity: () unscaled max_i of (w - l) z_l and (u - w) z_u.
+      converged: () bool, residuals and complementarity within the tolerances.
+      near: () bool, residuals and complementarity within ``_IPM_NEAR`` times the tolerances:
+        where the IPM stops unconverged, its iterate is then worth starting the ADMM from (not
+        so on infeasible or unbounded problems, whose iterates diverge).
+      failed: () bool, a step came out non-finite (a factorization broke down, e.g. in
+        float32 close to the solution); the iterate is the last finite one and the loop stops.
+    """
+
+    iteration: jax.Array
+    x: jax.Array
+    w: jax.Array
+    y: jax.Array
+    z_l: jax.Array
+    z_u: jax.Array
+    primal_residual: jax.Array
+    dual_residual: jax.Array
+    complementarity: jax.Array
+    converged: jax.Array
+    near: jax.Array
+    failed: jax.Array
+
+
+# Fraction of the distance to the boundary a step may go (keeps the iterate interior).
+_IPM_TAU = 0.995
+# See IPMState.near.
+_IPM_NEAR = 100.0
+# Iterative-refinement steps of each Newton solve (see _ipm_step).
+_IPM_REFINE = 2
+
+
+def _ipm_delta(dt) -> float:
+    """Regularization of the interior-point KKT matrix (scaled units), added to P and to every
+    row's D: keeps a singular P, dependent equality rows and more nearly-active rows than n
+    (``A P^-1 A'`` has rank <= n) factorizable, also in float32; the Newton step is then
+    slightly inexact, which costs an iteration at most (the residuals and the stopping test
+    are always those of the true problem)."""
+    return 1e-10 if jnp.dtype(dt) == jnp.float64 else 1e-6
+
+
+def _ipm_rows(sc: _Scaled):
+    """(has_lower, has_upper, lf, uf): inequality rows with a finite lower / upper bound, and
+    the bounds with infinities replaced by 0 (so no inf ever enters an arithmetic branch)."""
+    lo = ~sc.l_inf & ~sc.eq
+    hi = ~sc.u_inf & ~sc.eq
+    lf = jnp.where(sc.l_inf, 0.0, sc.l)
+    uf = jnp.where(sc.u_inf, 0.0, sc.u)
+    return lo, hi, lf, uf
+
+
+def _ipm_slacks(w, lo, hi, lf, uf):
+    # 1 where a row has no such bound, so the divisions below stay finite (masked anyway).
+    return jnp.where(lo, w - lf, 1.0), jnp.where(hi, uf - w, 1.0)
+
+
+def _ipm_measure(st: IPMState, sc: _Scaled, eps_abs, eps_rel) -> IPMState:
+    lo, hi, lf, uf = _ipm_rows(sc)
+    sl, su = _ipm_slacks(st.w, lo, hi, lf, uf)
+    # OSQP's residuals with z = w (w is inside [l, u]: it is interior, or l on equality rows);
+    # free rows' w is A x.
+    z = jnp.where(sc.free, sc.A @ st.x, st.w)
+    r_prim, n_prim, r_dual, n_dual, _, _ = _residuals(st.x, z, st.y, sc)
+    # complementarity in unscaled units: slack / E times multiplier E / c
+    comp = jnp.maximum(jnp.where(lo, sl * st.z_l, 0.0), jnp.where(hi, su * st.z_u, 0.0)) / sc.c
+    comp = jnp.max(comp, initial=0.0)
+    tol_p, tol_d = eps_abs + eps_rel * n_prim, eps_abs + eps_rel * n_dual
+    finite = jnp.all(jnp.isfinite(st.x)) & jnp.all(jnp.isfinite(st.y))
+    ok = (r_prim <= tol_p) & (r_dual <= tol_d) & (comp <= eps_abs) & finite
+    # complementarity too: an infeasible problem's residuals can look small relative to its
+    # diverging iterate, its complementarity cannot
+    near = (r_prim <= _IPM_NEAR * tol_p) & (r_dual <= _IPM_NEAR * tol_d) & finite
+    near = near & (comp <= _IPM_NEAR * eps_abs)
+    return st._replace(
+        primal_residual=r_prim,
+        dual_residual=r_dual,
+        complementarity=comp,
+        converged=ok,
+        near=near,
+    )
+
+
+def _ipm_start(sc: _Scaled) -> IPMState:
+    """x = 0; each inequality row's w a unit (or half the gap) inside its bounds, multipliers 1."""
+    dt = sc.P.dtype
+    n, m = sc.P.shape[0], sc.A.shape[0]
+    lo, hi, lf, uf = _ipm_rows(sc)
+    gap = jnp.where(lo & hi, uf - lf, 2.0)
+    margin = jnp.minimum(1.0, 0.5 * gap)
+    w = jnp.clip(
+        jnp.zeros(m, dt), jnp.where(lo, lf + margin, -_INF), jnp.where(hi, uf - margin, _INF)
+    )
+    w = jnp.where(sc.eq, lf, jnp.where(sc.free, 0.0, w))
+    z_l = jnp.where(lo, 1.0, 0.0).astype(dt)
+    z_u = jnp.where(hi, 1.0, 0.0).astype(dt)
+    inf = jnp.asarray(jnp.inf, dt)
+    return IPMState(
+        iteration=jnp.zeros((), jnp.int32),
+        x=jnp.zeros(n, dt),
+        w=w,
+        y=z_u - z_l,
+        z_l=z_l,
+        z_u=z_u,
+        primal_residual=inf,
+        dual_residual=inf,
+        complementarity=inf,
+        converged=jnp.zeros((), bool),
+        near=jnp.zeros((), bool),
+        failed=jnp.zeros((), bool),
+    )
+
+
+def _max_step(v, dv, mask):
+    """Largest alpha in (0, 1] with v + alpha dv >= (1 - tau) v on the masked entries."""
+    ratio = jnp.where(mask & (dv < 0.0), -_IPM_TAU * v / jnp.where(dv < 0.0, dv, -1.0), 1.0)
+    return jnp.minimum(1.0, jnp.min(ratio, initial=1.0))
+
+
+def _spd_inverse(M):
+    """Inverse of a symmetric positive definite (k, k) matrix by Gauss-Jordan elimination on its
+    Jacobi-scaled form (no pivoting: every pivot of an SPD matrix is a positive Schur
+    complement).
+
+    Written with plain array operations rather than LAPACK: jaxlib's batched LAPACK kernels on
+    CPU each block on the shared intra-op thread pool, and two running at once (the interior-
+    point loop beside the ADMM's factorizations) deadlocked it on 2 cores; on GPU it is k fused
+    rank-1 updates instead of a batched library call per iteration. The Jacobi scaling makes the
+    pivots O(1), so rows with huge diagonals (inactive constraints, ``1 / Sigma`` large) neither
+    overflow nor swamp the others.
+    """
+    k = M.shape[0]
+    dt = M.dtype
+    tiny = jnp.finfo(dt).tiny
+    # d > 0 for SPD M; the clamp keeps a broken-down (non-SPD) input finite up to here, the
+    # caller's finiteness check catches the rest.
+    d = 1.0 / jnp.sqrt(jnp.maximum(jnp.diag(M), tiny))
+    S = d[:, None] * M * d[None, :]
+    idx = jnp.arange(k)
+
+    def body(j, S):
+        p = S[j, j]
+        p = jnp.where(jnp.abs(p) > tiny, p, tiny)  # clamp before the divide (breakdown only)
+        r = S[j, :] / p
+        c = S[:, j]
+        upd = S - c[:, None] * r[None, :]
+        rj = idx[:, None] == j
+        cj = idx[None, :] == j
+        return jnp.where(
+            rj & cj, 1.0 / p, jnp.where(rj, r[None, :], jnp.where(cj, -c[:, None] / p, upd))
+        )
+
+    Sinv = lax.fori_loop(0, k, body, S)
+    Minv = d[:, None] * Sinv * d[None, :]
+    return 0.5 * (Minv + Minv.T)
+
+
+class _IPMSystem(NamedTuple):
+    """Iteration-independent parts of the interior-point Newton system (scaled problem)."""
+
+    Pinv: jax.Array  # (n, n) (P + delta I)^-1
+    Ar: jax.Array  # (m, n) A with free rows zeroed
+    G: jax.Array  # (m, m) Ar Pinv Ar'
+
+
+def _ipm_system(sc: _Scaled) -> _IPMSystem:
+    dt = sc.P.dtype
+    n = sc.P.shape[0]
+    Pinv = _spd_inverse(sc.P + _ipm_delta(dt) * jnp.eye(n, dtype=dt))
+    Ar = jnp.where(sc.free[:, None], 0.0, sc.A)
+    G = Ar @ Pinv @ Ar.T
+    return _IPMSystem(Pinv, Ar, 0.5 * (G + G.T))
+
+
+def _ipm_step(st: IPMState, sc: _Scaled, ks: _IPMSystem) -> IPMState:
+    """One Mehrotra predictor-corrector step (both solves share one inverse).
+
+    With Sigma = z_l / s_l + z_u / s_u per inequality row, the Newton system of
+    ``P x + q + A'y = 0``, ``A x = w``, ``y + z_l - z_u = 0``, ``s_l z_l = s_u z_u = sigma mu``
+    reduces to ``[[P, A'], [A, -D]] [dx; dy] = [-r_d; -r_p + (r_y - r_l/s_l + r_u/s_u) / Sigma]``
+    with ``D = Sigma^-1`` on inequality rows, ``delta`` on equality rows (w fixed) and 1 on free
+    rows (whose A row is zeroed, so y stays 0). D > 0 makes it quasi-definite: eliminating dx
+    leaves the SPD system ``(A P^-1 A' + D) dy = A P^-1 r1 - r2`` (m x m; ``A P^-1 A'`` is
+    formed once, outside the loop), so each step is one m x m inversion (:func:`_spd_inverse`)
+    and matvecs.
+    """
+    dt = sc.P.dtype
+    lo, hi, lf, uf = _ipm_rows(sc)
+    ineq = lo | hi
+    x, w, y, zl, zu = st.x, st.w, st.y, st.z_l, st.z_u
+    sl, su = _ipm_slacks(w, lo, hi, lf, uf)
+    n_comp = jnp.maximum(jnp.sum(lo) + jnp.sum(hi), 1)
+    mu = (jnp.sum(jnp.where(lo, sl * zl, 0.0)) + jnp.sum(jnp.where(hi, su * zu, 0.0))) / n_comp
+
+    r_d = sc.P @ x + sc.q + sc.A.T @ y
+    r_p = jnp.where(sc.free, 0.0, sc.A @ x - w)
+    r_y = jnp.where(ineq, y + zl - zu, 0.0)
+    sig = jnp.where(lo, zl / sl, 0.0) + jnp.where(hi, zu / su, 0.0)
+    # Sigma > 0 on inequality rows (interior iterate); the clamp only guards a 0/0 in float32.
+    sig = jnp.maximum(sig, jnp.finfo(dt).tiny)
+    d22 = jnp.where(ineq, 1.0 / sig, 0.0) + jnp.where(sc.free, 1.0, _ipm_delta(dt))
+    Minv = _spd_inverse(ks.G + jnp.diag(d22))
+
+    def kkt_once(r1, r2):
+        # [[P, Ar'], [Ar, -D]] [dx; dy] = [r1; r2]:
+        # dy = (G + D)^-1 (Ar P^-1 r1 - r2), dx = P^-1 (r1 - Ar' dy)
+        dy = Minv @ (ks.Ar @ (ks.Pinv @ r1) - r2)
+        return ks.Pinv @ (r1 - ks.Ar.T @ dy), dy
+
+    def kkt(r1, r2):
+        dx, dy = kkt_once(r1, r2)
+        # Iterative refinement against the system with the true P: the explicit inverses are
+        # accurate to about cond * eps, which float32 needs to recover (float64 keeps it too,
+        # at two matvecs a step).
+        for _ in range(_IPM_REFINE):
+            e1 = r1 - (sc.P @ dx + ks.Ar.T @ dy)
+            e2 = r2 - (ks.Ar @ dx - d22 * dy)
+            ddx, ddy = kkt_once(e1, e2)
+            dx, dy = dx + ddx, dy + ddy
+        return dx, dy
+
+    def solve(r_l, r_u):
+        corr = jnp.where(lo, r_l / sl, 0.0) - jnp.where(hi, r_u / su, 0.0)
+        rhs2 = jnp.where(ineq, -r_p + (r_y - corr) / sig, -r_p)
+        rhs2 = jnp.where(sc.free, 0.0, rhs2)
+        dx, dy = kkt(-r_d, rhs2)
+        # dw from the row equation A dx - dw = -r_p (stable where Sigma is tiny); 0 on equality
+        # rows (w = l stays), free rows carry no w.
+        dw = jnp.where(ineq, sc.A @ dx + r_p, 0.0)
+        dzl = jnp.where(lo, (-r_l - zl * dw) / sl, 0.0)
+        dzu = jnp.where(hi, (-r_u + zu * dw) / su, 0.0)
+        return dx, dy, dw, dzl, dzu
+
+    def step_length(dw, dzl, dzu):
+        a_p = jnp.minimum(_max_step(sl, dw, lo), _max_step(su, -dw, hi))
+        a_d = jnp.minimum(_max_step(zl, dzl, lo), _max_step(zu, dzu, hi))
+        return jnp.minimum(a_p, a_d)
+
+    # predictor (affine scaling, sigma = 0)
+    _, _, dw_a, dzl_a, dzu_a = solve(jnp.where(lo, sl * zl, 0.0), jnp.where(hi, su * zu, 0.0))
+    a_aff = step_length(dw_a, dzl_a, dzu_a)
+    mu_aff = (
+        jnp.sum(jnp.where(lo, (sl + a_aff * dw_a) * (zl + a_aff * dzl_a), 0.0))
+        + jnp.sum(jnp.where(hi, (su - a_aff * dw_a) * (zu + a_aff * dzu_a), 0.0))
+    ) / n_comp
+    sigma = jnp.clip(_safe_div(mu_aff, mu, jnp.finfo(dt).tiny), 0.0, 1.0) ** 3
+    # corrector: centring plus Mehrotra's second-order term
+    r_l = jnp.where(lo, sl * zl + dw_a * dzl_a - sigma * mu, 0.0)
+    r_u = jnp.where(hi, su * zu - dw_a * dzu_a - sigma * mu, 0.0)
+    dx, dy, dw, dzl, dzu = solve(r_l, r_u)
+    a = step_length(dw, dzl, dzu)
+    return st._replace(
+        iteration=st.iteration + 1,
+        x=x + a * dx,
+        w=w + a * dw,
+        y=jnp.where(sc.free, 0.0, y + a * dy),
+        z_l=zl + a * dzl,
+        z_u=zu + a * dzu,
+    )
+
+
+def _ipm(sc: _Scaled, s: QPSettings, eps_abs, eps_rel) -> IPMState:
+    """Interior-point iterations until converged or ``ipm_max_iter`` (early exit; under vmap
+    the converged problems stay frozen)."""
+    st = _ipm_measure(_ipm_start(sc), sc, eps_abs, eps_rel)
+    ks = _ipm_system(sc)
+
+    def body(st):
+        new = _ipm_measure(_ipm_step(st, sc, ks), sc, eps_abs, eps_rel)
+        finite = jnp.all(
+            jnp.stack([jnp.all(jnp.isfinite(v)) for v in (new.x, new.w, new.y, new.z_l, new.z_u)])
+        )
+        # a non-finite step keeps the last finite iterate and ends the loop (ADMM takes over)
+        return _tree_where(finite, new, st._replace(iteration=new.iteration, failed=True))
+
+    return lax.while_loop(
+        lambda st: ~st.converged & ~st.failed & (st.iteration < s.ipm_max_iter), body, st
+    )
 
 
 def _scale_problem(P, q, A, l, u, s: QPSettings) -> _Scaled:
@@ -642,6 +959,40 @@ def _polish(x_admm, z_admm, y_admm, sc: _Scaled, s: QPSettings, delta):
     return _tree_where(done, cur, first)
 
 
+class _Polished(NamedTuple):
+    """A polish (scaled x, z, y) with its unscaled residuals and checks."""
+
+    x: jax.Array
+    z: jax.Array
+    y: jax.Array
+    primal_residual: jax.Array
+    dual_residual: jax.Array
+    finite: jax.Array  # () bool
+    sign_ok: jax.Array  # () bool, duals of the active rows on the right side
+    ok: jax.Array  # () bool, finite, right signs and both residuals within the tolerances
+
+
+def _polish_checked(x, z, y, sc: _Scaled, s: QPSettings, eps_abs, eps_rel) -> _Polished:
+    """:func:`_polish` from the scaled iterate (x, z, y), with the residuals and checks that
+    decide whether it replaces that iterate."""
+    dt = sc.P.dtype
+    xp, yp, lower, upper = _polish(x, z, y, sc, s, s.delta_for(dt))
+    zp = jnp.clip(sc.A @ xp, sc.l, sc.u)
+    r_prim, n_prim, r_dual, n_dual, _, _ = _residuals(xp, zp, yp, sc)
+    # Duals of the reduced system must have the right sign for the active side.
+    sign_bad = jnp.where(sc.eq, 0.0, jnp.where(lower, jnp.maximum(yp, 0.0), 0.0))
+    sign_bad = sign_bad + jnp.where(sc.eq, 0.0, jnp.where(upper, jnp.maximum(-yp, 0.0), 0.0))
+    sign_ok = _inf_norm(sign_bad * sc.E / sc.c) <= eps_abs + eps_rel * n_dual
+    finite = jnp.all(jnp.isfinite(xp)) & jnp.all(jnp.isfinite(yp))
+    ok = (
+        finite
+        & sign_ok
+        & (r_prim <= eps_abs + eps_rel * n_prim)
+        & (r_dual <= eps_abs + eps_rel * n_dual)
+    )
+    return _Polished(xp, zp, yp, r_prim, r_dual, finite, sign_ok, ok)
+
+
 def _finite_or(v, fallback):
     return jnp.where(jnp.isfinite(v), v, fallback)
 
@@ -666,35 +1017,58 @@ def _solve_qp_primal(P, q, A, l, u, init, s: QPSettings):
         rho0 = jnp.asarray(s.rho, dt) if init.rho is None else init.rho.astype(dt)
         rho0 = jnp.clip(_finite_or(rho0, s.rho), s.rho_min, s.rho_max)
 
-    st = _admm(sc, x0, z0, y0, rho0, s, eps_abs, eps_rel)
+    ipm_iter = 0
+    status0 = None
+    if s.method == "ipm":
+        # IPM first, then the polish from its last iterate (the exact KKT solution at the
+        # active set it points to, kept only where it meets the tolerances): in float32 the
+        # IPM often stalls just short of its complementarity test with the right active set.
+        # Where either succeeded, the ADMM starts frozen (SOLVED) at that solution. Elsewhere
+        # it runs to its own status and certificates, from the IPM's last iterate where that
+        # is near the solution (IPMState.near), else from the usual start (an infeasible or
+        # unbounded problem's diverged iterate would delay the ADMM's certificates).
+        ist = _ipm(sc, s, eps_abs, eps_rel)
+        zi = jnp.clip(jnp.where(sc.free, sc.A @ ist.x, ist.w), sc.l, sc.u)
+        if s.polish:
+            pol = _polish_checked(ist.x, zi, ist.y, sc, s, eps_abs, eps_rel)
+        else:  # no polish asked for: only the IPM's own convergence counts
+            pol = _Polished(
+                ist.x, zi, ist.y, ist.primal_residual, ist.dual_residual, *[jnp.zeros((), bool)] * 3
+            )
+        # The ADMM's factorization must not run beside this polish's: jaxlib's batched LAPACK
+        # kernels on CPU each block on the shared intra-op thread pool, and two at once can
+        # deadlock it (seen on 2 cores). The barrier makes every ADMM input wait for the polish.
+        ist, pol, sc, rho0, x0, z0, y0 = lax.optimization_barrier((ist, pol, sc, rho0, x0, z0, y0))
+        use = ist.near & jnp.all(jnp.isfinite(zi))
+        x0, z0, y0 = (jnp.where(use, a, b) for a, b in ((ist.x, x0), (zi, z0), (ist.y, y0)))
+        x0, z0, y0 = (jnp.where(pol.ok, a, b) for a, b in ((pol.x, x0), (pol.z, z0), (pol.y, y0)))
+        done = ist.converged | pol.ok
+        status0 = jnp.where(done, SOLVED, _RUNNING)
+        ipm_iter = ist.iteration
+    st = _admm(sc, x0, z0, y0, rho0, s, eps_abs, eps_rel, status0=status0)
+    if s.method == "ipm":
+        r_prim_ipm = jnp.where(pol.ok, pol.primal_residual, ist.primal_residual)
+        r_dual_ipm = jnp.where(pol.ok, pol.dual_residual, ist.dual_residual)
+        st = _tree_where(
+            done, st._replace(primal_residual=r_prim_ipm, dual_residual=r_dual_ipm), st
+        )
     xs, zs, ys = st.x, st.z, st.y
     status, r_prim, r_dual = st.status, st.primal_residual, st.dual_residual
 
     if s.polish:
-        xp, yp, lower, upper = _polish(xs, zs, ys, sc, s, s.delta_for(dt))
-        zp = jnp.clip(sc.A @ xp, sc.l, sc.u)
-        rp_prim, _, rp_dual, n_dual, _, _ = _residuals(xp, zp, yp, sc)
-        # Duals of the reduced system must have the right sign for the active side.
-        sign_bad = jnp.where(sc.eq, 0.0, jnp.where(lower, jnp.maximum(yp, 0.0), 0.0))
-        sign_bad = sign_bad + jnp.where(sc.eq, 0.0, jnp.where(upper, jnp.maximum(-yp, 0.0), 0.0))
-        sign_bad = _inf_norm(sign_bad * sc.E / sc.c)
-        tol_d = eps_abs + eps_rel * n_dual
+        pol = _polish_checked(xs, zs, ys, sc, s, eps_abs, eps_rel)
         good = (
-            (status == SOLVED) | (status == MAX_ITER_REACHED)
-        ) & (  # no polish on infeasible problems
-            jnp.all(jnp.isfinite(xp)) & jnp.all(jnp.isfinite(yp))
+            ((status == SOLVED) | (status == MAX_ITER_REACHED))  # no polish on infeasible ones
+            & pol.finite
+            & pol.sign_ok
+            & (pol.primal_residual <= jnp.maximum(r_prim, eps_abs))
+            & (pol.dual_residual <= jnp.maximum(r_dual, eps_abs))
         )
-        good = (
-            good
-            & (rp_prim <= jnp.maximum(r_prim, eps_abs))
-            & (rp_dual <= jnp.maximum(r_dual, eps_abs))
-        )
-        good = good & (sign_bad <= tol_d)
-        xs = jnp.where(good, xp, xs)
-        ys = jnp.where(good, yp, ys)
-        zs = jnp.where(good, zp, zs)
-        r_prim = jnp.where(good, rp_prim, r_prim)
-        r_dual = jnp.where(good, rp_dual, r_dual)
+        xs = jnp.where(good, pol.x, xs)
+        ys = jnp.where(good, pol.y, ys)
+        zs = jnp.where(good, pol.z, zs)
+        r_prim = jnp.where(good, pol.primal_residual, r_prim)
+        r_dual = jnp.where(good, pol.dual_residual, r_dual)
         status = jnp.where(good, SOLVED, status).astype(jnp.int32)
 
     # Active sides for the derivative: OSQP rule on the final (scaled) iterate; on a polished
@@ -713,7 +1087,7 @@ def _solve_qp_primal(P, q, A, l, u, init, s: QPSettings):
             status=status,
             primal_residual=r_prim,
             dual_residual=r_dual,
-            iterations=st.iteration,
+            iterations=st.iteration + ipm_iter,
             rho=st.rho,
         ),
     )

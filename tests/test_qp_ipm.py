@@ -1,0 +1,182 @@
+"""Tests of the interior-point method of cam_push.qp (``QPSettings.method = "ipm"``).
+
+The same random problem buckets as test_qp.py (free variables and free rows from the padding,
+equality and one-sided rows), checked against qpsolvers' quadprog / daqp; the problems the IPM
+does not solve (infeasible, unbounded) go on to the ADMM, which flags them.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from test_qp import (
+    BUCKETS,
+    F32_PASS,
+    F32_TOL,
+    _bucket_problems,
+    _directions,
+    _fd,
+    _infeasible_batch,
+    _smooth_instances,
+    assert_matches_reference,
+)
+
+from cam_push import qp
+from cam_push.qp import DUAL_INFEASIBLE, PRIMAL_INFEASIBLE, SOLVED, QPSettings, solve_qp
+
+IPM = {"method": "ipm"}
+
+
+def _solve(*a):
+    return solve_qp(*a, **IPM)
+
+
+_batched = jax.jit(jax.vmap(_solve))
+_single = jax.jit(_solve)
+
+
+def _x(*a):
+    return _solve(*a).x
+
+
+_batched_jvp = jax.jit(lambda p, d: jax.jvp(jax.vmap(_x), p, d))
+
+
+@pytest.fixture(scope="module")
+def ipm_sets():
+    """The two padded buckets of test_qp.py (220 problems, n 6..40), solved by the IPM."""
+    sets = []
+    for (N, M), (seed, count, n_min) in zip(BUCKETS, ((1, 120, 6), (2, 100, 13)), strict=True):
+        probs, _ = _bucket_problems(seed, count, N, M, n_min)
+        sets.append((probs, _batched(*probs)))
+    return sets
+
+
+def test_ipm_float64_matches_quadprog_and_daqp(ipm_sets):
+    for probs, sol in ipm_sets:
+        assert np.all(np.isfinite(np.asarray(sol.x)))
+        assert np.mean(np.asarray(sol.status) == SOLVED) >= 0.99
+        errs = assert_matches_reference(*probs, x=np.asarray(sol.x), min_pass_rate=0.99)
+        print("IPM worst rel. error:", {k: float(e.max()) for k, e in errs.items()})
+        # residuals reported are those of the returned point
+        P, q, A, _, _ = probs
+        x, y = np.asarray(sol.x), np.asarray(sol.y)
+        dual = np.einsum("bij,bj->bi", P, x) + q + np.einsum("bji,bj->bi", A, y)
+        np.testing.assert_allclose(
+            np.abs(dual).max(axis=1), np.asarray(sol.dual_residual), rtol=1e-3, atol=1e-9
+        )
+
+
+def test_ipm_needs_few_iterations_and_no_admm(ipm_sets):
+    """The point of the method: tens of iterations where ADMM needs hundreds to thousands, and
+    (almost) no problem left to the ADMM fallback, so a batch is not held up by a slow tail."""
+    for _, sol in ipm_sets:
+        it = np.asarray(sol.iterations)
+        print("IPM iterations: mean", it.mean(), "max", it.max())
+        assert np.mean(it <= QPSettings().ipm_max_iter) >= 0.99
+        assert it.mean() <= 20
+        assert np.all(it >= 1)
+
+
+def test_ipm_single_and_batched_agree(ipm_sets):
+    probs, sol = ipm_sets[0]
+    for i in (0, 7, 31):
+        s = _single(*(a[i] for a in probs))
+        np.testing.assert_allclose(np.asarray(s.x), np.asarray(sol.x[i]), rtol=0, atol=1e-9)
+        assert int(s.status) == int(sol.status[i])
+        assert int(s.iterations) == int(sol.iterations[i])
+
+
+def test_ipm_float32_with_active_set_polish():
+    """float32: the IPM stalls just short of its tolerance on a few problems (the m x m system
+    loses digits near the solution); the polish from its last iterate, with single-row
+    corrections, then finds the exact active set, and no problem needs the ADMM."""
+    probs, _ = _bucket_problems(1, 120, *BUCKETS[0], 6)
+    f = jax.jit(jax.vmap(lambda *a: solve_qp(*a, polish_active_set_iter=4, **IPM)))
+    sol = f(*(jnp.asarray(a, jnp.float32) for a in probs))
+    assert sol.x.dtype == jnp.float32
+    assert np.all(np.isfinite(np.asarray(sol.x)))
+    errs = assert_matches_reference(
+        *probs, x=np.asarray(sol.x), tol=F32_TOL, min_pass_rate=F32_PASS, references=("quadprog",)
+    )
+    it = np.asarray(sol.iterations)
+    print(
+        f"IPM float32: pass 1e-4 {np.mean(errs['quadprog'] <= 1e-4):.3f}, "
+        f"max err {errs['quadprog'].max():.1e}, iterations mean {it.mean():.1f} max {it.max()}"
+    )
+    assert np.mean(errs["quadprog"] <= 1e-4) >= 0.97
+    assert np.mean(it <= QPSettings().ipm_max_iter) >= 0.97
+
+
+def test_ipm_infeasible_and_unbounded_are_flagged():
+    prim, dual = _infeasible_batch(11, 16)
+    sp, sd = _batched(*prim), _batched(*dual)
+    assert np.all(np.asarray(sp.status) == PRIMAL_INFEASIBLE), np.asarray(sp.status)
+    assert np.all(np.asarray(sd.status) == DUAL_INFEASIBLE), np.asarray(sd.status)
+    for s in (sp, sd):
+        for leaf in (s.x, s.y, s.z, s.primal_residual, s.dual_residual):
+            assert np.all(np.isfinite(np.asarray(leaf)))
+        # the IPM ran its full budget before handing over to the ADMM
+        assert np.all(np.asarray(s.iterations) > QPSettings().ipm_max_iter // 2)
+    s = _single(*(a[0] for a in prim))
+    assert int(s.status) == int(sp.status[0])
+    np.testing.assert_allclose(np.asarray(s.x), np.asarray(sp.x[0]), rtol=1e-9, atol=1e-9)
+
+
+def test_ipm_jvp_matches_finite_differences():
+    probs = _smooth_instances(6)
+    dirs = _directions(np.random.default_rng(4), *probs)
+    _, tx = _batched_jvp(probs, dirs)
+    fd = _fd(jax.jit(jax.vmap(_x)), probs, dirs)
+    rel = np.abs(np.asarray(tx) - fd).max(axis=1) / np.abs(fd).max(axis=1)
+    print("IPM JVP rel. error vs central FD:", rel)
+    assert np.all(rel <= 1e-4), rel
+
+
+def test_spd_inverse_matches_numpy():
+    rng = np.random.default_rng(0)
+    for k, cond in ((1, 1.0), (7, 1e3), (30, 1e6)):
+        Q, _ = np.linalg.qr(rng.standard_normal((k, k)))
+        ev = np.geomspace(1.0, cond, k)
+        d = np.exp(rng.uniform(-4, 4, k))  # badly scaled rows: the Jacobi scaling's job
+        M = d[:, None] * (Q * ev) @ Q.T * d[None, :]
+        Minv = np.asarray(jax.jit(qp._spd_inverse)(jnp.asarray(M)))
+        np.testing.assert_allclose(Minv @ M, np.eye(k), atol=1e-7 * cond)
+        np.testing.assert_allclose(Minv, Minv.T, atol=0)
+
+
+def test_ipm_stops_at_the_last_finite_iterate_on_breakdown():
+    """A step that comes out non-finite ends the loop with the last finite iterate."""
+    rng = np.random.default_rng(6)
+    P, q, A, l, u = (jnp.asarray(v) for v in qp_problem(rng))
+    s = QPSettings(method="ipm")
+    sc = qp._scale_problem(P, q, A, l, u, s)
+    sc = sc._replace(q=sc.q.at[0].set(jnp.nan))  # every step is NaN from the first one
+    st = jax.jit(lambda sc: qp._ipm(sc, s, *s.eps_for(jnp.float64)))(sc)
+    start = qp._ipm_start(sc)
+    assert bool(st.failed) and not bool(st.converged) and int(st.iteration) == 1
+    for a, b in zip((st.x, st.w, st.y, st.z_l, st.z_u), start[1:6], strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # a healthy problem does not set the flag
+    st = jax.jit(lambda sc: qp._ipm(sc, s, *s.eps_for(jnp.float64)))(
+        qp._scale_problem(P, q, A, l, u, s)
+    )
+    assert bool(st.converged) and not bool(st.failed)
+
+
+def qp_problem(rng):
+    from cam_push._bench_qp import random_feasible_qp
+
+    return random_feasible_qp(rng, 8, 12)
+
+
+def test_ipm_settings_are_validated():
+    assert hash(QPSettings(method="ipm")) == hash(QPSettings(method="ipm"))
+    assert QPSettings(method="ipm") != QPSettings()
+    with pytest.raises(ValueError, match="method"):
+        QPSettings(method="simplex")
+    with pytest.raises(ValueError, match="ipm_max_iter"):
+        QPSettings(method="ipm", ipm_max_iter=0)
+    assert "ipm" in qp.METHODS
