@@ -12,6 +12,7 @@ import argparse
 import json
 import os
 import platform
+import sys
 import time
 import warnings
 from collections.abc import Callable, Sequence
@@ -186,9 +187,12 @@ def _bench_ours(probs, batches, dtype, refs, reps, budget, log, label_tol=None, 
         name = "cam_push.solve_qp" + (f" eps={eps:g}" if eps not in (None, label_tol) else "")
         k = options.get("polish_active_set_iter", 0)
         name += f" as={k}" if k else ""
+        method = options.get("method", "admm")
+        name += f" {method}" if method != "admm" else ""
         row = _timing_row(name, dtype, B, t, t_first, sol.x, refs)
         row.update(
             eps=eps,
+            method=method,
             polish_active_set_iter=k,
             iterations_mean=float(np.mean(np.asarray(sol.iterations))),
             iterations_max=int(np.max(np.asarray(sol.iterations))),
@@ -288,6 +292,12 @@ def _bench_cpu_solvers(probs, count, refs, log):
     return out
 
 
+def _usage_error(msg: str) -> int:
+    """One-line error on stderr, exit status 2 (as the other benchmarks)."""
+    print(f"cam-push bench qp: error: {msg}", file=sys.stderr, flush=True)
+    return 2
+
+
 def _parse_batches(values: list[str] | None) -> list[int]:
     if not values:
         return list(DEFAULT_BATCHES)
@@ -319,6 +329,11 @@ def main(argv: list[str] | None = None) -> int:
         default=0,
         help="polish_active_set_iter of our solver's rows (0: the default single polish)",
     )
+    p.add_argument(
+        "--our-methods",
+        default="admm",
+        help="comma list of QPSettings.method values for our solver's rows (admm, ipm)",
+    )
     p.add_argument("--no-jaxopt", action="store_true")
     p.add_argument("--jaxopt-variants", default="lu,cg", help="BoxOSQP eq_qp_solve values")
     p.add_argument(
@@ -346,7 +361,12 @@ def main(argv: list[str] | None = None) -> int:
         jax.config.update("jax_enable_x64", True)
     enable_compilation_cache()
 
-    batches = _parse_batches(args.batch)
+    try:
+        batches = _parse_batches(args.batch)
+    except ValueError:
+        return _usage_error(f"--batch: positive integers, got {args.batch!r}")
+    if not batches or min(batches) < 1:
+        return _usage_error(f"--batch: positive integers, got {args.batch!r}")
     reps, budget = args.reps, args.budget
     if args.quick:
         batches = [b for b in batches if b <= 256] or [min(batches)]
@@ -357,11 +377,20 @@ def main(argv: list[str] | None = None) -> int:
     try:
         our_tols = [float(v) for v in (args.our_tols or str(args.tol)).split(",") if v.strip()]
     except ValueError:
-        p.error(f"--our-tols: comma list of positive numbers, got {args.our_tols!r}")
+        return _usage_error(f"--our-tols: comma list of positive numbers, got {args.our_tols!r}")
+    from cam_push.qp import METHODS
+
+    methods = [v.strip() for v in args.our_methods.split(",") if v.strip()]
+    if not methods or any(v not in METHODS for v in methods):
+        return _usage_error(
+            f"--our-methods: comma list of {', '.join(METHODS)}, got {args.our_methods!r}"
+        )
     if args.our_active_set_iter < 0:
-        p.error(f"--our-active-set-iter: an integer >= 0, got {args.our_active_set_iter}")
+        return _usage_error(
+            f"--our-active-set-iter: an integer >= 0, got {args.our_active_set_iter}"
+        )
     if not our_tols or min(our_tols) <= 0:
-        p.error(f"--our-tols: comma list of positive numbers, got {args.our_tols!r}")
+        return _usage_error(f"--our-tols: comma list of positive numbers, got {args.our_tols!r}")
     dtypes = [d.strip() for d in args.dtype.split(",") if d.strip()]
     dev = jax.devices()[0]
     results = {
@@ -410,20 +439,22 @@ def main(argv: list[str] | None = None) -> int:
                 stored[key] = np.stack(refs)
                 np.savez(args.refs, **stored)
         for dt in dtypes:
-            for tol in our_tols:
-                _bench_ours(
-                    probs,
-                    batches,
-                    dt,
-                    refs,
-                    reps,
-                    budget,
-                    log,
-                    label_tol=args.tol,
-                    eps_abs=tol,
-                    eps_rel=tol,
-                    polish_active_set_iter=args.our_active_set_iter,
-                )
+            for method in methods:
+                for tol in our_tols:
+                    _bench_ours(
+                        probs,
+                        batches,
+                        dt,
+                        refs,
+                        reps,
+                        budget,
+                        log,
+                        label_tol=args.tol,
+                        eps_abs=tol,
+                        eps_rel=tol,
+                        polish_active_set_iter=args.our_active_set_iter,
+                        method=method,
+                    )
             if not args.no_jaxopt:
                 _bench_jaxopt(
                     probs,

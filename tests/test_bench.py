@@ -164,6 +164,22 @@ def test_bench_grad_json(tmp_path):
         assert r[f"tangent_{k}_primal_max_abs_diff"] <= 1e-9
 
 
+def test_bench_qp_json_with_both_methods(tmp_path):
+    """Rows of both methods on the same problems, each with its accuracy vs quadprog."""
+    out = tmp_path / "qp.json"
+    argv = ["qp", "--quick", "--batch", "4", "--sizes", "6x12", "--no-jaxopt"]
+    argv += ["--no-cpu-solvers", "--ref-count", "4", "--our-methods", "admm,ipm"]
+    assert cli.main(["bench", *argv, "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())["runs"]
+    by_method = {r["method"]: r for r in rows}
+    assert set(by_method) == {"admm", "ipm"}
+    assert by_method["ipm"]["solver"] == "cam_push.solve_qp ipm"
+    for r in rows:
+        assert r["batch"] == 4 and r["qps_per_s"] > 0
+        assert r["accuracy"]["pass_1e-4"] == 1.0 and r["solved_fraction"] == 1.0
+    assert by_method["ipm"]["iterations_max"] <= 40 < by_method["admm"]["iterations_max"]
+
+
 @pytest.mark.parametrize(
     "argv",
     [
@@ -180,6 +196,9 @@ def test_bench_grad_json(tmp_path):
         ["rollout", "--motion-active-set-iter", "-1"],
         ["rollout", "--wrench-linear-solver", "lu"],
         ["region", "--wrench-linear-solver", "lu"],
+        ["qp", "--our-methods", "simplex"],
+        ["qp", "--our-tols", "0"],
+        ["qp", "--batch", "many"],
     ],
 )
 def test_bench_bad_arguments_exit_2(argv, capsys):
