@@ -20,7 +20,8 @@
 #                 OUTDIR/tune_random/tuned.yaml the same way
 #   nb03_field    notebook 03's sections 1-2 (float64), headless, in the background: writes
 #                 results/tuning/gradient_field/ and OUTDIR/figures/; `wait_bg` joins it
-#   bench_rollout bench_region bench_grad bench_qp   the `cam-push bench` benchmarks
+#   bench_rollout bench_region bench_grad bench_qp   the `cam-push bench` benchmarks (bench_qp:
+#                 ADMM and interior-point rows, both with 4 active-set corrections of the polish)
 #   bench_region_1round   the map as one round of 72 x 129 rollouts (--rounds 1 --batch auto)
 #   bench_region_cholesky the map (CAM off, then on) with the wrench QP's Cholesky solves
 #   bench_rollout_solvers CAM-on closed loop at 4096 with the wrench QP's inverse vs Cholesky
@@ -175,6 +176,7 @@ step_bench_grad() {
 step_bench_qp() {
   timed bench_qp python3 benchmarks/qp_bench.py --dtype float32,float64 --reps 5 --budget 3 \
     --jaxopt-max-seconds 4 --no-cpu-solvers --refs .whl/qp_refs.npz --json "$R/qp_gpu.json" \
+    --our-methods admm,ipm --our-active-set-iter 4 \
     ${QP_ARGS:-} # e.g. QP_ARGS="--our-tols 1e-6,1e-4" (later options override earlier ones)
 }
 

@@ -124,12 +124,13 @@ class QPSettings:
         iteration, fastest on GPU) or ``"cholesky"`` (two triangular solves per iteration).
       method: ``"admm"`` (the OSQP-style ADMM above; warm-startable, the controller's choice) or
         ``"ipm"``: a primal-dual interior-point method (Mehrotra predictor-corrector on the
-        scaled problem, one m x m Cholesky factorization per iteration, at most ``ipm_max_iter``
-        iterations, no warm start). It needs 10-30 iterations where ADMM needs hundreds or
-        thousands, so a batch's time is not set by its slowest problem's ADMM tail. Problems
-        it does not solve (infeasible or unbounded ones among them) continue with the ADMM,
-        cold-started, which flags them with its certificates; the polish, status codes and
-        derivatives are those of the ADMM path (docs/qp.md).
+        scaled problem, one m x m SPD inversion per iteration, at most ``ipm_max_iter``
+        iterations, no warm start), followed by the polish from its iterate. It needs 6-14
+        iterations where the ADMM needs hundreds to thousands, so a batch's time is not set by
+        its slowest problem's ADMM tail; pair it with ``polish_active_set_iter=4`` in float32.
+        Problems it does not solve (infeasible or unbounded ones among them) continue with the
+        ADMM, which flags them with its certificates; the polish, status codes and derivatives
+        are those of the ADMM path (docs/qp.md).
       ipm_max_iter: iteration budget of the interior-point method (static).
       dtype: ``None`` keeps the promoted input dtype; ``"float32"`` / ``"float64"`` casts.
       f32_eps_floor: float32 cannot reach tighter residuals reliably; eps_abs/eps_rel are raised
@@ -204,7 +205,8 @@ class QPSolution(NamedTuple):
       primal_residual: () ``|Ax - z|_inf`` (unscaled).
       dual_residual: () ``|Px + q + A'y|_inf`` (unscaled).
       iterations: () int32 iterations run (``method="ipm"``: interior-point iterations plus
-        those of the ADMM fallback, 0 where the interior-point method solved the problem).
+        those of the ADMM fallback, which are 0 where the interior-point method or the polish
+        from its iterate solved the problem).
       rho: () final scalar step size of the scaled problem (warm-start data).
     """
 
@@ -713,7 +715,8 @@ def _ipm_step(st: IPMState, sc: _Scaled, ks: _IPMSystem) -> IPMState:
     r_p = jnp.where(sc.free, 0.0, sc.A @ x - w)
     r_y = jnp.where(ineq, y + zl - zu, 0.0)
     sig = jnp.where(lo, zl / sl, 0.0) + jnp.where(hi, zu / su, 0.0)
-    # Sigma > 0 on inequality rows (interior iterate); the clamp only guards a 0/0 in float32.
+    # Sigma > 0 on inequality rows (interior iterate); the clamp keeps 1 / Sigma finite where
+    # it underflows in float32 (a row far from its bounds with a vanishing multiplier).
     sig = jnp.maximum(sig, jnp.finfo(dt).tiny)
     d22 = jnp.where(ineq, 1.0 / sig, 0.0) + jnp.where(sc.free, 1.0, _ipm_delta(dt))
     Minv = _spd_inverse(ks.G + jnp.diag(d22))
