@@ -439,16 +439,11 @@ def main(argv: list[str] | None = None) -> int:
                 stored[key] = np.stack(refs)
                 np.savez(args.refs, **stored)
         for dt in dtypes:
+            common = (probs, batches, dt, refs, reps, budget, log)  # both benches' first args
             for method in methods:
                 for tol in our_tols:
                     _bench_ours(
-                        probs,
-                        batches,
-                        dt,
-                        refs,
-                        reps,
-                        budget,
-                        log,
+                        *common,
                         label_tol=args.tol,
                         eps_abs=tol,
                         eps_rel=tol,
@@ -457,13 +452,7 @@ def main(argv: list[str] | None = None) -> int:
                     )
             if not args.no_jaxopt:
                 _bench_jaxopt(
-                    probs,
-                    batches,
-                    dt,
-                    refs,
-                    reps,
-                    budget,
-                    log,
+                    *common,
                     args.tol,
                     args.jaxopt_max_seconds,
                     args.jaxopt_variants.split(","),

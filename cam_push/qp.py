@@ -649,6 +649,8 @@ def _spd_inverse(M):
     overflow nor swamp the others.
     """
     k = M.shape[0]
+    if k == 0:  # a problem without rows: nothing to invert (and nothing to index)
+        return M
     dt = M.dtype
     tiny = jnp.finfo(dt).tiny
     # d > 0 for SPD M; the clamp keeps a broken-down (non-SPD) input finite up to here, the

@@ -135,6 +135,15 @@ def test_ipm_jvp_matches_finite_differences():
     assert np.all(rel <= 1e-4), rel
 
 
+def test_ipm_unconstrained_and_no_rows():
+    rng = np.random.default_rng(5)
+    P, q, _, _, _ = qp_problem(rng)
+    x_ref = -np.linalg.solve(P, q)
+    s = jax.jit(_solve)(P, q, np.zeros((0, P.shape[0])), np.zeros(0), np.zeros(0))
+    np.testing.assert_allclose(np.asarray(s.x), x_ref, atol=1e-8)
+    assert int(s.status) == SOLVED
+
+
 def test_spd_inverse_matches_numpy():
     rng = np.random.default_rng(0)
     for k, cond in ((1, 1.0), (7, 1e3), (30, 1e6)):
