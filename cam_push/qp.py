@@ -125,7 +125,7 @@ class QPSettings:
       method: ``"admm"`` (the OSQP-style ADMM above; warm-startable, the controller's choice) or
         ``"ipm"``: a primal-dual interior-point method (Mehrotra predictor-corrector on the
         scaled problem, one m x m SPD inversion per iteration, at most ``ipm_max_iter``
-        iterations, no warm start), followed by the polish from its iterate. It needs 6-14
+        iterations, no warm start), followed by the polish from its iterate. It needs 6-20
         iterations where the ADMM needs hundreds to thousands, so a batch's time is not set by
         its slowest problem's ADMM tail; pair it with ``polish_active_set_iter=4`` in float32.
         Problems it does not solve (infeasible or unbounded ones among them) continue with the
