@@ -305,6 +305,9 @@ def make_simulator(
     cfg: RolloutConfig, m: mujoco.MjModel | None = None, dtype=jnp.float64
 ) -> Simulator:
     """Build the static parts of a rollout for ``cfg`` (model on the default JAX device)."""
+    # The default float64 becomes float32 where JAX runs without x64 (CAM_PUSH_PRECISION=
+    # float32), as JAX would truncate it anyway: here once, not with a warning per array.
+    dtype = jax.dtypes.canonicalize_dtype(dtype)
     m = toro.load_model() if m is None else m
     idx = dynamics.model_index(m)
     mx = mjx.put_model(m, impl="jax")

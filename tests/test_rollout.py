@@ -134,3 +134,25 @@ def test_vmap_blocks_matches_vmap():
     blocked = str(jax.make_jaxpr(rollout.vmap_blocks(fn))(big, tb))
     assert ("scan" in blocked) == (jax.default_backend() == "cpu")
     assert "scan" not in str(jax.make_jaxpr(rollout.vmap_blocks(fn))(x, t))
+
+
+def test_make_simulator_float32_builds_without_truncation_warnings():
+    """Under CAM_PUSH_PRECISION=float32 (JAX without x64) the default dtype is float32, with no
+    "float64 ... will be truncated" warning per array (a fresh process: x64 is process-wide)."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import warnings; warnings.simplefilter('error', UserWarning)\n"
+        "import jax; jax.config.update('jax_enable_x64', False)\n"
+        "from cam_push import rollout\n"
+        "sim = rollout.make_simulator(rollout.RolloutConfig())\n"
+        "print(sim.total_mass.dtype, sim.limits.q_lo.dtype, sim.cop_box.dtype)\n"
+    )
+    env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_ENABLE_X64="0")
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.splitlines()[-1].split() == ["float32", "float32", "float32"]
