@@ -464,3 +464,53 @@ def test_region_plot_is_polar_with_three_directions_and_bars_below(tmp_path, mon
     labels = sorted(t.get_text() for t in bars.texts)
     assert labels == ["20.7", "20.9", "22.5", "22.7"]  # 2 settings x 2 directions
     assert (tmp_path / "b.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_compare_regions_reports_the_worst_direction_change(tmp_path, capsys):
+    """sweeps/compare_regions.py: worst direction and its I*, out-of-range cases counted at the
+    bound they reached, and bad input as one line with exit 2."""
+    import json
+
+    mod = _load_script("compare_regions")
+
+    def write(name, istar, status):
+        d = tmp_path / name
+        d.mkdir()
+        rows = [
+            {
+                "support": "double",
+                "cam_enabled": True,
+                "direction_deg": 10.0 * k,
+                "max_impulse_Ns": i,
+                "upper_bracket_Ns": i + 0.25,
+                "status": s,
+            }
+            for k, (i, s) in enumerate(zip(istar, status, strict=True))
+        ]
+        pd.DataFrame(rows).to_csv(d / "boundary.csv", index=False)
+        (d / "meta.json").write_text(json.dumps({"config": {"push": {"impulse_Ns": [4.0, 64.0]}}}))
+        return d
+
+    a = write("a", [18.0, 30.0, 25.0], ["ok", "ok", "ok"])
+    b = write("b", [21.0, float("nan"), 26.0], ["ok", "above_range", "ok"])
+    out = tmp_path / "cmp.json"
+    assert mod.main([str(a), str(b), "--names", "paper,tuned", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["paper"]["worst_direction_deg"] == 0.0 and res["paper"]["worst_istar_Ns"] == 18.0
+    assert res["tuned"]["worst_istar_Ns"] == 21.0 and res["tuned"]["above_range"] == 1
+    assert res["worst_change_pct"] == pytest.approx(100.0 * (21.0 / 18.0 - 1.0))
+    assert res["tuned"]["mean_istar_Ns"] == pytest.approx((21.0 + 64.0 + 26.0) / 3)
+    # below_range counts as the range's min, and becomes the worst direction
+    c = write("c", [float("nan"), 30.0, 25.0], ["below_range", "ok", "ok"])
+    assert mod.summary(mod.load_map(c))["worst_istar_Ns"] == 4.0
+    # different directions, a missing table, bad labels: one line, exit 2
+    d = write("d", [18.0, 30.0], ["ok", "ok"])
+    capsys.readouterr()
+    for argv in (
+        [str(a), str(d)],
+        [str(a), str(tmp_path / "none")],
+        [str(a), str(b), "--names", "x"],
+    ):
+        assert mod.main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("compare_regions: error: ") and err.count("\n") == 1

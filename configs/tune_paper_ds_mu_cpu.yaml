@@ -1,0 +1,50 @@
+# CAM_PUSH_PRECISION=float32 cam-push tune configs/tune_paper_ds_mu_cpu.yaml --out results/tuning/paper_ds_mu_cpu
+# A CPU-sized version of configs/tune_paper_ds_mu.yaml (the GPU run of #7), for when no GPU is
+# at hand: same support, horizon, push timing, objective, optimizer and start, with fewer
+# pushes and parameters, and a larger step, so that it fits a session on 2 CPU cores.
+# - params: mu (the friction coefficient the wrench QP assumes) reaches the weakest directions
+#   (55-75 and 285-305 deg), which fail by a sliding sole before the CAM reference triggers
+#   (docs/tuning.md); alpha_y and beta_y, the hip strategy's sagittal parameters, moved most
+#   in the GPU run of configs/tune_paper_ds.yaml. The others are left out to save tangents
+#   (the z-axis phase never triggered there, so their gradient was 0).
+# - pushes: 8 nominal directions jittered by up to +-22.5 deg (so every direction can be drawn)
+#   at 20 N s (+-1.5), 8 rollouts per iteration.
+# - lr 0.2 (0.1 on the GPU): mu = exp(u) needs a step of ln 2 in u to reach 0.25 from 0.5.
+# Cost per iteration: 8 rollouts x 4 tangents (3 parameters + the impulse) = 8 x (1 + 1.5 x
+# 4) = 56 rollout equivalents; 8 iterations 448 (configs/tune_paper_ds_mu_cpu_random.yaml:
+# the random search at that budget). Measured on this 2-core CPU: see docs/tuning.md. A
+# first try with 16 pushes and 5 parameters took 1 053 s for its first iteration (compile
+# included) and more than 12 min for the next one.
+name: paper_ds_mu_cpu
+support: double
+horizon_s: 2.5             # s; push at 0.5 s, so 2 s after the push as in configs/region.yaml
+method: adam
+objective: softmin_margin
+params: [alpha_y, beta_y, mu]
+softmin_temperature: 0.05  # margin units: weights the pushes within ~0.05 of the worst
+iterations: 8
+budget_rollouts: 0
+tangent_cost: 1.5
+cam_smoothing: 0.0         # N m; exact phase logic
+pushes:
+  directions_deg: [0, 45, 90, 135, 180, 225, 270, 315]
+  direction_jitter_deg: 22.5   # uniform, afresh each iteration (the region check uses others)
+  impulse_Ns: [20.0]
+  impulse_jitter_Ns: 1.5
+  start_s: 0.5
+  duration_s: 0.1
+  height_offset_m: 0.0
+adam:
+  lr: 0.2
+  beta1: 0.9
+  beta2: 0.999
+init:
+  cam_enabled: true
+  alpha: 0.9
+  beta: 0.4
+  mu: 0.5
+  kp: 1.0
+  ql: 1.0
+  qp: 1.0
+  ka: 1.0
+seed: 0
