@@ -514,3 +514,65 @@ def test_compare_regions_reports_the_worst_direction_change(tmp_path, capsys):
         assert mod.main(argv) == 2
         err = capsys.readouterr().err
         assert err.startswith("compare_regions: error: ") and err.count("\n") == 1
+
+
+def test_curate_tuning_collects_the_run_and_its_checks(tmp_path, capsys):
+    """sweeps/curate_tuning.py: the run's small files (not the checkpoint), each check as
+    region_check_NAME/ with boundary.csv, the comparison of two checks; bad input writes
+    nothing."""
+    import json
+
+    mod = _load_script("curate_tuning")
+    run = tmp_path / "run"
+    run.mkdir()
+    for f in ("history.parquet", "tuned.yaml", "convergence.png", "meta.json", "checkpoint.npz"):
+        (run / f).write_text(f)
+    checks = {}
+    for name, istar in (("paper", [18.0, 30.0]), ("tuned", [20.5, 29.0])):
+        d = tmp_path / name
+        d.mkdir()
+        rows = [
+            {
+                "support": "double",
+                "cam_enabled": True,
+                "direction_deg": 5.0 + 10.0 * k,
+                "max_impulse_Ns": i,
+                "upper_bracket_Ns": i + 0.25,
+                "status": "ok",
+            }
+            for k, i in enumerate(istar)
+        ]
+        pd.DataFrame(rows).to_parquet(d / "boundary.parquet")
+        (d / "meta.json").write_text(json.dumps({"config": {"push": {"impulse_Ns": [0, 64]}}}))
+        checks[name] = d
+    out = tmp_path / "out"
+    argv = [str(run), "--out", str(out)]
+    argv += ["--check", f"paper={checks['paper']}", "--check", f"tuned={checks['tuned']}"]
+    assert mod.main(argv) == 0
+    assert sorted(p.name for p in out.iterdir()) == [
+        "convergence.png",
+        "history.parquet",
+        "meta.json",
+        "region_check.json",
+        "region_check_paper",
+        "region_check_tuned",
+        "tuned.yaml",
+    ]
+    b = pd.read_csv(out / "region_check_tuned" / "boundary.csv")
+    assert b.max_impulse_Ns.tolist() == [20.5, 29.0]
+    cmp = json.loads((out / "region_check.json").read_text())
+    assert cmp["worst_change_Ns"] == pytest.approx(2.5)
+    assert cmp["tuned"]["worst_direction_deg"] == 5.0
+    # bad input: one line, exit 2, nothing written
+    capsys.readouterr()
+    bad = tmp_path / "bad_out"
+    for argv in (
+        [str(tmp_path / "paper"), "--out", str(bad)],  # not a tune run
+        [str(run), "--out", str(bad), "--check", "paper"],  # no DIR
+        [str(run), "--out", str(bad), "--check", f"x={tmp_path / 'none'}"],
+        [str(run), "--out", str(bad), "--check", f"a={checks['paper']}", "--check", f"a={run}"],
+    ):
+        assert mod.main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("curate_tuning: error: ") and err.count("\n") == 1
+        assert not bad.exists()
