@@ -1045,6 +1045,7 @@ def tune(
             obj = ev.objective
             g_theta = np.nan_to_num(ev.grad, nan=0.0, posinf=0.0, neginf=0.0)
             gnorm = float(np.linalg.norm(g_theta))
+            detail = f"|grad| {gnorm:.3g}"
             g_u = g_theta * _du_dtheta_jac(jnp.asarray(u))[idx]
             u_new, state = adam_step(cfg.adam, state, jnp.asarray(u[idx]), jnp.asarray(g_u))
             row_theta = theta
@@ -1065,6 +1066,7 @@ def tune(
             objs = np.array([ev.objective for ev in evs])
             best = int(np.argmax(objs))
             obj = float(objs[0])  # the incumbent's objective on this batch
+            detail = f"best of {len(cand)} candidates {float(objs[best]):.4f}"
             row_theta = thetas[0]
             u = cand[best]
             if cfg.objective == "softmin_istar":
@@ -1081,7 +1083,7 @@ def tune(
         }
         rows.append(row)
         log(
-            f"iter {it}: objective {obj:.4f}, |grad| {gnorm:.3g}, cost {cost:.0f} rollouts, "
+            f"iter {it}: objective {obj:.4f}, {detail}, cost {cost:.0f} rollouts, "
             f"{row['seconds']:.0f} s"
         )
         hist = pd.DataFrame(rows)

@@ -436,8 +436,12 @@ def test_resume_from_a_checkpoint_gives_the_uninterrupted_history(tmp_path, meth
             "random": {"population": 3},
         }
     )
-    full, u_full = tune.tune(cfg, log=lambda _: None, tuner=_FakeTuner(cfg))
+    lines = []
+    full, u_full = tune.tune(cfg, log=lines.append, tuner=_FakeTuner(cfg))
     assert len(full) == 6 and full.objective.iloc[-1] > full.objective.iloc[0]
+    # the progress line: the gradient's norm (Adam), the best candidate (random search)
+    what = "|grad| " if method == "adam" else "best of 4 candidates "
+    assert sum(line.startswith("iter ") and what in line for line in lines) == 6
     path = tmp_path / "checkpoint.npz"
 
     def crash_after_2(hist, u, ck):
