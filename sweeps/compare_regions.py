@@ -125,14 +125,11 @@ def main(argv=None) -> int:
         f"mean {res['mean_change_Ns']:+.2f} N s"
     )
     per = res["per_direction"]
-    fmt = ", ".join
-    print(
-        "largest losses:", fmt(f"{p['direction_deg']:g} deg {p['change_Ns']:+.2f}" for p in per[:3])
-    )
-    print(
-        "largest gains:",
-        fmt(f"{p['direction_deg']:g} deg {p['change_Ns']:+.2f}" for p in per[-3:][::-1]),
-    )
+    losses = [p for p in per if p["change_Ns"] < 0][:3]
+    gains = [p for p in per if p["change_Ns"] > 0][-3:][::-1]
+    for label, ps in (("largest losses", losses), ("largest gains", gains)):
+        items = ", ".join(f"{p['direction_deg']:g} deg {p['change_Ns']:+.2f}" for p in ps)
+        print(f"{label}: {items or 'none'}")
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(res, indent=1) + "\n")

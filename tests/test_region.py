@@ -495,6 +495,9 @@ def test_compare_regions_reports_the_worst_direction_change(tmp_path, capsys):
     b = write("b", [21.0, float("nan"), 26.0], ["ok", "above_range", "ok"])
     out = tmp_path / "cmp.json"
     assert mod.main([str(a), str(b), "--names", "paper,tuned", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "worst direction: +3.00 N s (+16.7 %)" in printed
+    assert "largest losses: none" in printed and "largest gains: 10 deg +34.00" in printed
     res = json.loads(out.read_text())
     assert res["paper"]["worst_direction_deg"] == 0.0 and res["paper"]["worst_istar_Ns"] == 18.0
     assert res["tuned"]["worst_istar_Ns"] == 21.0 and res["tuned"]["above_range"] == 1
