@@ -1,9 +1,9 @@
 # cam-push region configs/region_tune_check_cpu.yaml --out runs/tune_check_paper_cpu   (CPU)
 # configs/region_tune_check.yaml (the independent check of a tuned design: the max recoverable
 # impulse every 10 deg, offset by 5 deg from the tuning configs' nominal directions) sized for
-# a CPU: 36 rollouts per round, so the search is a bisection of [0, 64] N s to 0.25 N s in 8
-# rounds (288 rollouts) instead of two rounds of 4096. Here for the paper's design; the tuned
-# design's config comes from this one:
+# a CPU: 36 rollouts per round, so the search is a bisection of [0, 64] N s to 0.25 N s in 10
+# rounds (360 rollouts, 17-28 min on this 2-core CPU) instead of two rounds of 4096. Here for
+# the paper's design; the tuned design's config comes from this one:
 #   python sweeps/tuned_region.py results/tuning/paper_ds_mu_cpu/tuned.yaml \
 #       configs/region_tune_check_cpu.yaml --out runs/tune_check_tuned_cpu.yaml
 name: tune_check_paper_cpu

@@ -1,4 +1,4 @@
-# CAM_PUSH_PRECISION=float32 cam-push tune configs/tune_paper_ds_mu_cpu.yaml --out results/tuning/paper_ds_mu_cpu
+# CAM_PUSH_PRECISION=float32 cam-push tune configs/tune_paper_ds_mu_cpu.yaml --out runs/tune_mu_cpu   (then sweeps/curate_tuning.py, docs/tuning.md)
 # A CPU-sized version of configs/tune_paper_ds_mu.yaml (the GPU run of #7), for when no GPU is
 # at hand: same support, horizon, push timing, objective, optimizer and start, with fewer
 # pushes and parameters, and a larger step, so that it fits a session on 2 CPU cores.

@@ -1,4 +1,4 @@
-# CAM_PUSH_PRECISION=float32 cam-push tune configs/tune_paper_ds_mu_cpu_random.yaml --out results/tuning/paper_ds_mu_cpu_random
+# CAM_PUSH_PRECISION=float32 cam-push tune configs/tune_paper_ds_mu_cpu_random.yaml --out runs/tune_mu_cpu_random
 # The gradient-free baseline of configs/tune_paper_ds_mu_cpu.yaml (unchanged but for method,
 # iterations and budget): a (1+6) random search with the Adam run's budget, 8 x 56 = 448
 # rollout equivalents, i.e. 8 iterations of 7 candidates x 8 pushes (on a CPU the cost is

@@ -10,7 +10,9 @@ recoverable impulse I* (N s), the mean I* over the directions and the cases that
 the searched range; then the change of the worst-direction I* (the #7 acceptance: >= +10 %)
 and the largest gains and losses per direction. ``--json`` writes the same as JSON.
 
-A case that already falls at the range's ``min`` (``status: below_range``, I* NaN in the table)
+The maps are of one (support, CAM) pair each, as the tuning checks are; with several, the
+worst direction and the mean are taken over all of their rows. A case that already falls at
+the range's ``min`` (``status: below_range``, I* NaN in the table)
 counts as I* = ``min``; one that recovers at ``max`` (``above_range``) as ``max``: both are
 bounds, and the printout says how many there are.
 """
