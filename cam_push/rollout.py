@@ -380,6 +380,7 @@ def default_params(sim: Simulator, push_params: push.PushParams | None = None) -
 
 def default_design(dtype=jnp.float64) -> Design:
     """The paper's alpha = 0.9, beta = 0.4 on every axis, unit gain scalings, mu = 0.5."""
+    dtype = jax.dtypes.canonicalize_dtype(dtype)  # float32 without x64, as in make_simulator
     one = jnp.asarray(1.0, dtype)
     return Design(
         alpha=jnp.full(3, 0.9, dtype),

@@ -32,6 +32,7 @@ STATUS_NAMES = {
 
 def design_from_config(c: config_mod.ControllerConfig, dtype=jnp.float64) -> rollout.Design:
     """The design parameters of a validated ``controller:`` section."""
+    dtype = jax.dtypes.canonicalize_dtype(dtype)  # float32 without x64, as in make_simulator
 
     def a(v):
         return jnp.asarray(v, dtype)

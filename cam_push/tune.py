@@ -1110,7 +1110,8 @@ def tune(
 def final_theta(cfg: TuneConfig, u) -> np.ndarray:
     """The design after the last update (untuned entries at ``init``), (11,)."""
     theta0 = np.asarray(design_to_vector(simulate.design_from_config(cfg.init, jnp.float64)))
-    theta = np.asarray(from_unconstrained(jnp.asarray(u, jnp.float64)), float)
+    # u's own precision (float64 numpy): float32 where JAX runs without x64, no warning
+    theta = np.asarray(from_unconstrained(jnp.asarray(u)), float)
     idx = np.array([_IDX[n] for n in cfg.params], int)
     out = theta0.copy()
     out[idx] = theta[idx]

@@ -142,6 +142,9 @@ def test_make_simulator_float32_builds_without_truncation_warnings():
     import os
     import subprocess
     import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
 
     code = (
         "import warnings; warnings.simplefilter('error', UserWarning)\n"
@@ -149,10 +152,18 @@ def test_make_simulator_float32_builds_without_truncation_warnings():
         "from cam_push import rollout\n"
         "sim = rollout.make_simulator(rollout.RolloutConfig())\n"
         "print(sim.total_mass.dtype, sim.limits.q_lo.dtype, sim.cop_box.dtype)\n"
+        # the design defaults and the tuner's final design (written to tuned.yaml every
+        # iteration) ask for float64 too
+        "import numpy as np; from cam_push import tune\n"
+        "d = rollout.default_design()\n"
+        f"cfg = tune.load_tune_config({str(root / 'configs' / 'tune_quick.yaml')!r})\n"
+        "theta = tune.final_theta(cfg, np.zeros(11))\n"
+        "print(d.mu.dtype, theta.shape)\n"
     )
     env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_ENABLE_X64="0")
     out = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600
     )
     assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.splitlines()[-1].split() == ["float32", "float32", "float32"]
+    assert out.stdout.splitlines()[-2].split() == ["float32", "float32", "float32"]
+    assert out.stdout.splitlines()[-1].split() == ["float32", "(11,)"]
