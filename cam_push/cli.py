@@ -95,16 +95,15 @@ def _cmd_region(args: argparse.Namespace) -> int:
     """Validate first (no files on bad input), then search and write the boundary table."""
     import time
 
-    import jax
-
     from cam_push import config, region
+    from cam_push._device import device_label
 
     cfg, out = _prepare(args, region.load_region_config)
     start = time.strftime("%Y-%m-%dT%H:%M:%S")
     df = region.run_region(cfg, log=region.log_stderr)
     meta = {
         "config": config.to_dict(cfg),
-        "device": str(jax.devices()[0]),
+        "device": device_label(),
         "start": start,
         "end": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }

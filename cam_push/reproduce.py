@@ -34,6 +34,7 @@ import mujoco
 import numpy as np
 
 from cam_push import push, rollout, simulate, toro
+from cam_push._device import device_label
 
 __all__ = [
     "EXP1",
@@ -548,7 +549,7 @@ def run(which: str, out: Path, log: Callable[[str], None] = lambda s: None) -> d
             "ql_default": [float(x) for x in np.asarray(rollout.default_params(sim).motion.ql)],
             "runs": runs,
             "wall_s": round(wall, 1),
-            "device": str(jax.devices()[0]),
+            "device": device_label(),
         }
         r9 = recs[Variant(BASE_ALPHA, BASE_BETA, 1.0)]
         peak = float(-r9.tau_ankle[:, exp.axis].min())
@@ -582,7 +583,7 @@ def run(which: str, out: Path, log: Callable[[str], None] = lambda s: None) -> d
         **s,
         "support_polygon_m": poly,
         "wall_s": round(wall, 1),
-        "device": str(jax.devices()[0]),
+        "device": device_label(),
     }
     cap = _caption(exp, s)
     fig = "Fig. 7" if exp.support == "single_right" else "Fig. 5"

@@ -19,6 +19,7 @@ import pandas as pd
 
 from cam_push import config as config_mod
 from cam_push import metrics, motion_opt, push, rollout, toro
+from cam_push._device import device_label
 
 __all__ = ["STATUS_NAMES", "run", "support_polygon", "trajectory_frame", "write_outputs"]
 
@@ -139,7 +140,7 @@ def run(cfg: config_mod.SimConfig) -> tuple[dict, pd.DataFrame, dict[str, float]
         "fall_time_s": fall if np.isfinite(fall) else None,
         "slacks": dict(zip(metrics.SLACK_NAMES, (float(s) for s in m.slacks), strict=True)),
         "peak_force_N": float(np.pi * cfg.push.impulse_Ns / (2 * cfg.push.duration_s)),
-        "device": str(jax.devices()[0]),
+        "device": device_label(),
         "config": config_mod.to_dict(cfg),
     }
     peaks = jax.tree.map(np.asarray, res.summary)

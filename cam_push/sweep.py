@@ -87,6 +87,7 @@ import numpy as np
 import pandas as pd
 
 from cam_push import config as cfgmod
+from cam_push._device import device_label
 
 if TYPE_CHECKING:  # annotations only: the module imports jax lazily
     from cam_push import motion_opt
@@ -714,7 +715,7 @@ def prepare_dir(out: Path, cfg: SweepConfig, fresh: bool) -> dict:
         "precision": _precision(),
         "git_commit": _git_commit(),
         "versions": _versions(),
-        "device": str(jax.devices()[0]),
+        "device": device_label(),
         "devices": len(jax.local_devices()),
         "start": (old or {}).get("start") or time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "end": None,

@@ -59,6 +59,7 @@ import yaml
 from cam_push import config as cfgmod
 from cam_push import push as push_mod
 from cam_push import rollout, simulate
+from cam_push._device import device_label
 from cam_push._search import first_failure_bracket, interior_points
 from cam_push.config import (
     Choice,
@@ -615,7 +616,7 @@ def gradient_report(cfg: GradConfig, fd: bool, log=print) -> dict:
         "cam_smoothing_Nm": cfg.grad.cam_smoothing,
         "theta": dict(zip(NAMES, map(float, np.asarray(theta)), strict=True)),
         "ad_seconds": t_ad,
-        "device": str(jax.devices()[0]),
+        "device": device_label(),
         "dtype": str(dt),
     }
     if fd:
@@ -1232,7 +1233,7 @@ def tune_main(cfg: TuneConfig, out: Path, args, log=print) -> int:
     w(out / "convergence.png", lambda p: plot_convergence(hist, p, f"{cfg.name}: {cfg.method}"))
     meta = {
         "config": cfgmod.to_dict(cfg),
-        "device": str(jax.devices()[0]),
+        "device": device_label(),
         "dtype": str(jnp.asarray(0.0).dtype),
         "start": start,
         "end": time.strftime("%Y-%m-%dT%H:%M:%S"),

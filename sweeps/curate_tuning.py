@@ -10,6 +10,14 @@ region --out``) as ``region_check_NAME/`` with ``boundary.csv`` (from ``boundary
 ``meta.json`` and ``region.png``. With two checks it also writes ``region_check.json``, the
 comparison of the second against the first (``sweeps/compare_regions.py``: worst direction,
 mean, per direction). Bad input: one line, exit 2, and nothing written.
+
+``--unfinished`` takes a run stopped before its end (a deadline or the device's command limit:
+``history.parquet`` and ``tuned.yaml`` are rewritten after every iteration, ``convergence.png``
+and ``meta.json`` only at the end). It copies those two, draws ``convergence.png`` from the
+history and writes a ``meta.json`` with ``"finished": false`` and the iterations and cost done.
+
+``--device NAME`` names the card in the copied ``meta.json`` files that give only the device id
+(``cuda:0``, as outputs written before the device's kind was recorded do).
 """
 
 from __future__ import annotations
@@ -24,6 +32,8 @@ from pathlib import Path
 import pandas as pd
 
 RUN_FILES = ("history.parquet", "tuned.yaml", "convergence.png", "meta.json")
+# what a run stopped before its end has (cam_push.tune.tune_main rewrites them every iteration)
+UNFINISHED_FILES = ("history.parquet", "tuned.yaml")
 CHECK_FILES = ("meta.json", "region.png")
 
 
@@ -52,16 +62,81 @@ def parse_checks(items: list[str]) -> list[tuple[str, Path]]:
     return out
 
 
-def curate(run: Path, out: Path, checks: list[tuple[str, Path]]) -> list[Path]:
+def _name_device(meta: dict, device: str | None) -> dict:
+    # "cuda:0" says which kind of device, not which card; add the card where it is missing
+    if device and "(" not in str(meta.get("device", "")):
+        meta = {**meta, "device": f"{meta['device']} ({device})" if "device" in meta else device}
+    return meta
+
+
+def _copy_meta(src: Path, dst: Path, device: str | None) -> None:
+    if device is None:
+        shutil.copy2(src, dst)
+        return
+    meta = _name_device(json.loads(src.read_text()), device)
+    dst.write_text(json.dumps(meta, indent=2) + "\n")
+
+
+def _unfinished_meta(run: Path, hist: pd.DataFrame, device: str | None) -> dict:
+    last = hist.iloc[-1]
+    meta = {
+        "finished": False,
+        "note": "stopped before its end; history.parquet and tuned.yaml are those of the "
+        "last completed iteration",
+        "source": str(run),
+        "iterations_done": len(hist),
+        "last_iteration": int(last["iteration"]),
+        "method": str(last["method"]) if "method" in hist else None,
+        "rollouts": int(last["rollouts"]),
+        "tangents": int(last["tangents"]),
+        "cost": float(last["cost"]),
+        "seconds": float(last["seconds"]),
+    }
+    return _name_device(meta, device)
+
+
+def curate(
+    run: Path,
+    out: Path,
+    checks: list[tuple[str, Path]],
+    *,
+    unfinished: bool = False,
+    device: str | None = None,
+) -> list[Path]:
     """Copy the run and its checks into ``out``; returns the files written."""
-    missing = [f for f in RUN_FILES if not (run / f).exists()]
-    if missing:
-        raise CurateError(f"{run}: not a finished cam-push tune --out (no {', '.join(missing)})")
+    if unfinished:
+        if (run / "meta.json").exists():
+            raise CurateError(f"--unfinished: {run} is a finished run (it has meta.json)")
+        missing = [f for f in UNFINISHED_FILES if not (run / f).exists()]
+        if missing:
+            raise CurateError(f"{run}: not a cam-push tune --out (no {', '.join(missing)})")
+        try:
+            hist = pd.read_parquet(run / "history.parquet")
+        except (OSError, ValueError) as e:
+            raise CurateError(f"{run}/history.parquet: not readable ({e})") from None
+        need = {"iteration", "objective", "grad_norm", "rollouts", "tangents", "cost", "seconds"}
+        if hist.empty or not need <= set(hist.columns):
+            raise CurateError(f"{run}/history.parquet: no iterations of a cam-push tune history")
+    else:
+        missing = [f for f in RUN_FILES if not (run / f).exists()]
+        if missing:
+            raise CurateError(
+                f"{run}: not a finished cam-push tune --out (no {', '.join(missing)}; "
+                "--unfinished takes a run stopped before its end)"
+            )
     for name, d in checks:
         if not (d / "boundary.parquet").exists():
             raise CurateError(
                 f"--check {name}: {d} has no boundary.parquet (a cam-push region --out)"
             )
+    if device is not None:  # the metas are rewritten: each must be JSON (checked before writing)
+        metas = [] if unfinished else [run / "meta.json"]
+        metas += [d / "meta.json" for _, d in checks if (d / "meta.json").exists()]
+        for m in metas:
+            try:
+                json.loads(m.read_text())
+            except (OSError, ValueError) as e:
+                raise CurateError(f"--device: {m} is not a readable meta.json ({e})") from None
     cmp = None
     if len(checks) == 2:
         mod = _compare_regions()
@@ -76,9 +151,24 @@ def curate(run: Path, out: Path, checks: list[tuple[str, Path]]) -> list[Path]:
     # everything is checked: only now write
     written = []
     out.mkdir(parents=True, exist_ok=True)
-    for f in RUN_FILES:
-        shutil.copy2(run / f, out / f)
-        written.append(out / f)
+    if unfinished:
+        from cam_push import tune  # jax and matplotlib only for this branch
+
+        for f in UNFINISHED_FILES:
+            shutil.copy2(run / f, out / f)
+            written.append(out / f)
+        meta = _unfinished_meta(run, hist, device)
+        title = f"{run.name}: {meta['method']} (stopped after iteration {meta['last_iteration']})"
+        tune.plot_convergence(hist, str(out / "convergence.png"), title)
+        (out / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
+        written += [out / "convergence.png", out / "meta.json"]
+    else:
+        for f in RUN_FILES:
+            if f == "meta.json":
+                _copy_meta(run / f, out / f, device)
+            else:
+                shutil.copy2(run / f, out / f)
+            written.append(out / f)
     for name, d in checks:
         dst = out / f"region_check_{name}"
         dst.mkdir(exist_ok=True)
@@ -86,7 +176,10 @@ def curate(run: Path, out: Path, checks: list[tuple[str, Path]]) -> list[Path]:
         written.append(dst / "boundary.csv")
         for f in CHECK_FILES:
             if (d / f).exists():
-                shutil.copy2(d / f, dst / f)
+                if f == "meta.json":
+                    _copy_meta(d / f, dst / f, device)
+                else:
+                    shutil.copy2(d / f, dst / f)
                 written.append(dst / f)
     if cmp is not None:
         (out / "region_check.json").write_text(json.dumps(cmp, indent=1) + "\n")
@@ -101,9 +194,25 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--check", action="append", default=[], help="NAME=DIR of a cam-push region --out"
     )
+    ap.add_argument(
+        "--unfinished",
+        action="store_true",
+        help="the run stopped before its end (no convergence.png, meta.json yet)",
+    )
+    ap.add_argument(
+        "--device", help="the card, for meta.json files that name only cuda:0 (e.g. 'NVIDIA H200')"
+    )
     a = ap.parse_args(argv)
     try:
-        files = curate(Path(a.run), Path(a.out), parse_checks(a.check))
+        if a.device is not None and not a.device.strip():
+            raise CurateError("--device: a card name such as 'NVIDIA H200', got an empty string")
+        files = curate(
+            Path(a.run),
+            Path(a.out),
+            parse_checks(a.check),
+            unfinished=a.unfinished,
+            device=a.device,
+        )
     except CurateError as e:
         print(f"curate_tuning: error: {e}", file=sys.stderr)
         return 2

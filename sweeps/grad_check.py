@@ -54,6 +54,7 @@ def main(argv=None) -> int:
     import pandas as pd
 
     from cam_push import _cache, config, simulate, tune
+    from cam_push._device import device_label
 
     _cache.enable_compilation_cache()
     try:
@@ -140,7 +141,7 @@ def main(argv=None) -> int:
         "fd_rel_step": step,
         "ad_seconds": t_ad,
         "fd_seconds": t_fd,
-        "device": str(jax.devices()[0]),
+        "device": device_label(),
         "dtype": str(dt),
         "cam_smoothing_Nm": cfg.grad.cam_smoothing,
     }

@@ -579,3 +579,99 @@ def test_curate_tuning_collects_the_run_and_its_checks(tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.startswith("curate_tuning: error: ") and err.count("\n") == 1
         assert not bad.exists()
+
+
+def _tune_history(n):
+    # the columns cam_push.tune.tune_main writes after every iteration
+    return pd.DataFrame(
+        {
+            "iteration": range(n),
+            "objective": np.linspace(-0.5, 0.8, n),
+            "method": "random",
+            "alpha_y": np.linspace(0.9, 0.95, n),
+            "grad_norm": np.nan,
+            "rollouts": 1584 * np.arange(1, n + 1),
+            "tangents": 0,
+            "cost": 1584.0 * np.arange(1, n + 1),
+            "seconds": 60.0 * np.arange(1, n + 1),
+        }
+    )
+
+
+def test_curate_tuning_unfinished_run_and_device_name(tmp_path, capsys):
+    """--unfinished: a run stopped by its deadline (history.parquet and tuned.yaml only) gets a
+    convergence plot drawn from its history and a meta.json that says it did not finish;
+    --device names the card where a meta.json gives only cuda:0; bad input writes nothing."""
+    mod = _load_script("curate_tuning")
+    run = tmp_path / "run"
+    run.mkdir()
+    _tune_history(6).to_parquet(run / "history.parquet")
+    (run / "tuned.yaml").write_text("name: x\n")
+    (run / "checkpoint.npz").write_text("not copied")
+    chk = tmp_path / "chk"
+    chk.mkdir()
+    pd.DataFrame([{"direction_deg": 5.0, "max_impulse_Ns": 20.0, "status": "ok"}]).to_parquet(
+        chk / "boundary.parquet"
+    )
+    (chk / "meta.json").write_text(json.dumps({"device": "cuda:0", "start": "t"}))
+    out = tmp_path / "out"
+    argv = [str(run), "--out", str(out), "--unfinished", "--device", "NVIDIA H200"]
+    assert mod.main([*argv, "--check", f"random={chk}"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == [
+        "convergence.png",
+        "history.parquet",
+        "meta.json",
+        "region_check_random",
+        "tuned.yaml",
+    ]
+    assert (out / "convergence.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["finished"] is False
+    assert (meta["iterations_done"], meta["last_iteration"]) == (6, 5)
+    assert (meta["cost"], meta["rollouts"], meta["method"]) == (9504.0, 9504, "random")
+    assert meta["device"] == "NVIDIA H200"
+    cmeta = json.loads((out / "region_check_random" / "meta.json").read_text())
+    assert cmeta == {"device": "cuda:0 (NVIDIA H200)", "start": "t"}
+    # a meta that already names its card is left as it is
+    (chk / "meta.json").write_text(json.dumps({"device": "cuda:0 (NVIDIA H100 80GB HBM3)"}))
+    assert mod.main([*argv, "--check", f"random={chk}"]) == 0
+    cmeta = json.loads((out / "region_check_random" / "meta.json").read_text())
+    assert cmeta["device"] == "cuda:0 (NVIDIA H100 80GB HBM3)"
+    capsys.readouterr()
+    # bad input: one line, exit 2, nothing written
+    finished = tmp_path / "finished"
+    finished.mkdir()
+    for f in ("history.parquet", "tuned.yaml", "convergence.png", "meta.json"):
+        (finished / f).write_text(f)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    _tune_history(0).to_parquet(empty / "history.parquet")
+    (empty / "tuned.yaml").write_text("name: x\n")
+    badmeta = tmp_path / "badmeta"
+    badmeta.mkdir()
+    (badmeta / "boundary.parquet").write_bytes((chk / "boundary.parquet").read_bytes())
+    (badmeta / "meta.json").write_text("{not json")
+    bad = tmp_path / "bad_out"
+    for argv in (
+        [str(finished), "--out", str(bad), "--unfinished"],  # it did finish
+        [str(empty), "--out", str(bad), "--unfinished"],  # no iteration
+        [str(tmp_path / "chk"), "--out", str(bad), "--unfinished"],  # not a tune run
+        [str(run), "--out", str(bad)],  # unfinished without --unfinished
+        [str(run), "--out", str(bad), "--unfinished", "--device", " "],
+        [str(run), "--out", str(bad), "--unfinished", "--device", "X", "--check", f"a={badmeta}"],
+    ):
+        assert mod.main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.startswith("curate_tuning: error: ") and err.count("\n") == 1, err
+        assert not bad.exists()
+
+
+def test_device_label_names_the_device_kind():
+    """Every output's meta.json names the device with its kind (on a GPU the card: a bare
+    cuda:0 would not say which one measured it)."""
+    from cam_push._device import device_label
+
+    d = jax.devices()[0]
+    label = device_label()
+    assert label.startswith(str(d))
+    assert d.device_kind in label
