@@ -1,6 +1,7 @@
 # CAM_PUSH_PRECISION=float32 cam-push tune configs/tune_paper_ds_mu.yaml --out results/tuning/paper_ds_mu
 # configs/tune_paper_ds.yaml plus the friction coefficient the wrench QP assumes (mu, paper
-# design 0.5) among the tuned parameters: the next GPU run of #7.
+# design 0.5) among the tuned parameters: the GPU run of #7 (results/tuning/paper_ds_mu, NVIDIA
+# H200, 2026-12-19: +32 % on the worst direction of the independent check; docs/tuning.md).
 # Why: the run of tune_paper_ds.yaml (results/tuning/paper_ds, H100, 2026-12-15) left the
 # worst direction where it was (18.0 -> 17.8 N s at 65 deg in the independent region check).
 # The weakest directions (55-75 and 285-305 deg) fail by a sole sliding 3 cm about 0.3 s after
