@@ -4,7 +4,8 @@ from __future__ import annotations
 
 
 def device_label() -> str:
-    """The first JAX device with its kind, e.g. ``cuda:0 (NVIDIA H200)``, ``TFRT_CPU_0 (cpu)``.
+    """The first JAX device with its kind, e.g. ``cuda:0 (NVIDIA H200)``; ``cpu:0`` on the CPU,
+    whose id already names its kind.
 
     ``str(device)`` alone is ``cuda:0`` on every NVIDIA card, so a result's meta would not say
     which GPU measured it (docs/performance.md names the card beside every figure).
