@@ -69,12 +69,12 @@ def _name_device(meta: dict, device: str | None) -> dict:
     return meta
 
 
-def _copy_meta(src: Path, dst: Path, device: str | None) -> None:
-    if device is None:
+def _copy_meta(src: Path, dst: Path, named: dict[Path, dict]) -> None:
+    # a meta given the card's name (read and checked before writing) or the file as it is
+    if src in named:
+        dst.write_text(json.dumps(named[src], indent=2) + "\n")
+    else:
         shutil.copy2(src, dst)
-        return
-    meta = _name_device(json.loads(src.read_text()), device)
-    dst.write_text(json.dumps(meta, indent=2) + "\n")
 
 
 def _unfinished_meta(run: Path, hist: pd.DataFrame, device: str | None) -> dict:
@@ -129,12 +129,13 @@ def curate(
             raise CurateError(
                 f"--check {name}: {d} has no boundary.parquet (a cam-push region --out)"
             )
-    if device is not None:  # the metas are rewritten: each must be JSON (checked before writing)
+    named: dict[Path, dict] = {}  # the metas --device rewrites: each read once, here
+    if device is not None:
         metas = [] if unfinished else [run / "meta.json"]
         metas += [d / "meta.json" for _, d in checks if (d / "meta.json").exists()]
         for m in metas:
             try:
-                json.loads(m.read_text())
+                named[m] = _name_device(json.loads(m.read_text()), device)
             except (OSError, ValueError) as e:
                 raise CurateError(f"--device: {m} is not a readable meta.json ({e})") from None
     cmp = None
@@ -165,7 +166,7 @@ def curate(
     else:
         for f in RUN_FILES:
             if f == "meta.json":
-                _copy_meta(run / f, out / f, device)
+                _copy_meta(run / f, out / f, named)
             else:
                 shutil.copy2(run / f, out / f)
             written.append(out / f)
@@ -177,7 +178,7 @@ def curate(
         for f in CHECK_FILES:
             if (d / f).exists():
                 if f == "meta.json":
-                    _copy_meta(d / f, dst / f, device)
+                    _copy_meta(d / f, dst / f, named)
                 else:
                     shutil.copy2(d / f, dst / f)
                 written.append(dst / f)
