@@ -22,6 +22,8 @@
 #                 results/tuning/gradient_field/ and OUTDIR/figures/; `wait_bg` joins it
 #   bench_rollout bench_region bench_grad bench_qp   the `cam-push bench` benchmarks (bench_qp:
 #                 ADMM and interior-point rows, both with 4 active-set corrections of the polish)
+#   bench_grad_1 bench_grad_8   bench_grad's one- and eight-tangent programs as two processes
+#                 (the primal is timed in both; GRAD_STEPS, default 1000)
 #   bench_region_1round   the map as one round of 72 x 129 rollouts (--rounds 1 --batch auto)
 #   bench_region_cholesky the map (CAM off, then on) with the wrench QP's Cholesky solves
 #   bench_rollout_solvers CAM-on closed loop at 4096 with the wrench QP's inverse vs Cholesky
@@ -172,6 +174,14 @@ step_bench_region_1round() {
 step_bench_grad() {
   timed bench_grad $CP bench grad --batch 4096 --steps 1000 --tangents 1,8 \
     --json "$R/bench_grad.json"
+}
+step_bench_grad_1() { # bench_grad in two processes, so that a call cut short keeps the first
+  timed bench_grad_1 $CP bench grad --batch 4096 --steps ${GRAD_STEPS:-1000} --tangents 1 \
+    --json "$R/bench_grad_1.json"
+}
+step_bench_grad_8() {
+  timed bench_grad_8 $CP bench grad --batch 4096 --steps ${GRAD_STEPS:-1000} --tangents 8 \
+    --json "$R/bench_grad_8.json"
 }
 step_bench_qp() {
   timed bench_qp python3 benchmarks/qp_bench.py --dtype float32,float64 --reps 5 --budget 3 \
