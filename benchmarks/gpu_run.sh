@@ -22,6 +22,8 @@
 #                 results/tuning/gradient_field/ and OUTDIR/figures/; `wait_bg` joins it
 #   bench_rollout bench_region bench_grad bench_qp   the `cam-push bench` benchmarks (bench_qp:
 #                 ADMM and interior-point rows, both with 4 active-set corrections of the polish)
+#   bench_rollout_refined bench_region_refined   CAM on, with the wrench QP's inverse plus one
+#                 refinement step (QPSettings.linear_solver="inverse_refined")
 #   bench_grad_1 bench_grad_8   bench_grad's one- and eight-tangent programs as two processes
 #                 (the primal is timed in both; GRAD_STEPS, default 1000)
 #   bench_region_1round   the map as one round of 72 x 129 rollouts (--rounds 1 --batch auto)
@@ -153,6 +155,15 @@ step_bench_rollout_solvers() { # the controller's QP solver options, CAM on, bat
   timed bench_rollout_cam_cholesky_as8 $CP bench rollout --batch 4096 --steps 500 --cam \
     --wrench-linear-solver cholesky --motion-active-set-iter 8 \
     --json "$R/bench_rollout_cam_cholesky_as8.json"
+}
+step_bench_rollout_refined() { # CAM-on closed loop at 4096, wrench QP inverse + one refinement
+  timed bench_rollout_cam_inverse_refined $CP bench rollout --batch 4096 --steps 500 --cam \
+    --wrench-linear-solver inverse_refined --json "$R/bench_rollout_cam_inverse_refined.json"
+}
+step_bench_region_refined() { # the CAM-on map with the wrench QP's refined inverse
+  timed bench_region_cam_inverse_refined $CP bench region --directions 72 --resolution 0.5 \
+    --horizon 3.0 --batch 4096 --cam --wrench-linear-solver inverse_refined \
+    --json "$R/bench_region_cam_inverse_refined.json"
 }
 step_bench_region() {
   timed bench_region $CP bench region --directions 72 --resolution 0.5 --horizon 3.0 \

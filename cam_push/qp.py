@@ -78,7 +78,7 @@ _INF = 1e20
 
 
 # ``QPSettings.linear_solver`` values (the benchmarks' ``--wrench-linear-solver`` too).
-LINEAR_SOLVERS = ("inverse", "cholesky")
+LINEAR_SOLVERS = ("inverse", "inverse_refined", "cholesky")
 # ``QPSettings.method`` values.
 METHODS = ("admm", "ipm")
 
@@ -121,7 +121,15 @@ class QPSettings:
         the dtype (``delta * 1`` for float64, ``sqrt(delta)`` floor for float32, see
         :meth:`delta_for`).
       linear_solver: ``"inverse"`` (explicit inverse of the reduced KKT matrix: one matvec per
-        iteration, fastest on GPU) or ``"cholesky"`` (two triangular solves per iteration).
+        iteration, fastest on GPU), ``"inverse_refined"`` (the same inverse plus one step of
+        iterative refinement against the matrix itself: three matvecs per iteration) or
+        ``"cholesky"`` (two triangular solves per iteration). An explicit inverse is not
+        backward stable: in float32 its residual ``|b - K x|`` is about ``cond(K) eps |b|``,
+        and on the wrench QP (cond 2e6) the ADMM then stalls at a dual residual far above
+        its tolerance and runs its whole budget (docs/performance.md). One refinement step
+        shrinks that residual by ``cond(K) eps`` again; measured on 60 wrench QPs sampled
+        from a pushed rollout, float32 cold starts: 75 iterations for ``"inverse_refined"``
+        and ``"cholesky"`` alike, against a mean of 1650 (at most 4000) for ``"inverse"``.
       method: ``"admm"`` (the OSQP-style ADMM above; warm-startable, the controller's choice) or
         ``"ipm"``: a primal-dual interior-point method (Mehrotra predictor-corrector on the
         scaled problem, one m x m SPD inversion per iteration, at most ``ipm_max_iter``
@@ -319,20 +327,30 @@ def _rho_vec(rho, sc: _Scaled, s: QPSettings):
 
 
 def _factor(rho, sc: _Scaled, s: QPSettings):
-    """Factor P + sigma I + A' diag(rho) A: returns its inverse or Cholesky factor (n, n)."""
+    """Factor K = P + sigma I + A' diag(rho) A: its inverse ``(n, n)``, its Cholesky factor
+    ``(n, n)``, or (``"inverse_refined"``) the inverse stacked on K itself, ``(2, n, n)``."""
     n = sc.P.shape[0]
     rv = _rho_vec(rho, sc, s)
     K = sc.P + s.sigma * jnp.eye(n, dtype=sc.P.dtype) + (sc.A.T * rv[None, :]) @ sc.A
     cf = cho_factor(K, lower=True)
-    if s.linear_solver == "inverse":
-        Kinv = cho_solve(cf, jnp.eye(n, dtype=K.dtype))
-        return 0.5 * (Kinv + Kinv.T)
-    return cf[0]
+    if s.linear_solver == "cholesky":
+        return cf[0]
+    Kinv = cho_solve(cf, jnp.eye(n, dtype=K.dtype))
+    Kinv = 0.5 * (Kinv + Kinv.T)
+    if s.linear_solver == "inverse_refined":
+        # One array, so that the rho update's jnp.where swaps both at once.
+        return jnp.stack([Kinv, K])
+    return Kinv
 
 
 def _kkt_solve(F, b, s: QPSettings):
     if s.linear_solver == "inverse":
         return F @ b
+    if s.linear_solver == "inverse_refined":
+        x = F[0] @ b
+        # The residual is computed with K itself (its entries are exact to eps in float32), so
+        # it is accurate where the inverse's product is not; see QPSettings.linear_solver.
+        return x + F[0] @ (b - F[1] @ x)
     return cho_solve((F, True), b)
 
 
