@@ -214,6 +214,24 @@ def test_float32_accuracy(random_sets):
     print(f"float32 rel. error: median {med:.1e} p99 {p99:.1e}")
 
 
+@pytest.mark.parametrize("linear_solver", ["inverse_refined", "cholesky"])
+def test_linear_solvers_match_quadprog(random_sets, linear_solver):
+    """The ADMM's other KKT solves (``QPSettings.linear_solver``) are as accurate as the
+    default inverse: float64 to 1e-4 on >= 99 %, float32 to the documented bound."""
+    probs, _, ref = random_sets[0]
+    f = jax.jit(jax.vmap(lambda *a: solve_qp(*a, linear_solver=linear_solver)))
+    sol = f(*probs)
+    assert np.mean(np.asarray(sol.status) == SOLVED) >= 0.99
+    assert_matches_reference(*probs, x=np.asarray(sol.x), min_pass_rate=0.99)
+    # same problems, same tolerance: at most as many iterations as the inverse plus one chunk
+    assert np.mean(np.asarray(sol.iterations)) <= np.mean(np.asarray(ref.iterations)) + 25
+    sol = f(*(jnp.asarray(a, jnp.float32) for a in probs))
+    assert sol.x.dtype == jnp.float32
+    assert_matches_reference(
+        *probs, x=np.asarray(sol.x), tol=F32_TOL, min_pass_rate=F32_PASS, references=("quadprog",)
+    )
+
+
 def test_polish_active_set_iter_recovers_loose_admm(random_sets):
     """ADMM at eps 1e-3 stops early; OSQP's active-set guess is then often a row or two off
     (mostly the optimal set plus nearly active rows: a singular KKT system), and the polish

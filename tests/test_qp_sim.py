@@ -79,6 +79,29 @@ def test_in_loop_solutions_match_quadprog(sampled_problems):
     assert float(np.max(errs["quadprog"])) < 1e-6  # measured 2.4e-11 (polish)
 
 
+def test_float32_refined_inverse_converges_where_the_inverse_stalls(sampled_problems):
+    """float32, cold starts, the controller's tolerance: the explicit inverse's residual error
+    (cond(K) eps, cond ~2e6) stalls the ADMM, which runs far past its converged count; one
+    refinement step converges like the Cholesky solves (measured on these 40 samples: 75
+    iterations each on every one, against a mean of 450 for the inverse, which hits the
+    budget of 1000 on some)."""
+    from cam_push import qp
+
+    prob, x_loop, _, _ = sampled_problems
+    args = [jnp.asarray(a, jnp.float32) for a in (prob.P, prob.q, prob.A, prob.l, prob.u)]
+    iters = {}
+    for ls in qp.LINEAR_SOLVERS:
+        s = qp.QPSettings(max_iter=1000, eps_abs=1e-5, eps_rel=1e-5, linear_solver=ls)
+        sol = jax.jit(jax.vmap(lambda *a, s=s: qp.solve_qp(*a, settings=s)))(*args)
+        assert np.all(np.asarray(sol.status) == qp.SOLVED), ls  # the polish saves the inverse
+        iters[ls] = np.asarray(sol.iterations)
+        err = np.abs(np.asarray(sol.x) - x_loop).max(axis=1) / (1 + np.abs(x_loop).max(axis=1))
+        assert err.max() < 3e-2, ls  # float32 on cond 2e6 (measured 1.2e-2 for each solver)
+    print({ls: (float(np.mean(it)), int(np.max(it))) for ls, it in iters.items()})
+    assert iters["inverse_refined"].max() <= iters["cholesky"].max() + 25
+    assert np.mean(iters["inverse"]) > 4 * np.mean(iters["inverse_refined"])
+
+
 def test_samples_include_active_cop_constraints(sampled_problems):
     """The sample is not trivial: some ticks have a CoP row at its bound."""
     prob, x_loop, _, _ = sampled_problems
