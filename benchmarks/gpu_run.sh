@@ -22,14 +22,14 @@
 #                 results/tuning/gradient_field/ and OUTDIR/figures/; `wait_bg` joins it
 #   bench_rollout bench_region bench_grad bench_qp   the `cam-push bench` benchmarks (bench_qp:
 #                 ADMM and interior-point rows, both with 4 active-set corrections of the polish)
-#   bench_rollout_refined bench_region_refined   CAM on, with the wrench QP's inverse plus one
-#                 refinement step (QPSettings.linear_solver="inverse_refined")
+#   bench_region_refined  the CAM-on map with the wrench QP's inverse plus one refinement step
+#                 (QPSettings.linear_solver="inverse_refined")
 #   bench_grad_1 bench_grad_8   bench_grad's one- and eight-tangent programs as two processes
 #                 (the primal is timed in both; GRAD_STEPS, default 1000)
 #   bench_region_1round   the map as one round of 72 x 129 rollouts (--rounds 1 --batch auto)
 #   bench_region_cholesky the map (CAM off, then on) with the wrench QP's Cholesky solves
-#   bench_rollout_solvers CAM-on closed loop at 4096 with the wrench QP's inverse vs Cholesky
-#                 solves, and Cholesky plus the motion QP's active-set steps
+#   bench_rollout_solvers CAM-on closed loop at 4096 with each of the wrench QP's linear solvers
+#                 (inverse, inverse_refined, cholesky) against one bare run
 #
 # Every step's outputs except sweep chunk files are also packed into $OUT/all.tgz (when $OUT is
 # set, as on the lent device) after each step and every 60 s, so a run cut short still returns.
@@ -147,18 +147,10 @@ step_bench_rollout() {
   timed bench_rollout_cam $CP bench rollout --batch 4096,16384 --steps 500 --cam \
     --json "$R/bench_rollout_cam.json"
 }
-step_bench_rollout_solvers() { # the controller's QP solver options, CAM on, batch 4096
-  timed bench_rollout_cam_inverse $CP bench rollout --batch 4096 --steps 500 --cam \
-    --json "$R/bench_rollout_cam_inverse.json"
-  timed bench_rollout_cam_cholesky $CP bench rollout --batch 4096 --steps 500 --cam \
-    --wrench-linear-solver cholesky --json "$R/bench_rollout_cam_cholesky.json"
-  timed bench_rollout_cam_cholesky_as8 $CP bench rollout --batch 4096 --steps 500 --cam \
-    --wrench-linear-solver cholesky --motion-active-set-iter 8 \
-    --json "$R/bench_rollout_cam_cholesky_as8.json"
-}
-step_bench_rollout_refined() { # CAM-on closed loop at 4096, wrench QP inverse + one refinement
-  timed bench_rollout_cam_inverse_refined $CP bench rollout --batch 4096 --steps 500 --cam \
-    --wrench-linear-solver inverse_refined --json "$R/bench_rollout_cam_inverse_refined.json"
+step_bench_rollout_solvers() { # the wrench QP's linear solvers, CAM on, batch 4096, one process
+  timed bench_rollout_cam_solvers $CP bench rollout --batch 4096 --steps 500 --cam \
+    --wrench-linear-solver inverse,inverse_refined,cholesky \
+    --json "$R/bench_rollout_cam_solvers.json"
 }
 step_bench_region_refined() { # the CAM-on map with the wrench QP's refined inverse
   timed bench_region_cam_inverse_refined $CP bench region --directions 72 --resolution 0.5 \

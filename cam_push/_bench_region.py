@@ -284,7 +284,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--wrench-linear-solver",
         default=None,
-        help="inverse | cholesky: the wrench QP's ADMM linear solves (default: the controller's)",
+        help="inverse | inverse_refined | cholesky: the wrench QP's ADMM linear solves "
+        "(default: the controller's)",
     )
     ap.add_argument("--push-start", type=float, default=None, help="s (default min(1, T/3))")
     ap.add_argument(

@@ -6,14 +6,17 @@ and reported separately):
 
 * ``bare_steps_per_s``: ``mjx.step`` of the TORO model with zero torque, same solver settings;
 * ``closed_loop_steps_per_s``: the full controller (balancer, and with ``--cam`` the CAM
-  reference generator and motion optimization) at every step;
+  reference generator and motion optimization) at every step, on a batch of pushes from
+  behind spread over 0-20 N s that start at min(1 s, a third of the horizon), so that the
+  controller works through a push, as in a stability map, and not only stands;
 * compile times and, on GPU, peak device memory.
 
-``--wrench-linear-solver cholesky`` and ``--motion-active-set-iter K`` time the closed loop
-with the wrench QP's ADMM on Cholesky solves instead of the explicit inverse (in float32 the
-inverse stalls the ADMM at its 200-iteration budget, the Cholesky solves converge in ~25;
-docs/performance.md) and the motion QP's box solver with K active-set steps first
-(``QPSettings.box_active_set_iter``).
+``--wrench-linear-solver cholesky`` (or ``inverse_refined``; a comma-separated list times
+each against the same bare run) and ``--motion-active-set-iter K`` time the closed loop with
+the wrench QP's ADMM on Cholesky solves or the refined inverse instead of the explicit
+inverse (in float32 the inverse stalls the ADMM at its 200-iteration budget, the others
+converge in ~25; docs/performance.md) and the motion QP's box solver with K active-set steps
+first (``QPSettings.box_active_set_iter``).
 
 steps/s counts environment steps (batch x steps / wall time).
 """
@@ -48,17 +51,8 @@ def _time(fn, *args) -> tuple[float, float]:
     return compile_s, time.perf_counter() - t0
 
 
-def bench(
-    batch: int,
-    steps: int,
-    cam: bool,
-    dtype,
-    wrench_linear_solver: str = "inverse",
-    motion_active_set_iter: int = 0,
-) -> dict:
+def _simulator(steps: int, cam: bool, dtype, wrench_linear_solver: str, motion_as: int):
     import dataclasses
-
-    from mujoco import mjx
 
     from cam_push import motion_opt, rollout, wbc
 
@@ -73,21 +67,36 @@ def bench(
         ),
         motion=dataclasses.replace(
             m0,
-            qp_settings=dataclasses.replace(
-                m0.qp_settings, box_active_set_iter=motion_active_set_iter
-            ),
+            qp_settings=dataclasses.replace(m0.qp_settings, box_active_set_iter=motion_as),
         ),
     )
-    sim = rollout.make_simulator(cfg, dtype=dtype)
-    base = rollout.default_params(sim)
-    params = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch, *x.shape)), base)
-    # a spread of pushes so the batch is not degenerate
-    imp = jnp.linspace(0.0, 20.0, batch, dtype=dtype)
-    params = params._replace(push=params.push._replace(impulse_Ns=imp))
-    closed = jax.jit(jax.vmap(sim.rollout))
+    return rollout.make_simulator(cfg, dtype=dtype)
 
-    mx = sim.mx
-    dx0 = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch, *x.shape)), sim.dx0)
+
+def push_start_s(steps: int) -> float:
+    """Push start of the closed-loop batch: 1 s, or a third of a shorter horizon (1 ms ticks)."""
+    return min(1.0, steps * 1e-3 / 3.0)
+
+
+def bench(
+    batch: int,
+    steps: int,
+    cam: bool,
+    dtype,
+    wrench_linear_solver: str | tuple[str, ...] = "inverse",
+    motion_active_set_iter: int = 0,
+) -> list[dict]:
+    """One bare-MJX timing and one closed-loop timing per wrench-QP linear solver."""
+    from mujoco import mjx
+
+    from cam_push import rollout
+
+    solvers = (
+        (wrench_linear_solver,) if isinstance(wrench_linear_solver, str) else wrench_linear_solver
+    )
+    sims = [_simulator(steps, cam, dtype, ls, motion_active_set_iter) for ls in solvers]
+    mx = sims[0].mx
+    dx0 = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch, *x.shape)), sims[0].dx0)
 
     @jax.jit
     def bare(dx):
@@ -98,21 +107,37 @@ def bench(
         return d.qpos
 
     c_bare, t_bare = _time(bare, dx0)
-    c_closed, t_closed = _time(closed, params)
-    return {
-        "batch": batch,
-        "steps": steps,
-        "cam_enabled": cam,
-        "dtype": str(jnp.dtype(dtype)),
-        "wrench_linear_solver": wrench_linear_solver,
-        "motion_active_set_iter": motion_active_set_iter,
-        "bare_steps_per_s": batch * steps / t_bare,
-        "closed_loop_steps_per_s": batch * steps / t_closed,
-        "closed_over_bare": t_bare / t_closed,
-        "bare_compile_s": c_bare - t_bare,
-        "closed_loop_compile_s": c_closed - t_closed,
-        "peak_device_memory_bytes": _peak_memory(),
-    }
+    rows = []
+    for ls, sim in zip(solvers, sims, strict=True):
+        base = rollout.default_params(sim)
+        params = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch, *x.shape)), base)
+        # A spread of pushes inside the horizon, so that the batch is not degenerate and the
+        # controller's QPs work as they do in a map (the push would start after a horizon
+        # shorter than the default 1 s start).
+        push = params.push._replace(
+            impulse_Ns=jnp.linspace(0.0, 20.0, batch, dtype=dtype),
+            start_s=jnp.full(batch, push_start_s(steps), dtype),
+        )
+        closed = jax.jit(jax.vmap(sim.rollout))
+        c_closed, t_closed = _time(closed, params._replace(push=push))
+        rows.append(
+            {
+                "batch": batch,
+                "steps": steps,
+                "cam_enabled": cam,
+                "dtype": str(jnp.dtype(dtype)),
+                "wrench_linear_solver": ls,
+                "motion_active_set_iter": motion_active_set_iter,
+                "push_start_s": push_start_s(steps),
+                "bare_steps_per_s": batch * steps / t_bare,
+                "closed_loop_steps_per_s": batch * steps / t_closed,
+                "closed_over_bare": t_bare / t_closed,
+                "bare_compile_s": c_bare - t_bare,
+                "closed_loop_compile_s": c_closed - t_closed,
+                "peak_device_memory_bytes": _peak_memory(),
+            }
+        )
+    return rows
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -125,7 +150,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--wrench-linear-solver",
         default="inverse",
-        help="inverse | cholesky: the wrench QP's ADMM linear solves (default: the controller's)",
+        help="inverse | inverse_refined | cholesky, or a comma-separated list of them: the "
+        "wrench QP's ADMM linear solves (default: the controller's)",
     )
     ap.add_argument(
         "--motion-active-set-iter",
@@ -137,10 +163,12 @@ def main(argv: list[str] | None = None) -> int:
     # one line and exit 2, as the other benchmarks (argparse's own errors print the usage too)
     from cam_push.qp import LINEAR_SOLVERS
 
-    if args.wrench_linear_solver not in LINEAR_SOLVERS:
+    solvers = tuple(args.wrench_linear_solver.split(","))
+    bad = [v for v in solvers if v not in LINEAR_SOLVERS]
+    if bad:
         print(
-            f"error: --wrench-linear-solver: one of {', '.join(LINEAR_SOLVERS)}, not "
-            f"{args.wrench_linear_solver!r}",
+            f"error: --wrench-linear-solver: one of {', '.join(LINEAR_SOLVERS)} (comma "
+            f"separated), not {bad[0]!r}",
             file=sys.stderr,
         )
         return 2
@@ -165,16 +193,12 @@ def main(argv: list[str] | None = None) -> int:
     except ImportError:
         pass
     for b in [int(v) for v in args.batch.split(",")]:
-        r = bench(
-            b,
-            args.steps,
-            args.cam,
-            jnp.dtype(dtype),
-            args.wrench_linear_solver,
-            args.motion_active_set_iter,
+        rows = bench(
+            b, args.steps, args.cam, jnp.dtype(dtype), solvers, args.motion_active_set_iter
         )
-        out["runs"].append(r)
-        print(json.dumps(r), flush=True)
+        for r in rows:
+            out["runs"].append(r)
+            print(json.dumps(r), flush=True)
         if args.json:
             Path(args.json).write_text(json.dumps(out, indent=2))
     # top-level keys of the last run, for a single-batch call

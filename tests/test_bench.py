@@ -164,6 +164,23 @@ def test_bench_grad_json(tmp_path):
         assert r[f"tangent_{k}_primal_max_abs_diff"] <= 1e-9
 
 
+def test_bench_rollout_json_one_bare_run_per_solver_list(tmp_path):
+    """Two wrench-QP solvers against one bare run, the pushes inside the short horizon."""
+    out = tmp_path / "rollout.json"
+    argv = ["rollout", "--batch", "2", "--steps", "30", "--cam"]
+    argv += ["--wrench-linear-solver", "inverse,inverse_refined", "--json", str(out)]
+    assert cli.main(["bench", *argv]) == 0
+    r = json.loads(out.read_text())
+    rows = r["runs"]
+    assert [x["wrench_linear_solver"] for x in rows] == ["inverse", "inverse_refined"]
+    assert rows[0]["bare_steps_per_s"] == rows[1]["bare_steps_per_s"]  # one bare timing
+    for x in rows:
+        assert (x["batch"], x["steps"], x["cam_enabled"]) == (2, 30, True)
+        assert x["push_start_s"] == pytest.approx(0.01)  # a third of the 30 ms horizon
+        assert x["closed_loop_steps_per_s"] > 0 and x["closed_over_bare"] > 0
+    assert r["closed_loop_steps_per_s"] == rows[-1]["closed_loop_steps_per_s"]
+
+
 def test_bench_qp_json_with_both_methods(tmp_path):
     """Rows of both methods on the same problems, each with its accuracy vs quadprog."""
     out = tmp_path / "qp.json"
@@ -195,6 +212,7 @@ def test_bench_qp_json_with_both_methods(tmp_path):
         ["grad", "--batch", "0"],
         ["rollout", "--motion-active-set-iter", "-1"],
         ["rollout", "--wrench-linear-solver", "lu"],
+        ["rollout", "--wrench-linear-solver", "inverse,lu"],
         ["region", "--wrench-linear-solver", "lu"],
         ["qp", "--our-methods", "simplex"],
         ["qp", "--our-tols", "0"],
