@@ -22,6 +22,7 @@
 #                 results/tuning/gradient_field/ and OUTDIR/figures/; `wait_bg` joins it
 #   bench_rollout bench_region bench_grad bench_qp   the `cam-push bench` benchmarks (bench_qp:
 #                 ADMM and interior-point rows, both with 4 active-set corrections of the polish)
+#   bench_profile the time of each stage of a CAM-on tick (cam-push bench profile), batch 4096
 #   bench_region_refined  the CAM-on map with the wrench QP's inverse plus one refinement step
 #                 (QPSettings.linear_solver="inverse_refined")
 #   bench_grad_1 bench_grad_8   bench_grad's one- and eight-tangent programs as two processes
@@ -156,6 +157,9 @@ step_bench_region_refined() { # the CAM-on map with the wrench QP's refined inve
   timed bench_region_cam_inverse_refined $CP bench region --directions 72 --resolution 0.5 \
     --horizon 3.0 --batch 4096 --cam --wrench-linear-solver inverse_refined \
     --json "$R/bench_region_cam_inverse_refined.json"
+}
+step_bench_profile() { # where a CAM-on tick's time goes, stage by stage, batch 4096
+  timed bench_profile $CP bench profile --batch 4096 --reps 100 --json "$R/bench_profile.json"
 }
 step_bench_region() {
   timed bench_region $CP bench region --directions 72 --resolution 0.5 --horizon 3.0 \

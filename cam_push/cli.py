@@ -126,7 +126,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 # Benchmarks: `cam-push bench NAME ARGS...` runs ``cam_push._bench_NAME.main(ARGS)``.
-BENCHMARKS = ("qp", "rollout", "region", "grad")
+BENCHMARKS = ("qp", "rollout", "region", "grad", "profile")
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:

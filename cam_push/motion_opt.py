@@ -39,6 +39,7 @@ from cam_push.wbc import Command, orientation_error
 __all__ = [
     "ADJUSTED_ARM_JOINTS",
     "FULL_LIMITS",
+    "BoxProblem",
     "JointLimitShare",
     "Layout",
     "MotionLimits",
@@ -46,6 +47,7 @@ __all__ = [
     "MotionOptOutput",
     "MotionOptParams",
     "MotionOptState",
+    "box_problem",
     "default_params",
     "init_state",
     "layout",
@@ -220,7 +222,18 @@ def _rotate(rot: jax.Array, w: jax.Array, dt: float) -> jax.Array:
     return (jnp.eye(3, dtype=rot.dtype) + s * k + c * (k @ k)) @ rot
 
 
-def step(
+class BoxProblem(NamedTuple):
+    """The box QP (13)-(17) of one tick: ``min 1/2 x'Px + q'x``, ``lo <= x <= hi``, x = xdot_a."""
+
+    P: jax.Array  # (k, k)
+    q: jax.Array  # (k,)
+    lo: jax.Array  # (k,) the box (15) via (17), clipped by the acceleration limits
+    hi: jax.Array  # (k,)
+    a_a: jax.Array  # (3, k) A_a, eq. (10)
+    l_u: jax.Array  # (3,) N m s, A_u xdot_u^ref: the CAM of the DoF not adjusted
+
+
+def box_problem(
     params: MotionOptParams,
     cfg: MotionOptConfig,
     lay: Layout,
@@ -230,17 +243,8 @@ def step(
     ref: Command,
     l_ref: jax.Array,
     dt: float,
-) -> tuple[MotionOptState, Command, MotionOptOutput]:
-    """One tick of eqs. (13)-(17): returns the new state and the balancer's ``Command``.
-
-    Args:
-      params, cfg, lay, lim: weights, static settings, DoF layout, joint limits.
-      state: integrated positions of the adjusted DoF.
-      pd: this tick's ``PaperDynamics`` (for ``A_bar`` of eq. 3).
-      ref: the planner's reference (``reference_command``: hold the posture, zero rates).
-      l_ref: (3,) N m s, reference CAM from ``cam_reference`` (world axes).
-      dt: s, control period.
-    """
+) -> BoxProblem:
+    """The QP that ``step`` solves this tick (arguments as for ``step``)."""
     task = np.array(lay.task)
     a_a = pd.a_bar[:, task]  # (3, k), eq. (10)
     a_u = pd.a_bar[:, np.array(lay.unchanged)]
@@ -294,7 +298,36 @@ def step(
     target = l_ref - a_u @ xdot_u_ref
     P = a_a.T @ (params.ql[:, None] * a_a) + jnp.diag(params.qp)
     q = -a_a.T @ (params.ql * target) - params.qp * xdot_d
-    sol = qp.solve_box_qp(P, q, lo, hi, init=state.qp, settings=cfg.qp_settings)
+    return BoxProblem(P=P, q=q, lo=lo, hi=hi, a_a=a_a, l_u=a_u @ xdot_u_ref)
+
+
+def step(
+    params: MotionOptParams,
+    cfg: MotionOptConfig,
+    lay: Layout,
+    lim: MotionLimits,
+    state: MotionOptState,
+    pd: PaperDynamics,
+    ref: Command,
+    l_ref: jax.Array,
+    dt: float,
+) -> tuple[MotionOptState, Command, MotionOptOutput]:
+    """One tick of eqs. (13)-(17): returns the new state and the balancer's ``Command``.
+
+    Args:
+      params, cfg, lay, lim: weights, static settings, DoF layout, joint limits.
+      state: integrated positions of the adjusted DoF.
+      pd: this tick's ``PaperDynamics`` (for ``A_bar`` of eq. 3).
+      ref: the planner's reference (``reference_command``: hold the posture, zero rates).
+      l_ref: (3,) N m s, reference CAM from ``cam_reference`` (world axes).
+      dt: s, control period.
+    """
+    prob = box_problem(params, cfg, lay, lim, state, pd, ref, l_ref, dt)
+    lo, hi, q = prob.lo, prob.hi, prob.q
+    nh, ns = lay.n_hip, lay.n_swing
+    nj = len(lay.joint_slots)
+    task = np.array(lay.task)
+    sol = qp.solve_box_qp(prob.P, q, lo, hi, init=state.qp, settings=cfg.qp_settings)
     xdot = jnp.clip(sol.x, lo, hi)
 
     # Integrate to commanded positions; differentiate to commanded accelerations.
@@ -315,7 +348,7 @@ def step(
         xdot_opt=xdot,
         xdot_lo=lo,
         xdot_hi=hi,
-        l_cmd=a_a @ xdot + a_u @ xdot_u_ref,
+        l_cmd=prob.a_a @ xdot + prob.l_u,
         qp_status=sol.status,
         qp_iterations=sol.iterations,
         qp_q=q,
