@@ -181,6 +181,26 @@ def test_bench_rollout_json_one_bare_run_per_solver_list(tmp_path):
     assert r["closed_loop_steps_per_s"] == rows[-1]["closed_loop_steps_per_s"]
 
 
+def test_bench_profile_json(tmp_path):
+    """Three stages of a CAM-on tick at a mid-push state: times, and the harness subtracted."""
+    out = tmp_path / "profile.json"
+    argv = ["profile", "--batch", "2", "--reps", "3", "--prefix", "60"]
+    argv += ["--stages", "null,cam_reference,wrench_qp", "--json", str(out)]
+    assert cli.main(["bench", *argv]) == 0
+    r = json.loads(out.read_text())
+    assert (r["batch"], r["reps"], r["prefix_ticks"]) == (2, 3, 60)
+    st = r["stages"]
+    assert set(st) == {"null", "cam_reference", "wrench_qp"}
+    for name, x in st.items():
+        assert x["raw_ms_per_tick"] > 0 and x["compile_s"] >= 0, name
+        assert x["ms_per_tick"] == pytest.approx(
+            max(x["raw_ms_per_tick"] - st["null"]["raw_ms_per_tick"], 0.0) if name != "null" else 0
+        )
+    # the wrench QP is not added to the sum (it is part of ``balance``)
+    assert r["sum_of_stages_ms"] == pytest.approx(st["cam_reference"]["ms_per_tick"])
+    assert "tick_ms" not in r
+
+
 def test_bench_qp_json_with_both_methods(tmp_path):
     """Rows of both methods on the same problems, each with its accuracy vs quadprog."""
     out = tmp_path / "qp.json"
@@ -213,6 +233,8 @@ def test_bench_qp_json_with_both_methods(tmp_path):
         ["rollout", "--motion-active-set-iter", "-1"],
         ["rollout", "--wrench-linear-solver", "lu"],
         ["rollout", "--wrench-linear-solver", "inverse,lu"],
+        ["profile", "--stages", "null,qp"],
+        ["profile", "--reps", "0"],
         ["region", "--wrench-linear-solver", "lu"],
         ["qp", "--our-methods", "simplex"],
         ["qp", "--our-tols", "0"],
