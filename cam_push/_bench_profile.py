@@ -24,7 +24,8 @@ cannot hoist the work out of the loop, and every output is summed into that scal
 of it is dead code. ``null`` times that harness around an identity stage; it is subtracted
 from every stage (``ms_per_tick``; ``raw_ms_per_tick`` keeps it). Stages fuse differently on
 their own than inside a tick, so their sum is an estimate of the tick, not a decomposition
-(``tick`` is measured, ``sum_of_stages_ms`` reported beside it).
+(``tick`` is measured, ``sum_of_stages_ms`` reported beside it). ``--wrench-linear-solver``
+picks the wrench QP's ADMM linear solves (``QPSettings.linear_solver``) for every stage.
 """
 
 from __future__ import annotations
@@ -195,11 +196,26 @@ def _stage_functions(sim, params):
     return fns, inputs
 
 
-def bench(batch: int, reps: int, prefix: int, dtype, stages=STAGES) -> dict:
-    from cam_push import rollout
+def bench(
+    batch: int,
+    reps: int,
+    prefix: int,
+    dtype,
+    stages=STAGES,
+    wrench_linear_solver: str = "inverse",
+) -> dict:
+    import dataclasses
 
+    from cam_push import rollout, wbc
+
+    w = wbc.WbcConfig()
+    w = dataclasses.replace(
+        w, qp_settings=dataclasses.replace(w.qp_settings, linear_solver=wrench_linear_solver)
+    )
     sim = rollout.make_simulator(
-        rollout.RolloutConfig("double", horizon_s=max(prefix + 1, 2) * 1e-3, cam_enabled=True),
+        rollout.RolloutConfig(
+            "double", horizon_s=max(prefix + 1, 2) * 1e-3, cam_enabled=True, wbc=w
+        ),
         dtype=dtype,
     )
     base = rollout.default_params(sim)
@@ -245,6 +261,7 @@ def bench(batch: int, reps: int, prefix: int, dtype, stages=STAGES) -> dict:
         "reps": reps,
         "prefix_ticks": prefix,
         "dtype": str(jnp.dtype(dtype)),
+        "wrench_linear_solver": wrench_linear_solver,
         "prepare_s": prep_s,
         "stages": rows,
         "sum_of_stages_ms": float(np.sum([rows[n]["ms_per_tick"] for n in parts])),
@@ -264,8 +281,22 @@ def main(argv: list[str] | None = None) -> int:
         "--stages", default=",".join(STAGES), help="comma separated, of: " + ", ".join(STAGES)
     )
     ap.add_argument("--dtype", default=None, choices=["float32", "float64"])
+    ap.add_argument(
+        "--wrench-linear-solver",
+        default="inverse",
+        help="inverse | inverse_refined | cholesky: the wrench QP's ADMM linear solves",
+    )
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
+    from cam_push.qp import LINEAR_SOLVERS
+
+    if args.wrench_linear_solver not in LINEAR_SOLVERS:
+        print(
+            f"error: --wrench-linear-solver: one of {', '.join(LINEAR_SOLVERS)}, not "
+            f"{args.wrench_linear_solver!r}",
+            file=sys.stderr,
+        )
+        return 2
     stages = tuple(args.stages.split(","))
     bad = [s for s in stages if s not in STAGES]
     for name, value, ok in (
@@ -290,7 +321,11 @@ def main(argv: list[str] | None = None) -> int:
         "python": platform.python_version(),
         "date": time.strftime("%Y-%m-%d"),
     }
-    out.update(bench(args.batch, args.reps, args.prefix, jnp.dtype(dtype), stages))
+    out.update(
+        bench(
+            args.batch, args.reps, args.prefix, jnp.dtype(dtype), stages, args.wrench_linear_solver
+        )
+    )
     text = json.dumps(out, indent=2)
     if args.json:
         Path(args.json).write_text(text)

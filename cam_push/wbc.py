@@ -323,9 +323,10 @@ def balance(
     n = idx.n
     free_slots = idx.joint_slot(idx.free_dofs)
 
-    # Commanded velocities/accelerations in nu coordinates (eq. 5).
-    nu_cmd = jnp.linalg.solve(pd.task_jac, cmd.xdot)
-    nudot_cmd = jnp.linalg.solve(pd.task_jac, cmd.xddot)
+    # Commanded velocities/accelerations in nu coordinates (eq. 5): one factorization of J for
+    # both right-hand sides (two solves factored it twice).
+    nus = jnp.linalg.solve(pd.task_jac, jnp.stack([cmd.xdot, cmd.xddot], axis=1))
+    nu_cmd, nudot_cmd = nus[:, 0], nus[:, 1]
 
     # Impedances (eqs. 6, 7).
     w_imp = jnp.concatenate(
