@@ -84,8 +84,9 @@ def _looped(fn, reps: int):
     return jax.jit(run)
 
 
-def _stage_functions(sim, params):
-    """The per-rollout stage functions (to be vmapped) and their input builders."""
+def _stage_functions(sim, first_tick: int):
+    """The per-rollout stage functions (to be vmapped) and their input builder, for the state
+    before tick ``first_tick``."""
     from mujoco import mjx
 
     from cam_push import cam_reference, dynamics, metrics, motion_opt, push, qp, rollout, wbc
@@ -143,7 +144,7 @@ def _stage_functions(sim, params):
         return rollout._physics_after_control(mx, dx)
 
     def tick(p, st):
-        new, _ = rollout._advance(sim, p, st, 0, 1)
+        new, _ = rollout._advance(sim, p, st, first_tick, 1)
         return new
 
     def inputs(p, st):
@@ -151,13 +152,13 @@ def _stage_functions(sim, params):
         dx = position(st.dx)
         frame, pd = dyn(dx)
         _, cam_out = cam(p, st)
-        mstate, cmd, _ = motion(p, st, pd, cam_out.l_ref)
+        _, cmd, _ = motion(p, st, pd, cam_out.l_ref)
         _, wout = balance(p, st, frame, pd, dx, cmd)
         dx_post, _, _ = post(p, st, dx, frame, wout)
         wprob = wbc.wrench_problem(p.balancer, frame, pd, jnp.asarray(wout.w_des), cfg.wbc.contact)
         return dict(
             dx=dx, frame=frame, pd=pd, l_ref=cam_out.l_ref, cmd=cmd, wout=wout,
-            dx_post=dx_post, wprob=wprob, mstate=mstate,
+            dx_post=dx_post, wprob=wprob,
         )  # fmt: skip
 
     def motion_qp(p, st, pd, l_ref):
@@ -169,29 +170,24 @@ def _stage_functions(sim, params):
             b.P, b.q, b.lo, b.hi, init=st.motion.qp, settings=cfg.motion.qp_settings
         )
 
+    def wrench_qp(st, prob):
+        return qp.solve_qp(
+            prob.P, prob.q, prob.A, prob.l, prob.u, init=st.wbc.qp, settings=cfg.wbc.qp_settings
+        )
+
+    # stage name -> f(params, state, inputs) of one rollout
     fns = {
-        "null": (lambda p, st, a: st.tau_ankle, ()),
-        "position": (lambda p, st, a: position(st.dx), ()),
-        "dynamics": (lambda p, st, a: dyn(a["dx"]), ()),
-        "cam_reference": (lambda p, st, a: cam(p, st), ()),
-        "motion_opt": (lambda p, st, a: motion(p, st, a["pd"], a["l_ref"]), ()),
-        "motion_qp": (lambda p, st, a: motion_qp(p, st, a["pd"], a["l_ref"]), ()),
-        "balance": (lambda p, st, a: balance(p, st, a["frame"], a["pd"], a["dx"], a["cmd"]), ()),
-        "wrench_qp": (
-            lambda p, st, a: qp.solve_qp(
-                a["wprob"].P,
-                a["wprob"].q,
-                a["wprob"].A,
-                a["wprob"].l,
-                a["wprob"].u,
-                init=st.wbc.qp,
-                settings=cfg.wbc.qp_settings,
-            ),
-            (),
-        ),
-        "post": (lambda p, st, a: post(p, st, a["dx"], a["frame"], a["wout"]), ()),
-        "physics": (lambda p, st, a: physics(a["dx_post"]), ()),
-        "tick": (lambda p, st, a: tick(p, st), ()),
+        "null": lambda p, st, a: st.tau_ankle,
+        "position": lambda p, st, a: position(st.dx),
+        "dynamics": lambda p, st, a: dyn(a["dx"]),
+        "cam_reference": lambda p, st, a: cam(p, st),
+        "motion_opt": lambda p, st, a: motion(p, st, a["pd"], a["l_ref"]),
+        "motion_qp": lambda p, st, a: motion_qp(p, st, a["pd"], a["l_ref"]),
+        "balance": lambda p, st, a: balance(p, st, a["frame"], a["pd"], a["dx"], a["cmd"]),
+        "wrench_qp": lambda p, st, a: wrench_qp(st, a["wprob"]),
+        "post": lambda p, st, a: post(p, st, a["dx"], a["frame"], a["wout"]),
+        "physics": lambda p, st, a: physics(a["dx_post"]),
+        "tick": lambda p, st, a: tick(p, st),
     }
     return fns, inputs
 
@@ -226,7 +222,7 @@ def bench(
             start_s=jnp.full(batch, 0.05, dtype),
         )
     )
-    fns, inputs = _stage_functions(sim, params)
+    fns, inputs = _stage_functions(sim, prefix)
     t0 = time.perf_counter()
     with jax.default_matmul_precision("highest"):
         state = jax.jit(jax.vmap(lambda p: sim.prefix(p, prefix)))(params)
@@ -235,8 +231,7 @@ def bench(
     prep_s = time.perf_counter() - t0
     rows = {}
     for name in stages:
-        fn, _ = fns[name]
-        v = jax.vmap(fn)
+        v = jax.vmap(fns[name])
 
         def staged(x, v=v):
             p, st, a = x

@@ -127,9 +127,10 @@ class QPSettings:
         backward stable: in float32 its residual ``|b - K x|`` is about ``cond(K) eps |b|``,
         and on the wrench QP (cond 2e6) the ADMM then stalls at a dual residual far above
         its tolerance and runs its whole budget (docs/performance.md). One refinement step
-        shrinks that residual by ``cond(K) eps`` again; measured on 60 wrench QPs sampled
-        from a pushed rollout, float32 cold starts: 75 iterations for ``"inverse_refined"``
-        and ``"cholesky"`` alike, against a mean of 1650 (at most 4000) for ``"inverse"``.
+        multiplies that residual by about ``cond(K) eps`` again. Measured on the 40 wrench QPs
+        of tests/test_qp_sim.py (float32, cold starts, at most 1000 iterations): 75
+        iterations for ``"inverse_refined"`` and ``"cholesky"`` alike, against a mean of 450
+        for ``"inverse"``.
       method: ``"admm"`` (the OSQP-style ADMM above; warm-startable, the controller's choice) or
         ``"ipm"``: a primal-dual interior-point method (Mehrotra predictor-corrector on the
         scaled problem, one m x m SPD inversion per iteration, at most ``ipm_max_iter``
