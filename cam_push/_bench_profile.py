@@ -86,13 +86,15 @@ def _looped(fn, reps: int):
 
 def _stage_functions(sim, first_tick: int):
     """The per-rollout stage functions (to be vmapped) and their input builder, for the state
-    before tick ``first_tick``."""
+    before tick ``first_tick``: the stages of ``rollout._advance``'s tick (``rollout._cam_stage``,
+    ``_motion_stage``, ``_balance_stage``, ``_post_stage``), called as the tick calls them."""
     from mujoco import mjx
 
-    from cam_push import cam_reference, dynamics, metrics, motion_opt, push, qp, rollout, wbc
+    from cam_push import dynamics, motion_opt, qp, rollout, wbc
 
     cfg, mx, idx = sim.cfg, sim.mx, sim.idx
     dt = float(mx.opt.timestep)
+    t = first_tick * dt  # the tick's time, as ``_advance`` computes it
 
     def position(dx):
         return mjx.fwd_position(mx, dx)
@@ -102,43 +104,16 @@ def _stage_functions(sim, first_tick: int):
         return frame, dynamics.paper_dynamics(frame, dynamics.inertia_matrix(mx, dx), idx)
 
     def cam(p, st: rollout.RolloutState):
-        tau_min, tau_max = cam_reference.torque_limits(
-            st.f_vz, sim.cop_box[0], sim.cop_box[1], cfg.tau_z_max
-        )
-        return cam_reference.step(
-            p.cam, st.cam, st.tau_ankle, tau_min, tau_max, dt, cfg.cam_smoothing
-        )
+        return rollout._cam_stage(sim, p, st)
 
     def motion(p, st, pd, l_ref):
-        return motion_opt.step(
-            p.motion, cfg.motion, sim.layout, sim.limits, st.motion, pd, sim.cmd, l_ref, dt
-        )
+        return rollout._motion_stage(sim, p, st, pd, l_ref)
 
     def balance(p, st, frame, pd, dx, cmd):
-        return wbc.balance(
-            p.balancer,
-            cfg.wbc,
-            st.wbc,
-            frame,
-            pd,
-            dx.qpos,
-            dx.qvel,
-            cmd,
-            sim.torque_limit,
-            sim.gravity,
-            sim.total_mass,
-            idx,
-        )
+        return rollout._balance_stage(sim, p, st, frame, pd, dx, cmd)
 
     def post(p, st, dx, frame, out):
-        dx = dx.replace(ctrl=jnp.where(jnp.isfinite(out.tau), out.tau, 0.0))
-        dx = push.apply_push(mx, dx, p.push, sim.push_ids.body, sim.push_ids.site)
-        ms = metrics.update(cfg.criteria, st.metrics, mx, dx, dx.time)
-        cop, fz = rollout.measured_cop(mx, dx)
-        summ = rollout._update_summary(
-            sim, st.summary, frame.cam, out.tau_hip, cop, fz, dx.qpos, dx.qvel
-        )
-        return dx, ms, summ
+        return rollout._post_stage(sim, p, mx, st, dx, frame, out, t)
 
     def physics(dx):
         return rollout._physics_after_control(mx, dx)
@@ -151,10 +126,10 @@ def _stage_functions(sim, first_tick: int):
         """Every stage's inputs at this state, as the tick computes them."""
         dx = position(st.dx)
         frame, pd = dyn(dx)
-        _, cam_out = cam(p, st)
+        _, cam_out, _, _ = cam(p, st)
         _, cmd, _ = motion(p, st, pd, cam_out.l_ref)
         _, wout = balance(p, st, frame, pd, dx, cmd)
-        dx_post, _, _ = post(p, st, dx, frame, wout)
+        dx_post = post(p, st, dx, frame, wout).dx
         wprob = wbc.wrench_problem(p.balancer, frame, pd, jnp.asarray(wout.w_des), cfg.wbc.contact)
         return dict(
             dx=dx, frame=frame, pd=pd, l_ref=cam_out.l_ref, cmd=cmd, wout=wout,
@@ -198,16 +173,13 @@ def bench(
     prefix: int,
     dtype,
     stages=STAGES,
-    wrench_linear_solver: str = "inverse",
+    wrench_linear_solver: str | None = None,
 ) -> dict:
-    import dataclasses
-
+    """The stage table of a CAM-on tick (module docstring); ``wrench_linear_solver``: the
+    wrench QP's ``QPSettings.linear_solver`` (None: the controller's default)."""
     from cam_push import rollout, wbc
 
-    w = wbc.WbcConfig()
-    w = dataclasses.replace(
-        w, qp_settings=dataclasses.replace(w.qp_settings, linear_solver=wrench_linear_solver)
-    )
+    w = wbc.with_wrench_linear_solver(wbc.WbcConfig(), wrench_linear_solver)
     sim = rollout.make_simulator(
         rollout.RolloutConfig(
             "double", horizon_s=max(prefix + 1, 2) * 1e-3, cam_enabled=True, wbc=w
@@ -256,7 +228,7 @@ def bench(
         "reps": reps,
         "prefix_ticks": prefix,
         "dtype": str(jnp.dtype(dtype)),
-        "wrench_linear_solver": wrench_linear_solver,
+        "wrench_linear_solver": w.qp_settings.linear_solver,
         "prepare_s": prep_s,
         "stages": rows,
         "sum_of_stages_ms": float(np.sum([rows[n]["ms_per_tick"] for n in parts])),
@@ -278,14 +250,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dtype", default=None, choices=["float32", "float64"])
     ap.add_argument(
         "--wrench-linear-solver",
-        default="inverse",
-        help="inverse | inverse_refined | cholesky: the wrench QP's ADMM linear solves",
+        default=None,
+        help="inverse | inverse_refined | cholesky: the wrench QP's ADMM linear solves "
+        "(default: the controller's, inverse_refined)",
     )
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     from cam_push.qp import LINEAR_SOLVERS
 
-    if args.wrench_linear_solver not in LINEAR_SOLVERS:
+    if args.wrench_linear_solver not in (None, *LINEAR_SOLVERS):
         print(
             f"error: --wrench-linear-solver: one of {', '.join(LINEAR_SOLVERS)}, not "
             f"{args.wrench_linear_solver!r}",

@@ -51,20 +51,17 @@ def _time(fn, *args) -> tuple[float, float]:
     return compile_s, time.perf_counter() - t0
 
 
-def _simulator(steps: int, cam: bool, dtype, wrench_linear_solver: str, motion_as: int):
+def _simulator(steps: int, cam: bool, dtype, wrench_linear_solver: str | None, motion_as: int):
     import dataclasses
 
     from cam_push import motion_opt, rollout, wbc
 
-    w0, m0 = wbc.WbcConfig(), motion_opt.MotionOptConfig()
+    m0 = motion_opt.MotionOptConfig()
     cfg = rollout.RolloutConfig(
         support="double",
         horizon_s=steps * 1e-3,
         cam_enabled=cam,
-        wbc=dataclasses.replace(
-            w0,
-            qp_settings=dataclasses.replace(w0.qp_settings, linear_solver=wrench_linear_solver),
-        ),
+        wbc=wbc.with_wrench_linear_solver(wbc.WbcConfig(), wrench_linear_solver),
         motion=dataclasses.replace(
             m0,
             qp_settings=dataclasses.replace(m0.qp_settings, box_active_set_iter=motion_as),
@@ -83,16 +80,17 @@ def bench(
     steps: int,
     cam: bool,
     dtype,
-    wrench_linear_solver: str | tuple[str, ...] = "inverse",
+    wrench_linear_solver: str | tuple[str | None, ...] | None = None,
     motion_active_set_iter: int = 0,
 ) -> list[dict]:
-    """One bare-MJX timing and one closed-loop timing per wrench-QP linear solver."""
+    """One bare-MJX timing and one closed-loop timing per wrench-QP linear solver (None: the
+    controller's default, ``wbc.WRENCH_LINEAR_SOLVER``)."""
     from mujoco import mjx
 
     from cam_push import rollout
 
     solvers = (
-        (wrench_linear_solver,) if isinstance(wrench_linear_solver, str) else wrench_linear_solver
+        wrench_linear_solver if isinstance(wrench_linear_solver, tuple) else (wrench_linear_solver,)
     )
     sims = [_simulator(steps, cam, dtype, ls, motion_active_set_iter) for ls in solvers]
     mx = sims[0].mx
@@ -108,7 +106,7 @@ def bench(
 
     c_bare, t_bare = _time(bare, dx0)
     rows = []
-    for ls, sim in zip(solvers, sims, strict=True):
+    for sim in sims:
         base = rollout.default_params(sim)
         params = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch, *x.shape)), base)
         # A spread of pushes inside the horizon, so that the batch is not degenerate and the
@@ -126,7 +124,7 @@ def bench(
                 "steps": steps,
                 "cam_enabled": cam,
                 "dtype": str(jnp.dtype(dtype)),
-                "wrench_linear_solver": ls,
+                "wrench_linear_solver": sim.cfg.wbc.qp_settings.linear_solver,
                 "motion_active_set_iter": motion_active_set_iter,
                 "push_start_s": push_start_s(steps),
                 "bare_steps_per_s": batch * steps / t_bare,
@@ -149,9 +147,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", default=None, help="write the results here (incrementally)")
     ap.add_argument(
         "--wrench-linear-solver",
-        default="inverse",
+        default=None,
         help="inverse | inverse_refined | cholesky, or a comma-separated list of them: the "
-        "wrench QP's ADMM linear solves (default: the controller's)",
+        "wrench QP's ADMM linear solves (default: the controller's, inverse_refined)",
     )
     ap.add_argument(
         "--motion-active-set-iter",
@@ -163,8 +161,9 @@ def main(argv: list[str] | None = None) -> int:
     # one line and exit 2, as the other benchmarks (argparse's own errors print the usage too)
     from cam_push.qp import LINEAR_SOLVERS
 
-    solvers = tuple(args.wrench_linear_solver.split(","))
-    bad = [v for v in solvers if v not in LINEAR_SOLVERS]
+    ls = args.wrench_linear_solver
+    solvers = (None,) if ls is None else tuple(ls.split(","))
+    bad = [v for v in solvers if v not in (None, *LINEAR_SOLVERS)]
     if bad:
         print(
             f"error: --wrench-linear-solver: one of {', '.join(LINEAR_SOLVERS)} (comma "

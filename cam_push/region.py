@@ -396,12 +396,7 @@ def make_runner(
     ``MIN_PREFIX_STEPS``; None: never."""
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     motion = motion_opt.MotionOptConfig(support=support, joint_share=joint_share)
-    w = None  # the rollout's default, WbcConfig(support)
-    if wrench_linear_solver is not None:
-        w = wbc.WbcConfig(support=support)
-        w = dataclasses.replace(
-            w, qp_settings=dataclasses.replace(w.qp_settings, linear_solver=wrench_linear_solver)
-        )
+    w = wbc.with_wrench_linear_solver(wbc.WbcConfig(support=support), wrench_linear_solver)
     rcfg = rollout.RolloutConfig(
         support=support, horizon_s=horizon_s, cam_enabled=cam, motion=motion, wbc=w
     )

@@ -489,14 +489,131 @@ def _plant(sim: Simulator, params: RolloutParams) -> mjx.Model:
     return plant_model(sim.mx, params.plant) if sim.cfg.plant_variation else sim.mx
 
 
+# The stages of a tick (``_advance``), also timed one by one by ``cam-push bench profile``.
+
+
+def _cam_stage(sim: Simulator, params: RolloutParams, carry: RolloutState):
+    """The CAM reference of this tick (eqs. 22-27) from the last tick's ankle torque and
+    vertical force: ``(CamRefState, CamRefOutput, tau_min (3,) N m, tau_max (3,) N m)``."""
+    cfg = sim.cfg
+    tau_min, tau_max = cam_reference.torque_limits(
+        carry.f_vz, sim.cop_box[0], sim.cop_box[1], cfg.tau_z_max
+    )
+    cam_state, cam_out = cam_reference.step(
+        params.cam,
+        carry.cam,
+        carry.tau_ankle,
+        tau_min,
+        tau_max,
+        float(sim.mx.opt.timestep),
+        cfg.cam_smoothing,
+    )
+    return cam_state, cam_out, tau_min, tau_max
+
+
+def _motion_stage(
+    sim: Simulator,
+    params: RolloutParams,
+    carry: RolloutState,
+    pd: dynamics.PaperDynamics,
+    l_ref: jax.Array,
+):
+    """The balancer's command (eq. 5) for ``l_ref`` (3,) N m s: the motion optimization's
+    (eqs. 13-17) with ``cam_enabled``, else the held posture:
+    ``(MotionOptState, wbc.Command, MotionOptOutput)``."""
+    cfg = sim.cfg
+    if cfg.cam_enabled:
+        return motion_opt.step(
+            params.motion,
+            cfg.motion,
+            sim.layout,
+            sim.limits,
+            carry.motion,
+            pd,
+            sim.cmd,
+            l_ref,
+            float(sim.mx.opt.timestep),
+        )
+    # Plain balancer: the reference generator still runs (it reports what the hip strategy
+    # would have been asked for) but nothing moves the upper body.
+    dtype = l_ref.dtype
+    zk = jnp.zeros(len(sim.layout.task), dtype)
+    mout = motion_opt.MotionOptOutput(
+        xdot_opt=zk,
+        xdot_lo=zk,
+        xdot_hi=zk,
+        l_cmd=jnp.zeros(3, dtype),
+        qp_status=jnp.zeros((), jnp.int32),
+        qp_iterations=jnp.zeros((), jnp.int32),
+        qp_q=zk,
+    )
+    return carry.motion, sim.cmd, mout
+
+
+def _balance_stage(
+    sim: Simulator,
+    params: RolloutParams,
+    carry: RolloutState,
+    frame: dynamics.CentroidalFrame,
+    pd: dynamics.PaperDynamics,
+    dx: mjx.Data,
+    cmd: wbc.Command,
+):
+    """The balancer (eqs. 5-9, its wrench QP included) at the measured state ``dx``:
+    ``(WbcState, WbcOutput)``."""
+    return wbc.balance(
+        params.balancer,
+        sim.cfg.wbc,
+        carry.wbc,
+        frame,
+        pd,
+        dx.qpos,
+        dx.qvel,
+        cmd,
+        sim.torque_limit,
+        sim.gravity,
+        sim.total_mass,
+        sim.idx,
+    )
+
+
+class _Post(NamedTuple):
+    """What a tick computes between the balancer and the physics (``_post_stage``)."""
+
+    dx: mjx.Data  # torques applied, the push's force set
+    metrics: metrics.MetricsState
+    cop: jax.Array  # (2,) m, world xy, measured (``measured_cop``)
+    contact_fz: jax.Array  # () N
+    summary: RolloutSummary
+
+
+def _post_stage(
+    sim: Simulator,
+    params: RolloutParams,
+    mp: mjx.Model,
+    carry: RolloutState,
+    dx: mjx.Data,
+    frame: dynamics.CentroidalFrame,
+    out: wbc.WbcOutput,
+    t,
+) -> _Post:
+    """Apply the torques and the push to ``dx`` (plant model ``mp``), update the recovery
+    metrics at time ``t`` (s), measure the CoP and fold the tick into the summary."""
+    # A diverged state must not poison the controller's warm start of the next tick.
+    dx = dx.replace(ctrl=jnp.where(jnp.isfinite(out.tau), out.tau, 0.0))
+    dx = push.apply_push(mp, dx, params.push, sim.push_ids.body, sim.push_ids.site)
+    mstate = metrics.update(sim.cfg.criteria, carry.metrics, mp, dx, t)
+    cop, fz = measured_cop(mp, dx)
+    summary = _update_summary(sim, carry.summary, frame.cam, out.tau_hip, cop, fz, dx.qpos, dx.qvel)
+    return _Post(dx, mstate, cop, fz, summary)
+
+
 def _advance(
     sim: Simulator, params: RolloutParams, state: RolloutState, first_step: int, n_steps: int
 ) -> tuple[RolloutState, Record | None]:
     """Ticks ``first_step .. first_step + n_steps - 1`` (static) from ``state``."""
     cfg, mx, idx = sim.cfg, sim.mx, sim.idx
     dt = float(mx.opt.timestep)
-    criteria = cfg.criteria
-
     mp = _plant(sim, params)
 
     def step(carry: RolloutState, k):
@@ -508,61 +625,11 @@ def _advance(
         frame = dynamics.centroidal_frame(mx, dxc, idx)
         pd = dynamics.paper_dynamics(frame, dynamics.inertia_matrix(mx, dxc), idx)
         # CAM reference (eqs. 22-27) and motion optimization (eqs. 13-17) -> command (eq. 5).
-        tau_min, tau_max = cam_reference.torque_limits(
-            carry.f_vz, sim.cop_box[0], sim.cop_box[1], cfg.tau_z_max
-        )
-        cam_state, cam_out = cam_reference.step(
-            params.cam, carry.cam, carry.tau_ankle, tau_min, tau_max, dt, cfg.cam_smoothing
-        )
-        if cfg.cam_enabled:
-            mstate_opt, cmd, mout = motion_opt.step(
-                params.motion,
-                cfg.motion,
-                sim.layout,
-                sim.limits,
-                carry.motion,
-                pd,
-                sim.cmd,
-                cam_out.l_ref,
-                dt,
-            )
-        else:
-            # Plain balancer: the reference generator still runs (it reports what the hip
-            # strategy would have been asked for) but nothing moves the upper body.
-            mstate_opt, cmd = carry.motion, sim.cmd
-            k = len(sim.layout.task)
-            zk = jnp.zeros(k, frame.com.dtype)
-            mout = motion_opt.MotionOptOutput(
-                xdot_opt=zk,
-                xdot_lo=zk,
-                xdot_hi=zk,
-                l_cmd=jnp.zeros(3, frame.com.dtype),
-                qp_status=jnp.zeros((), jnp.int32),
-                qp_iterations=jnp.zeros((), jnp.int32),
-                qp_q=zk,
-            )
-        wstate, out = wbc.balance(
-            params.balancer,
-            cfg.wbc,
-            carry.wbc,
-            frame,
-            pd,
-            dx.qpos,
-            dx.qvel,
-            cmd,
-            sim.torque_limit,
-            sim.gravity,
-            sim.total_mass,
-            idx,
-        )
-        # A diverged state must not poison the controller's warm start of the next tick.
-        dx = dx.replace(ctrl=jnp.where(jnp.isfinite(out.tau), out.tau, 0.0))
-        dx = push.apply_push(mp, dx, params.push, sim.push_ids.body, sim.push_ids.site)
-        mstate = metrics.update(criteria, carry.metrics, mp, dx, t)
-        cop, fz = measured_cop(mp, dx)
-        summary = _update_summary(
-            sim, carry.summary, frame.cam, out.tau_hip, cop, fz, dx.qpos, dx.qvel
-        )
+        cam_state, cam_out, tau_min, tau_max = _cam_stage(sim, params, carry)
+        mstate_opt, cmd, mout = _motion_stage(sim, params, carry, pd, cam_out.l_ref)
+        wstate, out = _balance_stage(sim, params, carry, frame, pd, dx, cmd)
+        post = _post_stage(sim, params, mp, carry, dx, frame, out, t)
+        dx = post.dx
         rec = None
         if cfg.record:
             rec = Record(
@@ -571,8 +638,8 @@ def _advance(
                 com_vel=frame.com_vel,
                 cam=frame.cam,
                 pelvis_height=dx.xpos[idx.base_body, 2],
-                cop=cop,
-                contact_fz=fz,
+                cop=post.cop,
+                contact_fz=post.contact_fz,
                 w_des=out.w_des,
                 wrench=out.wrench,
                 tau_v=out.tau_v,
@@ -600,12 +667,12 @@ def _advance(
         new = RolloutState(
             dx=dx,
             wbc=wstate,
-            metrics=mstate,
+            metrics=post.metrics,
             cam=cam_state,
             motion=mstate_opt,
             tau_ankle=out.tau_ankle,
             f_vz=out.f_vz,
-            summary=summary,
+            summary=post.summary,
         )
         return new, rec
 

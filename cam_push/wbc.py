@@ -41,6 +41,7 @@ from cam_push.dynamics import CentroidalFrame, ModelIndex, PaperDynamics, skew
 
 __all__ = [
     "SUPPORT_MODES",
+    "WRENCH_LINEAR_SOLVER",
     "BalancerParams",
     "Command",
     "WbcConfig",
@@ -53,6 +54,7 @@ __all__ = [
     "orientation_error",
     "reference_command",
     "virtual_foot",
+    "with_wrench_linear_solver",
     "wrench_problem",
 ]
 
@@ -64,6 +66,14 @@ _F_SCALE = 100.0
 _T_SCALE = 10.0
 _N_ROWS_PER_FOOT = 11
 
+# The wrench QP's ADMM linear solves (``QPSettings.linear_solver``): the explicit inverse plus
+# one refinement step. In float32 the plain inverse's residual error (~cond(K) eps ~ 0.1 here)
+# stalls the ADMM, which then runs its whole 200-iteration budget on every tick; the refined
+# inverse converges like the Cholesky solves (25 iterations per tick) with matvecs only.
+# Measured on an NVIDIA H200, float32, CAM on, a pushed batch of 4096: closed loop 0.55x bare
+# MJX against 0.42x with "inverse" and 0.46x with "cholesky" (docs/performance.md).
+WRENCH_LINEAR_SOLVER = "inverse_refined"
+
 
 @dataclasses.dataclass(frozen=True)
 class WbcConfig:
@@ -71,7 +81,9 @@ class WbcConfig:
 
     support: str = "double"  # "double" | "single_right"
     qp_settings: qp.QPSettings = dataclasses.field(
-        default_factory=lambda: qp.QPSettings(max_iter=200, eps_abs=1e-5, eps_rel=1e-5)
+        default_factory=lambda: qp.QPSettings(
+            max_iter=200, eps_abs=1e-5, eps_rel=1e-5, linear_solver=WRENCH_LINEAR_SOLVER
+        )
     )
 
     def __post_init__(self):
@@ -82,6 +94,16 @@ class WbcConfig:
     def contact(self) -> tuple[bool, bool]:
         """(right, left) sole in contact."""
         return (True, self.support == "double")
+
+
+def with_wrench_linear_solver(cfg: WbcConfig, linear_solver: str | None) -> WbcConfig:
+    """``cfg`` with its wrench QP's ``QPSettings.linear_solver`` replaced (``qp.LINEAR_SOLVERS``;
+    None: ``cfg`` unchanged). For the benchmarks' ``--wrench-linear-solver``."""
+    if linear_solver is None:
+        return cfg
+    return dataclasses.replace(
+        cfg, qp_settings=dataclasses.replace(cfg.qp_settings, linear_solver=linear_solver)
+    )
 
 
 class BalancerParams(NamedTuple):

@@ -189,6 +189,7 @@ def test_bench_profile_json(tmp_path):
     assert cli.main(["bench", *argv]) == 0
     r = json.loads(out.read_text())
     assert (r["batch"], r["reps"], r["prefix_ticks"]) == (2, 3, 60)
+    assert r["wrench_linear_solver"] == "inverse_refined"  # the controller's default
     st = r["stages"]
     assert set(st) == {"null", "cam_reference", "wrench_qp"}
     for name, x in st.items():
@@ -199,6 +200,34 @@ def test_bench_profile_json(tmp_path):
     # the wrench QP is not added to the sum (it is part of ``balance``)
     assert r["sum_of_stages_ms"] == pytest.approx(st["cam_reference"]["ms_per_tick"])
     assert "tick_ms" not in r
+
+
+def test_profile_stages_compose_to_the_tick():
+    """The profiled stages are the tick's: fed as the tick feeds them (``inputs``), the
+    physics after ``post`` gives the state one ``rollout._advance`` tick gives (float64, one
+    pushed CAM rollout, mid-push)."""
+    import jax
+    import jax.numpy as jnp
+
+    from cam_push import rollout
+    from cam_push._bench_profile import _stage_functions
+
+    k = 40
+    sim = rollout.make_simulator(
+        rollout.RolloutConfig("double", horizon_s=0.06, cam_enabled=True), dtype=jnp.float64
+    )
+    p = rollout.default_params(sim)
+    p = p._replace(push=p.push._replace(impulse_Ns=jnp.asarray(15.0), start_s=jnp.asarray(0.02)))
+    fns, inputs = _stage_functions(sim, k)
+    with jax.default_matmul_precision("highest"):
+        st = jax.jit(lambda p: sim.prefix(p, k))(p)
+        staged = jax.jit(lambda p, st: fns["physics"](p, st, inputs(p, st)))(p, st)
+        ticked = jax.jit(lambda p, st: fns["tick"](p, st, None))(p, st)
+    assert float(jnp.abs(st.dx.qvel).max()) > 0.05  # the push is acting: not a standing robot
+    for name in ("qpos", "qvel", "ctrl", "xfrc_applied"):
+        np.testing.assert_allclose(
+            getattr(staged, name), getattr(ticked.dx, name), rtol=1e-9, atol=1e-9, err_msg=name
+        )
 
 
 def test_bench_qp_json_with_both_methods(tmp_path):

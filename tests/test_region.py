@@ -13,7 +13,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from cam_push import cli, config, region
+from cam_push import cli, config, region, wbc
 
 SMALL = {
     "name": "t",
@@ -436,9 +436,15 @@ def test_make_runner_wrench_linear_solver_keeps_the_support():
         w = region.make_runner(support, 0.3, False, wrench_linear_solver="cholesky").sim.cfg.wbc
         assert w.support == default.support == support
         assert w.qp_settings.linear_solver == "cholesky"
-        assert default.qp_settings.linear_solver == "inverse"
+        assert default.qp_settings.linear_solver == wbc.WRENCH_LINEAR_SOLVER == "inverse_refined"
         # nothing else of the balancer's settings changes
-        assert dataclasses.replace(w.qp_settings, linear_solver="inverse") == default.qp_settings
+        assert (
+            dataclasses.replace(w.qp_settings, linear_solver=wbc.WRENCH_LINEAR_SOLVER)
+            == default.qp_settings
+        )
+        assert region.make_runner(support, 0.3, False, wrench_linear_solver=None).sim.cfg.wbc == (
+            default
+        )
 
 
 def test_region_plot_is_polar_with_three_directions_and_bars_below(tmp_path, monkeypatch):
