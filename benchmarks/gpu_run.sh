@@ -24,7 +24,9 @@
 #                 ADMM and interior-point rows, both with 4 active-set corrections of the polish)
 #   bench_profile the time of each stage of a CAM-on tick (cam-push bench profile), batch 4096
 #   bench_region_refined  the CAM-on map with the wrench QP's inverse plus one refinement step
-#                 (QPSettings.linear_solver="inverse_refined")
+#                 (QPSettings.linear_solver="inverse_refined", the controller's default since
+#                 2026-12-20, so bench_region's CAM-on map is the same program)
+#   bench_region_inverse  the CAM-on map with the wrench QP's former default, the plain inverse
 #   bench_grad_1 bench_grad_8   bench_grad's one- and eight-tangent programs as two processes
 #                 (the primal is timed in both; GRAD_STEPS, default 1000)
 #   bench_region_1round   the map as one round of 72 x 129 rollouts (--rounds 1 --batch auto)
@@ -157,6 +159,11 @@ step_bench_region_refined() { # the CAM-on map with the wrench QP's refined inve
   timed bench_region_cam_inverse_refined $CP bench region --directions 72 --resolution 0.5 \
     --horizon 3.0 --batch 4096 --cam --wrench-linear-solver inverse_refined \
     --json "$R/bench_region_cam_inverse_refined.json"
+}
+step_bench_region_inverse() { # the CAM-on map with the wrench QP's former default, the inverse
+  timed bench_region_cam_inverse $CP bench region --directions 72 --resolution 0.5 \
+    --horizon 3.0 --batch 4096 --cam --wrench-linear-solver inverse \
+    --json "$R/bench_region_cam_inverse.json"
 }
 step_bench_profile() { # where a CAM-on tick's time goes, stage by stage, batch 4096
   timed bench_profile $CP bench profile --batch 4096 --reps 100 --json "$R/bench_profile.json"

@@ -1,6 +1,7 @@
 """Forward-mode gradient cost: ``jax.jvp`` of the recovery margin w.r.t. the design vs the primal.
 
-``cam-push bench grad [--batch 4096] [--steps 3000] [--tangents 1,8] [--json OUT]`` (also
+``cam-push bench grad [--batch 4096] [--steps 3000] [--tangents 1,8] [--wrench-linear-solver S]
+[--json OUT]`` (also
 ``benchmarks/grad_bench.py``). The closed loop with the CAM hip strategy, double support, one
 design (``rollout.default_design``) applied to a batch of pushes (0 .. 20 N s from behind, as
 ``cam-push bench rollout``) with ``rollout.apply_design``. Measured, each compiled ahead of time
@@ -80,14 +81,25 @@ def _timed(fn, args: tuple, reps: int) -> tuple[object, float, float]:
     return out, compile_s, best
 
 
-def bench(batch: int, steps: int, tangents: list[int], reps: int, log=_log) -> dict:
-    """Time the primal and the jvps; returns the result row (see the module doc)."""
-    from cam_push import rollout
+def bench(
+    batch: int,
+    steps: int,
+    tangents: list[int],
+    reps: int,
+    log=_log,
+    wrench_linear_solver: str | None = None,
+) -> dict:
+    """Time the primal and the jvps; returns the result row (see the module doc).
+    ``wrench_linear_solver``: the wrench QP's ``QPSettings.linear_solver`` (None: the
+    controller's default)."""
+    from cam_push import rollout, wbc
 
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     horizon = steps * DT_S
+    w = wbc.with_wrench_linear_solver(wbc.WbcConfig(), wrench_linear_solver)
     sim = rollout.make_simulator(
-        rollout.RolloutConfig(support="double", horizon_s=horizon, cam_enabled=True), dtype=dtype
+        rollout.RolloutConfig(support="double", horizon_s=horizon, cam_enabled=True, wbc=w),
+        dtype=dtype,
     )
     if sim.n_steps != steps:
         raise ValueError(f"steps {steps} at dt {DT_S} s gave {sim.n_steps} model steps")
@@ -117,7 +129,13 @@ def bench(batch: int, steps: int, tangents: list[int], reps: int, log=_log) -> d
         primal, tan = jax.vmap(lambda t: jvp1(d, t, p))(ts)
         return primal[0], tan
 
-    row: dict = {"batch": batch, "steps": steps, "horizon_s": horizon, "cam_enabled": True}
+    row: dict = {
+        "batch": batch,
+        "steps": steps,
+        "horizon_s": horizon,
+        "cam_enabled": True,
+        "wrench_linear_solver": w.qp_settings.linear_solver,
+    }
     primal, c, t = _timed(margin, (design, params), reps)
     primal = np.asarray(primal)
     row |= {"primal_s": t, "compile_primal_s": c}
@@ -149,7 +167,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tangents", default="1,8", help=f"comma separated, each 1..{len(SUBSET)}")
     ap.add_argument("--reps", type=int, default=1, help="timed runs of each (fastest kept)")
     ap.add_argument("--json", default=None, help="write the result here")
+    ap.add_argument(
+        "--wrench-linear-solver",
+        default=None,
+        help="inverse | inverse_refined | cholesky: the wrench QP's ADMM linear solves "
+        "(default: the controller's, inverse_refined)",
+    )
     args = ap.parse_args(argv)
+    from cam_push.qp import LINEAR_SOLVERS
+
+    if args.wrench_linear_solver not in (None, *LINEAR_SOLVERS):
+        _log(
+            f"error: --wrench-linear-solver: one of {', '.join(LINEAR_SOLVERS)}, not "
+            f"{args.wrench_linear_solver!r}"
+        )
+        return 2
     try:
         tangents = [int(v) for v in args.tangents.split(",")]
     except ValueError:
@@ -162,7 +194,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     out = device_info() | {"tangent_subset": list(SUBSET)}
     with CompileStats() as stats:
-        out |= bench(args.batch, args.steps, tangents, args.reps)
+        out |= bench(
+            args.batch,
+            args.steps,
+            tangents,
+            args.reps,
+            wrench_linear_solver=args.wrench_linear_solver,
+        )
     out["process_compiles"] = stats.as_dict()
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2))

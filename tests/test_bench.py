@@ -156,6 +156,7 @@ def test_bench_grad_json(tmp_path):
     for k in GRAD_KEYS:
         assert k in r, k
     assert (r["batch"], r["steps"], r["cam_enabled"]) == (2, 10, True)
+    assert r["wrench_linear_solver"] == "inverse_refined"  # the controller's default
     for k in ("primal_s", "tangent_2_s", "ratio_2"):
         assert math.isfinite(r[k]) and r[k] > 0, k
     for k in (2,):
@@ -259,6 +260,8 @@ def test_bench_qp_json_with_both_methods(tmp_path):
         ["grad", "--tangents", "9"],
         ["grad", "--tangents", "one"],
         ["grad", "--batch", "0"],
+        ["grad", "--wrench-linear-solver", "lu"],
+        ["profile", "--wrench-linear-solver", "lu"],
         ["rollout", "--motion-active-set-iter", "-1"],
         ["rollout", "--wrench-linear-solver", "lu"],
         ["rollout", "--wrench-linear-solver", "inverse,lu"],
