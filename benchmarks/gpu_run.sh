@@ -33,6 +33,11 @@
 #   bench_region_cholesky the map (CAM off, then on) with the wrench QP's Cholesky solves
 #   bench_rollout_solvers CAM-on closed loop at 4096 with each of the wrench QP's linear solvers
 #                 (inverse, inverse_refined, cholesky) against one bare run
+#   bench_region_cmdbuf bench_rollout_cmdbuf bench_profile_cmdbuf   the CAM-on map, the CAM-on
+#                 closed loop at 4096 and the stage profile with XLA's command buffers (CUDA
+#                 graphs) extended to while loops and conditionals ($CMDBUF_FLAGS): the
+#                 controller's early-exit loops then run on the device, without a host round
+#                 trip per iteration
 #
 # Every step's outputs except sweep chunk files are also packed into $OUT/all.tgz (when $OUT is
 # set, as on the lent device) after each step and every 60 s, so a run cut short still returns.
@@ -44,6 +49,8 @@ export CAM_PUSH_PRECISION=${CAM_PUSH_PRECISION:-float32}
 export XLA_PYTHON_CLIENT_PREALLOCATE=false # several processes may share the GPU
 export JAX_DEFAULT_MATMUL_PRECISION=highest # scripts outside the CLI too (no TF32)
 CP=${CP:-"python3 -m cam_push.cli"}
+# XLA's default command buffer types plus WHILE and CONDITIONAL (the *_cmdbuf steps)
+CMDBUF_FLAGS=${CMDBUF_FLAGS:-"--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"}
 
 stamp() { date +%s.%N; }
 note() { echo "[$(date +%T)] $*" | tee -a "$R/timings.txt"; }
@@ -164,6 +171,19 @@ step_bench_region_inverse() { # the CAM-on map with the wrench QP's former defau
   timed bench_region_cam_inverse $CP bench region --directions 72 --resolution 0.5 \
     --horizon 3.0 --batch 4096 --cam --wrench-linear-solver inverse \
     --json "$R/bench_region_cam_inverse.json"
+}
+step_bench_region_cmdbuf() { # the CAM-on map, command buffers for loops and conditionals
+  XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF_FLAGS" timed bench_region_cam_cmdbuf $CP bench region \
+    --directions 72 --resolution 0.5 --horizon 3.0 --batch 4096 --cam \
+    --json "$R/bench_region_cam_cmdbuf.json"
+}
+step_bench_rollout_cmdbuf() {
+  XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF_FLAGS" timed bench_rollout_cam_cmdbuf $CP bench rollout \
+    --batch 4096 --steps 500 --cam --json "$R/bench_rollout_cam_cmdbuf.json"
+}
+step_bench_profile_cmdbuf() {
+  XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF_FLAGS" timed bench_profile_cmdbuf $CP bench profile \
+    --batch 4096 --reps 100 --json "$R/bench_profile_cmdbuf.json"
 }
 step_bench_profile() { # where a CAM-on tick's time goes, stage by stage, batch 4096
   timed bench_profile $CP bench profile --batch 4096 --reps 100 --json "$R/bench_profile.json"

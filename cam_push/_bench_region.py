@@ -36,6 +36,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import platform
 import sys
 import time
@@ -119,6 +120,9 @@ def device_info() -> dict:
         "mujoco_version": mujoco.__version__,
         "python": platform.python_version(),
         "date": time.strftime("%Y-%m-%d"),
+        # XLA's options change the program that runs (e.g. command buffers), so they are part
+        # of the figure.
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
 
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import time
@@ -183,6 +184,7 @@ def main(argv: list[str] | None = None) -> int:
         "jax": jax.__version__,
         "python": platform.python_version(),
         "date": time.strftime("%Y-%m-%d"),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "runs": [],
     }
     try:
