@@ -25,9 +25,10 @@ alone. ``rollouts`` counts the rollouts the search asked for; ``simulated_rollou
 the padding of the last call of each round (every call has the compiled batch shape).
 
 Shared prefix (default; ``--no-share-prefix`` turns it off). The ticks before the push (1 s of
-the 3 s) are the same for every impulse of a direction, so they run once per direction
-(``Simulator.prefix``, ``prefix_calls`` calls of the compiled batch) and every impulse continues
-from there (``Simulator.rollout_from``): each round then simulates ``horizon - push start``.
+the 3 s) do not depend on the push's size or direction, so they run once for the map's one
+design (``Simulator.prefix``; ``prefix_calls`` calls of ``prefix_batch`` = 1 row, compiled
+ahead as its own program) and every direction and impulse continues from there
+(``Simulator.rollout_from``): each round then simulates ``horizon - push start``.
 ``prefix_steps`` reports the shared ticks (0: none).
 """
 
@@ -43,6 +44,7 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 # Issue 9's target: 72 directions at 0.5 N s with 3 s rollouts in <= 30 s on one GPU.
@@ -140,6 +142,11 @@ def batch_arg(text: str) -> int | None:
     return value
 
 
+def _take_leading(tree, k: int):
+    """The first ``k`` rows of every leaf of ``tree``."""
+    return jax.tree.map(lambda x: x[:k], tree)
+
+
 def bench(args: argparse.Namespace) -> dict:
     """Compile, then time one stability map; returns the result row (see the module doc)."""
     from cam_push import region
@@ -195,11 +202,19 @@ def bench(args: argparse.Namespace) -> dict:
     )
     t0 = time.perf_counter()
     if runner.prefix_steps:  # the programs the search calls: the prefix and its continuation
-        prefix = runner.prefix.lower(warm).compile()
-        states = prefix.out_info  # the RolloutState shapes the continuation takes
+        first, _ = region.prefix_designs(cases)  # one prefix row per design (1 here)
+        pb = min(len(first), plan.batch)
+        prefix = runner.prefix.lower(_take_leading(warm, pb)).compile()
+        # the continuation takes the prefix's RolloutState, gathered to the compiled batch
+        states = jax.tree.map(
+            lambda s: jax.ShapeDtypeStruct((plan.batch, *s.shape[1:]), s.dtype), prefix.out_info
+        )
         runner = runner._replace(
             prefix=prefix, run_from=runner.run_from.lower(warm, states).compile()
         )
+        # and the gather itself (a small jitted program the search calls once per call)
+        zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), prefix.out_info)
+        jax.block_until_ready(region._take_rows(zeros, jnp.asarray(np.zeros(plan.batch, np.int64))))
     else:
         runner = runner._replace(run=runner.run.lower(warm).compile())
     compile_s = time.perf_counter() - t0
@@ -230,13 +245,14 @@ def bench(args: argparse.Namespace) -> dict:
         # shorter by it
         "steps_per_s": (
             simulated * (sim.n_steps - res.prefix_steps)
-            + res.prefix_calls * plan.batch * res.prefix_steps
+            + res.prefix_calls * res.prefix_batch * res.prefix_steps
         )
         / res.seconds,
         "seconds_per_call": res.seconds / (res.calls + res.prefix_calls),
         "calls": res.calls,
         "prefix_steps": res.prefix_steps,
         "prefix_calls": res.prefix_calls,
+        "prefix_batch": res.prefix_batch,
         "directions": len(cases),
         "resolution_Ns": cfg.resolution_Ns,
         "impulse_range_Ns": list(cfg.push.impulse_Ns),

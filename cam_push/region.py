@@ -35,13 +35,15 @@ cases that recover at ``max`` get ``above_range``; both keep the bracket ``[min,
 methods give the same boundary (brackets that overlap, each at most ``resolution_Ns`` wide), on
 different impulse grids (tests/test_region.py).
 
-Shared prefix (``share_prefix: true``, default). Until the push starts, every impulse of a case
-runs the same rollout (the force is exactly 0 before its window), so the search simulates
-those ticks once per case in its first round (``rollout.Simulator.prefix``) and continues every
-impulse from that state (``Simulator.rollout_from``): each round then costs ``horizon - start``
-instead of the whole horizon. Only when the push starts at least ``MIN_PREFIX_STEPS`` ticks in:
-it compiles two programs instead of one. The continued rollouts agree with whole ones to
-round-off (docs/performance.md).
+Shared prefix (``share_prefix: true``, default). Until the push starts, every impulse and every
+direction of a design (``alpha``, ``beta``) runs the same rollout (the force is exactly 0
+before its window, whatever its size and direction), so the search simulates those ticks once
+per design in its first round (``rollout.Simulator.prefix``, a batch of one row per design:
+``prefix_designs``) and continues every case and impulse from its design's state
+(``Simulator.rollout_from``): each round then costs ``horizon - start`` instead of the whole
+horizon. Only when the push starts at least ``MIN_PREFIX_STEPS`` ticks in: it compiles two
+programs instead of one. The continued rollouts agree with whole ones to round-off
+(docs/performance.md).
 
 Writes ``DIR/boundary.parquet``, ``DIR/region.png`` (polar plot; bars below three directions)
 and ``DIR/meta.json``.
@@ -275,8 +277,9 @@ class SearchResult(NamedTuple):
     rollouts: int
     calls: int
     seconds: float
-    prefix_steps: int = 0  # ticks simulated once per case (0: none shared)
-    prefix_calls: int = 0  # batched calls of ``plan.batch`` that simulated them
+    prefix_steps: int = 0  # ticks simulated once per design (0: none shared)
+    prefix_calls: int = 0  # batched calls of ``prefix_batch`` rows that simulated them
+    prefix_batch: int = 0  # rows per prefix call: the designs, at most ``plan.batch``
 
 
 class Runner(NamedTuple):
@@ -300,6 +303,26 @@ class Runner(NamedTuple):
 def _take_rows(tree, rows):
     """Rows ``rows`` of every leaf of ``tree`` (one dispatch, not one per leaf)."""
     return jax.tree.map(lambda x: x[rows], tree)
+
+
+def prefix_designs(cases) -> tuple[np.ndarray, np.ndarray]:
+    """The designs of ``cases`` = [(alpha3, beta3, direction)] that a shared prefix simulates:
+    ``(first, design_of)``, ``first[j]`` the first case of design ``j`` (distinct ``(alpha,
+    beta)`` in order of appearance) and ``design_of[i]`` the design of case ``i``. The ticks
+    before a push do not depend on its direction or impulse, so one prefix row per design
+    serves every case of it."""
+    index: dict = {}
+    design_of = np.array(
+        [index.setdefault((tuple(c[0]), tuple(c[1])), len(index)) for c in cases], dtype=np.int64
+    )
+    first = np.array([int(np.argmax(design_of == j)) for j in range(len(index))], dtype=np.int64)
+    return first, design_of
+
+
+@jax.jit
+def _concat_rows(parts):
+    """The leaves of ``parts`` (a list of pytrees) concatenated along axis 0 (one dispatch)."""
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
 
 
 # The shortest shared prefix worth compiling two programs (the prefix and the continuation,
@@ -445,24 +468,28 @@ def search_cases(
         n, (a, b), cfg.resolution_Ns, cfg.batch_size, cfg.search, points, cfg.rounds or None
     )
     bs = plan.batch
+    first, design_of = prefix_designs(cases)
+    pb = min(len(first), bs) if runner.prefix_steps else 0  # rows per prefix call
     counts = {"rollouts": 0, "calls": 0, "prefix_calls": 0}
-    shared: list = []  # [RolloutState of every case], once the first round asks for it
+    shared: list = []  # [RolloutState of every design], once the first round asks for it
 
-    def padded(x: np.ndarray) -> np.ndarray:
-        return np.r_[x, np.repeat(x[-1:], bs - len(x))]  # one compiled shape: repeat the last
+    def padded(x: np.ndarray, size: int = bs) -> np.ndarray:
+        return np.r_[x, np.repeat(x[-1:], size - len(x))]  # one compiled shape: repeat the last
 
     def prefix_states():
-        """The state of every case before its push (``Runner.prefix``), in calls of ``bs``."""
+        """The state of every design before its push (``Runner.prefix``; row ``j``: design
+        ``j``, then padding), in calls of ``pb`` rows."""
         if not shared:
             parts = []
-            for s in range(0, n, bs):
-                ci = np.arange(s, min(s + bs, n))
-                # Any impulse: the force before the window is exactly 0 (Simulator.prefix).
-                p = _params_batch(sim, cfg, [cases[i] for i in padded(ci)], np.full(bs, a))
-                k = len(ci)
-                parts.append(jax.tree.map(lambda x, k=k: x[:k], runner.prefix(p)))
+            for s in range(0, len(first), pb):
+                rows = padded(first[s : s + pb], pb)
+                # Any impulse and direction: the force before the window is exactly 0.
+                p = _params_batch(sim, cfg, [cases[i] for i in rows], np.full(pb, a))
+                # Whole calls, padding rows included: trimming each leaf eagerly would
+                # compile one small program per leaf inside the timed search.
+                parts.append(runner.prefix(p))
                 counts["prefix_calls"] += 1
-            shared.append(jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts))
+            shared.append(parts[0] if len(parts) == 1 else _concat_rows(parts))
         return shared[0]
 
     def recovered(case_idx: np.ndarray, impulses: np.ndarray) -> np.ndarray:
@@ -474,7 +501,7 @@ def search_cases(
             ci_p, imp_p = padded(ci), padded(imp)
             p = _params_batch(sim, cfg, [cases[i] for i in ci_p], imp_p)
             if runner.prefix_steps:
-                states = _take_rows(prefix_states(), jnp.asarray(ci_p))
+                states = _take_rows(prefix_states(), jnp.asarray(design_of[ci_p]))
                 res = runner.run_from(p, states)
             else:
                 res = run(p)
@@ -486,7 +513,11 @@ def search_cases(
     log(
         f"{support}, CAM {'on' if cam else 'off'}: {n} cases, {plan.method}, "
         f"{plan.points} impulses per case and round, {plan.rounds} rounds of batch {bs}"
-        + (f", the first {runner.prefix_steps} ticks once per case" if runner.prefix_steps else "")
+        + (
+            f", the first {runner.prefix_steps} ticks once for each of {len(first)} designs"
+            if runner.prefix_steps
+            else ""
+        )
     )
     t0 = time.perf_counter()
     every = np.arange(n)
@@ -539,6 +570,7 @@ def search_cases(
         seconds=time.perf_counter() - t0,
         prefix_steps=runner.prefix_steps,
         prefix_calls=counts["prefix_calls"],
+        prefix_batch=pb,
     )
 
 

@@ -103,7 +103,8 @@ def test_bench_region_shared_prefix_same_boundary(region_runs, tmp_path, monkeyp
     assert multi["prefix_steps"] == 0  # 99 ticks < MIN_PREFIX_STEPS: not shared by default
     monkeypatch.setattr(region, "MIN_PREFIX_STEPS", 50)
     shared = _bench(tmp_path, "region", "--directions", "2", *TINY_REGION)
-    assert (shared["prefix_steps"], shared["prefix_calls"]) == (99, 1)
+    # one prefix row: the map's one design serves both directions
+    assert (shared["prefix_steps"], shared["prefix_calls"], shared["prefix_batch"]) == (99, 1, 1)
     for k in ("rounds", "points_per_round", "compiled_batch", "calls"):
         assert shared[k] == multi[k], k
     assert shared["boundary"] == multi["boundary"]

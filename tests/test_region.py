@@ -248,20 +248,38 @@ def prefix_runner_03():
     return r
 
 
+def test_prefix_designs():
+    """One prefix row per distinct (alpha, beta), in order of appearance; every case maps to
+    its own design's row, whatever its direction."""
+    a, b, c = (0.9,) * 3, (0.4,) * 3, (0.5, 0.6, 0.7)
+    cases = [(a, b, 0.0), (c, b, 0.0), (a, b, 90.0), (a, c, 0.0), (c, b, 180.0), (a, b, 270.0)]
+    first, design_of = region.prefix_designs(cases)
+    np.testing.assert_array_equal(first, [0, 1, 3])
+    np.testing.assert_array_equal(design_of, [0, 1, 0, 2, 1, 0])
+    for i, j in enumerate(design_of):
+        assert cases[first[j]][:2] == cases[i][:2]
+    first, design_of = region.prefix_designs([(a, b, float(d)) for d in range(0, 360, 5)])
+    assert first.tolist() == [0] and design_of.tolist() == [0] * 72
+
+
 def test_shared_prefix_continues_the_same_rollout(runner_03, prefix_runner_03):
-    """``Simulator.rollout_from(p, prefix(q))`` with ``q`` = ``p`` at another impulse equals
-    ``rollout(p)`` (float64, batch 8: pushes of 0-60 N s in 8 directions), and the search with
-    a shared prefix brackets the same boundary as without (same statuses and brackets)."""
-    dirs = [float(d) for d in range(0, 360, 45)]
-    cases = [((0.9,) * 3, (0.4,) * 3, d) for d in dirs]
+    """``Simulator.rollout_from(p, prefix(q))`` with ``q`` one row per design (any impulse and
+    direction), gathered to ``p``'s cases, equals ``rollout(p)`` (float64, batch 8: pushes of
+    0-60 N s in 4 directions for each of 2 designs), and the search with a shared prefix (one
+    call of 2 rows) brackets the same boundary as without (same statuses and brackets)."""
+    dirs = [0.0, 90.0, 180.0, 270.0]
+    cases = [(alpha, (0.4,) * 3, d) for alpha in ((0.9,) * 3, (0.6,) * 3) for d in dirs]
     cfg = _cfg("bisection", 0.0, 60.0, 5.0, 8, dirs)
     sim = runner_03.sim
     impulses = np.array([0.0, 5.0, 10.0, 15.0, 45.0, 50.0, 55.0, 60.0])
     p = region._params_batch(sim, cfg, cases, impulses)
-    q = region._params_batch(sim, cfg, cases, np.zeros(8))
+    first, design_of = region.prefix_designs(cases)
+    assert (first.tolist(), design_of.tolist()) == ([0, 4], [0, 0, 0, 0, 1, 1, 1, 1])
+    # the designs' rows at other impulses and directions than the cases they serve
+    q = region._params_batch(sim, cfg, [cases[i] for i in first[::-1]], np.array([30.0, 7.0]))
     r = prefix_runner_03
     full = runner_03.run(p)
-    cont = r.run_from(p, r.prefix(q))
+    cont = r.run_from(p, region._take_rows(r.prefix(q), jnp.asarray(1 - design_of)))
     assert 0 < int(np.sum(full.metrics.recovered)) < 8  # both outcomes among the pushes
     np.testing.assert_array_equal(np.asarray(cont.metrics.recovered), full.metrics.recovered)
     np.testing.assert_array_equal(np.asarray(cont.metrics.status), full.metrics.status)
@@ -274,7 +292,8 @@ def test_shared_prefix_continues_the_same_rollout(runner_03, prefix_runner_03):
         np.testing.assert_allclose(a[gentle], b[gentle], rtol=1e-9, atol=1e-9)
     with_prefix = region.search_cases(cfg, "double", False, cases, print, r)
     without = region.search_cases(cfg, "double", False, cases, print, runner_03)
-    assert (with_prefix.prefix_steps, with_prefix.prefix_calls) == (99, 1)
+    got = (with_prefix.prefix_steps, with_prefix.prefix_calls, with_prefix.prefix_batch)
+    assert got == (99, 1, 2)  # one call of a row per design
     assert (without.prefix_steps, without.prefix_calls) == (0, 0)
     for k in ("lo", "hi", "ok_min", "ok_max"):
         np.testing.assert_array_equal(getattr(with_prefix, k), getattr(without, k))
