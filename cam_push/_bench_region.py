@@ -312,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
         "--share-prefix",
         action=argparse.BooleanOptionalAction,
         default=True,
-        help="simulate the ticks before the push once per direction (region's share_prefix)",
+        help="simulate the ticks before the push once for all directions (region's share_prefix)",
     )
     ap.add_argument("--json", default=None, help="write the result here")
     ap.add_argument(

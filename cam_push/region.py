@@ -196,8 +196,8 @@ class RegionConfig:
     share_prefix: bool = option(
         True,
         Boolean(),
-        "simulate the ticks before the push once per case, not once per impulse (when they "
-        "are at least MIN_PREFIX_STEPS = 200)",
+        "simulate the ticks before the push once per design, not per direction and impulse "
+        "(when they are at least MIN_PREFIX_STEPS = 200)",
     )
     push: RegionPush = dataclasses.field(
         default_factory=RegionPush, metadata=section(RegionPush, "the push")
@@ -287,7 +287,7 @@ class Runner(NamedTuple):
     ``SearchPlan.batch``); ``run`` may be ``rollout.batched(sim)`` or an AOT-compiled
     executable of it.
 
-    With ``prefix_steps > 0`` the search runs ``prefix(params) -> RolloutState`` once per case
+    With ``prefix_steps > 0`` the search runs ``prefix(params) -> RolloutState`` once per design
     (the ticks before the push, ``Simulator.prefix``) and ``run_from(params, state) ->
     RolloutResult`` per impulse (``Simulator.rollout_from``) instead of ``run``.
     """
