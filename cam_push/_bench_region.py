@@ -253,6 +253,8 @@ def bench(args: argparse.Namespace) -> dict:
         "prefix_steps": res.prefix_steps,
         "prefix_calls": res.prefix_calls,
         "prefix_batch": res.prefix_batch,
+        "round_seconds": list(res.round_seconds),  # round 1 includes the prefix calls
+        "prefix_seconds": res.prefix_seconds,
         "directions": len(cases),
         "resolution_Ns": cfg.resolution_Ns,
         "impulse_range_Ns": list(cfg.push.impulse_Ns),

@@ -280,6 +280,8 @@ class SearchResult(NamedTuple):
     prefix_steps: int = 0  # ticks simulated once per design (0: none shared)
     prefix_calls: int = 0  # batched calls of ``prefix_batch`` rows that simulated them
     prefix_batch: int = 0  # rows per prefix call: the designs, at most ``plan.batch``
+    round_seconds: tuple = ()  # (rounds,) s: wall time of each round (round 1 with the prefix)
+    prefix_seconds: float = 0.0  # s: wall time of the prefix calls (part of round 1)
 
 
 class Runner(NamedTuple):
@@ -470,7 +472,8 @@ def search_cases(
     bs = plan.batch
     first, design_of = prefix_designs(cases)
     pb = min(len(first), bs) if runner.prefix_steps else 0  # rows per prefix call
-    counts = {"rollouts": 0, "calls": 0, "prefix_calls": 0}
+    counts = {"rollouts": 0, "calls": 0, "prefix_calls": 0, "prefix_seconds": 0.0}
+    round_ends: list[float] = []
     shared: list = []  # [RolloutState of every design], once the first round asks for it
 
     def padded(x: np.ndarray, size: int = bs) -> np.ndarray:
@@ -487,7 +490,10 @@ def search_cases(
                 p = _params_batch(sim, cfg, [cases[i] for i in rows], np.full(pb, a))
                 # Whole calls, padding rows included: trimming each leaf eagerly would
                 # compile one small program per leaf inside the timed search.
-                parts.append(runner.prefix(p))
+                tp = time.perf_counter()
+                # waiting here costs nothing: the continuation needs the states next
+                parts.append(jax.block_until_ready(runner.prefix(p)))
+                counts["prefix_seconds"] += time.perf_counter() - tp
                 counts["prefix_calls"] += 1
             shared.append(parts[0] if len(parts) == 1 else _concat_rows(parts))
         return shared[0]
@@ -523,7 +529,8 @@ def search_cases(
     every = np.arange(n)
 
     def progress(r: int) -> None:
-        rate = counts["rollouts"] / (time.perf_counter() - t0)
+        round_ends.append(time.perf_counter() - t0)
+        rate = counts["rollouts"] / round_ends[-1]
         log(f"  round {r}/{plan.rounds}: {counts['rollouts']} rollouts, {rate:.1f} rollouts/s")
 
     lo, hi = np.full(n, float(a)), np.full(n, float(b))
@@ -571,6 +578,8 @@ def search_cases(
         prefix_steps=runner.prefix_steps,
         prefix_calls=counts["prefix_calls"],
         prefix_batch=pb,
+        round_seconds=tuple(float(e) for e in np.diff(round_ends, prepend=0.0)),
+        prefix_seconds=counts["prefix_seconds"],
     )
 
 

@@ -105,6 +105,12 @@ def test_bench_region_shared_prefix_same_boundary(region_runs, tmp_path, monkeyp
     shared = _bench(tmp_path, "region", "--directions", "2", *TINY_REGION)
     # one prefix row: the map's one design serves both directions
     assert (shared["prefix_steps"], shared["prefix_calls"], shared["prefix_batch"]) == (99, 1, 1)
+    # each round's wall time; round 1 holds the prefix call
+    for r in (shared, multi):
+        assert len(r["round_seconds"]) == r["rounds"] and min(r["round_seconds"]) > 0
+        assert sum(r["round_seconds"]) <= r["map_seconds"]
+    assert multi["prefix_seconds"] == 0.0
+    assert 0 < shared["prefix_seconds"] < shared["round_seconds"][0]
     for k in ("rounds", "points_per_round", "compiled_batch", "calls"):
         assert shared[k] == multi[k], k
     assert shared["boundary"] == multi["boundary"]
