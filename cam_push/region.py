@@ -280,7 +280,7 @@ class SearchResult(NamedTuple):
     prefix_steps: int = 0  # ticks simulated once per design (0: none shared)
     prefix_calls: int = 0  # batched calls of ``prefix_batch`` rows that simulated them
     prefix_batch: int = 0  # rows per prefix call: the designs, at most ``plan.batch``
-    round_seconds: tuple = ()  # (rounds,) s: wall time of each round (round 1 with the prefix)
+    round_seconds: tuple[float, ...] = ()  # (rounds,) s: each round's wall time (1: with prefix)
     prefix_seconds: float = 0.0  # s: wall time of the prefix calls (part of round 1)
 
 
