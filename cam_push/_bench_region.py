@@ -142,11 +142,6 @@ def batch_arg(text: str) -> int | None:
     return value
 
 
-def _take_leading(tree, k: int):
-    """The first ``k`` rows of every leaf of ``tree``."""
-    return jax.tree.map(lambda x: x[:k], tree)
-
-
 def bench(args: argparse.Namespace) -> dict:
     """Compile, then time one stability map; returns the result row (see the module doc)."""
     from cam_push import region
@@ -204,7 +199,7 @@ def bench(args: argparse.Namespace) -> dict:
     if runner.prefix_steps:  # the programs the search calls: the prefix and its continuation
         first, _ = region.prefix_designs(cases)  # one prefix row per design (1 here)
         pb = min(len(first), plan.batch)
-        prefix = runner.prefix.lower(_take_leading(warm, pb)).compile()
+        prefix = runner.prefix.lower(region._take_rows(warm, jnp.arange(pb))).compile()
         # the continuation takes the prefix's RolloutState, gathered to the compiled batch
         states = jax.tree.map(
             lambda s: jax.ShapeDtypeStruct((plan.batch, *s.shape[1:]), s.dtype), prefix.out_info
