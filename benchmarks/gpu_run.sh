@@ -33,6 +33,10 @@
 #   bench_region_cholesky the map (CAM off, then on) with the wrench QP's Cholesky solves
 #   bench_rollout_solvers CAM-on closed loop at 4096 with each of the wrench QP's linear solvers
 #                 (inverse, inverse_refined, cholesky) against one bare run
+#   bench_region_cam  bench_region's CAM-on map alone
+#   bench_region_ci bench_rollout_ci   the CAM-on map, and the CAM-on closed loop at 4096 (also
+#                 with the controller's settings, one process each), with the QPs' ADMM
+#                 termination checks every 5 iterations instead of 25 ($CI_ARGS)
 #   bench_region_cmdbuf bench_rollout_cmdbuf bench_profile_cmdbuf   the CAM-on map, the CAM-on
 #                 closed loop at 4096 and the stage profile with XLA's command buffers (CUDA
 #                 graphs) extended to while loops and conditionals ($CMDBUF_FLAGS): the
@@ -51,6 +55,8 @@ export JAX_DEFAULT_MATMUL_PRECISION=highest # scripts outside the CLI too (no TF
 CP=${CP:-"python3 -m cam_push.cli"}
 # XLA's default command buffer types plus WHILE and CONDITIONAL (the *_cmdbuf steps)
 CMDBUF_FLAGS=${CMDBUF_FLAGS:-"--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"}
+# The QPs' termination checks of the *_ci steps (QPSettings.check_interval; the controller's: 25)
+CI_ARGS=${CI_ARGS:-"--wrench-check-interval 5 --motion-check-interval 5"}
 
 stamp() { date +%s.%N; }
 note() { echo "[$(date +%T)] $*" | tee -a "$R/timings.txt"; }
@@ -191,8 +197,23 @@ step_bench_profile() { # where a CAM-on tick's time goes, stage by stage, batch 
 step_bench_region() {
   timed bench_region $CP bench region --directions 72 --resolution 0.5 --horizon 3.0 \
     --batch 4096 --json "$R/bench_region.json"
+  step_bench_region_cam
+}
+step_bench_region_cam() {
   timed bench_region_cam $CP bench region --directions 72 --resolution 0.5 --horizon 3.0 \
     --batch 4096 --cam --json "$R/bench_region_cam.json"
+}
+step_bench_region_ci() { # the CAM-on map with the QPs' termination checks of $CI_ARGS
+  # shellcheck disable=SC2086 # CI_ARGS is a list of options
+  timed bench_region_cam_ci $CP bench region --directions 72 --resolution 0.5 --horizon 3.0 \
+    --batch 4096 --cam $CI_ARGS --json "$R/bench_region_cam_ci.json"
+}
+step_bench_rollout_ci() { # the CAM-on closed loop at 4096, the controller's checks and $CI_ARGS
+  timed bench_rollout_cam_ci_default $CP bench rollout --batch 4096 --steps 500 --cam \
+    --json "$R/bench_rollout_cam_ci_default.json"
+  # shellcheck disable=SC2086
+  timed bench_rollout_cam_ci $CP bench rollout --batch 4096 --steps 500 --cam $CI_ARGS \
+    --json "$R/bench_rollout_cam_ci.json"
 }
 step_bench_region_cholesky() { # the map with the wrench QP's Cholesky solves, CAM off and on
   timed bench_region_cholesky $CP bench region --directions 72 --resolution 0.5 --horizon 3.0 \

@@ -35,13 +35,14 @@ def run(solver: str, impulses, directions, start_s: float, horizon_s: float) -> 
     import jax.numpy as jnp
 
     from cam_push import rollout, wbc
+    from cam_push._controller_qp import ControllerQP
 
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     cfg = rollout.RolloutConfig(
         "double",
         horizon_s=horizon_s,
         cam_enabled=True,
-        wbc=wbc.with_wrench_linear_solver(wbc.WbcConfig(), solver),
+        wbc=ControllerQP(wrench_linear_solver=solver).wbc(wbc.WbcConfig()),
         record=True,
     )
     sim = rollout.make_simulator(cfg, dtype=dtype)

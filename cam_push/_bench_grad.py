@@ -29,6 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cam_push import _controller_qp as controller_qp
+
 # The design scalars the tangents span, in this order: alpha_x, alpha_y, alpha_z, beta_x,
 # beta_y, beta_z, kp, ql (rollout.DESIGN_NAMES without qp, ka, mu).
 SUBSET = (*(f"alpha_{a}" for a in "xyz"), *(f"beta_{a}" for a in "xyz"), "kp", "ql")
@@ -87,18 +89,20 @@ def bench(
     tangents: list[int],
     reps: int,
     log=_log,
-    wrench_linear_solver: str | None = None,
+    changes: controller_qp.ControllerQP = controller_qp.NO_CHANGE,
 ) -> dict:
     """Time the primal and the jvps; returns the result row (see the module doc).
-    ``wrench_linear_solver``: the wrench QP's ``QPSettings.linear_solver`` (None: the
-    controller's default)."""
-    from cam_push import rollout, wbc
+    ``changes``: to the controller's QP settings (the default changes nothing)."""
+    from cam_push import motion_opt, rollout, wbc
 
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     horizon = steps * DT_S
-    w = wbc.with_wrench_linear_solver(wbc.WbcConfig(), wrench_linear_solver)
+    w = changes.wbc(wbc.WbcConfig())
+    m = changes.motion(motion_opt.MotionOptConfig())
     sim = rollout.make_simulator(
-        rollout.RolloutConfig(support="double", horizon_s=horizon, cam_enabled=True, wbc=w),
+        rollout.RolloutConfig(
+            support="double", horizon_s=horizon, cam_enabled=True, wbc=w, motion=m
+        ),
         dtype=dtype,
     )
     if sim.n_steps != steps:
@@ -134,7 +138,7 @@ def bench(
         "steps": steps,
         "horizon_s": horizon,
         "cam_enabled": True,
-        "wrench_linear_solver": w.qp_settings.linear_solver,
+        **controller_qp.settings(w, m),
     }
     primal, c, t = _timed(margin, (design, params), reps)
     primal = np.asarray(primal)
@@ -167,20 +171,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tangents", default="1,8", help=f"comma separated, each 1..{len(SUBSET)}")
     ap.add_argument("--reps", type=int, default=1, help="timed runs of each (fastest kept)")
     ap.add_argument("--json", default=None, help="write the result here")
-    ap.add_argument(
-        "--wrench-linear-solver",
-        default=None,
-        help="inverse | inverse_refined | cholesky: the wrench QP's ADMM linear solves "
-        "(default: the controller's, inverse_refined)",
-    )
+    controller_qp.add_arguments(ap)
     args = ap.parse_args(argv)
-    from cam_push.qp import LINEAR_SOLVERS
-
-    if args.wrench_linear_solver not in (None, *LINEAR_SOLVERS):
-        _log(
-            f"error: --wrench-linear-solver: one of {', '.join(LINEAR_SOLVERS)}, not "
-            f"{args.wrench_linear_solver!r}"
-        )
+    try:
+        changes = controller_qp.from_args(args)
+    except ValueError as e:
+        _log(f"error: {e}")
         return 2
     try:
         tangents = [int(v) for v in args.tangents.split(",")]
@@ -199,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
             args.steps,
             tangents,
             args.reps,
-            wrench_linear_solver=args.wrench_linear_solver,
+            changes=changes,
         )
     out["process_compiles"] = stats.as_dict()
     if args.json:

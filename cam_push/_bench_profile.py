@@ -25,7 +25,9 @@ of it is dead code. ``null`` times that harness around an identity stage; it is 
 from every stage (``ms_per_tick``; ``raw_ms_per_tick`` keeps it). Stages fuse differently on
 their own than inside a tick, so their sum is an estimate of the tick, not a decomposition
 (``tick`` is measured, ``sum_of_stages_ms`` reported beside it). ``--wrench-linear-solver``
-picks the wrench QP's ADMM linear solves (``QPSettings.linear_solver``) for every stage.
+picks the wrench QP's ADMM linear solves (``QPSettings.linear_solver``) for every stage;
+``--wrench-check-interval``, ``--motion-check-interval`` and ``--motion-active-set-iter``
+change the QPs' other static settings (``cam_push._controller_qp``).
 """
 
 from __future__ import annotations
@@ -41,6 +43,8 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from cam_push import _controller_qp as controller_qp
 
 STAGES = (
     "null",
@@ -174,16 +178,17 @@ def bench(
     prefix: int,
     dtype,
     stages=STAGES,
-    wrench_linear_solver: str | None = None,
+    changes: controller_qp.ControllerQP = controller_qp.NO_CHANGE,
 ) -> dict:
-    """The stage table of a CAM-on tick (module docstring); ``wrench_linear_solver``: the
-    wrench QP's ``QPSettings.linear_solver`` (None: the controller's default)."""
-    from cam_push import rollout, wbc
+    """The stage table of a CAM-on tick (module docstring); ``changes``: to the controller's
+    QP settings (the default changes nothing)."""
+    from cam_push import motion_opt, rollout, wbc
 
-    w = wbc.with_wrench_linear_solver(wbc.WbcConfig(), wrench_linear_solver)
+    w = changes.wbc(wbc.WbcConfig())
+    m = changes.motion(motion_opt.MotionOptConfig())
     sim = rollout.make_simulator(
         rollout.RolloutConfig(
-            "double", horizon_s=max(prefix + 1, 2) * 1e-3, cam_enabled=True, wbc=w
+            "double", horizon_s=max(prefix + 1, 2) * 1e-3, cam_enabled=True, wbc=w, motion=m
         ),
         dtype=dtype,
     )
@@ -229,7 +234,7 @@ def bench(
         "reps": reps,
         "prefix_ticks": prefix,
         "dtype": str(jnp.dtype(dtype)),
-        "wrench_linear_solver": w.qp_settings.linear_solver,
+        **controller_qp.settings(w, m),
         "prepare_s": prep_s,
         "stages": rows,
         "sum_of_stages_ms": float(np.sum([rows[n]["ms_per_tick"] for n in parts])),
@@ -249,22 +254,13 @@ def main(argv: list[str] | None = None) -> int:
         "--stages", default=",".join(STAGES), help="comma separated, of: " + ", ".join(STAGES)
     )
     ap.add_argument("--dtype", default=None, choices=["float32", "float64"])
-    ap.add_argument(
-        "--wrench-linear-solver",
-        default=None,
-        help="inverse | inverse_refined | cholesky: the wrench QP's ADMM linear solves "
-        "(default: the controller's, inverse_refined)",
-    )
+    controller_qp.add_arguments(ap)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    from cam_push.qp import LINEAR_SOLVERS
-
-    if args.wrench_linear_solver not in (None, *LINEAR_SOLVERS):
-        print(
-            f"error: --wrench-linear-solver: one of {', '.join(LINEAR_SOLVERS)}, not "
-            f"{args.wrench_linear_solver!r}",
-            file=sys.stderr,
-        )
+    try:
+        changes = controller_qp.from_args(args)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
         return 2
     stages = tuple(args.stages.split(","))
     bad = [s for s in stages if s not in STAGES]
@@ -291,11 +287,7 @@ def main(argv: list[str] | None = None) -> int:
         "date": time.strftime("%Y-%m-%d"),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
-    out.update(
-        bench(
-            args.batch, args.reps, args.prefix, jnp.dtype(dtype), stages, args.wrench_linear_solver
-        )
-    )
+    out.update(bench(args.batch, args.reps, args.prefix, jnp.dtype(dtype), stages, changes))
     text = json.dumps(out, indent=2)
     if args.json:
         Path(args.json).write_text(text)

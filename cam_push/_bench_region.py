@@ -47,6 +47,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cam_push import _controller_qp as controller_qp
+
 # Issue 9's target: 72 directions at 0.5 N s with 3 s rollouts in <= 30 s on one GPU.
 TARGET_MAP_SECONDS = 30.0
 # Push start when --push-start is not given: 1 s as configs/region.yaml, earlier for short
@@ -187,7 +189,7 @@ def bench(args: argparse.Namespace) -> dict:
         args.support,
         cfg.horizon_s,
         args.cam,
-        wrench_linear_solver=args.wrench_linear_solver,
+        controller_qp=args.controller_qp,
         push_start_s=start if args.share_prefix else None,
     )
     build_s = time.perf_counter() - t0
@@ -258,7 +260,7 @@ def bench(args: argparse.Namespace) -> dict:
         "push_start_s": cfg.push.start_s,
         "support": args.support,
         "cam_enabled": args.cam,
-        "wrench_linear_solver": runner.sim.cfg.wbc.qp_settings.linear_solver,
+        **controller_qp.settings(runner.sim.cfg.wbc, runner.sim.cfg.motion),
         "batch_size": cfg.batch_size,
         "batch_requested": "auto" if args.batch is None else args.batch,
         "rounds_requested": args.rounds,
@@ -298,12 +300,7 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="multisection in at most this many rounds (1: a grid at the resolution)",
     )
-    ap.add_argument(
-        "--wrench-linear-solver",
-        default=None,
-        help="inverse | inverse_refined | cholesky: the wrench QP's ADMM linear solves "
-        "(default: the controller's)",
-    )
+    controller_qp.add_arguments(ap)
     ap.add_argument("--push-start", type=float, default=None, help="s (default min(1, T/3))")
     ap.add_argument(
         "--share-prefix",
@@ -328,13 +325,10 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         _log(f"error: {e}")
         return 2
-    from cam_push.qp import LINEAR_SOLVERS
-
-    if args.wrench_linear_solver not in (None, *LINEAR_SOLVERS):
-        _log(
-            f"error: --wrench-linear-solver: one of {', '.join(LINEAR_SOLVERS)}, not "
-            f"{args.wrench_linear_solver!r}"
-        )
+    try:
+        args.controller_qp = controller_qp.from_args(args)
+    except ValueError as e:
+        _log(f"error: {e}")
         return 2
     if args.directions < 1 or any(v is not None and v < 1 for v in (args.points, args.rounds)):
         _log("error: --directions, --points and --rounds must be >= 1")

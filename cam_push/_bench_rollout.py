@@ -16,7 +16,9 @@ each against the same bare run) and ``--motion-active-set-iter K`` time the clos
 the wrench QP's ADMM on Cholesky solves or the refined inverse instead of the explicit
 inverse (in float32 the inverse stalls the ADMM at its 200-iteration budget, the others
 converge in ~25; docs/performance.md) and the motion QP's box solver with K active-set steps
-first (``QPSettings.box_active_set_iter``).
+first (``QPSettings.box_active_set_iter``). ``--wrench-check-interval N`` and
+``--motion-check-interval N`` set the ADMM iterations between two termination checks of each
+QP (``QPSettings.check_interval``; ``cam_push._controller_qp``).
 
 steps/s counts environment steps (batch x steps / wall time).
 """
@@ -33,6 +35,8 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+
+from cam_push import _controller_qp as controller_qp
 
 
 def _peak_memory() -> int | None:
@@ -52,21 +56,15 @@ def _time(fn, *args) -> tuple[float, float]:
     return compile_s, time.perf_counter() - t0
 
 
-def _simulator(steps: int, cam: bool, dtype, wrench_linear_solver: str | None, motion_as: int):
-    import dataclasses
-
+def _simulator(steps: int, cam: bool, dtype, changes: controller_qp.ControllerQP):
     from cam_push import motion_opt, rollout, wbc
 
-    m0 = motion_opt.MotionOptConfig()
     cfg = rollout.RolloutConfig(
         support="double",
         horizon_s=steps * 1e-3,
         cam_enabled=cam,
-        wbc=wbc.with_wrench_linear_solver(wbc.WbcConfig(), wrench_linear_solver),
-        motion=dataclasses.replace(
-            m0,
-            qp_settings=dataclasses.replace(m0.qp_settings, box_active_set_iter=motion_as),
-        ),
+        wbc=changes.wbc(wbc.WbcConfig()),
+        motion=changes.motion(motion_opt.MotionOptConfig()),
     )
     return rollout.make_simulator(cfg, dtype=dtype)
 
@@ -81,19 +79,15 @@ def bench(
     steps: int,
     cam: bool,
     dtype,
-    wrench_linear_solver: str | tuple[str | None, ...] | None = None,
-    motion_active_set_iter: int = 0,
+    changes: tuple[controller_qp.ControllerQP, ...] = (controller_qp.NO_CHANGE,),
 ) -> list[dict]:
-    """One bare-MJX timing and one closed-loop timing per wrench-QP linear solver (None: the
-    controller's default, ``wbc.WRENCH_LINEAR_SOLVER``)."""
+    """One bare-MJX timing and one closed-loop timing per item of ``changes`` (to the
+    controller's QP settings; the default changes nothing)."""
     from mujoco import mjx
 
     from cam_push import rollout
 
-    solvers = (
-        wrench_linear_solver if isinstance(wrench_linear_solver, tuple) else (wrench_linear_solver,)
-    )
-    sims = [_simulator(steps, cam, dtype, ls, motion_active_set_iter) for ls in solvers]
+    sims = [_simulator(steps, cam, dtype, c) for c in changes]
     mx = sims[0].mx
     dx0 = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch, *x.shape)), sims[0].dx0)
 
@@ -125,8 +119,7 @@ def bench(
                 "steps": steps,
                 "cam_enabled": cam,
                 "dtype": str(jnp.dtype(dtype)),
-                "wrench_linear_solver": sim.cfg.wbc.qp_settings.linear_solver,
-                "motion_active_set_iter": motion_active_set_iter,
+                **controller_qp.settings(sim.cfg.wbc, sim.cfg.motion),
                 "push_start_s": push_start_s(steps),
                 "bare_steps_per_s": batch * steps / t_bare,
                 "closed_loop_steps_per_s": batch * steps / t_closed,
@@ -146,34 +139,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cam", action="store_true", help="closed loop with the CAM hip strategy")
     ap.add_argument("--dtype", default=None, choices=["float32", "float64"])
     ap.add_argument("--json", default=None, help="write the results here (incrementally)")
-    ap.add_argument(
-        "--wrench-linear-solver",
-        default=None,
-        help="inverse | inverse_refined | cholesky, or a comma-separated list of them: the "
-        "wrench QP's ADMM linear solves (default: the controller's, inverse_refined)",
-    )
-    ap.add_argument(
-        "--motion-active-set-iter",
-        type=int,
-        default=0,
-        help="active-set steps of the motion QP's box solver before ADMM (default 0)",
-    )
+    controller_qp.add_arguments(ap, solver_list=True)
     args = ap.parse_args(argv)
     # one line and exit 2, as the other benchmarks (argparse's own errors print the usage too)
-    from cam_push.qp import LINEAR_SOLVERS
-
     ls = args.wrench_linear_solver
-    solvers = (None,) if ls is None else tuple(ls.split(","))
-    bad = [v for v in solvers if v not in (None, *LINEAR_SOLVERS)]
-    if bad:
-        print(
-            f"error: --wrench-linear-solver: one of {', '.join(LINEAR_SOLVERS)} (comma "
-            f"separated), not {bad[0]!r}",
-            file=sys.stderr,
+    try:
+        changes = tuple(
+            controller_qp.from_args(args, v) for v in ((None,) if ls is None else ls.split(","))
         )
-        return 2
-    if args.motion_active_set_iter < 0:
-        print("error: --motion-active-set-iter: an integer >= 0", file=sys.stderr)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
         return 2
     dtype = args.dtype or ("float64" if jax.config.jax_enable_x64 else "float32")
     if dtype == "float64":
@@ -194,9 +169,7 @@ def main(argv: list[str] | None = None) -> int:
     except ImportError:
         pass
     for b in [int(v) for v in args.batch.split(",")]:
-        rows = bench(
-            b, args.steps, args.cam, jnp.dtype(dtype), solvers, args.motion_active_set_iter
-        )
+        rows = bench(b, args.steps, args.cam, jnp.dtype(dtype), changes)
         for r in rows:
             out["runs"].append(r)
             print(json.dumps(r), flush=True)

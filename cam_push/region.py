@@ -68,6 +68,7 @@ import pandas as pd
 
 from cam_push import config as cfgmod
 from cam_push import motion_opt, rollout, wbc
+from cam_push._controller_qp import NO_CHANGE, ControllerQP
 from cam_push._search import first_failure_bracket, interior_points
 from cam_push.config import (
     Boolean,
@@ -410,18 +411,20 @@ def make_runner(
     horizon_s: float,
     cam: bool,
     joint_share: motion_opt.JointLimitShare = motion_opt.FULL_LIMITS,
-    wrench_linear_solver: str | None = None,
+    controller_qp: ControllerQP = NO_CHANGE,
     push_start_s: float | None = None,
 ) -> Runner:
     """The simulator of one (support, CAM) pair in the current precision (float64 iff x64 is
     enabled) and ``rollout.batched`` of it (compiles on its first call).
-    ``wrench_linear_solver``: the wrench QP's ``QPSettings.linear_solver`` (None: the
-    controller's default), for benchmarks of the solver options. ``push_start_s`` (s): share
-    the ticks before a push that starts then (``Runner.prefix``) when they are at least
-    ``MIN_PREFIX_STEPS``; None: never."""
+    ``controller_qp``: changes to the controller's QP settings (the default changes nothing),
+    for benchmarks of the solver options. ``push_start_s`` (s): share the ticks before a push
+    that starts then (``Runner.prefix``) when they are at least ``MIN_PREFIX_STEPS``; None:
+    never."""
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
-    motion = motion_opt.MotionOptConfig(support=support, joint_share=joint_share)
-    w = wbc.with_wrench_linear_solver(wbc.WbcConfig(support=support), wrench_linear_solver)
+    motion = controller_qp.motion(
+        motion_opt.MotionOptConfig(support=support, joint_share=joint_share)
+    )
+    w = controller_qp.wbc(wbc.WbcConfig(support=support))
     rcfg = rollout.RolloutConfig(
         support=support, horizon_s=horizon_s, cam_enabled=cam, motion=motion, wbc=w
     )

@@ -54,7 +54,6 @@ __all__ = [
     "orientation_error",
     "reference_command",
     "virtual_foot",
-    "with_wrench_linear_solver",
     "wrench_problem",
 ]
 
@@ -94,16 +93,6 @@ class WbcConfig:
     def contact(self) -> tuple[bool, bool]:
         """(right, left) sole in contact."""
         return (True, self.support == "double")
-
-
-def with_wrench_linear_solver(cfg: WbcConfig, linear_solver: str | None) -> WbcConfig:
-    """``cfg`` with its wrench QP's ``QPSettings.linear_solver`` replaced (``qp.LINEAR_SOLVERS``;
-    None: ``cfg`` unchanged). For the benchmarks' ``--wrench-linear-solver``."""
-    if linear_solver is None:
-        return cfg
-    return dataclasses.replace(
-        cfg, qp_settings=dataclasses.replace(cfg.qp_settings, linear_solver=linear_solver)
-    )
 
 
 class BalancerParams(NamedTuple):

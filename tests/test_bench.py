@@ -194,10 +194,13 @@ def test_bench_profile_json(tmp_path):
     out = tmp_path / "profile.json"
     argv = ["profile", "--batch", "2", "--reps", "3", "--prefix", "60"]
     argv += ["--stages", "null,cam_reference,wrench_qp", "--json", str(out)]
+    argv += ["--wrench-check-interval", "5", "--motion-check-interval", "10"]
     assert cli.main(["bench", *argv]) == 0
     r = json.loads(out.read_text())
     assert (r["batch"], r["reps"], r["prefix_ticks"]) == (2, 3, 60)
     assert r["wrench_linear_solver"] == "inverse_refined"  # the controller's default
+    assert (r["wrench_check_interval"], r["motion_check_interval"]) == (5, 10)
+    assert r["motion_active_set_iter"] == 0  # the controller's default
     st = r["stages"]
     assert set(st) == {"null", "cam_reference", "wrench_qp"}
     for name, x in st.items():
@@ -275,6 +278,10 @@ def test_bench_qp_json_with_both_methods(tmp_path):
         ["profile", "--stages", "null,qp"],
         ["profile", "--reps", "0"],
         ["region", "--wrench-linear-solver", "lu"],
+        ["region", "--wrench-check-interval", "0"],
+        ["profile", "--motion-check-interval", "201"],
+        ["rollout", "--wrench-check-interval", "five"],
+        ["grad", "--motion-active-set-iter", "-2"],
         ["qp", "--our-methods", "simplex"],
         ["qp", "--our-tols", "0"],
         ["qp", "--batch", "many"],

@@ -14,6 +14,7 @@ import pandas as pd
 import pytest
 
 from cam_push import cli, config, region, wbc
+from cam_push._controller_qp import ControllerQP
 
 SMALL = {
     "name": "t",
@@ -447,22 +448,33 @@ def test_joint_limit_shares_reach_every_rollout_config():
     assert sim.cfg.motion.joint_share == share
 
 
-def test_make_runner_wrench_linear_solver_keeps_the_support():
-    """``make_runner``'s ``wrench_linear_solver`` (for ``cam-push bench region``) reaches the
-    wrench QP's settings and keeps the support's ``WbcConfig`` (building only)."""
+def test_make_runner_controller_qp_keeps_the_support():
+    """``make_runner``'s ``controller_qp`` (for ``cam-push bench region``) reaches the two QPs'
+    settings and keeps the support's ``WbcConfig`` and ``MotionOptConfig`` (building only)."""
+    change = ControllerQP(
+        wrench_linear_solver="cholesky", wrench_check_interval=5, motion_check_interval=10
+    )
     for support in ("double", "single_right"):
-        default = region.make_runner(support, 0.3, False).sim.cfg.wbc
-        w = region.make_runner(support, 0.3, False, wrench_linear_solver="cholesky").sim.cfg.wbc
-        assert w.support == default.support == support
+        default = region.make_runner(support, 0.3, False).sim.cfg
+        cfg = region.make_runner(support, 0.3, False, controller_qp=change).sim.cfg
+        w, m = cfg.wbc, cfg.motion
+        assert w.support == default.wbc.support == support
+        assert m.support == default.motion.support == support
         assert w.qp_settings.linear_solver == "cholesky"
-        assert default.qp_settings.linear_solver == wbc.WRENCH_LINEAR_SOLVER == "inverse_refined"
-        # nothing else of the balancer's settings changes
+        assert default.wbc.qp_settings.linear_solver == wbc.WRENCH_LINEAR_SOLVER
+        assert wbc.WRENCH_LINEAR_SOLVER == "inverse_refined"
+        assert (w.qp_settings.check_interval, m.qp_settings.check_interval) == (5, 10)
+        # nothing else of the controller's settings changes
+        assert dataclasses.replace(
+            w.qp_settings,
+            linear_solver=wbc.WRENCH_LINEAR_SOLVER,
+            check_interval=default.wbc.qp_settings.check_interval,
+        ) == (default.wbc.qp_settings)
+        assert dataclasses.replace(
+            m.qp_settings, check_interval=default.motion.qp_settings.check_interval
+        ) == (default.motion.qp_settings)
         assert (
-            dataclasses.replace(w.qp_settings, linear_solver=wbc.WRENCH_LINEAR_SOLVER)
-            == default.qp_settings
-        )
-        assert region.make_runner(support, 0.3, False, wrench_linear_solver=None).sim.cfg.wbc == (
-            default
+            region.make_runner(support, 0.3, False, controller_qp=ControllerQP()).sim.cfg == default
         )
 
 

@@ -1,0 +1,139 @@
+"""Changes to the static settings of the controller's two QPs, for the benchmarks that time them.
+
+The wrench QP (``wbc.WbcConfig.qp_settings``, Sec. II-B) and the motion QP
+(``motion_opt.MotionOptConfig.qp_settings``, eqs. 13-17) are ``qp.QPSettings``: static, part of
+the jit cache key. ``ControllerQP`` names the few fields the benchmarks vary
+(``--wrench-linear-solver``, ``--wrench-check-interval``, ``--motion-check-interval``,
+``--motion-active-set-iter``); None keeps the controller's own value. ``add_arguments`` and
+``from_args`` give every ``cam-push bench`` command the same options and the same one-line
+errors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+from cam_push import motion_opt, qp, wbc
+
+# An ADMM chunk longer than the controller's 200-iteration budget would only be cut by it.
+_MAX_CHECK_INTERVAL = 200
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerQP:
+    """Static QP settings to change (None: the controller's own; hashable).
+
+    Attributes:
+      wrench_linear_solver: the wrench QP's ADMM linear solves, one of ``qp.LINEAR_SOLVERS``.
+      wrench_check_interval: ADMM iterations of the wrench QP between two termination checks
+        (``QPSettings.check_interval``), 1..200.
+      motion_check_interval: the same for the motion QP's box-QP ADMM, 1..200.
+      motion_active_set_iter: active-set steps of the motion QP's box solver before its ADMM
+        (``QPSettings.box_active_set_iter``), >= 0.
+    """
+
+    wrench_linear_solver: str | None = None
+    wrench_check_interval: int | None = None
+    motion_check_interval: int | None = None
+    motion_active_set_iter: int | None = None
+
+    def __post_init__(self):
+        if self.wrench_linear_solver not in (None, *qp.LINEAR_SOLVERS):
+            raise ValueError(
+                f"--wrench-linear-solver: one of {', '.join(qp.LINEAR_SOLVERS)}, not "
+                f"{self.wrench_linear_solver!r}"
+            )
+        for name in ("wrench_check_interval", "motion_check_interval"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, int) and 1 <= v <= _MAX_CHECK_INTERVAL):
+                flag = "--" + name.replace("_", "-")
+                raise ValueError(f"{flag}: an integer in 1..{_MAX_CHECK_INTERVAL}, not {v!r}")
+        v = self.motion_active_set_iter
+        if v is not None and not (isinstance(v, int) and v >= 0):
+            raise ValueError(f"--motion-active-set-iter: an integer >= 0, not {v!r}")
+
+    def wbc(self, cfg: wbc.WbcConfig) -> wbc.WbcConfig:
+        """``cfg`` with the wrench QP's settings changed."""
+        changes = {
+            "linear_solver": self.wrench_linear_solver,
+            "check_interval": self.wrench_check_interval,
+        }
+        return dataclasses.replace(cfg, qp_settings=_replace(cfg.qp_settings, changes))
+
+    def motion(self, cfg: motion_opt.MotionOptConfig) -> motion_opt.MotionOptConfig:
+        """``cfg`` with the motion QP's settings changed."""
+        changes = {
+            "check_interval": self.motion_check_interval,
+            "box_active_set_iter": self.motion_active_set_iter,
+        }
+        return dataclasses.replace(cfg, qp_settings=_replace(cfg.qp_settings, changes))
+
+
+def _replace(s: qp.QPSettings, changes: dict) -> qp.QPSettings:
+    return dataclasses.replace(s, **{k: v for k, v in changes.items() if v is not None})
+
+
+def settings(w: wbc.WbcConfig, m: motion_opt.MotionOptConfig) -> dict:
+    """The values in effect (the benchmarks' JSON keys)."""
+    return {
+        "wrench_linear_solver": w.qp_settings.linear_solver,
+        "wrench_check_interval": w.qp_settings.check_interval,
+        "motion_check_interval": m.qp_settings.check_interval,
+        "motion_active_set_iter": m.qp_settings.box_active_set_iter,
+    }
+
+
+def add_arguments(ap: argparse.ArgumentParser, *, solver_list: bool = False) -> None:
+    """The ``ControllerQP`` options; ``solver_list``: ``--wrench-linear-solver`` takes a
+    comma-separated list (``bench rollout`` times each)."""
+    solvers = " | ".join(qp.LINEAR_SOLVERS)
+    ap.add_argument(
+        "--wrench-linear-solver",
+        default=None,
+        help=f"{solvers}{', or a comma-separated list of them' if solver_list else ''}: the "
+        f"wrench QP's ADMM linear solves (default: the controller's, {wbc.WRENCH_LINEAR_SOLVER})",
+    )
+    for name, default in (
+        ("wrench", wbc.WbcConfig().qp_settings.check_interval),
+        ("motion", motion_opt.MotionOptConfig().qp_settings.check_interval),
+    ):
+        ap.add_argument(
+            f"--{name}-check-interval",
+            type=_int_or_text,
+            default=None,
+            help=f"ADMM iterations of the {name} QP between termination checks "
+            f"(default: the controller's, {default})",
+        )
+    ap.add_argument(
+        "--motion-active-set-iter",
+        type=_int_or_text,
+        default=None,
+        help="active-set steps of the motion QP's box solver before its ADMM (default: the "
+        f"controller's, {motion_opt.MotionOptConfig().qp_settings.box_active_set_iter})",
+    )
+
+
+def _int_or_text(text: str):
+    # argparse's own type error prints the usage; the range check in ControllerQP gives the
+    # project's one-line error for both a non-integer and an out-of-range value.
+    try:
+        return int(text)
+    except ValueError:
+        return text
+
+
+def from_args(args: argparse.Namespace, linear_solver: str | None = None) -> ControllerQP:
+    """``ControllerQP`` of parsed ``add_arguments`` options (``ValueError``: a one-line message
+    naming the option). ``linear_solver`` replaces ``--wrench-linear-solver`` (one item of a
+    list)."""
+    return ControllerQP(
+        wrench_linear_solver=linear_solver or args.wrench_linear_solver,
+        wrench_check_interval=args.wrench_check_interval,
+        motion_check_interval=args.motion_check_interval,
+        motion_active_set_iter=args.motion_active_set_iter,
+    )
+
+
+# No change: the controller's own settings (the default argument of the benchmarks' builders).
+NO_CHANGE = ControllerQP()
