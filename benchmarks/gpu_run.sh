@@ -34,6 +34,8 @@
 #   bench_rollout_solvers CAM-on closed loop at 4096 with each of the wrench QP's linear solvers
 #                 (inverse, inverse_refined, cholesky) against one bare run
 #   bench_region_cam  bench_region's CAM-on map alone
+#   bench_region_nofreeze  the CAM-on map with --no-freeze-qps-after-fall (fallen rollouts'
+#                 QPs keep solving, as before 2026-12-20's thirtieth session)
 #   bench_region_ci bench_rollout_ci   the CAM-on map, and the CAM-on closed loop at 4096 (also
 #                 with the controller's settings, one process each), with the QPs' ADMM
 #                 termination checks every 5 iterations instead of 25 ($CI_ARGS)
@@ -202,6 +204,11 @@ step_bench_region() {
 step_bench_region_cam() {
   timed bench_region_cam $CP bench region --directions 72 --resolution 0.5 --horizon 3.0 \
     --batch 4096 --cam --json "$R/bench_region_cam.json"
+}
+step_bench_region_nofreeze() { # the CAM-on map with fallen rollouts' QPs still solving
+  timed bench_region_cam_nofreeze $CP bench region --directions 72 --resolution 0.5 \
+    --horizon 3.0 --batch 4096 --cam --no-freeze-qps-after-fall \
+    --json "$R/bench_region_cam_nofreeze.json"
 }
 step_bench_region_ci() { # the CAM-on map with the QPs' termination checks of $CI_ARGS
   # shellcheck disable=SC2086 # CI_ARGS is a list of options

@@ -30,6 +30,11 @@ design (``Simulator.prefix``; ``prefix_calls`` calls of ``prefix_batch`` = 1 row
 ahead as its own program) and every direction and impulse continues from there
 (``Simulator.rollout_from``): each round then simulates ``horizon - push start``.
 ``prefix_steps`` reports the shared ticks (0: none).
+
+Fallen rollouts' QPs stop (default; ``--no-freeze-qps-after-fall`` keeps them solving): from
+the tick after a rollout's fall on, its wrench and motion QPs reuse the last solutions, so the
+batch's QP loops run only as long as the rollouts still standing need
+(``region``'s ``freeze_qps_after_fall``; the boundary is the same).
 """
 
 from __future__ import annotations
@@ -163,6 +168,7 @@ def bench(args: argparse.Namespace) -> dict:
             "search": args.search,
             "rounds": args.rounds or 0,
             "share_prefix": args.share_prefix,
+            "freeze_qps_after_fall": args.freeze_qps_after_fall,
             "push": {
                 "start_s": start,
                 "impulse_Ns": {"min": 0.0, "max": args.max_impulse},
@@ -191,6 +197,7 @@ def bench(args: argparse.Namespace) -> dict:
         args.cam,
         controller_qp=args.controller_qp,
         push_start_s=start if args.share_prefix else None,
+        freeze_qps_after_fall=args.freeze_qps_after_fall,
     )
     build_s = time.perf_counter() - t0
     sim = runner.sim
@@ -261,6 +268,7 @@ def bench(args: argparse.Namespace) -> dict:
         "support": args.support,
         "cam_enabled": args.cam,
         **controller_qp.settings(runner.sim.cfg.wbc, runner.sim.cfg.motion),
+        "freeze_qps_after_fall": runner.sim.cfg.freeze_qps_after_fall,
         "batch_size": cfg.batch_size,
         "batch_requested": "auto" if args.batch is None else args.batch,
         "rounds_requested": args.rounds,
@@ -307,6 +315,12 @@ def main(argv: list[str] | None = None) -> int:
         action=argparse.BooleanOptionalAction,
         default=True,
         help="simulate the ticks before the push once for all directions (region's share_prefix)",
+    )
+    ap.add_argument(
+        "--freeze-qps-after-fall",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="a fallen rollout's QPs stop iterating (region's freeze_qps_after_fall)",
     )
     ap.add_argument("--json", default=None, help="write the result here")
     ap.add_argument(

@@ -311,6 +311,7 @@ def step(
     ref: Command,
     l_ref: jax.Array,
     dt: float,
+    qp_active: jax.Array | None = None,
 ) -> tuple[MotionOptState, Command, MotionOptOutput]:
     """One tick of eqs. (13)-(17): returns the new state and the balancer's ``Command``.
 
@@ -321,13 +322,17 @@ def step(
       ref: the planner's reference (``reference_command``: hold the posture, zero rates).
       l_ref: (3,) N m s, reference CAM from ``cam_reference`` (world axes).
       dt: s, control period.
+      qp_active: () bool or None; False skips the box QP (``qp.solve_box_qp``'s ``active``:
+        the last tick's velocities are reused).
     """
     prob = box_problem(params, cfg, lay, lim, state, pd, ref, l_ref, dt)
     lo, hi, q = prob.lo, prob.hi, prob.q
     nh, ns = lay.n_hip, lay.n_swing
     nj = len(lay.joint_slots)
     task = np.array(lay.task)
-    sol = qp.solve_box_qp(prob.P, q, lo, hi, init=state.qp, settings=cfg.qp_settings)
+    sol = qp.solve_box_qp(
+        prob.P, q, lo, hi, init=state.qp, settings=cfg.qp_settings, active=qp_active
+    )
     xdot = jnp.clip(sol.x, lo, hi)
 
     # Integrate to commanded positions; differentiate to commanded accelerations.

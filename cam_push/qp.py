@@ -53,6 +53,7 @@ __all__ = [
     "MAX_ITER_REACHED",
     "METHODS",
     "PRIMAL_INFEASIBLE",
+    "SKIPPED",
     "SOLVED",
     "QPSettings",
     "QPSolution",
@@ -66,6 +67,7 @@ SOLVED = 0  #: primal and dual residuals within tolerance
 MAX_ITER_REACHED = 1  #: iteration budget spent; x is the last (finite) iterate
 PRIMAL_INFEASIBLE = 2  #: OSQP certificate: no x satisfies l <= Ax <= u
 DUAL_INFEASIBLE = 3  #: OSQP certificate: objective unbounded below on the feasible set
+SKIPPED = 4  #: not solved (``active=False``): x, y, z are the warm start's, residuals its own
 _RUNNING = -1
 
 # Full float32 precision in every matmul: on GPUs the default (TF32 / bf16 passes) has ~1e-3
@@ -210,7 +212,8 @@ class QPSolution(NamedTuple):
       y: (m,) duals of ``l <= Ax <= u`` (OSQP sign: y > 0 upper bound active, y < 0 lower);
         differentiable. For the box QP, m = n (duals of the bounds).
       z: (m,) ``Ax`` projected on [l, u] (warm-start data; not differentiated).
-      status: () int32 status code (SOLVED, MAX_ITER_REACHED, PRIMAL_INFEASIBLE, DUAL_INFEASIBLE).
+      status: () int32 status code (SOLVED, MAX_ITER_REACHED, PRIMAL_INFEASIBLE, DUAL_INFEASIBLE,
+        SKIPPED).
       primal_residual: () ``|Ax - z|_inf`` (unscaled).
       dual_residual: () ``|Px + q + A'y|_inf`` (unscaled).
       iterations: () int32 iterations run (``method="ipm"``: interior-point iterations plus
@@ -800,10 +803,13 @@ def _ipm_step(st: IPMState, sc: _Scaled, ks: _IPMSystem) -> IPMState:
     )
 
 
-def _ipm(sc: _Scaled, s: QPSettings, eps_abs, eps_rel) -> IPMState:
+def _ipm(sc: _Scaled, s: QPSettings, eps_abs, eps_rel, stop=None) -> IPMState:
     """Interior-point iterations until converged or ``ipm_max_iter`` (early exit; under vmap
-    the converged problems stay frozen)."""
+    the converged problems stay frozen). ``stop``: () bool or None, True runs no iteration
+    (a skipped problem, marked failed so that nothing takes its iterate)."""
     st = _ipm_measure(_ipm_start(sc), sc, eps_abs, eps_rel)
+    if stop is not None:
+        st = st._replace(failed=stop, converged=st.converged & ~stop, near=st.near & ~stop)
     ks = _ipm_system(sc)
 
     def body(st):
@@ -1021,8 +1027,9 @@ def _finite_or(v, fallback):
     return jnp.where(jnp.isfinite(v), v, fallback)
 
 
-def _solve_qp_primal(P, q, A, l, u, init, s: QPSettings):
-    """Primal solve (never differentiated). Returns a QPSolution with unscaled x, y, z."""
+def _solve_qp_primal(P, q, A, l, u, init, s: QPSettings, skip=None):
+    """Primal solve (never differentiated). Returns a QPSolution with unscaled x, y, z.
+    ``skip``: () bool or None, see ``solve_qp``'s ``active``."""
     dt = P.dtype
     n, m = P.shape[0], A.shape[0]
     eps_abs, eps_rel = s.eps_for(dt)
@@ -1051,7 +1058,7 @@ def _solve_qp_primal(P, q, A, l, u, init, s: QPSettings):
         # it runs to its own status and certificates, from the IPM's last iterate where that
         # is near the solution (IPMState.near), else from the usual start (an infeasible or
         # unbounded problem's diverged iterate would delay the ADMM's certificates).
-        ist = _ipm(sc, s, eps_abs, eps_rel)
+        ist = _ipm(sc, s, eps_abs, eps_rel, stop=skip)
         zi = jnp.clip(jnp.where(sc.free, sc.A @ ist.x, ist.w), sc.l, sc.u)
         if s.polish:
             pol = _polish_checked(ist.x, zi, ist.y, sc, s, eps_abs, eps_rel)
@@ -1063,13 +1070,24 @@ def _solve_qp_primal(P, q, A, l, u, init, s: QPSettings):
         # kernels on CPU each block on the shared intra-op thread pool, and two at once can
         # deadlock it (seen on 2 cores). The barrier makes every ADMM input wait for the polish.
         ist, pol, sc, rho0, x0, z0, y0 = lax.optimization_barrier((ist, pol, sc, rho0, x0, z0, y0))
+        if skip is not None:  # a skipped problem keeps its warm start, whatever the polish says
+            pol = pol._replace(ok=pol.ok & ~skip)
         use = ist.near & jnp.all(jnp.isfinite(zi))
         x0, z0, y0 = (jnp.where(use, a, b) for a, b in ((ist.x, x0), (zi, z0), (ist.y, y0)))
         x0, z0, y0 = (jnp.where(pol.ok, a, b) for a, b in ((pol.x, x0), (pol.z, z0), (pol.y, y0)))
         done = ist.converged | pol.ok
         status0 = jnp.where(done, SOLVED, _RUNNING)
         ipm_iter = ist.iteration
+    if skip is not None:
+        # frozen at the warm start: the ADMM's loop only runs while a problem is _RUNNING
+        status0 = jnp.where(skip, SKIPPED, _RUNNING if status0 is None else status0)
     st = _admm(sc, x0, z0, y0, rho0, s, eps_abs, eps_rel, status0=status0)
+    if skip is not None:  # the warm start's own residuals on this problem
+        rp0, _, rd0, _, _, _ = _residuals(x0, z0, y0, sc)
+        st = st._replace(
+            primal_residual=jnp.where(skip, rp0, st.primal_residual),
+            dual_residual=jnp.where(skip, rd0, st.dual_residual),
+        )
     if s.method == "ipm":
         r_prim_ipm = jnp.where(pol.ok, pol.primal_residual, ist.primal_residual)
         r_dual_ipm = jnp.where(pol.ok, pol.dual_residual, ist.dual_residual)
@@ -1169,6 +1187,7 @@ def solve_qp(
     *,
     init: QPSolution | None = None,
     settings: QPSettings | None = None,
+    active: jax.Array | None = None,
     **options,
 ) -> QPSolution:
     """Solve ``min 1/2 x'Px + q'x  s.t.  l <= Ax <= u`` (one problem; vmap for batches).
@@ -1181,6 +1200,11 @@ def solve_qp(
       init: warm start from a previous solution (x, y; z and rho used when present).
       settings: :class:`QPSettings`; keyword ``options`` override its fields
         (e.g. ``max_iter=200, eps_abs=1e-5``).
+      active: () bool, traced (None: True). False skips the problem: no iteration, the
+        solution is the warm start (``init``, zeros without one) with status ``SKIPPED``, its
+        residuals on this problem, and zero derivatives. Under ``vmap`` the solver's loops
+        then run as many iterations as the active problems need (a rollout passes False once
+        its robot has fallen, ``rollout.RolloutConfig.freeze_qps_after_fall``).
 
     Returns:
       :class:`QPSolution`. ``x`` and ``y`` are differentiable (forward and reverse) w.r.t.
@@ -1205,8 +1229,11 @@ def solve_qp(
     sg = lax.stop_gradient
     if init is not None:
         init = jax.tree_util.tree_map(sg, init)
-    lower, upper, sol = _solve_qp_primal(sg(P), sg(q), sg(A), sg(l), sg(u), init, s)
+    skip = None if active is None else ~jnp.asarray(active, bool)
+    lower, upper, sol = _solve_qp_primal(sg(P), sg(q), sg(A), sg(l), sg(u), init, s, skip)
     x, y = _implicit_qp(P, q, A, l, u, sol.x, sol.y, lower.astype(dt), upper.astype(dt))
+    if skip is not None:  # a skipped problem's x is its (stop-gradient) warm start
+        x, y = jnp.where(skip, sol.x, x), jnp.where(skip, sol.y, y)
     return sol._replace(x=x, y=y)
 
 
@@ -1247,7 +1274,7 @@ class _BoxAS(NamedTuple):
     ok: jax.Array  # () bool, (x, y) satisfies the KKT conditions
 
 
-def _box_active_set(Ps, qs, ls, us, l_inf, u_inf, lower, upper, s: QPSettings):
+def _box_active_set(Ps, qs, ls, us, l_inf, u_inf, lower, upper, s: QPSettings, stop=None):
     """Primal-dual active-set method for ``min 1/2 x'Ps x + qs'x, ls <= x <= us`` (scaled).
 
     Starting from the guessed sets ``lower`` / ``upper``, each step fixes their variables at
@@ -1283,12 +1310,15 @@ def _box_active_set(Ps, qs, ls, us, l_inf, u_inf, lower, upper, s: QPSettings):
         return _BoxAS(c.k + 1, x, y, lower, upper, kkt_ok(x, y, lower, upper))
 
     x, y = solve(lower, upper)
-    c0 = _BoxAS(jnp.ones((), jnp.int32), x, y, lower, upper, kkt_ok(x, y, lower, upper))
+    ok0 = kkt_ok(x, y, lower, upper)
+    # a stopped (skipped) problem takes no step: its ok only ends the loop, nobody uses it
+    c0 = _BoxAS(jnp.ones((), jnp.int32), x, y, lower, upper, ok0 if stop is None else ok0 | stop)
     return lax.while_loop(lambda c: (c.k < s.box_active_set_iter) & ~c.ok, step, c0)
 
 
-def _box_primal(P, q, lb, ub, init, s: QPSettings):
+def _box_primal(P, q, lb, ub, init, s: QPSettings, skip=None):
     """ADMM for min 1/2 x'Px + q'x, lb <= x <= ub with A = I, scalar rho adapted freely.
+    ``skip``: () bool or None, see ``solve_qp``'s ``active``.
 
     Jacobi scaling x = D xs (D = 1/sqrt(diag P)); one eigendecomposition of the scaled P makes
     (Ps + (sigma + rho) I)^-1 available for every rho without re-factoring.
@@ -1332,10 +1362,11 @@ def _box_primal(P, q, lb, ub, init, s: QPSettings):
         # Exact active-set steps first; ADMM only continues (from their last iterate) where
         # they did not reach a KKT point.
         lo0, up0 = _active_sets(z0, y0, ls, us, l_inf, u_inf)
-        pre = _box_active_set(Ps, qs, ls, us, l_inf, u_inf, lo0, up0, s)
+        pre = _box_active_set(Ps, qs, ls, us, l_inf, u_inf, lo0, up0, s, stop=skip)
         pre_solved = pre.ok & ~pinf
-        x0 = jnp.where(jnp.all(jnp.isfinite(pre.x)), pre.x, x0)
-        y0 = jnp.where(jnp.all(jnp.isfinite(pre.y)), pre.y, y0)
+        take = jnp.ones((), bool) if skip is None else ~skip  # a skipped problem keeps its start
+        x0 = jnp.where(take & jnp.all(jnp.isfinite(pre.x)), pre.x, x0)
+        y0 = jnp.where(take & jnp.all(jnp.isfinite(pre.y)), pre.y, y0)
         z0 = jnp.clip(x0, ls, us)
 
     def step(rho, c3):
@@ -1407,10 +1438,15 @@ def _box_primal(P, q, lb, ub, init, s: QPSettings):
             )
         return QPState(it, x, z, y, xp, yp, rp, rd, status, rho)
 
-    if s.box_active_set_iter > 0:
+    if s.box_active_set_iter > 0 or skip is not None:
         rp0, _, rd0, _, _, _ = residuals(x0, z0, y0)
+        if s.box_active_set_iter == 0:  # only a skipped problem reports its start's residuals
+            rp0, rd0 = (jnp.where(skip, r, jnp.inf) for r in (rp0, rd0))
     else:
         rp0 = rd0 = jnp.asarray(jnp.inf, dt)
+    status0 = jnp.where(pinf, PRIMAL_INFEASIBLE, jnp.where(pre_solved, SOLVED, _RUNNING))
+    if skip is not None:  # frozen at the warm start: the loop only runs while _RUNNING
+        status0 = jnp.where(skip, SKIPPED, status0)
     st0 = QPState(
         jnp.zeros((), jnp.int32),
         x0,
@@ -1420,9 +1456,7 @@ def _box_primal(P, q, lb, ub, init, s: QPSettings):
         y0,
         rp0,
         rd0,
-        jnp.where(pinf, PRIMAL_INFEASIBLE, jnp.where(pre_solved, SOLVED, _RUNNING)).astype(
-            jnp.int32
-        ),
+        status0.astype(jnp.int32),
         rho0,
     )
     st = lax.while_loop(lambda st: st.status == _RUNNING, chunk, st0)
@@ -1501,13 +1535,14 @@ def solve_box_qp(
     *,
     init: QPSolution | None = None,
     settings: QPSettings | None = None,
+    active: jax.Array | None = None,
     **options,
 ) -> QPSolution:
     """Solve ``min 1/2 x'Px + q'x  s.t.  lb <= x <= ub`` (cheaper than :func:`solve_qp`).
 
     Args:
       P: (n, n) symmetric PSD; q: (n,); lb, ub: (n,) (``-inf`` / ``+inf`` allowed).
-      init, settings, options: as for :func:`solve_qp`.
+      init, settings, active, options: as for :func:`solve_qp`.
 
     Returns:
       :class:`QPSolution` with ``y: (n,)`` the bound duals (``y > 0``: upper bound active) and
@@ -1523,6 +1558,9 @@ def solve_box_qp(
     sg = lax.stop_gradient
     if init is not None:
         init = jax.tree_util.tree_map(sg, init)
-    lower, upper, sol = _box_primal(sg(P), sg(q), sg(lb), sg(ub), init, s)
+    skip = None if active is None else ~jnp.asarray(active, bool)
+    lower, upper, sol = _box_primal(sg(P), sg(q), sg(lb), sg(ub), init, s, skip)
     x, y = _implicit_box(P, q, lb, ub, sol.x, sol.y, lower.astype(dt), upper.astype(dt))
+    if skip is not None:  # a skipped problem's x is its (stop-gradient) warm start
+        x, y = jnp.where(skip, sol.x, x), jnp.where(skip, sol.y, y)
     return sol._replace(x=x, y=y)

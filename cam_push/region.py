@@ -45,6 +45,13 @@ horizon. Only when the push starts at least ``MIN_PREFIX_STEPS`` ticks in: it co
 programs instead of one. The continued rollouts agree with whole ones to round-off
 (docs/performance.md).
 
+Fallen rollouts' QPs stop (``freeze_qps_after_fall: true``, default). Once a rollout has
+fallen, nothing after can make it recovered, and the search reads only ``recovered``; but under
+``vmap`` a QP's loop runs as many iterations as the slowest problem of the batch, and a fallen
+robot's wrench QP is the slowest (it runs its whole budget of 200 iterations on many ticks).
+With the option its QPs return the last tick's solutions (``qp.SKIPPED``) from the tick after
+the fall on (``rollout.RolloutConfig.freeze_qps_after_fall``).
+
 Writes ``DIR/boundary.parquet``, ``DIR/region.png`` (polar plot; bars below three directions)
 and ``DIR/meta.json``.
 """
@@ -199,6 +206,12 @@ class RegionConfig:
         Boolean(),
         "simulate the ticks before the push once per design, not per direction and impulse "
         "(when they are at least MIN_PREFIX_STEPS = 200)",
+    )
+    freeze_qps_after_fall: bool = option(
+        True,
+        Boolean(),
+        "once a rollout has fallen, its controller's QPs stop iterating (a fall is final: "
+        "recovered is unchanged, the batch's QP loops get shorter)",
     )
     push: RegionPush = dataclasses.field(
         default_factory=RegionPush, metadata=section(RegionPush, "the push")
@@ -413,20 +426,27 @@ def make_runner(
     joint_share: motion_opt.JointLimitShare = motion_opt.FULL_LIMITS,
     controller_qp: ControllerQP = NO_CHANGE,
     push_start_s: float | None = None,
+    freeze_qps_after_fall: bool = True,
 ) -> Runner:
     """The simulator of one (support, CAM) pair in the current precision (float64 iff x64 is
     enabled) and ``rollout.batched`` of it (compiles on its first call).
     ``controller_qp``: changes to the controller's QP settings (the default changes nothing),
     for benchmarks of the solver options. ``push_start_s`` (s): share the ticks before a push
     that starts then (``Runner.prefix``) when they are at least ``MIN_PREFIX_STEPS``; None:
-    never."""
+    never. ``freeze_qps_after_fall``: ``rollout.RolloutConfig``'s (a map reads only
+    ``recovered``, which it leaves unchanged)."""
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     motion = controller_qp.motion(
         motion_opt.MotionOptConfig(support=support, joint_share=joint_share)
     )
     w = controller_qp.wbc(wbc.WbcConfig(support=support))
     rcfg = rollout.RolloutConfig(
-        support=support, horizon_s=horizon_s, cam_enabled=cam, motion=motion, wbc=w
+        support=support,
+        horizon_s=horizon_s,
+        cam_enabled=cam,
+        motion=motion,
+        wbc=w,
+        freeze_qps_after_fall=freeze_qps_after_fall,
     )
     sim = rollout.make_simulator(rcfg, dtype=dtype)
     k = 0 if push_start_s is None else rollout.quiet_steps(sim, push_start_s)
@@ -460,6 +480,7 @@ def search_cases(
         cam,
         cfgmod.joint_share(cfg),
         push_start_s=cfg.push.start_s if cfg.share_prefix else None,
+        freeze_qps_after_fall=cfg.freeze_qps_after_fall,
     )
     sim, run = runner.sim, runner.run
     if runner.prefix_steps > rollout.quiet_steps(sim, cfg.push.start_s):

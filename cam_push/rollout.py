@@ -72,6 +72,15 @@ class RolloutConfig:
     # N m, temperature of the CAM reference's smoothed threshold logic (``cam_reference.step``'s
     # ``smoothing``; 0 = the exact logic of eqs. 23-24). For gradients (``cam_push.tune``).
     cam_smoothing: float = 0.0
+    # After the robot has fallen (``metrics``: a fall criterion violated, or diverged) its two
+    # QPs stop iterating and reuse the last tick's solutions (``qp.SKIPPED``). A fall is final
+    # (such a rollout is never recovered, whatever follows), so ``recovered`` is unchanged;
+    # what changes is the motion after the fall, hence the margins, summaries and fell /
+    # diverged statuses of fallen rollouts. Under ``vmap`` every QP loop runs as many
+    # iterations as its slowest problem, and fallen robots' QPs are the slowest (the budget of
+    # 200 on many ticks): a stability map (``region``), which reads only ``recovered``, turns it
+    # on; the default keeps the controller working after the fall.
+    freeze_qps_after_fall: bool = False
 
     def __post_init__(self):
         if self.support not in wbc.SUPPORT_MODES:
@@ -517,10 +526,11 @@ def _motion_stage(
     carry: RolloutState,
     pd: dynamics.PaperDynamics,
     l_ref: jax.Array,
+    qp_active: jax.Array | None = None,
 ):
     """The balancer's command (eq. 5) for ``l_ref`` (3,) N m s: the motion optimization's
     (eqs. 13-17) with ``cam_enabled``, else the held posture:
-    ``(MotionOptState, wbc.Command, MotionOptOutput)``."""
+    ``(MotionOptState, wbc.Command, MotionOptOutput)``. ``qp_active``: see ``_qp_active``."""
     cfg = sim.cfg
     if cfg.cam_enabled:
         return motion_opt.step(
@@ -533,6 +543,7 @@ def _motion_stage(
             sim.cmd,
             l_ref,
             float(sim.mx.opt.timestep),
+            qp_active,
         )
     # Plain balancer: the reference generator still runs (it reports what the hip strategy
     # would have been asked for) but nothing moves the upper body.
@@ -558,9 +569,10 @@ def _balance_stage(
     pd: dynamics.PaperDynamics,
     dx: mjx.Data,
     cmd: wbc.Command,
+    qp_active: jax.Array | None = None,
 ):
     """The balancer (eqs. 5-9, its wrench QP included) at the measured state ``dx``:
-    ``(WbcState, WbcOutput)``."""
+    ``(WbcState, WbcOutput)``. ``qp_active``: see ``_qp_active``."""
     return wbc.balance(
         params.balancer,
         sim.cfg.wbc,
@@ -574,7 +586,16 @@ def _balance_stage(
         sim.gravity,
         sim.total_mass,
         sim.idx,
+        qp_active,
     )
+
+
+def _qp_active(cfg: RolloutConfig, m: metrics.MetricsState) -> jax.Array | None:
+    """() bool, False once the rollout has fallen or diverged, with
+    ``cfg.freeze_qps_after_fall``; None (always solve) without."""
+    if not cfg.freeze_qps_after_fall:
+        return None
+    return ~(jnp.isfinite(m.fall_time_s) | m.diverged)
 
 
 class _Post(NamedTuple):
@@ -626,8 +647,9 @@ def _advance(
         pd = dynamics.paper_dynamics(frame, dynamics.inertia_matrix(mx, dxc), idx)
         # CAM reference (eqs. 22-27) and motion optimization (eqs. 13-17) -> command (eq. 5).
         cam_state, cam_out, tau_min, tau_max = _cam_stage(sim, params, carry)
-        mstate_opt, cmd, mout = _motion_stage(sim, params, carry, pd, cam_out.l_ref)
-        wstate, out = _balance_stage(sim, params, carry, frame, pd, dx, cmd)
+        active = _qp_active(cfg, carry.metrics)
+        mstate_opt, cmd, mout = _motion_stage(sim, params, carry, pd, cam_out.l_ref, active)
+        wstate, out = _balance_stage(sim, params, carry, frame, pd, dx, cmd, active)
         post = _post_stage(sim, params, mp, carry, dx, frame, out, t)
         dx = post.dx
         rec = None

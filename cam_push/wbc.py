@@ -326,9 +326,11 @@ def balance(
     gravity: jax.Array,
     total_mass: jax.Array,
     idx: ModelIndex,
+    qp_active: jax.Array | None = None,
 ) -> tuple[WbcState, WbcOutput]:
     """One balancer tick (eqs. 5-9). Shapes: ``qpos (nq,)``, ``qvel (nv,)``, ``torque_limit (n,)``
-    N m, ``gravity (3,)`` m/s^2, ``total_mass ()`` kg."""
+    N m, ``gravity (3,)`` m/s^2, ``total_mass ()`` kg. ``qp_active``: () bool or None, False
+    skips the wrench QP (``qp.solve_qp``'s ``active``: the last tick's wrenches are reused)."""
     dt = frame.com.dtype
     contact = cfg.contact
     n = idx.n
@@ -372,7 +374,14 @@ def balance(
 
     prob = wrench_problem(params, frame, pd, w_des, contact)
     sol = qp.solve_qp(
-        prob.P, prob.q, prob.A, prob.l, prob.u, init=state.qp, settings=cfg.qp_settings
+        prob.P,
+        prob.q,
+        prob.A,
+        prob.l,
+        prob.u,
+        init=state.qp,
+        settings=cfg.qp_settings,
+        active=qp_active,
     )
     wrench = sol.x * prob.scale
 

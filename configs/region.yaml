@@ -8,6 +8,7 @@ resolution_Ns: 0.5         # the search stops when the bracket is this narrow
 batch_size: 16             # rollouts per compiled batch (GPU: 4096)
 search: bisection          # fewest rollouts (CPU); multisection: fewest rounds (GPU, batch 4096)
 share_prefix: true         # the 1 s before the push runs once per design, not per direction and impulse
+freeze_qps_after_fall: true  # a fallen rollout's QPs stop iterating (recovered unchanged, shorter QP loops)
 push:
   start_s: 1.0
   impulse_Ns: {min: 0.0, max: 64.0}

@@ -17,6 +17,7 @@ from cam_push._bench_qp import random_feasible_qp, reference_solve, rel_error
 from cam_push.qp import (
     DUAL_INFEASIBLE,
     PRIMAL_INFEASIBLE,
+    SKIPPED,
     SOLVED,
     QPSettings,
     QPSolution,
@@ -459,6 +460,82 @@ def test_warm_start_reduces_iterations(random_sets):
     part = QPSolution(sol.x[0], sol.y[0], None, None, None, None, None, None)
     warm2 = jax.jit(lambda *a: solve_qp(*a, init=part))(P[0], q2[0], A[0], l[0], u[0])
     np.testing.assert_allclose(np.asarray(warm2.x), np.asarray(cold.x[0]), atol=1e-5)
+
+
+@pytest.mark.parametrize("method", ["admm", "ipm"])
+def test_inactive_problems_keep_their_warm_start(random_sets, method):
+    """``active=False`` rows return their warm start (status SKIPPED, 0 iterations, their own
+    residuals, zero derivatives); the active rows of the same batch solve as without it."""
+    probs, _, sol = random_sets[0]
+    P, q, A, l, u = (v[:6] for v in probs)
+    init = jax.tree.map(lambda v: v[:6], sol)
+    q2 = q + 1e-2 * np.random.default_rng(31).standard_normal(q.shape)
+    active = np.array([True, False, True, False, False, True])
+    opts = {"method": method, "polish_active_set_iter": 4 if method == "ipm" else 0}
+
+    def one(P, q, A, l, u, init, a):
+        return solve_qp(P, q, A, l, u, init=init, active=a, **opts)
+
+    with_arg = jax.jit(jax.vmap(one))
+    out = with_arg(P, q2, A, l, u, init, active)
+    ref = jax.jit(jax.vmap(lambda *a: solve_qp(*a[:5], init=a[5], **opts)))(P, q2, A, l, u, init)
+    on, off = active, ~active
+    np.testing.assert_allclose(np.asarray(out.x)[on], np.asarray(ref.x)[on], rtol=0, atol=1e-10)
+    np.testing.assert_array_equal(np.asarray(out.status)[on], np.asarray(ref.status)[on])
+    assert np.all(np.asarray(ref.status)[on] == SOLVED)
+    np.testing.assert_allclose(np.asarray(out.x)[off], np.asarray(init.x)[off], atol=1e-12)
+    np.testing.assert_allclose(np.asarray(out.y)[off], np.asarray(init.y)[off], atol=1e-12)
+    assert np.all(np.asarray(out.status)[off] == SKIPPED)
+    assert np.all(np.asarray(out.iterations)[off] == 0)
+    # the residuals reported are the warm start's on the new problem (computed here directly)
+    x0, y0, z0 = (np.asarray(v)[off] for v in (init.x, init.y, init.z))
+    Pm, qm, Am, lm, um = (np.asarray(v)[off] for v in (P, q2, A, l, u))
+    Ax = np.einsum("bij,bj->bi", Am, x0)
+    r_prim = np.abs(Ax - np.clip(z0, lm, um)).max(axis=1)
+    r_dual = np.abs(np.einsum("bij,bj->bi", Pm, x0) + qm + np.einsum("bji,bj->bi", Am, y0))
+    np.testing.assert_allclose(np.asarray(out.primal_residual)[off], r_prim, rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(
+        np.asarray(out.dual_residual)[off], r_dual.max(axis=1), rtol=1e-8, atol=1e-12
+    )
+    assert np.all(np.asarray(out.dual_residual)[off] > 1e-6)  # q changed: not a solution
+    # derivatives: zero where skipped, those of the plain solve where active
+    dq = np.random.default_rng(32).standard_normal(q.shape)
+    _, tx = jax.jvp(lambda q: with_arg(P, q, A, l, u, init, active).x, (q2,), (dq,))
+    _, tr = jax.jvp(
+        lambda q: jax.vmap(lambda *a: solve_qp(*a[:5], init=a[5], **opts))(P, q, A, l, u, init).x,
+        (q2,),
+        (dq,),
+    )
+    assert np.all(np.asarray(tx)[off] == 0.0)
+    np.testing.assert_allclose(np.asarray(tx)[on], np.asarray(tr)[on], rtol=0, atol=1e-9)
+    assert np.abs(np.asarray(tr)[on]).max() > 1e-3
+
+
+@pytest.mark.parametrize("active_set_iter", [0, 4])
+def test_inactive_box_problems_keep_their_warm_start(box_set, active_set_iter):
+    P, q, lb, ub = (a[:6] for a in box_set)
+    opts = {"box_active_set_iter": active_set_iter}
+    init = jax.jit(jax.vmap(lambda *a: solve_box_qp(*a, **opts)))(P, q, lb, ub)
+    q2 = q + 0.5 * np.random.default_rng(33).standard_normal(q.shape)
+    active = np.array([False, True, True, False, True, False])
+    out = jax.jit(
+        jax.vmap(lambda P, q, lb, ub, i, a: solve_box_qp(P, q, lb, ub, init=i, active=a, **opts))
+    )(P, q2, lb, ub, init, active)
+    ref = jax.jit(jax.vmap(lambda P, q, lb, ub, i: solve_box_qp(P, q, lb, ub, init=i, **opts)))(
+        P, q2, lb, ub, init
+    )
+    on, off = active, ~active
+    np.testing.assert_allclose(np.asarray(out.x)[on], np.asarray(ref.x)[on], rtol=0, atol=1e-10)
+    assert np.all(np.asarray(ref.status)[on] == SOLVED)
+    np.testing.assert_allclose(np.asarray(out.x)[off], np.asarray(init.x)[off], atol=1e-12)
+    assert np.all(np.asarray(out.status)[off] == SKIPPED)
+    assert np.all(np.asarray(out.iterations)[off] == 0)
+    x0, y0 = np.asarray(init.x)[off], np.asarray(init.y)[off]
+    r_dual = np.einsum("bij,bj->bi", P[off], x0) + q2[off] + y0
+    np.testing.assert_allclose(
+        np.asarray(out.dual_residual)[off], np.abs(r_dual).max(axis=1), rtol=1e-8, atol=1e-12
+    )
+    assert np.all(np.asarray(out.primal_residual)[off] <= 1e-12)  # x0 inside its box
 
 
 def test_settings_are_static_and_validated():
