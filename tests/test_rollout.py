@@ -167,3 +167,40 @@ def test_make_simulator_float32_builds_without_truncation_warnings():
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.splitlines()[-2].split() == ["float32", "float32", "float32"]
     assert out.stdout.splitlines()[-1].split() == ["float32", "(11,)"]
+
+
+def test_freeze_qps_after_fall_keeps_the_verdict():
+    """``freeze_qps_after_fall``: the same verdicts; every tick the same up to the fall; after it
+    both QPs of the fallen rollout are ``SKIPPED`` (0 iterations) while the other keeps solving
+    (CAM on, float64, a 5 and a 90 N s push at 0.05 s)."""
+    from cam_push import qp
+
+    res = {}
+    for freeze in (False, True):
+        cfg = rollout.RolloutConfig(
+            "double", horizon_s=0.4, cam_enabled=True, record=True, freeze_qps_after_fall=freeze
+        )
+        sim = rollout.make_simulator(cfg)
+        p = _batch(sim, (5.0, 90.0))
+        p = p._replace(push=p.push._replace(start_s=jnp.full(2, 0.05)))
+        res[freeze] = rollout.to_numpy(rollout.batched(sim)(p))
+    a, b = res[False], res[True]
+    fall = a.metrics.fall_time_s[1]
+    assert a.metrics.status[1] == metrics.STATUS_FELL and fall < 0.35
+    assert not np.isfinite(a.metrics.fall_time_s[0])
+    for name in ("recovered", "status", "fall_time_s"):
+        np.testing.assert_array_equal(getattr(b.metrics, name), getattr(a.metrics, name))
+    np.testing.assert_allclose(b.record.qpos[0], a.record.qpos[0], rtol=0, atol=1e-9)
+    t = a.record.t[1]
+    dt = float(sim.mx.opt.timestep)
+    before, after = t <= fall + 0.5 * dt, t > fall + 0.5 * dt  # the flag acts one tick later
+    np.testing.assert_allclose(b.record.qpos[1][before], a.record.qpos[1][before], atol=1e-9)
+    assert after.sum() >= 50
+    assert np.all(b.record.qp_status[1][after] == qp.SKIPPED)
+    assert np.all(b.record.qp_iterations[1][after] == 0)
+    assert np.all(b.record.motion_qp_iterations[1][after] == 0)
+    assert not np.any(b.record.qp_status[1][before] == qp.SKIPPED)
+    assert not np.any(b.record.qp_status[0] == qp.SKIPPED)
+    # without it the fallen robot's wrench QP works hard after the fall (why the option exists)
+    assert a.record.qp_iterations[1][after].max() > 25
+    assert np.abs(b.record.qpos[1][after] - a.record.qpos[1][after]).max() > 1e-6
