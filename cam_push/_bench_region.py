@@ -197,7 +197,7 @@ def bench(args: argparse.Namespace) -> dict:
         args.cam,
         controller_qp=args.controller_qp,
         push_start_s=start if args.share_prefix else None,
-        freeze_qps_after_fall=args.freeze_qps_after_fall,
+        freeze_qps_after_fall=cfg.freeze_qps_after_fall,
     )
     build_s = time.perf_counter() - t0
     sim = runner.sim

@@ -16,8 +16,11 @@ import dataclasses
 
 from cam_push import motion_opt, qp, wbc
 
-# An ADMM chunk longer than the controller's 200-iteration budget would only be cut by it.
-_MAX_CHECK_INTERVAL = 200
+# An ADMM chunk longer than the controller's iteration budgets (200 each) would only be cut by
+# them: the largest check interval worth asking for.
+_MAX_CHECK_INTERVAL = min(
+    wbc.WbcConfig().qp_settings.max_iter, motion_opt.MotionOptConfig().qp_settings.max_iter
+)
 
 
 @dataclasses.dataclass(frozen=True)
