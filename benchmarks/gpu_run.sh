@@ -39,6 +39,10 @@
 #   bench_region_ci bench_rollout_ci   the CAM-on map, and the CAM-on closed loop at 4096 (also
 #                 with the controller's settings, one process each), with the QPs' ADMM
 #                 termination checks every 5 iterations instead of 25 ($CI_ARGS)
+#   bench_qp_unroll  float32 ADMM and IPM rows at B = 4096, 16384 with QPSettings.unroll off
+#                 and on (the fixed-count inner loops as straight-line code), no jaxopt
+#   bench_rollout_unroll bench_region_unroll   the CAM-on closed loop at 4096 (the controller's
+#                 loops, then --qp-unroll, one process each) and the CAM-on map with --qp-unroll
 #   bench_region_cmdbuf bench_rollout_cmdbuf bench_profile_cmdbuf   the CAM-on map, the CAM-on
 #                 closed loop at 4096 and the stage profile with XLA's command buffers (CUDA
 #                 graphs) extended to while loops and conditionals ($CMDBUF_FLAGS): the
@@ -221,6 +225,22 @@ step_bench_rollout_ci() { # the CAM-on closed loop at 4096, the controller's che
   # shellcheck disable=SC2086
   timed bench_rollout_cam_ci $CP bench rollout --batch 4096 --steps 500 --cam $CI_ARGS \
     --json "$R/bench_rollout_cam_ci.json"
+}
+step_bench_qp_unroll() { # our solver's inner loops as loops and unrolled, same call
+  timed bench_qp_unroll python3 benchmarks/qp_bench.py --sizes 12x24,15x30 --dtype float32 \
+    --batch 4096,16384 --reps 3 --budget 1 --no-jaxopt --no-cpu-solvers \
+    --refs .whl/qp_refs.npz --our-methods admm,ipm --our-active-set-iter 4 --our-unroll 0,1 \
+    --json "$R/qp_unroll.json"
+}
+step_bench_rollout_unroll() { # the CAM-on closed loop at 4096, the QPs' loops and unrolled
+  timed bench_rollout_cam_loops $CP bench rollout --batch 4096 --steps 500 --cam \
+    --json "$R/bench_rollout_cam_loops.json"
+  timed bench_rollout_cam_unroll $CP bench rollout --batch 4096 --steps 500 --cam --qp-unroll \
+    --json "$R/bench_rollout_cam_unroll.json"
+}
+step_bench_region_unroll() { # the CAM-on map with both QPs' inner loops unrolled
+  timed bench_region_cam_unroll $CP bench region --directions 72 --resolution 0.5 \
+    --horizon 3.0 --batch 4096 --cam --qp-unroll --json "$R/bench_region_cam_unroll.json"
 }
 step_bench_region_cholesky() { # the map with the wrench QP's Cholesky solves, CAM off and on
   timed bench_region_cholesky $CP bench region --directions 72 --resolution 0.5 --horizon 3.0 \

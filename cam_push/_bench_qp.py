@@ -189,11 +189,14 @@ def _bench_ours(probs, batches, dtype, refs, reps, budget, log, label_tol=None, 
         name += f" as={k}" if k else ""
         method = options.get("method", "admm")
         name += f" {method}" if method != "admm" else ""
+        unroll = options.get("unroll", False)
+        name += " unrolled" if unroll else ""
         row = _timing_row(name, dtype, B, t, t_first, sol.x, refs)
         row.update(
             eps=eps,
             method=method,
             polish_active_set_iter=k,
+            unroll=unroll,
             iterations_mean=float(np.mean(np.asarray(sol.iterations))),
             iterations_max=int(np.max(np.asarray(sol.iterations))),
             solved_fraction=float(np.mean(np.asarray(sol.status) == 0)),
@@ -334,6 +337,12 @@ def main(argv: list[str] | None = None) -> int:
         default="admm",
         help="comma list of QPSettings.method values for our solver's rows (admm, ipm)",
     )
+    p.add_argument(
+        "--our-unroll",
+        default="0",
+        help="comma list of 0 / 1: our solver's rows with QPSettings.unroll off / on (the "
+        "fixed-count inner loops as straight-line code)",
+    )
     p.add_argument("--no-jaxopt", action="store_true")
     p.add_argument("--jaxopt-variants", default="lu,cg", help="BoxOSQP eq_qp_solve values")
     p.add_argument(
@@ -391,6 +400,9 @@ def main(argv: list[str] | None = None) -> int:
         )
     if not our_tols or min(our_tols) <= 0:
         return _usage_error(f"--our-tols: comma list of positive numbers, got {args.our_tols!r}")
+    unrolls = [v.strip() for v in args.our_unroll.split(",") if v.strip()]
+    if not unrolls or any(v not in ("0", "1") for v in unrolls):
+        return _usage_error(f"--our-unroll: comma list of 0, 1, got {args.our_unroll!r}")
     dtypes = [d.strip() for d in args.dtype.split(",") if d.strip()]
     dev = jax.devices()[0]
     results = {
@@ -442,14 +454,16 @@ def main(argv: list[str] | None = None) -> int:
             common = (probs, batches, dt, refs, reps, budget, log)  # both benches' first args
             for method in methods:
                 for tol in our_tols:
-                    _bench_ours(
-                        *common,
-                        label_tol=args.tol,
-                        eps_abs=tol,
-                        eps_rel=tol,
-                        polish_active_set_iter=args.our_active_set_iter,
-                        method=method,
-                    )
+                    for unroll in unrolls:
+                        _bench_ours(
+                            *common,
+                            label_tol=args.tol,
+                            eps_abs=tol,
+                            eps_rel=tol,
+                            polish_active_set_iter=args.our_active_set_iter,
+                            method=method,
+                            unroll=unroll == "1",
+                        )
             if not args.no_jaxopt:
                 _bench_jaxopt(
                     *common,

@@ -4,9 +4,9 @@ The wrench QP (``wbc.WbcConfig.qp_settings``, Sec. II-B) and the motion QP
 (``motion_opt.MotionOptConfig.qp_settings``, eqs. 13-17) are ``qp.QPSettings``: static, part of
 the jit cache key. ``ControllerQP`` names the few fields the benchmarks vary
 (``--wrench-linear-solver``, ``--wrench-check-interval``, ``--motion-check-interval``,
-``--motion-active-set-iter``); None keeps the controller's own value. ``add_arguments`` and
-``from_args`` give every ``cam-push bench`` command the same options and the same one-line
-errors.
+``--motion-active-set-iter``, ``--qp-unroll``); None keeps the controller's own value.
+``add_arguments`` and ``from_args`` give every ``cam-push bench`` command the same options and
+the same one-line errors.
 """
 
 from __future__ import annotations
@@ -34,12 +34,14 @@ class ControllerQP:
       motion_check_interval: the same for the motion QP's box-QP ADMM, 1..200.
       motion_active_set_iter: active-set steps of the motion QP's box solver before its ADMM
         (``QPSettings.box_active_set_iter``), >= 0.
+      unroll: both QPs' fixed-count inner loops as straight-line code (``QPSettings.unroll``).
     """
 
     wrench_linear_solver: str | None = None
     wrench_check_interval: int | None = None
     motion_check_interval: int | None = None
     motion_active_set_iter: int | None = None
+    unroll: bool | None = None
 
     def __post_init__(self):
         if self.wrench_linear_solver not in (None, *qp.LINEAR_SOLVERS):
@@ -55,12 +57,15 @@ class ControllerQP:
         v = self.motion_active_set_iter
         if v is not None and not (isinstance(v, int) and v >= 0):
             raise ValueError(f"--motion-active-set-iter: an integer >= 0, not {v!r}")
+        if self.unroll not in (None, False, True):
+            raise ValueError(f"--qp-unroll: true or false, not {self.unroll!r}")
 
     def wbc(self, cfg: wbc.WbcConfig) -> wbc.WbcConfig:
         """``cfg`` with the wrench QP's settings changed."""
         changes = {
             "linear_solver": self.wrench_linear_solver,
             "check_interval": self.wrench_check_interval,
+            "unroll": self.unroll,
         }
         return dataclasses.replace(cfg, qp_settings=_replace(cfg.qp_settings, changes))
 
@@ -69,6 +74,7 @@ class ControllerQP:
         changes = {
             "check_interval": self.motion_check_interval,
             "box_active_set_iter": self.motion_active_set_iter,
+            "unroll": self.unroll,
         }
         return dataclasses.replace(cfg, qp_settings=_replace(cfg.qp_settings, changes))
 
@@ -84,6 +90,8 @@ def settings(w: wbc.WbcConfig, m: motion_opt.MotionOptConfig) -> dict:
         "wrench_check_interval": w.qp_settings.check_interval,
         "motion_check_interval": m.qp_settings.check_interval,
         "motion_active_set_iter": m.qp_settings.box_active_set_iter,
+        "wrench_unroll": w.qp_settings.unroll,
+        "motion_unroll": m.qp_settings.unroll,
     }
 
 
@@ -115,6 +123,13 @@ def add_arguments(ap: argparse.ArgumentParser, *, solver_list: bool = False) -> 
         help="active-set steps of the motion QP's box solver before its ADMM (default: the "
         f"controller's, {motion_opt.MotionOptConfig().qp_settings.box_active_set_iter})",
     )
+    ap.add_argument(
+        "--qp-unroll",
+        action="store_true",
+        default=None,
+        help="both QPs' fixed-count inner loops (ADMM chunks, Ruiz passes) as straight-line "
+        "code (default: the controller's, loops)",
+    )
 
 
 def _int_or_text(text: str):
@@ -135,6 +150,7 @@ def from_args(args: argparse.Namespace, linear_solver: str | None = None) -> Con
         wrench_check_interval=args.wrench_check_interval,
         motion_check_interval=args.motion_check_interval,
         motion_active_set_iter=args.motion_active_set_iter,
+        unroll=args.qp_unroll,
     )
 
 

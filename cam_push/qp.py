@@ -146,6 +146,13 @@ class QPSettings:
       dtype: ``None`` keeps the promoted input dtype; ``"float32"`` / ``"float64"`` casts.
       f32_eps_floor: float32 cannot reach tighter residuals reliably; eps_abs/eps_rel are raised
         to at least this value for float32 inputs.
+      unroll: unroll the fixed-count inner loops (the ``check_interval`` iterations of an ADMM
+        chunk, the Ruiz passes, the interior-point method's Gauss-Jordan steps) into straight-
+        line code. The results are the same (up to the compiler's reassociation of float
+        operations); the program is larger and compiles slower. On a GPU each loop iteration
+        is a separate launch of its few small kernels, and a loop splits the surrounding
+        kernels' CUDA graphs; unrolled, XLA can fuse across iterations and record one graph
+        per chunk (docs/performance.md measures it).
     """
 
     max_iter: int = 4000
@@ -174,6 +181,7 @@ class QPSettings:
     ipm_max_iter: int = 40
     dtype: str | None = None
     f32_eps_floor: float = 1e-4
+    unroll: bool = False
 
     def __post_init__(self):
         if self.linear_solver not in LINEAR_SOLVERS:
@@ -261,6 +269,12 @@ def _settings(settings: QPSettings | None, options: dict) -> QPSettings:
     return dataclasses.replace(settings, **options) if options else settings
 
 
+def _unroll(unroll: bool, trips: int) -> bool | None:
+    """``fori_loop``'s ``unroll`` for QPSettings.unroll (a loop of 0 trips has nothing to
+    unroll, and ``unroll=True`` needs at least one)."""
+    return True if unroll and trips > 0 else None
+
+
 def _inf_norm(v):
     return jnp.max(jnp.abs(v), initial=0.0)
 
@@ -275,7 +289,7 @@ def _safe_div(a, b, tiny):
 # ---------------------------------------------------------------------------------------------
 
 
-def _ruiz(P, q, A, iters):
+def _ruiz(P, q, A, iters, unroll=False):
     """Ruiz equilibration of [[P, A'], [A, 0]] and cost scaling. Returns (D, E, c)."""
     n, m = P.shape[0], A.shape[0]
     dt = P.dtype
@@ -303,7 +317,7 @@ def _ruiz(P, q, A, iters):
         c = c / clip_norm(gamma)
         return D, E, c
 
-    return lax.fori_loop(0, iters, body, (D, E, c))
+    return lax.fori_loop(0, iters, body, (D, E, c), unroll=_unroll(unroll, iters))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -483,7 +497,11 @@ def _admm(sc: _Scaled, x0, z0, y0, rho0, s: QPSettings, eps_abs, eps_rel, status
             return xn, zn, yn, x, y
 
         x, z, y, xp, yp = lax.fori_loop(
-            0, s.check_interval, one, (st.x, st.z, st.y, st.x_prev, st.y_prev)
+            0,
+            s.check_interval,
+            one,
+            (st.x, st.z, st.y, st.x_prev, st.y_prev),
+            unroll=_unroll(s.unroll, s.check_interval),
         )
         st = st._replace(
             x=x, z=z, y=y, x_prev=xp, y_prev=yp, iteration=st.iteration + s.check_interval
@@ -658,7 +676,7 @@ def _max_step(v, dv, mask):
     return jnp.minimum(1.0, jnp.min(ratio, initial=1.0))
 
 
-def _spd_inverse(M):
+def _spd_inverse(M, unroll=False):
     """Inverse of a symmetric positive definite (k, k) matrix by Gauss-Jordan elimination on its
     Jacobi-scaled form (no pivoting: every pivot of an SPD matrix is a positive Schur
     complement).
@@ -693,7 +711,7 @@ def _spd_inverse(M):
             rj & cj, 1.0 / p, jnp.where(rj, r[None, :], jnp.where(cj, -c[:, None] / p, upd))
         )
 
-    Sinv = lax.fori_loop(0, k, body, S)
+    Sinv = lax.fori_loop(0, k, body, S, unroll=_unroll(unroll, k))
     Minv = d[:, None] * Sinv * d[None, :]
     return 0.5 * (Minv + Minv.T)
 
@@ -706,16 +724,16 @@ class _IPMSystem(NamedTuple):
     G: jax.Array  # (m, m) Ar Pinv Ar'
 
 
-def _ipm_system(sc: _Scaled) -> _IPMSystem:
+def _ipm_system(sc: _Scaled, unroll=False) -> _IPMSystem:
     dt = sc.P.dtype
     n = sc.P.shape[0]
-    Pinv = _spd_inverse(sc.P + _ipm_delta(dt) * jnp.eye(n, dtype=dt))
+    Pinv = _spd_inverse(sc.P + _ipm_delta(dt) * jnp.eye(n, dtype=dt), unroll)
     Ar = jnp.where(sc.free[:, None], 0.0, sc.A)
     G = Ar @ Pinv @ Ar.T
     return _IPMSystem(Pinv, Ar, 0.5 * (G + G.T))
 
 
-def _ipm_step(st: IPMState, sc: _Scaled, ks: _IPMSystem) -> IPMState:
+def _ipm_step(st: IPMState, sc: _Scaled, ks: _IPMSystem, unroll=False) -> IPMState:
     """One Mehrotra predictor-corrector step (both solves share one inverse).
 
     With Sigma = z_l / s_l + z_u / s_u per inequality row, the Newton system of
@@ -743,7 +761,7 @@ def _ipm_step(st: IPMState, sc: _Scaled, ks: _IPMSystem) -> IPMState:
     # it underflows in float32 (a row far from its bounds with a vanishing multiplier).
     sig = jnp.maximum(sig, jnp.finfo(dt).tiny)
     d22 = jnp.where(ineq, 1.0 / sig, 0.0) + jnp.where(sc.free, 1.0, _ipm_delta(dt))
-    Minv = _spd_inverse(ks.G + jnp.diag(d22))
+    Minv = _spd_inverse(ks.G + jnp.diag(d22), unroll)
 
     def kkt_once(r1, r2):
         # [[P, Ar'], [Ar, -D]] [dx; dy] = [r1; r2]:
@@ -810,10 +828,10 @@ def _ipm(sc: _Scaled, s: QPSettings, eps_abs, eps_rel, stop=None) -> IPMState:
     st = _ipm_measure(_ipm_start(sc), sc, eps_abs, eps_rel)
     if stop is not None:
         st = st._replace(failed=stop, converged=st.converged & ~stop, near=st.near & ~stop)
-    ks = _ipm_system(sc)
+    ks = _ipm_system(sc, s.unroll)
 
     def body(st):
-        new = _ipm_measure(_ipm_step(st, sc, ks), sc, eps_abs, eps_rel)
+        new = _ipm_measure(_ipm_step(st, sc, ks, s.unroll), sc, eps_abs, eps_rel)
         finite = jnp.all(
             jnp.stack([jnp.all(jnp.isfinite(v)) for v in (new.x, new.w, new.y, new.z_l, new.z_u)])
         )
@@ -832,7 +850,7 @@ def _scale_problem(P, q, A, l, u, s: QPSettings) -> _Scaled:
     eq = (~l_inf) & (~u_inf) & (jnp.abs(u - l) <= 1e-9 * jnp.maximum(1.0, jnp.abs(l)))
     free = l_inf & u_inf
     if s.scaling_iter > 0:
-        D, E, c = _ruiz(P, q, A, s.scaling_iter)
+        D, E, c = _ruiz(P, q, A, s.scaling_iter, s.unroll)
     else:
         D, E, c = jnp.ones(P.shape[0], dt), jnp.ones(A.shape[0], dt), jnp.ones((), dt)
     Ps = c * D[:, None] * P * D[None, :]
@@ -1400,7 +1418,11 @@ def _box_primal(P, q, lb, ub, init, s: QPSettings, skip=None):
             return xn, zn, yn, x, y
 
         x, z, y, xp, yp = lax.fori_loop(
-            0, s.check_interval, one, (st.x, st.z, st.y, st.x_prev, st.y_prev)
+            0,
+            s.check_interval,
+            one,
+            (st.x, st.z, st.y, st.x_prev, st.y_prev),
+            unroll=_unroll(s.unroll, s.check_interval),
         )
         it = st.iteration + s.check_interval
         rp, npn, rd, nd, sp, sd = residuals(x, z, y)

@@ -25,14 +25,15 @@ def test_each_field_reaches_its_qp_and_nothing_else():
         wrench_check_interval=5,
         motion_check_interval=7,
         motion_active_set_iter=3,
+        unroll=True,
     )
     w0, m0 = wbc.WbcConfig(support="single_right"), motion_opt.MotionOptConfig("single_right")
     w, m = c.wbc(w0), c.motion(m0)
     assert w.qp_settings == dataclasses.replace(
-        w0.qp_settings, linear_solver="cholesky", check_interval=5
+        w0.qp_settings, linear_solver="cholesky", check_interval=5, unroll=True
     )
     assert m.qp_settings == dataclasses.replace(
-        m0.qp_settings, check_interval=7, box_active_set_iter=3
+        m0.qp_settings, check_interval=7, box_active_set_iter=3, unroll=True
     )
     assert (w.support, m.support) == ("single_right", "single_right")
     assert dataclasses.replace(w, qp_settings=w0.qp_settings) == w0
@@ -42,6 +43,8 @@ def test_each_field_reaches_its_qp_and_nothing_else():
         "wrench_check_interval": 5,
         "motion_check_interval": 7,
         "motion_active_set_iter": 3,
+        "wrench_unroll": True,
+        "motion_unroll": True,
     }
 
 
@@ -53,6 +56,7 @@ def test_each_field_reaches_its_qp_and_nothing_else():
         ("motion_check_interval", 201, "--motion-check-interval", "1..200"),
         ("motion_check_interval", "ten", "--motion-check-interval", "1..200"),
         ("motion_active_set_iter", -1, "--motion-active-set-iter", ">= 0"),
+        ("unroll", "yes", "--qp-unroll", "true or false"),
     ],
 )
 def test_bad_values_name_the_option_and_its_range(field, value, flag, allowed):
@@ -69,6 +73,7 @@ def test_arguments_parse_to_the_changes():
     assert controller_qp.from_args(args) == ControllerQP(
         wrench_check_interval=5, motion_active_set_iter=2
     )
+    assert controller_qp.from_args(ap.parse_args(["--qp-unroll"])) == ControllerQP(unroll=True)
     # one item of a --wrench-linear-solver list replaces the option's text
     args = ap.parse_args(["--wrench-linear-solver", "inverse,cholesky"])
     assert controller_qp.from_args(args, "cholesky").wrench_linear_solver == "cholesky"

@@ -538,6 +538,22 @@ def test_inactive_box_problems_keep_their_warm_start(box_set, active_set_iter):
     assert np.all(np.asarray(out.primal_residual)[off] <= 1e-12)  # x0 inside its box
 
 
+@pytest.mark.parametrize("method", ["admm", "ipm"])
+def test_unrolled_inner_loops_give_the_same_solutions(random_sets, method):
+    """``QPSettings.unroll`` changes the program, not the algorithm: the same solutions and
+    statuses as the loops (float64; only the order of float operations may differ)."""
+    probs, _, _ = random_sets[0]
+    args = tuple(v[:24] for v in probs)
+    opts = {"method": method, "polish_active_set_iter": 4 if method == "ipm" else 0}
+    loops = jax.jit(jax.vmap(lambda *a: solve_qp(*a, **opts)))(*args)
+    unrolled = jax.jit(jax.vmap(lambda *a: solve_qp(*a, unroll=True, **opts)))(*args)
+    assert np.all(np.asarray(loops.status) == SOLVED)
+    np.testing.assert_array_equal(np.asarray(unrolled.status), np.asarray(loops.status))
+    np.testing.assert_allclose(np.asarray(unrolled.x), np.asarray(loops.x), rtol=0, atol=1e-9)
+    it_l, it_u = np.asarray(loops.iterations), np.asarray(unrolled.iterations)
+    assert np.abs(it_u - it_l).max() <= QPSettings().check_interval  # one chunk at most
+
+
 def test_settings_are_static_and_validated():
     s = QPSettings(max_iter=100)
     assert hash(s) == hash(QPSettings(max_iter=100))
@@ -622,6 +638,15 @@ def test_box_qp_gradients_and_infeasible(box_set):
     bad = _batched_box(*box_set[:2], box_set[3] + 1.0, box_set[3])
     assert np.all(np.asarray(bad.status) == PRIMAL_INFEASIBLE)
     assert np.all(np.isfinite(np.asarray(bad.x)))
+
+
+def test_box_qp_unrolled_gives_the_same_solutions(box_set):
+    P, q, lb, ub = (a[:12] for a in box_set)
+    loops = _batched_box(P, q, lb, ub)
+    unrolled = jax.jit(jax.vmap(lambda *a: solve_box_qp(*a, unroll=True)))(P, q, lb, ub)
+    assert np.all(np.asarray(loops.status) == SOLVED)
+    np.testing.assert_array_equal(np.asarray(unrolled.status), np.asarray(loops.status))
+    np.testing.assert_allclose(np.asarray(unrolled.x), np.asarray(loops.x), rtol=0, atol=1e-9)
 
 
 def test_box_active_set_iter_solves_exactly_without_admm(box_set):
