@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from jax.scipy.linalg import lu_factor, lu_solve
 from mujoco import mjx
 
 from cam_push import toro
@@ -297,6 +298,10 @@ class PaperDynamics(NamedTuple):
     t_inv: jax.Array  # (nbar, nbar): qvel = T^-1 nu
     task_jac: jax.Array  # (nbar, nbar): J of eq. (2), xdot = J nu
     task_jac_qvel: jax.Array  # (nbar, nbar): J_x, xdot = J_x qvel
+    # (nbar, nbar) and (nbar,) int32: LU factors and pivots of stop_gradient(J_x)
+    # (jax.scipy.linalg.lu_factor), shared by every solve with J_x or J (task_jac_solve)
+    task_jac_lu: jax.Array
+    task_jac_piv: jax.Array
     a_bar: jax.Array  # (3, nbar): A J^-1 of eq. (3), cam = a_bar @ xdot
     mass_matrix: jax.Array  # (nbar, nbar): M of eq. (1) in nu coordinates, T^-T M_qvel T^-1
     adjoint: jax.Array  # (12, 6): Ad, sole twists' dependence on nu_c = (xdot_c, w_b)
@@ -318,6 +323,35 @@ def task_jacobian_qvel(frame: CentroidalFrame, idx: ModelIndex) -> jax.Array:
     )
 
 
+def _lu_solve(a, lu, piv, b, transpose=False):
+    """``a^-1 b`` (or ``a^-T b``) for ``b: (k,)`` or ``(k, r)``, with ``(lu, piv)`` the LU factors
+    of ``stop_gradient(a)``, as ``jnp.linalg.solve`` does it: ``lax.custom_linear_solve``
+    differentiates through ``a``'s matvec, so a tangent costs two triangular solves with the same
+    factors (``dx = a^-1 (db - da x)``), never a derivative of the factorization."""
+    mat = a.T if transpose else a
+    fwd, back = (1, 0) if transpose else (0, 1)
+
+    def one(v):
+        return jax.lax.custom_linear_solve(
+            lambda x: mat @ x,
+            v,
+            solve=lambda _, x: lu_solve((lu, piv), x, trans=fwd),
+            transpose_solve=lambda _, x: lu_solve((lu, piv), x, trans=back),
+        )
+
+    return one(b) if b.ndim == 1 else jax.vmap(one, in_axes=1, out_axes=1)(b)
+
+
+def task_jac_solve(frame: CentroidalFrame, pd: PaperDynamics, xdot: jax.Array) -> jax.Array:
+    """``nu = J^-1 xdot`` of eq. (2): ``xdot: (nbar,)`` or ``(nbar, r)`` task velocities (or
+    accelerations), ``nu`` in the paper's coordinates (``qvel_to_nu``), same shape. Solved as
+    ``T (J_x^-1 xdot)`` with the tick's one LU of ``J_x`` (``PaperDynamics.task_jac_lu``)."""
+    qv = _lu_solve(pd.task_jac_qvel, pd.task_jac_lu, pd.task_jac_piv, xdot)
+    if qv.ndim == 1:
+        return qvel_to_nu(frame, qv)
+    return jax.vmap(lambda v: qvel_to_nu(frame, v), in_axes=1, out_axes=1)(qv)
+
+
 def paper_dynamics(frame: CentroidalFrame, m_qvel: jax.Array, idx: ModelIndex) -> PaperDynamics:
     """Transform the dynamics into the paper's coordinates.
 
@@ -330,13 +364,18 @@ def paper_dynamics(frame: CentroidalFrame, m_qvel: jax.Array, idx: ModelIndex) -
     ti = _t_inv(frame, n)
     jx = task_jacobian_qvel(frame, idx)
     j = jx @ ti
-    # A_bar = A J^-1 = A T^-1 (J_x T^-1)^-1 = A J_x^-1: one solve, no explicit inverse.
-    a_bar = jnp.linalg.solve(jx.T, frame.cmm.T).T
+    # One factorization of J_x per tick serves A_bar here and the balancer's commanded
+    # velocities (wbc.balance): J^-1 = T J_x^-1, with T in closed form (qvel_to_nu).
+    lu, piv = lu_factor(jax.lax.stop_gradient(jx))
+    # A_bar = A J^-1 = A T^-1 (J_x T^-1)^-1 = A J_x^-1, i.e. A_bar' = J_x^-T A'.
+    a_bar = _lu_solve(jx, lu, piv, frame.cmm.T, transpose=True).T
     m_nu = ti.T @ m_qvel @ ti
     return PaperDynamics(
         t_inv=ti,
         task_jac=j,
         task_jac_qvel=jx,
+        task_jac_lu=lu,
+        task_jac_piv=piv,
         a_bar=a_bar,
         mass_matrix=0.5 * (m_nu + m_nu.T),
         adjoint=j[6:18, 0:6],

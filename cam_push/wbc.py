@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cam_push import qp, toro
-from cam_push.dynamics import CentroidalFrame, ModelIndex, PaperDynamics, skew
+from cam_push.dynamics import CentroidalFrame, ModelIndex, PaperDynamics, skew, task_jac_solve
 
 __all__ = [
     "SUPPORT_MODES",
@@ -336,9 +336,9 @@ def balance(
     n = idx.n
     free_slots = idx.joint_slot(idx.free_dofs)
 
-    # Commanded velocities/accelerations in nu coordinates (eq. 5): one factorization of J for
-    # both right-hand sides (two solves factored it twice).
-    nus = jnp.linalg.solve(pd.task_jac, jnp.stack([cmd.xdot, cmd.xddot], axis=1))
+    # Commanded velocities/accelerations in nu coordinates (eq. 5), both right-hand sides with
+    # the tick's one factorization of J_x (paper_dynamics, which also solves A_bar with it).
+    nus = task_jac_solve(frame, pd, jnp.stack([cmd.xdot, cmd.xddot], axis=1))
     nu_cmd, nudot_cmd = nus[:, 0], nus[:, 1]
 
     # Impedances (eqs. 6, 7).

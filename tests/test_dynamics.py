@@ -135,6 +135,34 @@ def test_paper_coordinates(toro_model, model_idx, samples):
         assert g_nu[2] == pytest.approx(toro_model.body_subtreemass[0] * 9.81, rel=1e-9)
 
 
+def test_task_jac_solve_inverts_eq_2_with_one_factorization(samples):
+    """``task_jac_solve`` (``nu = J^-1 xdot`` through the tick's one LU of ``J_x``) against a
+    direct solve with J, for one and two right-hand sides; its tangent w.r.t. ``J_x`` (the
+    custom linear solve's, which reuses the factors) against central finite differences."""
+    _, out = samples
+    rng = np.random.default_rng(8)
+    for k in (0, 3, 11):
+        fr = jax.tree.map(lambda v, k=k: jnp.asarray(v[k]), out["frame"])
+        pd = jax.tree.map(lambda v, k=k: jnp.asarray(v[k]), out["paper"])
+        b = rng.normal(size=(pd.task_jac.shape[0], 2))
+        ref = np.linalg.solve(np.asarray(pd.task_jac), b)
+        assert _rel(np.asarray(dyn.task_jac_solve(fr, pd, jnp.asarray(b))), ref) < 1e-9
+        assert _rel(np.asarray(dyn.task_jac_solve(fr, pd, jnp.asarray(b[:, 0]))), ref[:, 0]) < 1e-9
+        da = rng.normal(size=pd.task_jac_qvel.shape)
+
+        def f(t, fr=fr, pd=pd, b=b, da=da):
+            jx = pd.task_jac_qvel + t * da
+            lu, piv = jax.scipy.linalg.lu_factor(jax.lax.stop_gradient(jx))
+            p = pd._replace(task_jac_qvel=jx, task_jac_lu=lu, task_jac_piv=piv)
+            return dyn.task_jac_solve(fr, p, jnp.asarray(b))
+
+        _, tangent = jax.jvp(f, (0.0,), (1.0,))
+        h = 1e-6
+        fd = (np.asarray(f(h)) - np.asarray(f(-h))) / (2 * h)
+        assert np.abs(fd).max() > 1e-3  # the derivative is not trivially zero
+        assert _rel(np.asarray(tangent), fd) < 1e-6
+
+
 def _body_jp(m, d):
     """(nbody, 3, nv) COM Jacobians from mj_jacBodyCom, transposed for the gravity check."""
     out = np.zeros((m.nbody, 3, m.nv))
