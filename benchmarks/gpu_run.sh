@@ -41,8 +41,10 @@
 #                 termination checks every 5 iterations instead of 25 ($CI_ARGS)
 #   bench_qp_unroll  float32 ADMM and IPM rows at B = 4096, 16384 with QPSettings.unroll off
 #                 and on (the fixed-count inner loops as straight-line code), no jaxopt
-#   bench_rollout_unroll bench_region_unroll   the CAM-on closed loop at 4096 (the controller's
-#                 loops, then --qp-unroll, one process each) and the CAM-on map with --qp-unroll
+#   bench_rollout_unroll bench_region_unroll bench_region_loops   the CAM-on closed loop at 4096
+#                 with the QPs' inner loops as loops (--no-qp-unroll) and unrolled (--qp-unroll,
+#                 the default on a GPU since 2026-12-21), one process each; the CAM-on map
+#                 unrolled, and with loops
 #   bench_region_cmdbuf bench_rollout_cmdbuf bench_profile_cmdbuf   the CAM-on map, the CAM-on
 #                 closed loop at 4096 and the stage profile with XLA's command buffers (CUDA
 #                 graphs) extended to while loops and conditionals ($CMDBUF_FLAGS): the
@@ -233,7 +235,7 @@ step_bench_qp_unroll() { # our solver's inner loops as loops and unrolled, same 
     --json "$R/qp_unroll.json"
 }
 step_bench_rollout_unroll() { # the CAM-on closed loop at 4096, the QPs' loops and unrolled
-  timed bench_rollout_cam_loops $CP bench rollout --batch 4096 --steps 500 --cam \
+  timed bench_rollout_cam_loops $CP bench rollout --batch 4096 --steps 500 --cam --no-qp-unroll \
     --json "$R/bench_rollout_cam_loops.json"
   timed bench_rollout_cam_unroll $CP bench rollout --batch 4096 --steps 500 --cam --qp-unroll \
     --json "$R/bench_rollout_cam_unroll.json"
@@ -241,6 +243,10 @@ step_bench_rollout_unroll() { # the CAM-on closed loop at 4096, the QPs' loops a
 step_bench_region_unroll() { # the CAM-on map with both QPs' inner loops unrolled
   timed bench_region_cam_unroll $CP bench region --directions 72 --resolution 0.5 \
     --horizon 3.0 --batch 4096 --cam --qp-unroll --json "$R/bench_region_cam_unroll.json"
+}
+step_bench_region_loops() { # the CAM-on map with both QPs' inner loops as loops
+  timed bench_region_cam_loops $CP bench region --directions 72 --resolution 0.5 \
+    --horizon 3.0 --batch 4096 --cam --no-qp-unroll --json "$R/bench_region_cam_loops.json"
 }
 step_bench_region_cholesky() { # the map with the wrench QP's Cholesky solves, CAM off and on
   timed bench_region_cholesky $CP bench region --directions 72 --resolution 0.5 --horizon 3.0 \

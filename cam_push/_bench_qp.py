@@ -173,7 +173,7 @@ def _bench_ours(probs, batches, dtype, refs, reps, budget, log, label_tol=None, 
     import jax
     import jax.numpy as jnp
 
-    from cam_push.qp import solve_qp
+    from cam_push.qp import QPSettings, solve_qp
 
     f = jax.jit(jax.vmap(lambda P, q, A, l, u: solve_qp(P, q, A, l, u, **options)))
     out = []
@@ -189,7 +189,7 @@ def _bench_ours(probs, batches, dtype, refs, reps, budget, log, label_tol=None, 
         name += f" as={k}" if k else ""
         method = options.get("method", "admm")
         name += f" {method}" if method != "admm" else ""
-        unroll = options.get("unroll", False)
+        unroll = QPSettings(unroll=options.get("unroll")).unrolled()
         name += " unrolled" if unroll else ""
         row = _timing_row(name, dtype, B, t, t_first, sol.x, refs)
         row.update(
@@ -339,9 +339,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument(
         "--our-unroll",
-        default="0",
-        help="comma list of 0 / 1: our solver's rows with QPSettings.unroll off / on (the "
-        "fixed-count inner loops as straight-line code)",
+        default="auto",
+        help="comma list of auto / 0 / 1: our solver's rows with QPSettings.unroll None (its "
+        "default: unrolled on a GPU only) / off / on (the fixed-count inner loops as "
+        "straight-line code)",
     )
     p.add_argument("--no-jaxopt", action="store_true")
     p.add_argument("--jaxopt-variants", default="lu,cg", help="BoxOSQP eq_qp_solve values")
@@ -401,8 +402,8 @@ def main(argv: list[str] | None = None) -> int:
     if not our_tols or min(our_tols) <= 0:
         return _usage_error(f"--our-tols: comma list of positive numbers, got {args.our_tols!r}")
     unrolls = [v.strip() for v in args.our_unroll.split(",") if v.strip()]
-    if not unrolls or any(v not in ("0", "1") for v in unrolls):
-        return _usage_error(f"--our-unroll: comma list of 0, 1, got {args.our_unroll!r}")
+    if not unrolls or any(v not in ("auto", "0", "1") for v in unrolls):
+        return _usage_error(f"--our-unroll: comma list of auto, 0, 1, got {args.our_unroll!r}")
     dtypes = [d.strip() for d in args.dtype.split(",") if d.strip()]
     dev = jax.devices()[0]
     results = {
@@ -462,7 +463,7 @@ def main(argv: list[str] | None = None) -> int:
                             eps_rel=tol,
                             polish_active_set_iter=args.our_active_set_iter,
                             method=method,
-                            unroll=unroll == "1",
+                            unroll={"auto": None, "0": False, "1": True}[unroll],
                         )
             if not args.no_jaxopt:
                 _bench_jaxopt(

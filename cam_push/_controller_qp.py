@@ -34,7 +34,8 @@ class ControllerQP:
       motion_check_interval: the same for the motion QP's box-QP ADMM, 1..200.
       motion_active_set_iter: active-set steps of the motion QP's box solver before its ADMM
         (``QPSettings.box_active_set_iter``), >= 0.
-      unroll: both QPs' fixed-count inner loops as straight-line code (``QPSettings.unroll``).
+      unroll: both QPs' fixed-count inner loops as straight-line code (True) or as loops
+        (False); ``QPSettings.unroll``, whose own default (None) unrolls on a GPU only.
     """
 
     wrench_linear_solver: str | None = None
@@ -90,8 +91,8 @@ def settings(w: wbc.WbcConfig, m: motion_opt.MotionOptConfig) -> dict:
         "wrench_check_interval": w.qp_settings.check_interval,
         "motion_check_interval": m.qp_settings.check_interval,
         "motion_active_set_iter": m.qp_settings.box_active_set_iter,
-        "wrench_unroll": w.qp_settings.unroll,
-        "motion_unroll": m.qp_settings.unroll,
+        "wrench_unroll": w.qp_settings.unrolled(),
+        "motion_unroll": m.qp_settings.unrolled(),
     }
 
 
@@ -125,10 +126,10 @@ def add_arguments(ap: argparse.ArgumentParser, *, solver_list: bool = False) -> 
     )
     ap.add_argument(
         "--qp-unroll",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
         default=None,
         help="both QPs' fixed-count inner loops (ADMM chunks, Ruiz passes) as straight-line "
-        "code (default: the controller's, loops)",
+        "code, or (--no-qp-unroll) as loops (default: the controller's, unrolled on a GPU only)",
     )
 
 

@@ -148,11 +148,13 @@ class QPSettings:
         to at least this value for float32 inputs.
       unroll: unroll the fixed-count inner loops (the ``check_interval`` iterations of an ADMM
         chunk, the Ruiz passes, the interior-point method's Gauss-Jordan steps) into straight-
-        line code. The results are the same (up to the compiler's reassociation of float
-        operations); the program is larger and compiles slower. On a GPU each loop iteration
-        is a separate launch of its few small kernels, and a loop splits the surrounding
-        kernels' CUDA graphs; unrolled, XLA can fuse across iterations and record one graph
-        per chunk (docs/performance.md measures it).
+        line code: True, False, or None (the default) for True where JAX's default backend is
+        a GPU and False elsewhere (:meth:`unrolled`). The results are the same up to the
+        compiler's order of float operations; the program is larger and compiles slower. On a
+        GPU each loop iteration launches its few small kernels separately, and a loop splits
+        the CUDA graphs of the kernels around it: unrolled, the controller's CAM-on map took
+        23.4 s instead of 27.1 s and every QP benchmark row was 1.2-1.75x faster (NVIDIA
+        H200). On a CPU it was 1.4-3x slower (docs/performance.md, docs/qp.md).
     """
 
     max_iter: int = 4000
@@ -181,7 +183,7 @@ class QPSettings:
     ipm_max_iter: int = 40
     dtype: str | None = None
     f32_eps_floor: float = 1e-4
-    unroll: bool = False
+    unroll: bool | None = None
 
     def __post_init__(self):
         if self.linear_solver not in LINEAR_SOLVERS:
@@ -198,6 +200,15 @@ class QPSettings:
             raise ValueError("max_iter and check_interval must be >= 1")
         if self.polish_active_set_iter < 0 or self.box_active_set_iter < 0:
             raise ValueError("polish_active_set_iter and box_active_set_iter must be >= 0")
+        if self.unroll not in (None, False, True):
+            raise ValueError(f"unroll must be True, False or None, got {self.unroll!r}")
+
+    def unrolled(self) -> bool:
+        """Whether the inner loops are unrolled: ``unroll``, or where it is None, whether JAX's
+        default backend (the one a plain ``jit`` compiles for) is a GPU."""
+        if self.unroll is None:
+            return jax.default_backend() in ("gpu", "cuda", "rocm")
+        return self.unroll
 
     def eps_for(self, dtype) -> tuple[float, float]:
         """(eps_abs, eps_rel) actually used for inputs of ``dtype``."""
@@ -270,8 +281,8 @@ def _settings(settings: QPSettings | None, options: dict) -> QPSettings:
 
 
 def _unroll(unroll: bool, trips: int) -> bool | None:
-    """``fori_loop``'s ``unroll`` for QPSettings.unroll (a loop of 0 trips has nothing to
-    unroll, and ``unroll=True`` needs at least one)."""
+    """``fori_loop``'s ``unroll`` for ``QPSettings.unrolled()`` (a loop of 0 trips has nothing
+    to unroll, and ``unroll=True`` needs at least one)."""
     return True if unroll and trips > 0 else None
 
 
@@ -501,7 +512,7 @@ def _admm(sc: _Scaled, x0, z0, y0, rho0, s: QPSettings, eps_abs, eps_rel, status
             s.check_interval,
             one,
             (st.x, st.z, st.y, st.x_prev, st.y_prev),
-            unroll=_unroll(s.unroll, s.check_interval),
+            unroll=_unroll(s.unrolled(), s.check_interval),
         )
         st = st._replace(
             x=x, z=z, y=y, x_prev=xp, y_prev=yp, iteration=st.iteration + s.check_interval
@@ -828,10 +839,10 @@ def _ipm(sc: _Scaled, s: QPSettings, eps_abs, eps_rel, stop=None) -> IPMState:
     st = _ipm_measure(_ipm_start(sc), sc, eps_abs, eps_rel)
     if stop is not None:
         st = st._replace(failed=stop, converged=st.converged & ~stop, near=st.near & ~stop)
-    ks = _ipm_system(sc, s.unroll)
+    ks = _ipm_system(sc, s.unrolled())
 
     def body(st):
-        new = _ipm_measure(_ipm_step(st, sc, ks, s.unroll), sc, eps_abs, eps_rel)
+        new = _ipm_measure(_ipm_step(st, sc, ks, s.unrolled()), sc, eps_abs, eps_rel)
         finite = jnp.all(
             jnp.stack([jnp.all(jnp.isfinite(v)) for v in (new.x, new.w, new.y, new.z_l, new.z_u)])
         )
@@ -850,7 +861,7 @@ def _scale_problem(P, q, A, l, u, s: QPSettings) -> _Scaled:
     eq = (~l_inf) & (~u_inf) & (jnp.abs(u - l) <= 1e-9 * jnp.maximum(1.0, jnp.abs(l)))
     free = l_inf & u_inf
     if s.scaling_iter > 0:
-        D, E, c = _ruiz(P, q, A, s.scaling_iter, s.unroll)
+        D, E, c = _ruiz(P, q, A, s.scaling_iter, s.unrolled())
     else:
         D, E, c = jnp.ones(P.shape[0], dt), jnp.ones(A.shape[0], dt), jnp.ones((), dt)
     Ps = c * D[:, None] * P * D[None, :]
@@ -1422,7 +1433,7 @@ def _box_primal(P, q, lb, ub, init, s: QPSettings, skip=None):
             s.check_interval,
             one,
             (st.x, st.z, st.y, st.x_prev, st.y_prev),
-            unroll=_unroll(s.unroll, s.check_interval),
+            unroll=_unroll(s.unrolled(), s.check_interval),
         )
         it = st.iteration + s.check_interval
         rp, npn, rd, nd, sp, sd = residuals(x, z, y)

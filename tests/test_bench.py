@@ -284,6 +284,7 @@ def test_bench_qp_json_with_both_methods(tmp_path):
         ["grad", "--motion-active-set-iter", "-2"],
         ["qp", "--our-methods", "simplex"],
         ["qp", "--our-tols", "0"],
+        ["qp", "--our-unroll", "yes"],
         ["qp", "--batch", "many"],
     ],
 )

@@ -74,6 +74,9 @@ def test_arguments_parse_to_the_changes():
         wrench_check_interval=5, motion_active_set_iter=2
     )
     assert controller_qp.from_args(ap.parse_args(["--qp-unroll"])) == ControllerQP(unroll=True)
+    no = controller_qp.from_args(ap.parse_args(["--no-qp-unroll"]))
+    assert no == ControllerQP(unroll=False)
+    assert not no.wbc(wbc.WbcConfig()).qp_settings.unrolled()
     # one item of a --wrench-linear-solver list replaces the option's text
     args = ap.parse_args(["--wrench-linear-solver", "inverse,cholesky"])
     assert controller_qp.from_args(args, "cholesky").wrench_linear_solver == "cholesky"

@@ -559,6 +559,11 @@ def test_settings_are_static_and_validated():
     assert hash(s) == hash(QPSettings(max_iter=100))
     with pytest.raises(ValueError):
         QPSettings(alpha=2.5)
+    with pytest.raises(ValueError, match="unroll"):
+        QPSettings(unroll="yes")
+    # unroll=None (the default) unrolls on a GPU only; explicit values are kept
+    assert QPSettings().unrolled() == (jax.default_backend() == "gpu")
+    assert QPSettings(unroll=True).unrolled() and not QPSettings(unroll=False).unrolled()
     with pytest.raises(ValueError):
         solve_qp(np.eye(3), np.zeros(3), np.zeros((2, 4)), np.zeros(2), np.ones(2))
     # a tiny budget ends with MAX_ITER_REACHED and a finite x
