@@ -50,6 +50,12 @@
 #                 graphs) extended to while loops and conditionals ($CMDBUF_FLAGS): the
 #                 controller's early-exit loops then run on the device, without a host round
 #                 trip per iteration
+#   bench_grad_8_contact  bench_grad's eight-tangent program with the constraint solve's
+#                 implicit tangents (RolloutConfig.contact_tangents="implicit", the default since
+#                 2026-12-21's thirty-second session) and with MJX's unrolled ones, one process
+#   bench_rollout_pushed  the CAM-on closed loop at 1024, 4096, 8192, 16384 (a pushed batch),
+#                 one process
+#   bench_region_nocam    bench_region's CAM-off map alone
 #
 # Every step's outputs except sweep chunk files are also packed into $OUT/all.tgz (when $OUT is
 # set, as on the lent device) after each step and every 60 s, so a run cut short still returns.
@@ -270,6 +276,18 @@ step_bench_grad_1() { # bench_grad in two processes, so that a call cut short ke
 step_bench_grad_8() {
   timed bench_grad_8 $CP bench grad --batch 4096 --steps ${GRAD_STEPS:-1000} --tangents 8 \
     --json "$R/bench_grad_8.json"
+}
+step_bench_grad_8_contact() { # the constraint solve's tangents: implicit, then unrolled
+  timed bench_grad_8_contact $CP bench grad --batch 4096 --steps ${GRAD_STEPS:-1000} \
+    --tangents 8 --contact-tangents implicit,unrolled --json "$R/bench_grad_8_contact.json"
+}
+step_bench_rollout_pushed() { # the CAM-on closed loop at every batch of issue 9, pushed
+  timed bench_rollout_pushed $CP bench rollout --batch 1024,4096,8192,16384 --steps 500 --cam \
+    --json "$R/bench_rollout_pushed.json"
+}
+step_bench_region_nocam() { # the CAM-off map
+  timed bench_region $CP bench region --directions 72 --resolution 0.5 --horizon 3.0 \
+    --batch 4096 --json "$R/bench_region.json"
 }
 step_bench_qp() {
   timed bench_qp python3 benchmarks/qp_bench.py --dtype float32,float64 --reps 5 --budget 3 \

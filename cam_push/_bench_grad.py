@@ -15,6 +15,11 @@ times, the fastest kept):
   ``(batch, 8)``, as ``jax.jacfwd`` computes it); the primal is computed once, not K times.
 
 ``ratio_K = tangent_K_s / primal_s`` (issue 9's target: ``ratio_8 <= 5``).
+
+``--contact-tangents implicit,unrolled`` times the tangent programs once per way of
+differentiating MJX's constraint solve (``RolloutConfig.contact_tangents``; the primal is the
+same program for both, timed once): ``runs`` holds one row per mode, the top-level keys are
+the first mode's.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cam_push import _controller_qp as controller_qp
+from cam_push._contact_solve import CONTACT_TANGENTS
 
 # The design scalars the tangents span, in this order: alpha_x, alpha_y, alpha_z, beta_x,
 # beta_y, beta_z, kp, ql (rollout.DESIGN_NAMES without qp, ka, mu).
@@ -90,21 +96,32 @@ def bench(
     reps: int,
     log=_log,
     changes: controller_qp.ControllerQP = controller_qp.NO_CHANGE,
+    contact_tangents: tuple[str, ...] = ("implicit",),
 ) -> dict:
     """Time the primal and the jvps; returns the result row (see the module doc).
-    ``changes``: to the controller's QP settings (the default changes nothing)."""
+    ``changes``: to the controller's QP settings (the default changes nothing);
+    ``contact_tangents``: ``RolloutConfig.contact_tangents`` values, one tangent run each."""
     from cam_push import motion_opt, rollout, wbc
 
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     horizon = steps * DT_S
     w = changes.wbc(wbc.WbcConfig())
     m = changes.motion(motion_opt.MotionOptConfig())
-    sim = rollout.make_simulator(
-        rollout.RolloutConfig(
-            support="double", horizon_s=horizon, cam_enabled=True, wbc=w, motion=m
-        ),
-        dtype=dtype,
-    )
+    sims = {
+        mode: rollout.make_simulator(
+            rollout.RolloutConfig(
+                support="double",
+                horizon_s=horizon,
+                cam_enabled=True,
+                wbc=w,
+                motion=m,
+                contact_tangents=mode,
+            ),
+            dtype=dtype,
+        )
+        for mode in contact_tangents
+    }
+    sim = sims[contact_tangents[0]]
     if sim.n_steps != steps:
         raise ValueError(f"steps {steps} at dt {DT_S} s gave {sim.n_steps} model steps")
     base = rollout.default_params(sim)
@@ -118,20 +135,24 @@ def bench(
     )
     design = rollout.default_design(dtype)
 
-    def margin(d, p):
+    def margin(d, p, s=sim):
         """(batch,) recovery margins of design ``d`` (unbatched) over the pushes ``p``."""
-        one = lambda q: sim.rollout(rollout.apply_design(sim, q, d)).metrics.margin  # noqa: E731
+        one = lambda q: s.rollout(rollout.apply_design(s, q, d)).metrics.margin  # noqa: E731
         return jax.vmap(one)(p)
 
-    def jvp1(d, t, p):
-        return jax.jvp(lambda x: margin(x, p), (d,), (t,))
+    def jvp1(s):
+        return lambda d, t, p: jax.jvp(lambda x: margin(x, p, s), (d,), (t,))
 
-    def jvpk(d, ts, p):
+    def jvpk(s):
         """vmap of jvp over the tangents ``ts`` (leading axis K): the primal does not depend on
         the tangent, so it stays unbatched (computed once); its (K, batch) output is a
         broadcast."""
-        primal, tan = jax.vmap(lambda t: jvp1(d, t, p))(ts)
-        return primal[0], tan
+
+        def f(d, ts, p):
+            primal, tan = jax.vmap(lambda t: jvp1(s)(d, t, p))(ts)
+            return primal[0], tan
+
+        return f
 
     row: dict = {
         "batch": batch,
@@ -144,20 +165,37 @@ def bench(
     primal = np.asarray(primal)
     row |= {"primal_s": t, "compile_primal_s": c}
     log(f"primal: {t:.3f} s (compile {c:.1f} s)")
-    for k in tangents:
-        if k == 1:
-            (p_out, tan), c, t = _timed(jvp1, (design, dense_tangent(dtype), params), reps)
-        else:
-            (p_out, tan), c, t = _timed(jvpk, (design, tangent_basis(k, dtype), params), reps)
-        tan = np.asarray(tan)
-        row |= {
-            f"tangent_{k}_s": t,
-            f"compile_tangent_{k}_s": c,
-            f"ratio_{k}": t / row["primal_s"],
-            f"tangent_{k}_finite_fraction": float(np.isfinite(tan).mean()),
-            f"tangent_{k}_primal_max_abs_diff": float(np.max(np.abs(np.asarray(p_out) - primal))),
-        }
-        log(f"{k} tangent(s): {t:.3f} s = {t / row['primal_s']:.2f} x primal (compile {c:.1f} s)")
+    runs, first_tan = [], {}
+    for mode in contact_tangents:
+        s, run = sims[mode], {"contact_tangents": mode}
+        for k in tangents:
+            if k == 1:
+                args = (design, dense_tangent(dtype), params)
+                (p_out, tan), c, t = _timed(jvp1(s), args, reps)
+            else:
+                args = (design, tangent_basis(k, dtype), params)
+                (p_out, tan), c, t = _timed(jvpk(s), args, reps)
+            tan = np.asarray(tan)
+            first_tan.setdefault(k, tan)
+            run |= {
+                f"tangent_{k}_s": t,
+                f"compile_tangent_{k}_s": c,
+                f"ratio_{k}": t / row["primal_s"],
+                f"tangent_{k}_finite_fraction": float(np.isfinite(tan).mean()),
+                f"tangent_{k}_primal_max_abs_diff": float(
+                    np.max(np.abs(np.asarray(p_out) - primal))
+                ),
+                # how far this mode's tangents are from the first mode's (the same tangents)
+                f"tangent_{k}_max_abs_diff_vs_first": float(np.max(np.abs(tan - first_tan[k]))),
+                f"tangent_{k}_max_abs": float(np.max(np.abs(first_tan[k]))),
+            }
+            log(
+                f"{mode}, {k} tangent(s): {t:.3f} s = {t / row['primal_s']:.2f} x primal "
+                f"(compile {c:.1f} s)"
+            )
+        runs.append(run)
+    row |= runs[0] | {"runs": runs}
+    row["contact_tangents"] = list(contact_tangents)
     row["margin_mean"] = float(primal.mean())
     return row
 
@@ -171,6 +209,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tangents", default="1,8", help=f"comma separated, each 1..{len(SUBSET)}")
     ap.add_argument("--reps", type=int, default=1, help="timed runs of each (fastest kept)")
     ap.add_argument("--json", default=None, help="write the result here")
+    ap.add_argument(
+        "--contact-tangents",
+        default="implicit",
+        help="comma separated, each one of "
+        + ", ".join(CONTACT_TANGENTS)
+        + " (how the constraint solve is differentiated; the first fills the top-level keys)",
+    )
     controller_qp.add_arguments(ap)
     args = ap.parse_args(argv)
     try:
@@ -185,6 +230,10 @@ def main(argv: list[str] | None = None) -> int:
     if not tangents or not all(1 <= k <= len(SUBSET) for k in tangents):
         _log(f"error: --tangents: comma separated integers in 1..{len(SUBSET)}")
         return 2
+    modes = tuple(args.contact_tangents.split(","))
+    if not all(v in CONTACT_TANGENTS for v in modes) or len(set(modes)) != len(modes):
+        _log(f"error: --contact-tangents: distinct values, each one of {CONTACT_TANGENTS}")
+        return 2
     if min(args.batch, args.steps, args.reps) < 1:
         _log("error: --batch, --steps and --reps must be >= 1")
         return 2
@@ -196,6 +245,7 @@ def main(argv: list[str] | None = None) -> int:
             tangents,
             args.reps,
             changes=changes,
+            contact_tangents=modes,
         )
     out["process_compiles"] = stats.as_dict()
     if args.json:

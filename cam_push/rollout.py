@@ -28,7 +28,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from cam_push import cam_reference, dynamics, metrics, motion_opt, push, toro, wbc
+from cam_push import _contact_solve, cam_reference, dynamics, metrics, motion_opt, push, toro, wbc
 
 __all__ = [
     "DESIGN_NAMES",
@@ -81,12 +81,22 @@ class RolloutConfig:
     # 200 on many ticks): a stability map (``region``), which reads only ``recovered``, turns it
     # on; the default keeps the controller working after the fall.
     freeze_qps_after_fall: bool = False
+    # Forward-mode tangents of MJX's constraint solve (the contact forces): "implicit" (the
+    # exact minimizer's, one Cholesky solve per tangent at the primal's active set;
+    # ``_contact_solve``) or "unrolled" (jvp through every Newton iteration, as
+    # ``mjx.solve``). The primal is the same either way.
+    contact_tangents: str = "implicit"
 
     def __post_init__(self):
         if self.support not in wbc.SUPPORT_MODES:
             raise ValueError(f"support must be one of {wbc.SUPPORT_MODES}, got {self.support!r}")
         if self.horizon_s <= 0:
             raise ValueError(f"horizon_s must be > 0, got {self.horizon_s}")
+        if self.contact_tangents not in _contact_solve.CONTACT_TANGENTS:
+            raise ValueError(
+                f"contact_tangents must be one of {_contact_solve.CONTACT_TANGENTS}, "
+                f"got {self.contact_tangents!r}"
+            )
         if self.wbc is None:
             object.__setattr__(self, "wbc", wbc.WbcConfig(support=self.support))
         elif self.wbc.support != self.support:
@@ -454,12 +464,15 @@ def plant_model(mx: mjx.Model, plant: PlantParams) -> mjx.Model:
     )
 
 
-def _physics_after_control(mx: mjx.Model, dx: mjx.Data) -> mjx.Data:
-    """The velocity, actuation, acceleration, constraint and integration stages of a step."""
+def _physics_after_control(
+    mx: mjx.Model, dx: mjx.Data, contact_tangents: str = "implicit"
+) -> mjx.Data:
+    """The velocity, actuation, acceleration, constraint and integration stages of a step
+    (``mjx.step``'s after ``fwd_position``); ``contact_tangents``: ``RolloutConfig``'s."""
     dx = mjx.fwd_velocity(mx, dx)
     dx = mjx.fwd_actuation(mx, dx)
     dx = mjx.fwd_acceleration(mx, dx)
-    dx = mjx.solve(mx, dx)
+    dx = _contact_solve.solve(mx, dx, contact_tangents)
     if mx.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST:
         return mjx.implicit(mx, dx)
     return mjx.euler(mx, dx)
@@ -685,7 +698,7 @@ def _advance(
                 xdot_hi=mout.xdot_hi,
                 motion_q=mout.qp_q,
             )
-        dx = _physics_after_control(mp, dx)
+        dx = _physics_after_control(mp, dx, cfg.contact_tangents)
         new = RolloutState(
             dx=dx,
             wbc=wstate,
