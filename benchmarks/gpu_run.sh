@@ -50,9 +50,10 @@
 #                 graphs) extended to while loops and conditionals ($CMDBUF_FLAGS): the
 #                 controller's early-exit loops then run on the device, without a host round
 #                 trip per iteration
-#   bench_grad_8_contact  bench_grad's eight-tangent program with the constraint solve's
-#                 implicit tangents (RolloutConfig.contact_tangents="implicit", the default since
-#                 2026-12-21's thirty-second session) and with MJX's unrolled ones, one process
+#   bench_grad_1_contact bench_grad_8_contact   bench_grad's one- and eight-tangent programs
+#                 with the constraint solve's implicit tangents (RolloutConfig.contact_tangents=
+#                 "implicit", the default since 2026-12-21's thirty-second session), then with
+#                 MJX's unrolled ones, one process each
 #   bench_rollout_pushed  the CAM-on closed loop at 1024, 4096, 8192, 16384 (a pushed batch),
 #                 one process
 #   bench_region_nocam    bench_region's CAM-off map alone
@@ -276,6 +277,10 @@ step_bench_grad_1() { # bench_grad in two processes, so that a call cut short ke
 step_bench_grad_8() {
   timed bench_grad_8 $CP bench grad --batch 4096 --steps ${GRAD_STEPS:-1000} --tangents 8 \
     --json "$R/bench_grad_8.json"
+}
+step_bench_grad_1_contact() {
+  timed bench_grad_1_contact $CP bench grad --batch 4096 --steps ${GRAD_STEPS:-1000} \
+    --tangents 1 --contact-tangents implicit,unrolled --json "$R/bench_grad_1_contact.json"
 }
 step_bench_grad_8_contact() { # the constraint solve's tangents: implicit, then unrolled
   timed bench_grad_8_contact $CP bench grad --batch 4096 --steps ${GRAD_STEPS:-1000} \
