@@ -271,6 +271,8 @@ def test_bench_qp_json_with_both_methods(tmp_path):
         ["grad", "--tangents", "one"],
         ["grad", "--batch", "0"],
         ["grad", "--wrench-linear-solver", "lu"],
+        ["grad", "--contact-tangents", "exact"],
+        ["grad", "--contact-tangents", "implicit,implicit"],
         ["profile", "--wrench-linear-solver", "lu"],
         ["rollout", "--motion-active-set-iter", "-1"],
         ["rollout", "--wrench-linear-solver", "lu"],
