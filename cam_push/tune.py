@@ -59,6 +59,7 @@ import yaml
 from cam_push import config as cfgmod
 from cam_push import push as push_mod
 from cam_push import rollout, simulate
+from cam_push._contact_solve import CONTACT_TANGENTS
 from cam_push._device import device_label
 from cam_push._search import first_failure_bracket, interior_points
 from cam_push.config import (
@@ -72,6 +73,11 @@ from cam_push.config import (
     option,
     parse_section,
     section,
+)
+
+# How MJX's constraint solve is differentiated (``RolloutConfig.contact_tangents``).
+CONTACT_TANGENTS_DOC = (
+    "implicit: the converged solution's tangent; unrolled: every Newton iteration's (MJX's)"
 )
 
 __all__ = [
@@ -565,6 +571,7 @@ class GradOptions:
 
     params: tuple[str, ...] = option(NAMES, Names(), "names to differentiate")
     cam_smoothing: float = option(0.0, Number(lo=0.0), "N m, temperature of the CAM phase logic")
+    contact_tangents: str = option("implicit", Choice(CONTACT_TANGENTS), CONTACT_TANGENTS_DOC)
     fd_rel_step: float = option(
         1e-4, Number(lo=0.0, hi=0.1, lo_open=True), "central-difference step / max(|theta|, 0.1)"
     )
@@ -586,14 +593,17 @@ def load_grad_config(source) -> GradConfig:
     return GradConfig(sim=sim, grad=opts)
 
 
-def _sim_for(cfg: cfgmod.SimConfig, smoothing: float) -> rollout.Simulator:
+def _sim_for(cfg: cfgmod.SimConfig, opts: GradOptions) -> rollout.Simulator:
     rc = simulate.rollout_config(cfg, record=False)
-    return rollout.make_simulator(dataclasses.replace(rc, cam_smoothing=smoothing))
+    rc = dataclasses.replace(
+        rc, cam_smoothing=opts.cam_smoothing, contact_tangents=opts.contact_tangents
+    )
+    return rollout.make_simulator(rc)
 
 
 def gradient_report(cfg: GradConfig, fd: bool, log=print) -> dict:
     """``{"margin": m, name: {"ad": ..[, "fd": ..]}, ...}`` for the config's single push."""
-    sim = _sim_for(cfg.sim, cfg.grad.cam_smoothing)
+    sim = _sim_for(cfg.sim, cfg.grad)
     dt = sim.total_mass.dtype
     params = simulate.rollout_params(sim, cfg.sim)
     theta = design_to_vector(simulate.design_from_config(cfg.sim.controller, dt))
@@ -614,6 +624,7 @@ def gradient_report(cfg: GradConfig, fd: bool, log=print) -> dict:
     out["impulse_Ns"] = {"ad": float(g.dimpulse[0])}  # dm/dI, 1/(N s)
     meta = {
         "cam_smoothing_Nm": cfg.grad.cam_smoothing,
+        "contact_tangents": cfg.grad.contact_tangents,
         "theta": dict(zip(NAMES, map(float, np.asarray(theta)), strict=True)),
         "ad_seconds": t_ad,
         "device": device_label(),
@@ -716,6 +727,7 @@ class TuneConfig:
     )
     tangent_cost: float = option(1.5, Number(lo=0.0), "cost of one tangent in rollouts")
     cam_smoothing: float = option(0.0, Number(lo=0.0), "N m, temperature of the CAM phase logic")
+    contact_tangents: str = option("implicit", Choice(CONTACT_TANGENTS), CONTACT_TANGENTS_DOC)
     pushes: TunePushes = dataclasses.field(
         default_factory=TunePushes, metadata=section(TunePushes, "the push distribution")
     )
@@ -775,6 +787,7 @@ class Tuner:
             horizon_s=cfg.horizon_s,
             cam_enabled=True,
             cam_smoothing=cfg.cam_smoothing,
+            contact_tangents=cfg.contact_tangents,
         )
         self.sim = rollout.make_simulator(rc)
         self.dtype = self.sim.total_mass.dtype

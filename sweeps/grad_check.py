@@ -66,7 +66,7 @@ def main(argv=None) -> int:
     if not dirs or not imps:
         print("grad_check: error: --directions and --impulses need a value each", file=sys.stderr)
         return 2
-    sim = tune._sim_for(cfg.sim, cfg.grad.cam_smoothing)
+    sim = tune._sim_for(cfg.sim, cfg.grad)
     dt = sim.total_mass.dtype
     base = simulate.rollout_params(sim, cfg.sim)
     theta = tune.design_to_vector(simulate.design_from_config(cfg.sim.controller, dt))

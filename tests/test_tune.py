@@ -175,6 +175,7 @@ def test_tuned_yaml_is_a_valid_simulate_config():
     [
         ({"grad": {"params": ["alpha_q"]}}, "grad.params[0]"),
         ({"grad": {"cam_smoothing": -1.0}}, "grad.cam_smoothing"),
+        ({"grad": {"contact_tangents": "exact"}}, "grad.contact_tangents"),
         ({"grad": {"fd_rel_step": 0.5}}, "grad.fd_rel_step"),
         ({"push": {"impulse_Ns": -1.0}}, "push.impulse_Ns"),
         ({"horizon_s": 0.5, "push": {"start_s": 0.45}}, "push.start_s"),
@@ -192,6 +193,7 @@ def test_bad_grad_config_names_the_field(bad, field):
     ("bad", "field"),
     [
         ({"method": "sgd"}, "method"),
+        ({"contact_tangents": "exact"}, "contact_tangents"),
         ({"objective": "max_margin"}, "objective"),
         ({"params": []}, "params"),
         ({"init": {"alpha": 1.5}}, "init.alpha"),
