@@ -4,9 +4,10 @@
 bit for bit. Only its tangents differ. ``jax.jvp`` of ``mjx.solve`` itself differentiates
 every Newton iteration the solver ran: each iteration's Cholesky factorization of the
 ``(nv, nv)`` Hessian (whose tangent costs two triangular solves with ``(nv, nv)`` right-hand
-sides, per tangent), its line search (8 iterations of 3 trial points) and the two warm-start
-contexts. Here the tangent of the solution is that of the exact minimizer instead, from its
-optimality condition (the implicit function theorem), at the primal solution's active set:
+sides, per tangent), its line search (up to ``opt.ls_iterations`` steps of 3 trial points;
+TORO: 8) and the two warm-start contexts. Here the tangent of the solution is that of the
+exact minimizer instead, from its optimality condition (the implicit function theorem), at
+the primal solution's active set:
 
     minimize over a:  1/2 (a - a_s)' M (a - a_s) + 1/2 sum_i D_i (J_i a - r_i)^2 [J_i a < r_i]
     gradient:         g(a) = M a - f_s - J' f(a),   f(a) = -D (J a - r) [active]
@@ -17,8 +18,9 @@ with ``a`` (nv,) the joint accelerations ``qacc``, ``a_s = qacc_smooth = M^-1 f_
 and ``f = efc_force`` (nefc,) the constraint forces in constraint space (MuJoCo's soft
 constraint model with pyramidal friction cones; equality rows are always active). ``dg|_a``
 is the gradient's tangent at fixed ``a`` and fixed active set: one jvp of ``g``, so a tangent
-costs one Cholesky solve with a vector right-hand side (the factor is the primal's, shared by
-every tangent under ``vmap``) instead of the Newton iterations' matrix ones.
+costs one Cholesky solve with a vector right-hand side (the factor depends on the primal
+only, so under ``vmap`` over tangents it is computed once) instead of the Newton iterations'
+matrix ones.
 
 The two tangents agree where the solver converged (the solution does not depend on the warm
 start there, so the warm start's tangent drops out); where the iteration budget
