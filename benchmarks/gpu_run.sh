@@ -57,6 +57,8 @@
 #   bench_rollout_pushed  the CAM-on closed loop at 1024, 4096, 8192, 16384 (a pushed batch),
 #                 one process
 #   bench_region_nocam    bench_region's CAM-off map alone
+#   bench_qp_ipm_cap  float32 IPM rows at B = 4096, 16384 with QPSettings.ipm_max_iter 40 (the
+#                 default), 20 and 14, beside jaxopt's BoxOSQP (lu) in the same process
 #
 # Every step's outputs except sweep chunk files are also packed into $OUT/all.tgz (when $OUT is
 # set, as on the lent device) after each step and every 60 s, so a run cut short still returns.
@@ -293,6 +295,12 @@ step_bench_rollout_pushed() { # the CAM-on closed loop at every batch of issue 9
 step_bench_region_nocam() { # the CAM-off map
   timed bench_region $CP bench region --directions 72 --resolution 0.5 --horizon 3.0 \
     --batch 4096 --json "$R/bench_region.json"
+}
+step_bench_qp_ipm_cap() { # the IPM's iteration cap: under vmap the slowest problem sets it
+  timed bench_qp_ipm_cap python3 benchmarks/qp_bench.py --sizes 12x24,15x30 --dtype float32 \
+    --batch 4096,16384 --reps 3 --budget 1 --jaxopt-variants lu --jaxopt-max-seconds 4 \
+    --no-cpu-solvers --refs .whl/qp_refs.npz --our-methods ipm --our-active-set-iter 4 \
+    --our-ipm-max-iter 40,20,14 --json "$R/qp_ipm_cap.json"
 }
 step_bench_qp() {
   timed bench_qp python3 benchmarks/qp_bench.py --dtype float32,float64 --reps 5 --budget 3 \

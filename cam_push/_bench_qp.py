@@ -191,12 +191,15 @@ def _bench_ours(probs, batches, dtype, refs, reps, budget, log, label_tol=None, 
         name += f" {method}" if method != "admm" else ""
         unroll = QPSettings(unroll=options.get("unroll")).unrolled()
         name += " unrolled" if unroll else ""
+        ipm_cap = options.get("ipm_max_iter")
+        name += f" ipm_max_iter={ipm_cap}" if ipm_cap is not None else ""
         row = _timing_row(name, dtype, B, t, t_first, sol.x, refs)
         row.update(
             eps=eps,
             method=method,
             polish_active_set_iter=k,
             unroll=unroll,
+            ipm_max_iter=(ipm_cap or QPSettings().ipm_max_iter) if method == "ipm" else None,
             iterations_mean=float(np.mean(np.asarray(sol.iterations))),
             iterations_max=int(np.max(np.asarray(sol.iterations))),
             solved_fraction=float(np.mean(np.asarray(sol.status) == 0)),
@@ -344,6 +347,13 @@ def main(argv: list[str] | None = None) -> int:
         "default: unrolled on a GPU only) / off / on (the fixed-count inner loops as "
         "straight-line code)",
     )
+    p.add_argument(
+        "--our-ipm-max-iter",
+        default=None,
+        help="comma list of QPSettings.ipm_max_iter values for our IPM rows (default: the "
+        "solver's); under vmap the IPM's batch runs as long as its slowest problem, a lower "
+        "cap hands the few slow ones to the polish and the ADMM",
+    )
     p.add_argument("--no-jaxopt", action="store_true")
     p.add_argument("--jaxopt-variants", default="lu,cg", help="BoxOSQP eq_qp_solve values")
     p.add_argument(
@@ -404,6 +414,16 @@ def main(argv: list[str] | None = None) -> int:
     unrolls = [v.strip() for v in args.our_unroll.split(",") if v.strip()]
     if not unrolls or any(v not in ("auto", "0", "1") for v in unrolls):
         return _usage_error(f"--our-unroll: comma list of auto, 0, 1, got {args.our_unroll!r}")
+    ipm_caps: list[int | None] = [None]
+    if args.our_ipm_max_iter is not None:
+        try:
+            ipm_caps = [int(v) for v in args.our_ipm_max_iter.split(",") if v.strip()]
+        except ValueError:
+            ipm_caps = []
+        if not ipm_caps or min(ipm_caps) < 1:
+            return _usage_error(
+                f"--our-ipm-max-iter: comma list of integers >= 1, got {args.our_ipm_max_iter!r}"
+            )
     dtypes = [d.strip() for d in args.dtype.split(",") if d.strip()]
     dev = jax.devices()[0]
     results = {
@@ -456,15 +476,17 @@ def main(argv: list[str] | None = None) -> int:
             for method in methods:
                 for tol in our_tols:
                     for unroll in unrolls:
-                        _bench_ours(
-                            *common,
-                            label_tol=args.tol,
-                            eps_abs=tol,
-                            eps_rel=tol,
-                            polish_active_set_iter=args.our_active_set_iter,
-                            method=method,
-                            unroll={"auto": None, "0": False, "1": True}[unroll],
-                        )
+                        for cap in ipm_caps if method == "ipm" else [None]:
+                            _bench_ours(
+                                *common,
+                                label_tol=args.tol,
+                                eps_abs=tol,
+                                eps_rel=tol,
+                                polish_active_set_iter=args.our_active_set_iter,
+                                method=method,
+                                unroll={"auto": None, "0": False, "1": True}[unroll],
+                                **({} if cap is None else {"ipm_max_iter": cap}),
+                            )
             if not args.no_jaxopt:
                 _bench_jaxopt(
                     *common,

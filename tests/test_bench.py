@@ -246,15 +246,24 @@ def test_bench_qp_json_with_both_methods(tmp_path):
     out = tmp_path / "qp.json"
     argv = ["qp", "--quick", "--batch", "4", "--sizes", "6x12", "--no-jaxopt"]
     argv += ["--no-cpu-solvers", "--ref-count", "4", "--our-methods", "admm,ipm"]
+    argv += ["--our-ipm-max-iter", "40,2"]
     assert cli.main(["bench", *argv, "--json", str(out)]) == 0
     rows = json.loads(out.read_text())["runs"]
-    by_method = {r["method"]: r for r in rows}
-    assert set(by_method) == {"admm", "ipm"}
-    assert by_method["ipm"]["solver"] == "cam_push.solve_qp ipm"
+    by_name = {r["solver"]: r for r in rows}
+    assert set(by_name) == {
+        "cam_push.solve_qp",
+        "cam_push.solve_qp ipm ipm_max_iter=40",
+        "cam_push.solve_qp ipm ipm_max_iter=2",
+    }
+    admm = by_name["cam_push.solve_qp"]
+    ipm, capped = (by_name[f"cam_push.solve_qp ipm ipm_max_iter={k}"] for k in (40, 2))
+    assert (admm["ipm_max_iter"], ipm["ipm_max_iter"], capped["ipm_max_iter"]) == (None, 40, 2)
     for r in rows:
         assert r["batch"] == 4 and r["qps_per_s"] > 0
         assert r["accuracy"]["pass_1e-4"] == 1.0 and r["solved_fraction"] == 1.0
-    assert by_method["ipm"]["iterations_max"] <= 40 < by_method["admm"]["iterations_max"]
+    assert ipm["iterations_max"] <= 40 < admm["iterations_max"]
+    # two interior-point steps solve none of these: the polish and the ADMM finish them
+    assert capped["iterations_max"] > 2
 
 
 @pytest.mark.parametrize(
@@ -287,6 +296,8 @@ def test_bench_qp_json_with_both_methods(tmp_path):
         ["qp", "--our-methods", "simplex"],
         ["qp", "--our-tols", "0"],
         ["qp", "--our-unroll", "yes"],
+        ["qp", "--our-ipm-max-iter", "0"],
+        ["qp", "--our-ipm-max-iter", "ten"],
         ["qp", "--batch", "many"],
     ],
 )
