@@ -104,6 +104,9 @@ def _active(dx: mjx.Data, inp: _SolveInputs, qacc: jax.Array) -> jax.Array:
     ``J a - r < 0``, and every equality and friction-loss row)."""
     impl = dx._impl
     rows = np.arange(impl.nefc)
+    # Recomputed from qacc rather than taken from the solver, whose Jaref is updated
+    # incrementally: the two can disagree only on rows with J a - r ~ 0, whose force is ~0
+    # either way.
     return (inp.efc_J @ qacc - inp.efc_aref < 0) | (rows < impl.ne + impl.nf)
 
 
