@@ -9,6 +9,8 @@ quadprog. Also home of the random-QP generator the tests use.
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import itertools
 import json
 import os
 import platform
@@ -193,13 +195,18 @@ def _bench_ours(probs, batches, dtype, refs, reps, budget, log, label_tol=None, 
         name += " unrolled" if unroll else ""
         ipm_cap = options.get("ipm_max_iter")
         name += f" ipm_max_iter={ipm_cap}" if ipm_cap is not None else ""
+        if "ipm_polish_after" in options:
+            name += f" polish_after={options['ipm_polish_after']}"
+        keys = {fld.name for fld in dataclasses.fields(QPSettings)}
+        settings = QPSettings(**{k: v for k, v in options.items() if k in keys})
         row = _timing_row(name, dtype, B, t, t_first, sol.x, refs)
         row.update(
             eps=eps,
             method=method,
             polish_active_set_iter=k,
             unroll=unroll,
-            ipm_max_iter=(ipm_cap or QPSettings().ipm_max_iter) if method == "ipm" else None,
+            ipm_max_iter=settings.ipm_max_iter if method == "ipm" else None,
+            ipm_polish_after=settings.ipm_polish_after if method == "ipm" else None,
             iterations_mean=float(np.mean(np.asarray(sol.iterations))),
             iterations_max=int(np.max(np.asarray(sol.iterations))),
             solved_fraction=float(np.mean(np.asarray(sol.status) == 0)),
@@ -354,6 +361,13 @@ def main(argv: list[str] | None = None) -> int:
         "solver's); under vmap the IPM's batch runs as long as its slowest problem, a lower "
         "cap hands the few slow ones to the polish and the ADMM",
     )
+    p.add_argument(
+        "--our-ipm-polish-after",
+        default=None,
+        help="comma list of QPSettings.ipm_polish_after values for our IPM rows: integers >= 1,"
+        " or none (one phase to convergence, as before 2026-12-21's thirty-third session); "
+        "default: the solver's",
+    )
     p.add_argument("--no-jaxopt", action="store_true")
     p.add_argument("--jaxopt-variants", default="lu,cg", help="BoxOSQP eq_qp_solve values")
     p.add_argument(
@@ -424,6 +438,23 @@ def main(argv: list[str] | None = None) -> int:
             return _usage_error(
                 f"--our-ipm-max-iter: comma list of integers >= 1, got {args.our_ipm_max_iter!r}"
             )
+    polish_afters: list[dict] = [{}]  # {}: the solver's default
+    if args.our_ipm_polish_after is not None:
+        try:
+            polish_afters = [
+                {"ipm_polish_after": None if v.strip() == "none" else int(v)}
+                for v in args.our_ipm_polish_after.split(",")
+                if v.strip()
+            ]
+        except ValueError:
+            polish_afters = []
+        if not polish_afters or any(
+            d["ipm_polish_after"] is not None and d["ipm_polish_after"] < 1 for d in polish_afters
+        ):
+            return _usage_error(
+                "--our-ipm-polish-after: comma list of integers >= 1 or none, got "
+                f"{args.our_ipm_polish_after!r}"
+            )
     dtypes = [d.strip() for d in args.dtype.split(",") if d.strip()]
     dev = jax.devices()[0]
     results = {
@@ -476,7 +507,10 @@ def main(argv: list[str] | None = None) -> int:
             for method in methods:
                 for tol in our_tols:
                     for unroll in unrolls:
-                        for cap in ipm_caps if method == "ipm" else [None]:
+                        for cap, after in itertools.product(
+                            ipm_caps if method == "ipm" else [None],
+                            polish_afters if method == "ipm" else [{}],
+                        ):
                             _bench_ours(
                                 *common,
                                 label_tol=args.tol,
@@ -486,6 +520,7 @@ def main(argv: list[str] | None = None) -> int:
                                 method=method,
                                 unroll={"auto": None, "0": False, "1": True}[unroll],
                                 **({} if cap is None else {"ipm_max_iter": cap}),
+                                **after,
                             )
             if not args.no_jaxopt:
                 _bench_jaxopt(

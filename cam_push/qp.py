@@ -143,6 +143,15 @@ class QPSettings:
         ADMM, which flags them with its certificates; the polish, status codes and derivatives
         are those of the ADMM path (docs/qp.md).
       ipm_max_iter: iteration budget of the interior-point method (static).
+      ipm_polish_after: the interior-point method's first phase (static): each problem
+        iterates until it converges or for this many iterations; then the polish. Only the
+        problems the polish did not solve resume the method, up to ``ipm_max_iter`` in all,
+        and are polished again. Under ``vmap`` a batch iterates as long as its slowest
+        problem, and the polish finds the exact solution from an unconverged iterate on nearly
+        every problem, so the first phase cuts the slow tail (a batch of 16384 random 15 x 30
+        problems ran 30 iterations to convergence; every one was solved by the polish after
+        10, NVIDIA H200, float32, docs/performance.md). ``None`` (or a value >= ``ipm_max_iter``): one phase
+        to convergence, as before 2026-12-21's thirty-third session.
       dtype: ``None`` keeps the promoted input dtype; ``"float32"`` / ``"float64"`` casts.
       f32_eps_floor: float32 cannot reach tighter residuals reliably; eps_abs/eps_rel are raised
         to at least this value for float32 inputs.
@@ -181,6 +190,7 @@ class QPSettings:
     linear_solver: str = "inverse"
     method: str = "admm"
     ipm_max_iter: int = 40
+    ipm_polish_after: int | None = 10
     dtype: str | None = None
     f32_eps_floor: float = 1e-4
     unroll: bool | None = None
@@ -194,6 +204,8 @@ class QPSettings:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         if self.ipm_max_iter < 1:
             raise ValueError(f"ipm_max_iter must be >= 1, got {self.ipm_max_iter}")
+        if self.ipm_polish_after is not None and self.ipm_polish_after < 1:
+            raise ValueError(f"ipm_polish_after must be >= 1 or None, got {self.ipm_polish_after}")
         if not 0.0 < self.alpha < 2.0:
             raise ValueError(f"alpha must be in (0, 2), got {self.alpha}")
         if self.max_iter < 1 or self.check_interval < 1:
@@ -832,14 +844,19 @@ def _ipm_step(st: IPMState, sc: _Scaled, ks: _IPMSystem, unroll=False) -> IPMSta
     )
 
 
-def _ipm(sc: _Scaled, s: QPSettings, eps_abs, eps_rel, stop=None) -> IPMState:
-    """Interior-point iterations until converged or ``ipm_max_iter`` (early exit; under vmap
-    the converged problems stay frozen). ``stop``: () bool or None, True runs no iteration
-    (a skipped problem, marked failed so that nothing takes its iterate)."""
-    st = _ipm_measure(_ipm_start(sc), sc, eps_abs, eps_rel)
-    if stop is not None:
-        st = st._replace(failed=stop, converged=st.converged & ~stop, near=st.near & ~stop)
-    ks = _ipm_system(sc, s.unrolled())
+def _ipm_iterate(
+    st: IPMState,
+    sc: _Scaled,
+    ks: _IPMSystem,
+    s: QPSettings,
+    eps_abs,
+    eps_rel,
+    limit: int,
+    go,
+) -> IPMState:
+    """Interior-point iterations while ``go`` (() bool) and the iterate is neither converged nor
+    failed, up to ``limit`` iterations in all (early exit; under vmap the stopped problems stay
+    frozen, and the loop runs no iteration when none has ``go``)."""
 
     def body(st):
         new = _ipm_measure(_ipm_step(st, sc, ks, s.unrolled()), sc, eps_abs, eps_rel)
@@ -850,8 +867,41 @@ def _ipm(sc: _Scaled, s: QPSettings, eps_abs, eps_rel, stop=None) -> IPMState:
         return _tree_where(finite, new, st._replace(iteration=new.iteration, failed=True))
 
     return lax.while_loop(
-        lambda st: ~st.converged & ~st.failed & (st.iteration < s.ipm_max_iter), body, st
+        lambda st: go & ~st.converged & ~st.failed & (st.iteration < limit), body, st
     )
+
+
+def _ipm(sc: _Scaled, s: QPSettings, eps_abs, eps_rel, stop=None) -> IPMState:
+    """Interior-point iterations until converged or ``ipm_max_iter`` (early exit; under vmap
+    the converged problems stay frozen). ``stop``: () bool or None, True runs no iteration
+    (a skipped problem, marked failed so that nothing takes its iterate)."""
+    st = _ipm_init(sc, eps_abs, eps_rel, stop)
+    ks = _ipm_system(sc, s.unrolled())
+    return _ipm_iterate(st, sc, ks, s, eps_abs, eps_rel, s.ipm_max_iter, jnp.ones((), bool))
+
+
+def _ipm_init(sc: _Scaled, eps_abs, eps_rel, stop=None) -> IPMState:
+    st = _ipm_measure(_ipm_start(sc), sc, eps_abs, eps_rel)
+    if stop is not None:
+        st = st._replace(failed=stop, converged=st.converged & ~stop, near=st.near & ~stop)
+    return st
+
+
+def _run_if(pred, fn, operand):
+    """``fn(operand)`` where ``pred`` (() bool), else ``operand`` (same pytree structure).
+
+    Written as a while loop of at most one trip rather than ``lax.cond``: under ``vmap`` a
+    ``cond`` on a batched predicate runs both branches for the whole batch, while a batched
+    ``while_loop`` runs its body only as long as some problem's predicate holds and keeps the
+    others' carry. So ``fn`` costs nothing in a batch where no problem needs it, and where one
+    does, every other problem still gets ``operand`` (batched and single solves agree).
+    """
+
+    def body(c):
+        _, x = c
+        return jnp.zeros((), bool), fn(x)
+
+    return lax.while_loop(lambda c: c[0], body, (jnp.asarray(pred), operand))[1]
 
 
 def _scale_problem(P, q, A, l, u, s: QPSettings) -> _Scaled:
@@ -995,9 +1045,10 @@ def _polish(x_admm, z_admm, y_admm, sc: _Scaled, s: QPSettings, delta):
     # on CPU, a vmapped program holding a batched lu_factor and an independent batched
     # cho_factor was seen to hang in block_until_ready (5 of 8 runs of a small repro).
     first = (xp, yp, lower, upper)
-    cur = first
-    v_lo, v_up, w, done = errors(*cur)
-    for _ in range(s.polish_active_set_iter):
+    v_lo, v_up, w, done = errors(*first)
+
+    def correct(c):
+        k, cur, v_lo, v_up, w, _ = c
         _, _, lower, upper = cur
         # drop: the wrong-sign row whose dual crosses zero first (ties: the larger wrong part)
         y_ref = jnp.where(lower, y_lo, y_up)
@@ -1010,11 +1061,19 @@ def _polish(x_admm, z_admm, y_admm, sc: _Scaled, s: QPSettings, delta):
         add = ~jnp.any(w > tol) & jnp.any(v > tol) & (rows == jnp.argmin(t_add))
         lo = (lower & ~drop) | (add & (v_lo > 0.0))
         up = (upper & ~drop) | (add & (v_up > 0.0))
-        xn, yn = _polish_solve(lo, up, sc, s, delta)
-        # a KKT-optimal candidate is kept (frozen) for the remaining steps
-        cur = _tree_where(done, cur, (xn, yn, lo, up))
+        cur = (*_polish_solve(lo, up, sc, s, delta), lo, up)
         v_lo, v_up, w, ok = errors(*cur)
-        done = done | ok
+        return k + 1, cur, v_lo, v_up, w, ok
+
+    # An early-exit loop: a KKT-optimal candidate stops its problem (under vmap it stays
+    # frozen), and a batch runs only as many corrections as its worst problem needs (most
+    # need none; each correction is a factorization of the (n + m) KKT matrix).
+    k0 = jnp.zeros((), jnp.int32)
+    _, cur, _, _, _, done = lax.while_loop(
+        lambda c: ~c[5] & (c[0] < s.polish_active_set_iter),
+        correct,
+        (k0, first, v_lo, v_up, w, done),
+    )
     return _tree_where(done, cur, first)
 
 
@@ -1052,6 +1111,19 @@ def _polish_checked(x, z, y, sc: _Scaled, s: QPSettings, eps_abs, eps_rel) -> _P
     return _Polished(xp, zp, yp, r_prim, r_dual, finite, sign_ok, ok)
 
 
+class _Final(NamedTuple):
+    """The ADMM stage's result (scaled x, z, y), after its polish."""
+
+    x: jax.Array
+    z: jax.Array
+    y: jax.Array
+    status: jax.Array
+    primal_residual: jax.Array
+    dual_residual: jax.Array
+    iterations: jax.Array  # () int32 ADMM iterations
+    rho: jax.Array
+
+
 def _finite_or(v, fallback):
     return jnp.where(jnp.isfinite(v), v, fallback)
 
@@ -1083,18 +1155,41 @@ def _solve_qp_primal(P, q, A, l, u, init, s: QPSettings, skip=None):
         # IPM first, then the polish from its last iterate (the exact KKT solution at the
         # active set it points to, kept only where it meets the tolerances): in float32 the
         # IPM often stalls just short of its complementarity test with the right active set.
-        # Where either succeeded, the ADMM starts frozen (SOLVED) at that solution. Elsewhere
-        # it runs to its own status and certificates, from the IPM's last iterate where that
-        # is near the solution (IPMState.near), else from the usual start (an infeasible or
-        # unbounded problem's diverged iterate would delay the ADMM's certificates).
-        ist = _ipm(sc, s, eps_abs, eps_rel, stop=skip)
-        zi = jnp.clip(jnp.where(sc.free, sc.A @ ist.x, ist.w), sc.l, sc.u)
-        if s.polish:
-            pol = _polish_checked(ist.x, zi, ist.y, sc, s, eps_abs, eps_rel)
-        else:  # no polish asked for: only the IPM's own convergence counts
-            pol = _Polished(
+        # The IPM runs in two phases (QPSettings.ipm_polish_after): to a near iterate or a few
+        # iterations, the polish; the problems it did not solve resume the IPM and are polished
+        # again. Where either succeeded, the ADMM starts frozen (SOLVED) at that solution.
+        # Elsewhere it runs to its own status and certificates, from the IPM's last iterate
+        # where that is near the solution (IPMState.near), else from the usual start (an
+        # infeasible or unbounded problem's diverged iterate would delay the ADMM's
+        # certificates).
+        ks = _ipm_system(sc, s.unrolled())
+        ist = _ipm_init(sc, eps_abs, eps_rel, stop=skip)
+        first = s.ipm_max_iter if s.ipm_polish_after is None else s.ipm_polish_after
+        first = min(first, s.ipm_max_iter)
+        two_phase = first < s.ipm_max_iter
+        # Phase 1 runs to convergence or `first` steps. Not also to a near iterate: the polish
+        # from one needs more active-set corrections, and each costs the batch a factorization
+        # of the KKT matrix (CPU, float32, 4096 problems of 15 x 30: 5.5 s with that stop,
+        # 4.0 s without, 5.8 s in one phase).
+        ist = _ipm_iterate(ist, sc, ks, s, eps_abs, eps_rel, first, jnp.ones((), bool))
+
+        def polished(ist):
+            zi = jnp.clip(jnp.where(sc.free, sc.A @ ist.x, ist.w), sc.l, sc.u)
+            if s.polish:
+                return _polish_checked(ist.x, zi, ist.y, sc, s, eps_abs, eps_rel)
+            # no polish asked for: only the IPM's own convergence counts
+            return _Polished(
                 ist.x, zi, ist.y, ist.primal_residual, ist.dual_residual, *[jnp.zeros((), bool)] * 3
             )
+
+        pol = polished(ist)
+        if two_phase:
+            # phase 2: only the problems the polish did not solve, to convergence
+            again = ~pol.ok & ~ist.converged & ~ist.failed
+            it1 = ist.iteration
+            ist = _ipm_iterate(ist, sc, ks, s, eps_abs, eps_rel, s.ipm_max_iter, again)
+            pol = _run_if(ist.iteration > it1, lambda _: polished(ist), pol)
+        zi = jnp.clip(jnp.where(sc.free, sc.A @ ist.x, ist.w), sc.l, sc.u)
         # The ADMM's factorization must not run beside this polish's: jaxlib's batched LAPACK
         # kernels on CPU each block on the shared intra-op thread pool, and two at once can
         # deadlock it (seen on 2 cores). The barrier makes every ADMM input wait for the polish.
@@ -1107,40 +1202,55 @@ def _solve_qp_primal(P, q, A, l, u, init, s: QPSettings, skip=None):
         done = ist.converged | pol.ok
         status0 = jnp.where(done, SOLVED, _RUNNING)
         ipm_iter = ist.iteration
+        r_prim_ipm = jnp.where(pol.ok, pol.primal_residual, ist.primal_residual)
+        r_dual_ipm = jnp.where(pol.ok, pol.dual_residual, ist.dual_residual)
     if skip is not None:
         # frozen at the warm start: the ADMM's loop only runs while a problem is _RUNNING
         status0 = jnp.where(skip, SKIPPED, _RUNNING if status0 is None else status0)
-    st = _admm(sc, x0, z0, y0, rho0, s, eps_abs, eps_rel, status0=status0)
-    if skip is not None:  # the warm start's own residuals on this problem
+        # the warm start's own residuals on this problem
         rp0, _, rd0, _, _, _ = _residuals(x0, z0, y0, sc)
-        st = st._replace(
-            primal_residual=jnp.where(skip, rp0, st.primal_residual),
-            dual_residual=jnp.where(skip, rd0, st.dual_residual),
-        )
-    if s.method == "ipm":
-        r_prim_ipm = jnp.where(pol.ok, pol.primal_residual, ist.primal_residual)
-        r_dual_ipm = jnp.where(pol.ok, pol.dual_residual, ist.dual_residual)
-        st = _tree_where(
-            done, st._replace(primal_residual=r_prim_ipm, dual_residual=r_dual_ipm), st
-        )
-    xs, zs, ys = st.x, st.z, st.y
-    status, r_prim, r_dual = st.status, st.primal_residual, st.dual_residual
 
-    if s.polish:
-        pol = _polish_checked(xs, zs, ys, sc, s, eps_abs, eps_rel)
-        good = (
-            ((status == SOLVED) | (status == MAX_ITER_REACHED))  # no polish on infeasible ones
-            & pol.finite
-            & pol.sign_ok
-            & (pol.primal_residual <= jnp.maximum(r_prim, eps_abs))
-            & (pol.dual_residual <= jnp.maximum(r_dual, eps_abs))
+    def admm_and_polish(_):
+        st = _admm(sc, x0, z0, y0, rho0, s, eps_abs, eps_rel, status0=status0)
+        if skip is not None:
+            st = st._replace(
+                primal_residual=jnp.where(skip, rp0, st.primal_residual),
+                dual_residual=jnp.where(skip, rd0, st.dual_residual),
+            )
+        xs, zs, ys = st.x, st.z, st.y
+        status, r_prim, r_dual = st.status, st.primal_residual, st.dual_residual
+        if s.polish:
+            pol = _polish_checked(xs, zs, ys, sc, s, eps_abs, eps_rel)
+            good = (
+                ((status == SOLVED) | (status == MAX_ITER_REACHED))  # no polish on infeasible ones
+                & pol.finite
+                & pol.sign_ok
+                & (pol.primal_residual <= jnp.maximum(r_prim, eps_abs))
+                & (pol.dual_residual <= jnp.maximum(r_dual, eps_abs))
+            )
+            xs = jnp.where(good, pol.x, xs)
+            ys = jnp.where(good, pol.y, ys)
+            zs = jnp.where(good, pol.z, zs)
+            r_prim = jnp.where(good, pol.primal_residual, r_prim)
+            r_dual = jnp.where(good, pol.dual_residual, r_dual)
+            status = jnp.where(good, SOLVED, status).astype(jnp.int32)
+        return _Final(xs, zs, ys, status.astype(jnp.int32), r_prim, r_dual, st.iteration, st.rho)
+
+    if s.method != "ipm":
+        fin = admm_and_polish(None)
+    else:
+        # Problems the IPM path solved, and skipped ones, run neither the ADMM nor its polish
+        # (their result is final): under vmap both then cost nothing in a batch where no
+        # problem needs them (_run_if), where before the batch paid for the ADMM's
+        # factorization and a second polish of every problem.
+        rp_f = r_prim_ipm if skip is None else jnp.where(skip, rp0, r_prim_ipm)
+        rd_f = r_dual_ipm if skip is None else jnp.where(skip, rd0, r_dual_ipm)
+        frozen = _Final(
+            x0, z0, y0, status0.astype(jnp.int32), rp_f, rd_f, jnp.zeros((), jnp.int32), rho0
         )
-        xs = jnp.where(good, pol.x, xs)
-        ys = jnp.where(good, pol.y, ys)
-        zs = jnp.where(good, pol.z, zs)
-        r_prim = jnp.where(good, pol.primal_residual, r_prim)
-        r_dual = jnp.where(good, pol.dual_residual, r_dual)
-        status = jnp.where(good, SOLVED, status).astype(jnp.int32)
+        fin = _run_if(status0 == _RUNNING, admm_and_polish, frozen)
+    xs, zs, ys = fin.x, fin.z, fin.y
+    status, r_prim, r_dual = fin.status, fin.primal_residual, fin.dual_residual
 
     # Active sides for the derivative: OSQP rule on the final (scaled) iterate; on a polished
     # solution inactive rows have y = 0 exactly and active ones z = l or u exactly.
@@ -1158,8 +1268,8 @@ def _solve_qp_primal(P, q, A, l, u, init, s: QPSettings, skip=None):
             status=status,
             primal_residual=r_prim,
             dual_residual=r_dual,
-            iterations=st.iteration + ipm_iter,
-            rho=st.rho,
+            iterations=fin.iterations + ipm_iter,
+            rho=fin.rho,
         ),
     )
 

@@ -189,3 +189,40 @@ def test_ipm_settings_are_validated():
     with pytest.raises(ValueError, match="ipm_max_iter"):
         QPSettings(method="ipm", ipm_max_iter=0)
     assert "ipm" in qp.METHODS
+
+
+def test_ipm_polish_after_phases_agree(ipm_sets):
+    """QPSettings.ipm_polish_after: the first phase stops after k steps (or at a near iterate)
+    for the polish, and only the problems it did not solve resume. k = 2 sends most problems
+    to the second phase, None runs one phase to convergence: both find the same solutions as
+    the default, batched and single solves agree (the second phase runs inside a batch-level
+    "if", _run_if), and one phase needs at least as many steps."""
+    probs, sol_default = ipm_sets[0]
+    for after in (2, None):
+        kw = {**IPM, "ipm_polish_after": after}
+        sol = jax.jit(jax.vmap(lambda *a, kw=kw: solve_qp(*a, **kw)))(*probs)
+        assert np.mean(np.asarray(sol.status) == SOLVED) >= 0.99
+        assert_matches_reference(*probs, x=np.asarray(sol.x), min_pass_rate=0.99)
+        both = (np.asarray(sol.status) == SOLVED) & (np.asarray(sol_default.status) == SOLVED)
+        scale = 1.0 + np.abs(np.asarray(sol_default.x)).max(axis=1)
+        diff = np.abs(np.asarray(sol.x) - np.asarray(sol_default.x)).max(axis=1) / scale
+        assert np.mean(diff[both] <= 1e-6) >= 0.99, np.sort(diff[both])[-5:]
+        it = np.asarray(sol.iterations)
+        if after is None:
+            assert it.mean() >= np.asarray(sol_default.iterations).mean()
+        else:
+            # phase 2 ran on some problems, and those were solved
+            resumed = (it > after) & (np.asarray(sol.status) == SOLVED)
+            assert resumed.any() and (it <= after).any()
+            single = jax.jit(lambda *a, kw=kw: solve_qp(*a, **kw))
+            for i in (int(np.argmax(it > after)), int(np.argmax(it <= after))):
+                s = single(*(a[i] for a in probs))
+                np.testing.assert_allclose(np.asarray(s.x), np.asarray(sol.x[i]), atol=1e-9)
+                assert int(s.iterations) == int(sol.iterations[i])
+                assert int(s.status) == int(sol.status[i])
+
+
+def test_ipm_polish_after_is_validated():
+    with pytest.raises(ValueError, match="ipm_polish_after"):
+        QPSettings(method="ipm", ipm_polish_after=0)
+    assert QPSettings(ipm_polish_after=None).ipm_polish_after is None
