@@ -61,7 +61,7 @@
 #                 default), 20 and 14, beside jaxopt's BoxOSQP (lu) in the same process
 #   bench_qp_polish_after  float32 IPM rows at B = 4096, 16384, 65536 with
 #                 QPSettings.ipm_polish_after 10 (the default since 2026-12-21's thirty-third
-#                 session: polish after 10 steps, the rest resume), 6 and none (one phase to
+#                 session: polish after 10 steps, the rest resume), 8 and none (one phase to
 #                 convergence, as before), beside jaxopt's BoxOSQP (lu) in the same process
 #
 # Every step's outputs except sweep chunk files are also packed into $OUT/all.tgz (when $OUT is
@@ -310,7 +310,7 @@ step_bench_qp_polish_after() { # the IPM's two phases: the polish cuts the slow 
   timed bench_qp_polish_after python3 benchmarks/qp_bench.py --sizes 12x24,15x30 \
     --dtype float32 --batch 4096,16384,65536 --reps 3 --budget 1 --jaxopt-variants lu \
     --jaxopt-max-seconds 4 --no-cpu-solvers --refs .whl/qp_refs.npz --our-methods ipm \
-    --our-active-set-iter 4 --our-ipm-polish-after 10,6,none --json "$R/qp_polish_after.json"
+    --our-active-set-iter 4 --our-ipm-polish-after 10,8,none --json "$R/qp_polish_after.json"
 }
 step_bench_qp() {
   timed bench_qp python3 benchmarks/qp_bench.py --dtype float32,float64 --reps 5 --budget 3 \

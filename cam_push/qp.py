@@ -148,10 +148,11 @@ class QPSettings:
         problems the polish did not solve resume the method, up to ``ipm_max_iter`` in all,
         and are polished again. Under ``vmap`` a batch iterates as long as its slowest
         problem, and the polish finds the exact solution from an unconverged iterate on nearly
-        every problem, so the first phase cuts the slow tail (a batch of 16384 random 15 x 30
-        problems ran 30 iterations to convergence; every one was solved by the polish after
-        10, NVIDIA H200, float32, docs/performance.md). ``None`` (or a value >= ``ipm_max_iter``): one phase
-        to convergence, as before 2026-12-21's thirty-third session.
+        every problem, so the first phase cuts the slow tail (4096 random 15 x 30 problems on
+        an NVIDIA H200, float32: mean 7.6, at most 40 iterations to convergence; the polish
+        after 10 solved every one, 2.3x faster than one phase, docs/performance.md).
+        ``None`` (or a value >= ``ipm_max_iter``): one phase to convergence, as before
+        2026-12-21's thirty-third session.
       dtype: ``None`` keeps the promoted input dtype; ``"float32"`` / ``"float64"`` casts.
       f32_eps_floor: float32 cannot reach tighter residuals reliably; eps_abs/eps_rel are raised
         to at least this value for float32 inputs.
