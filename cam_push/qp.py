@@ -1156,7 +1156,7 @@ def _solve_qp_primal(P, q, A, l, u, init, s: QPSettings, skip=None):
         # IPM first, then the polish from its last iterate (the exact KKT solution at the
         # active set it points to, kept only where it meets the tolerances): in float32 the
         # IPM often stalls just short of its complementarity test with the right active set.
-        # The IPM runs in two phases (QPSettings.ipm_polish_after): to a near iterate or a few
+        # The IPM runs in two phases (QPSettings.ipm_polish_after): to convergence or a few
         # iterations, the polish; the problems it did not solve resume the IPM and are polished
         # again. Where either succeeded, the ADMM starts frozen (SOLVED) at that solution.
         # Elsewhere it runs to its own status and certificates, from the IPM's last iterate

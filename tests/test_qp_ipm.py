@@ -226,3 +226,19 @@ def test_ipm_polish_after_is_validated():
     with pytest.raises(ValueError, match="ipm_polish_after"):
         QPSettings(method="ipm", ipm_polish_after=0)
     assert QPSettings(ipm_polish_after=None).ipm_polish_after is None
+
+
+def test_ipm_mixed_batch_keeps_the_solved_problems(ipm_sets):
+    """A batch where some problems need the ADMM (infeasible ones) and the rest were solved by
+    the IPM path: the ADMM stage runs (``_run_if``) but leaves the solved problems' results as
+    they are in a batch where no problem needs it, and the infeasible ones are flagged."""
+    probs, sol = ipm_sets[0]
+    prim, _ = _infeasible_batch(11, 8)
+    k = 8
+    mixed = tuple(np.concatenate([a[:k], b]) for a, b in zip(probs, prim, strict=True))
+    s = _batched(*mixed)
+    st = np.asarray(s.status)
+    assert np.all(st[k:] == PRIMAL_INFEASIBLE), st
+    np.testing.assert_array_equal(st[:k], np.asarray(sol.status[:k]))
+    np.testing.assert_allclose(np.asarray(s.x[:k]), np.asarray(sol.x[:k]), rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(np.asarray(s.iterations[:k]), np.asarray(sol.iterations[:k]))
