@@ -9,7 +9,6 @@ quadprog. Also home of the random-QP generator the tests use.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import itertools
 import json
 import os
@@ -178,6 +177,7 @@ def _bench_ours(probs, batches, dtype, refs, reps, budget, log, label_tol=None, 
     from cam_push.qp import QPSettings, solve_qp
 
     f = jax.jit(jax.vmap(lambda P, q, A, l, u: solve_qp(P, q, A, l, u, **options)))
+    settings = QPSettings(**options)  # every option is a QPSettings field: the row's settings
     out = []
     for B in batches:
         args = tuple(jnp.asarray(a, dtype) for a in _tile(probs, B))
@@ -191,14 +191,12 @@ def _bench_ours(probs, batches, dtype, refs, reps, budget, log, label_tol=None, 
         name += f" as={k}" if k else ""
         method = options.get("method", "admm")
         name += f" {method}" if method != "admm" else ""
-        unroll = QPSettings(unroll=options.get("unroll")).unrolled()
+        unroll = settings.unrolled()
         name += " unrolled" if unroll else ""
         ipm_cap = options.get("ipm_max_iter")
         name += f" ipm_max_iter={ipm_cap}" if ipm_cap is not None else ""
         if "ipm_polish_after" in options:
             name += f" polish_after={options['ipm_polish_after']}"
-        keys = {fld.name for fld in dataclasses.fields(QPSettings)}
-        settings = QPSettings(**{k: v for k, v in options.items() if k in keys})
         row = _timing_row(name, dtype, B, t, t_first, sol.x, refs)
         row.update(
             eps=eps,
