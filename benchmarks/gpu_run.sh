@@ -63,6 +63,10 @@
 #                 QPSettings.ipm_polish_after 10 (the default since 2026-12-21's thirty-third
 #                 session: polish after 10 steps, the rest resume), 8 and none (one phase to
 #                 convergence, as before), beside jaxopt's BoxOSQP (lu) in the same process
+#   bench_qp_batch  float32 IPM rows at B = 4096, 16384, 65536: jit(vmap(solve_qp)) beside
+#                 jit(solve_qp_batch) (the slow tail compacted) with first passes of 6 / 5 / 7
+#                 steps and 2 corrections and of 6 steps and 1, and jaxopt's BoxOSQP (lu), one
+#                 process
 #
 # Every step's outputs except sweep chunk files are also packed into $OUT/all.tgz (when $OUT is
 # set, as on the lent device) after each step and every 60 s, so a run cut short still returns.
@@ -311,6 +315,13 @@ step_bench_qp_polish_after() { # the IPM's two phases: the polish cuts the slow 
     --dtype float32 --batch 4096,16384,65536 --reps 3 --budget 1 --jaxopt-variants lu \
     --jaxopt-max-seconds 4 --no-cpu-solvers --refs .whl/qp_refs.npz --our-methods ipm \
     --our-active-set-iter 4 --our-ipm-polish-after 10,8,none --json "$R/qp_polish_after.json"
+}
+step_bench_qp_batch() { # solve_qp_batch: the first pass for all, the unsolved tail compacted
+  timed bench_qp_batch python3 benchmarks/qp_bench.py --sizes 12x24,15x30 \
+    --dtype float32 --batch 4096,16384,65536 --reps 3 --budget 1 --jaxopt-variants lu \
+    --jaxopt-max-seconds 4 --no-cpu-solvers --refs .whl/qp_refs.npz --our-methods ipm \
+    --our-active-set-iter 4 --our-entry vmap,batch:6:2,batch:5:2,batch:7:2,batch:6:1 \
+    --json "$R/qp_batch.json"
 }
 step_bench_qp() {
   timed bench_qp python3 benchmarks/qp_bench.py --dtype float32,float64 --reps 5 --budget 3 \

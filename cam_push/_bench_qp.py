@@ -169,14 +169,26 @@ def _timing_row(solver: str, dtype, B: int, t: float, t_first: float, x, refs) -
     }
 
 
-def _bench_ours(probs, batches, dtype, refs, reps, budget, log, label_tol=None, **options):
-    """Our solver's rows; the name carries ``eps=...`` when ``eps_abs`` is not ``label_tol``."""
+def _bench_ours(
+    probs, batches, dtype, refs, reps, budget, log, label_tol=None, entry=None, **options
+):
+    """Our solver's rows; the name carries ``eps=...`` when ``eps_abs`` is not ``label_tol``.
+    ``entry``: None for ``jit(vmap(solve_qp))``, or ``(first_iter, first_corrections)`` for
+    ``jit(solve_qp_batch)`` with that first pass."""
     import jax
     import jax.numpy as jnp
 
-    from cam_push.qp import QPSettings, solve_qp
+    from cam_push.qp import QPSettings, solve_qp, solve_qp_batch
 
-    f = jax.jit(jax.vmap(lambda P, q, A, l, u: solve_qp(P, q, A, l, u, **options)))
+    if entry is None:
+        f = jax.jit(jax.vmap(lambda P, q, A, l, u: solve_qp(P, q, A, l, u, **options)))
+    else:
+        fi, fc = entry
+        f = jax.jit(
+            lambda P, q, A, l, u: solve_qp_batch(
+                P, q, A, l, u, first_iter=fi, first_corrections=fc, **options
+            )
+        )
     settings = QPSettings(**options)  # every option is a QPSettings field: the row's settings
     out = []
     for B in batches:
@@ -186,7 +198,10 @@ def _bench_ours(probs, batches, dtype, refs, reps, budget, log, label_tol=None, 
         t_first = time.perf_counter() - t0
         t = _time(lambda args=args: jax.block_until_ready(f(*args)), reps, budget)
         eps = options.get("eps_abs")
-        name = "cam_push.solve_qp" + (f" eps={eps:g}" if eps not in (None, label_tol) else "")
+        name = "cam_push.solve_qp" if entry is None else "cam_push.solve_qp_batch"
+        if entry is not None:
+            name += f" first={entry[0]} corr={entry[1]}"
+        name += f" eps={eps:g}" if eps not in (None, label_tol) else ""
         k = options.get("polish_active_set_iter", 0)
         name += f" as={k}" if k else ""
         method = options.get("method", "admm")
@@ -199,6 +214,9 @@ def _bench_ours(probs, batches, dtype, refs, reps, budget, log, label_tol=None, 
             name += f" polish_after={options['ipm_polish_after']}"
         row = _timing_row(name, dtype, B, t, t_first, sol.x, refs)
         row.update(
+            entry="vmap" if entry is None else "batch",
+            first_iter=None if entry is None else entry[0],
+            first_corrections=None if entry is None else entry[1],
             eps=eps,
             method=method,
             polish_active_set_iter=k,
@@ -366,6 +384,13 @@ def main(argv: list[str] | None = None) -> int:
         " or none (one phase to convergence, as before 2026-12-21's thirty-third session); "
         "default: the solver's",
     )
+    p.add_argument(
+        "--our-entry",
+        default="vmap",
+        help="comma list of our solver's entry points: vmap (jit(vmap(solve_qp))), batch "
+        "(jit(solve_qp_batch), its default first pass) or batch:F:C (first pass of F "
+        "iterations and C active-set corrections); e.g. vmap,batch:6:2,batch:5:2",
+    )
     p.add_argument("--no-jaxopt", action="store_true")
     p.add_argument("--jaxopt-variants", default="lu,cg", help="BoxOSQP eq_qp_solve values")
     p.add_argument(
@@ -410,7 +435,7 @@ def main(argv: list[str] | None = None) -> int:
         our_tols = [float(v) for v in (args.our_tols or str(args.tol)).split(",") if v.strip()]
     except ValueError:
         return _usage_error(f"--our-tols: comma list of positive numbers, got {args.our_tols!r}")
-    from cam_push.qp import METHODS
+    from cam_push.qp import _BATCH_FIRST_IPM, METHODS
 
     methods = [v.strip() for v in args.our_methods.split(",") if v.strip()]
     if not methods or any(v not in METHODS for v in methods):
@@ -453,6 +478,25 @@ def main(argv: list[str] | None = None) -> int:
                 "--our-ipm-polish-after: comma list of integers >= 1 or none, got "
                 f"{args.our_ipm_polish_after!r}"
             )
+    entries: list[tuple[int, int] | None] = []
+    for v in (v.strip() for v in args.our_entry.split(",")):
+        if v == "vmap":
+            entries.append(None)
+        elif v == "batch":
+            entries.append((_BATCH_FIRST_IPM, 2))  # solve_qp_batch's defaults for "ipm"
+        else:
+            parts = v.split(":")
+            try:
+                fi, fc = int(parts[1]), int(parts[2])
+                ok = parts[0] == "batch" and len(parts) == 3 and fi >= 1 and fc >= 0
+            except (IndexError, ValueError):
+                ok = False
+            if not ok:
+                return _usage_error(
+                    "--our-entry: comma list of vmap, batch, batch:F:C (F >= 1, C >= 0), got "
+                    f"{args.our_entry!r}"
+                )
+            entries.append((fi, fc))
     dtypes = [d.strip() for d in args.dtype.split(",") if d.strip()]
     dev = jax.devices()[0]
     results = {
@@ -505,13 +549,15 @@ def main(argv: list[str] | None = None) -> int:
             for method in methods:
                 for tol in our_tols:
                     for unroll in unrolls:
-                        for cap, after in itertools.product(
+                        for cap, after, entry in itertools.product(
                             ipm_caps if method == "ipm" else [None],
                             polish_afters if method == "ipm" else [{}],
+                            entries,
                         ):
                             _bench_ours(
                                 *common,
                                 label_tol=args.tol,
+                                entry=entry,
                                 eps_abs=tol,
                                 eps_rel=tol,
                                 polish_active_set_iter=args.our_active_set_iter,

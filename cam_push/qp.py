@@ -60,6 +60,7 @@ __all__ = [
     "QPState",
     "solve_box_qp",
     "solve_qp",
+    "solve_qp_batch",
 ]
 
 # Status codes (int32 in QPSolution.status).
@@ -1129,9 +1130,11 @@ def _finite_or(v, fallback):
     return jnp.where(jnp.isfinite(v), v, fallback)
 
 
-def _solve_qp_primal(P, q, A, l, u, init, s: QPSettings, skip=None):
+def _solve_qp_primal(P, q, A, l, u, init, s: QPSettings, skip=None, fallback=True):
     """Primal solve (never differentiated). Returns a QPSolution with unscaled x, y, z.
-    ``skip``: () bool or None, see ``solve_qp``'s ``active``."""
+    ``skip``: () bool or None, see ``solve_qp``'s ``active``. ``fallback`` (static; method
+    "ipm" only): False runs no ADMM stage, a problem the IPM path did not solve ends with
+    ``MAX_ITER_REACHED`` (:func:`solve_qp_batch`'s first pass)."""
     dt = P.dtype
     n, m = P.shape[0], A.shape[0]
     eps_abs, eps_rel = s.eps_for(dt)
@@ -1249,7 +1252,15 @@ def _solve_qp_primal(P, q, A, l, u, init, s: QPSettings, skip=None):
         frozen = _Final(
             x0, z0, y0, status0.astype(jnp.int32), rp_f, rd_f, jnp.zeros((), jnp.int32), rho0
         )
-        fin = _run_if(status0 == _RUNNING, admm_and_polish, frozen)
+        if fallback:
+            fin = _run_if(status0 == _RUNNING, admm_and_polish, frozen)
+        else:
+            # no ADMM stage: the problem is done where the polish verified it (or, without
+            # a polish, where the IPM converged); an IPM-converged iterate the polish could
+            # not confirm is left to the caller too, whose full solve polishes with its own
+            # (larger) correction budget
+            ok = pol.ok if s.polish else ist.converged
+            fin = frozen._replace(status=jnp.where(ok, SOLVED, MAX_ITER_REACHED).astype(jnp.int32))
     xs, zs, ys = fin.x, fin.z, fin.y
     status, r_prim, r_dual = fin.status, fin.primal_residual, fin.dual_residual
 
@@ -1374,6 +1385,131 @@ def solve_qp(
     x, y = _implicit_qp(P, q, A, l, u, sol.x, sol.y, lower.astype(dt), upper.astype(dt))
     if skip is not None:  # a skipped problem's x is its (stop-gradient) warm start
         x, y = jnp.where(skip, sol.x, x), jnp.where(skip, sol.y, y)
+    return sol._replace(x=x, y=y)
+
+
+# solve_qp_batch's default first pass for method "ipm": 6 steps, then the polish with 2
+# corrections (CPU, float32, 2048 of the benchmark's problems: 12 x 24 and 15 x 30 both fastest
+# there among 5-8 steps and 1-3 corrections, every problem within 1e-4 of quadprog)
+_BATCH_FIRST_IPM = 6
+
+
+def _cast_problem(s: QPSettings, P, q, A, l, u):
+    P, q, A, l, u = (jnp.asarray(v) for v in (P, q, A, l, u))
+    if s.dtype is not None:
+        dt = jnp.dtype(s.dtype)
+    else:
+        dt = jnp.result_type(P, q, A, l, u, jnp.float32)
+    return dt, tuple(v.astype(dt) for v in (P, q, A, l, u))
+
+
+def solve_qp_batch(
+    P: jax.Array,
+    q: jax.Array,
+    A: jax.Array,
+    l: jax.Array,
+    u: jax.Array,
+    *,
+    settings: QPSettings | None = None,
+    first_iter: int | None = None,
+    first_corrections: int = 2,
+    tail_size: int | None = None,
+    **options,
+) -> QPSolution:
+    """Solve a batch of QPs (leading axis B) with its slow tail compacted.
+
+    ``jax.vmap(solve_qp)`` runs every stage as long as the batch's slowest problem needs it
+    (under ``vmap`` a loop's finished problems are masked, not removed). Here a first pass
+    solves the whole batch with a short budget (method "ipm": ``first_iter`` interior-point
+    steps, then the polish with ``first_corrections`` active-set corrections, no ADMM; method
+    "admm": ``first_iter`` ADMM iterations); the problems it did not solve are gathered, at
+    most ``tail_size`` at a time, into a small batch that :func:`solve_qp` solves with the full
+    ``settings`` from the start, and scattered back. Each problem's result is therefore the
+    first pass's where that solved it (a KKT-verified polish, or converged residuals, within
+    the same tolerances) and otherwise exactly ``solve_qp``'s (status codes, infeasibility
+    certificates and ``iterations`` included: the tail's own count, the first pass's spent
+    steps aside). Derivatives are those of :func:`solve_qp` (implicit, at each problem's final
+    active set). No warm start and no ``active`` mask: for those, vmap :func:`solve_qp`.
+
+    Args:
+      P: (B, n, n), q: (B, n), A: (B, m, n), l, u: (B, m): the problems, as :func:`solve_qp`'s.
+      settings, options: as :func:`solve_qp` (the tail's settings; the first pass's are
+        derived from them).
+      first_iter: the first pass's budget (static; None: 6 interior-point steps, or
+        ``max_iter // 8`` ADMM iterations).
+      first_corrections: the first pass's active-set corrections of the polish (static,
+        method "ipm"; a corrected candidate is kept only where it is KKT-optimal).
+      tail_size: problems per tail solve (static; None: ``ceil(B / 16)``). The tail loop runs
+        ``ceil(unsolved / tail_size)`` times.
+
+    Returns:
+      :class:`QPSolution` with a leading batch axis.
+    """
+    s = _settings(settings, options)
+    dt, (P, q, A, l, u) = _cast_problem(s, P, q, A, l, u)
+    if q.ndim != 2 or P.shape != (*q.shape, q.shape[1]) or A.ndim != 3:
+        raise ValueError(
+            f"shapes: P {P.shape}, q {q.shape}, A {A.shape}; expected P (B, n, n), q (B, n), "
+            "A (B, m, n), l, u (B, m)"
+        )
+    B, n = q.shape
+    m = A.shape[1]
+    if A.shape != (B, m, n) or l.shape != (B, m) or u.shape != (B, m):
+        raise ValueError(
+            f"shapes: A {A.shape}, l {l.shape}, u {u.shape}; "
+            f"expected A ({B}, m, {n}), l, u ({B}, m)"
+        )
+    if first_corrections < 0:
+        raise ValueError(f"first_corrections must be >= 0, got {first_corrections}")
+    if first_iter is not None and first_iter < 1:
+        raise ValueError(f"first_iter must be >= 1, got {first_iter}")
+    if s.method == "ipm":
+        first_iter = min(_BATCH_FIRST_IPM, s.ipm_max_iter) if first_iter is None else first_iter
+        s1 = dataclasses.replace(
+            s,
+            ipm_max_iter=first_iter,
+            ipm_polish_after=None,
+            polish_active_set_iter=first_corrections,
+        )
+    else:
+        first_iter = max(1, s.max_iter // 8) if first_iter is None else first_iter
+        s1 = dataclasses.replace(s, max_iter=first_iter)
+    tail = -(-B // 16) if tail_size is None else tail_size
+    if tail < 1:
+        raise ValueError(f"tail_size must be >= 1, got {tail_size}")
+    tail = min(tail, B) if B else 1
+
+    sg = lax.stop_gradient
+    prob = tuple(sg(v) for v in (P, q, A, l, u))
+    first = jax.vmap(lambda *a: _solve_qp_primal(*a, None, s1, fallback=False))
+    full = jax.vmap(lambda *a: _solve_qp_primal(*a, None, s))
+    lower, upper, sol = first(*prob)
+    # the first pass ends an IPM problem it did not solve, or an ADMM one out of iterations,
+    # with MAX_ITER_REACHED; certified infeasible ones keep their status
+    need = sol.status == MAX_ITER_REACHED
+
+    def tail_solve(c):
+        lower, upper, sol, need = c
+        idx = jnp.nonzero(need, size=tail, fill_value=0)[0]
+        # unused slots (fewer problems left than tail) solve problem 0 again and are dropped
+        # by the scatter (index B is out of range)
+        idx_s = jnp.where(jnp.arange(tail) < jnp.sum(need), idx, B)
+        lo_t, up_t, sol_t = full(*(v[idx] for v in prob))
+
+        def put(a, b):
+            return a.at[idx_s].set(b, mode="drop")
+
+        return (
+            put(lower, lo_t),
+            put(upper, up_t),
+            jax.tree_util.tree_map(put, sol, sol_t),
+            need.at[idx_s].set(False, mode="drop"),
+        )
+
+    lower, upper, sol, _ = lax.while_loop(
+        lambda c: jnp.any(c[3]), tail_solve, (lower, upper, sol, need)
+    )
+    x, y = jax.vmap(_implicit_qp)(P, q, A, l, u, sol.x, sol.y, lower.astype(dt), upper.astype(dt))
     return sol._replace(x=x, y=y)
 
 

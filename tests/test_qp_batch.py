@@ -1,0 +1,116 @@
+"""Tests of cam_push.qp.solve_qp_batch: a first pass over the whole batch, the unsolved tail
+compacted and solved by solve_qp (the same problem buckets as test_qp.py and test_qp_ipm.py).
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+from test_qp import (
+    BUCKETS,
+    _bucket_problems,
+    _directions,
+    _fd,
+    _infeasible_batch,
+    _smooth_instances,
+    assert_matches_reference,
+)
+
+from cam_push.qp import (
+    DUAL_INFEASIBLE,
+    MAX_ITER_REACHED,
+    PRIMAL_INFEASIBLE,
+    SOLVED,
+    solve_qp,
+    solve_qp_batch,
+)
+
+IPM = {"method": "ipm", "polish_active_set_iter": 4}
+FIRST = 3  # a short first pass, so that the tail holds feasible problems too
+TAIL = 5  # fewer than the tail's problems: the tail loop runs several times
+
+
+@pytest.fixture(scope="module")
+def mixed():
+    """120 feasible problems of bucket 0 (n 6..12 padded to 12 x 24) with 8 primal- and 8
+    dual-infeasible ones, solved by vmap(solve_qp) and by solve_qp_batch."""
+    probs, _ = _bucket_problems(1, 120, *BUCKETS[0], 6)
+    prim, dual = _infeasible_batch(11, 8)
+    batch = tuple(np.concatenate(v) for v in zip(probs, prim, dual, strict=True))
+    ref = jax.jit(jax.vmap(lambda *a: solve_qp(*a, **IPM)))(*batch)
+    f = jax.jit(lambda *a: solve_qp_batch(*a, first_iter=FIRST, tail_size=TAIL, **IPM))
+    return batch, ref, f(*batch)
+
+
+def test_batch_matches_vmap_solve(mixed):
+    batch, ref, sol = mixed
+    st, st_ref = np.asarray(sol.status), np.asarray(ref.status)
+    np.testing.assert_array_equal(st, st_ref)
+    assert np.all(st[120:128] == PRIMAL_INFEASIBLE) and np.all(st[128:] == DUAL_INFEASIBLE)
+    assert np.mean(st[:120] == SOLVED) >= 0.99
+    for leaf in (sol.x, sol.y, sol.z, sol.primal_residual, sol.dual_residual):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    x, x_ref = np.asarray(sol.x), np.asarray(ref.x)
+    # a problem the first pass solved has the polish's KKT solution, as solve_qp's; the tail's
+    # are solve_qp's own
+    diff = np.abs(x - x_ref).max(axis=1) / (1.0 + np.abs(x_ref).max(axis=1))
+    assert np.all(diff[:120][st[:120] == SOLVED] <= 1e-8), np.sort(diff[:120])[-5:]
+    assert_matches_reference(*(a[:120] for a in batch), x=x[:120], min_pass_rate=0.99)
+
+
+def test_batch_tail_is_solve_qp(mixed):
+    """The tail's problems (those the first pass of FIRST steps left) went through solve_qp
+    itself, in several trips of TAIL problems: their iteration counts and infeasibility
+    certificates are solve_qp's, while the first pass's problems took at most FIRST steps."""
+    _, ref, sol = mixed
+    it, it_ref = np.asarray(sol.iterations), np.asarray(ref.iterations)
+    first = it <= FIRST
+    assert first[:120].sum() >= 10, "the first pass should solve some problems"
+    tail = ~first
+    assert tail.sum() > 2 * TAIL
+    np.testing.assert_array_equal(it[tail], it_ref[tail])
+    np.testing.assert_allclose(np.asarray(sol.x)[tail], np.asarray(ref.x)[tail], atol=1e-12)
+    assert np.all(np.asarray(sol.status)[first] == SOLVED)
+
+
+def test_batch_jvp_matches_finite_differences():
+    probs = _smooth_instances(6)
+    dirs = _directions(np.random.default_rng(4), *probs)
+
+    def fx(*a):
+        return solve_qp_batch(*a, first_iter=FIRST, tail_size=2, **IPM).x
+
+    jvp = jax.jit(lambda p, d: jax.jvp(fx, p, d))
+    _, tx = jvp(probs, dirs)
+    # the finite differences from the same compiled program's primal output
+    fd = _fd(lambda *p: jvp(p, dirs)[0], probs, dirs)
+    rel = np.abs(np.asarray(tx) - fd).max(axis=1) / np.abs(fd).max(axis=1)
+    print("solve_qp_batch JVP rel. error vs central FD:", rel)
+    assert np.all(rel <= 1e-4), rel
+
+
+def test_batch_admm_method():
+    """Method "admm": the first pass runs first_iter ADMM iterations, the rest is solve_qp's."""
+    probs = _smooth_instances(6)
+    ref = jax.jit(jax.vmap(lambda *a: solve_qp(*a)))(*probs)
+    first = jax.jit(jax.vmap(lambda *a: solve_qp(*a, max_iter=25)))(*probs)
+    assert np.any(np.asarray(first.status) == MAX_ITER_REACHED)  # the tail is not empty
+    sol = jax.jit(lambda *a: solve_qp_batch(*a, first_iter=25, tail_size=2))(*probs)
+    np.testing.assert_array_equal(np.asarray(sol.status), np.asarray(ref.status))
+    np.testing.assert_allclose(np.asarray(sol.x), np.asarray(ref.x), rtol=1e-6, atol=1e-6)
+
+
+def test_batch_bad_arguments_raise():
+    probs = _smooth_instances(2)
+    with pytest.raises(ValueError, match="shapes"):
+        solve_qp_batch(*(a[0] for a in probs))
+    with pytest.raises(ValueError, match="shapes"):
+        solve_qp_batch(probs[0], probs[1], probs[2][:, :3], probs[3], probs[4])
+    for kw, field in (
+        ({"first_iter": 0}, "first_iter"),
+        ({"tail_size": 0}, "tail_size"),
+        ({"first_corrections": -1}, "first_corrections"),
+    ):
+        with pytest.raises(ValueError, match=field):
+            solve_qp_batch(*probs, **kw, **IPM)
