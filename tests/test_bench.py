@@ -266,6 +266,22 @@ def test_bench_qp_json_with_both_methods(tmp_path):
     assert capped["iterations_max"] > 2
 
 
+def test_bench_qp_batch_entry(tmp_path):
+    """`--our-entry`: jit(vmap(solve_qp)) and jit(solve_qp_batch) rows on the same problems."""
+    out = tmp_path / "qp.json"
+    argv = ["qp", "--quick", "--batch", "4", "--sizes", "6x12", "--no-jaxopt"]
+    argv += ["--no-cpu-solvers", "--ref-count", "4", "--our-methods", "ipm"]
+    argv += ["--our-entry", "vmap,batch:2:1"]
+    assert cli.main(["bench", *argv, "--json", str(out)]) == 0
+    rows = {r["solver"]: r for r in json.loads(out.read_text())["runs"]}
+    assert set(rows) == {"cam_push.solve_qp ipm", "cam_push.solve_qp_batch first=2 corr=1 ipm"}
+    batch = rows["cam_push.solve_qp_batch first=2 corr=1 ipm"]
+    assert (batch["entry"], batch["first_iter"], batch["first_corrections"]) == ("batch", 2, 1)
+    assert rows["cam_push.solve_qp ipm"]["entry"] == "vmap"
+    for r in rows.values():
+        assert r["accuracy"]["pass_1e-4"] == 1.0 and r["solved_fraction"] == 1.0
+
+
 @pytest.mark.parametrize(
     "argv",
     [
@@ -299,6 +315,9 @@ def test_bench_qp_json_with_both_methods(tmp_path):
         ["qp", "--our-ipm-max-iter", "0"],
         ["qp", "--our-ipm-max-iter", "ten"],
         ["qp", "--batch", "many"],
+        ["qp", "--our-entry", "tail"],
+        ["qp", "--our-entry", "batch:0:2"],
+        ["qp", "--our-entry", "batch:6"],
     ],
 )
 def test_bench_bad_arguments_exit_2(argv, capsys):
