@@ -65,8 +65,8 @@
 #                 convergence, as before), beside jaxopt's BoxOSQP (lu) in the same process
 #   bench_qp_batch  float32 IPM rows at B = 4096, 16384, 65536: jit(vmap(solve_qp)) beside
 #                 jit(solve_qp_batch) (the slow tail compacted) with first passes of 6 / 5 / 7
-#                 steps and 2 corrections and of 6 steps and 1, and jaxopt's BoxOSQP (lu), one
-#                 process
+#                 steps and 2 corrections and of 6 / 7 steps and 1, and jaxopt's BoxOSQP (lu),
+#                 one process
 #
 # Every step's outputs except sweep chunk files are also packed into $OUT/all.tgz (when $OUT is
 # set, as on the lent device) after each step and every 60 s, so a run cut short still returns.
@@ -320,7 +320,7 @@ step_bench_qp_batch() { # solve_qp_batch: the first pass for all, the unsolved t
   timed bench_qp_batch python3 benchmarks/qp_bench.py --sizes 12x24,15x30 \
     --dtype float32 --batch 4096,16384,65536 --reps 3 --budget 1 --jaxopt-variants lu \
     --jaxopt-max-seconds 4 --no-cpu-solvers --refs .whl/qp_refs.npz --our-methods ipm \
-    --our-active-set-iter 4 --our-entry vmap,batch:6:2,batch:5:2,batch:7:2,batch:6:1 \
+    --our-active-set-iter 4 --our-entry vmap,batch:6:2,batch:5:2,batch:7:2,batch:6:1,batch:7:1 \
     --json "$R/qp_batch.json"
 }
 step_bench_qp() {

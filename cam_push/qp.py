@@ -1329,6 +1329,16 @@ def _implicit_qp_jvp(primals, tangents):
 
 
 @jax.default_matmul_precision(_PRECISION)
+def _cast_problem(s: QPSettings, P, q, A, l, u):
+    """(dtype, (P, q, A, l, u) as arrays of it): ``settings.dtype``, else the promoted one."""
+    P, q, A, l, u = (jnp.asarray(v) for v in (P, q, A, l, u))
+    if s.dtype is not None:
+        dt = jnp.dtype(s.dtype)
+    else:
+        dt = jnp.result_type(P, q, A, l, u, jnp.float32)
+    return dt, tuple(v.astype(dt) for v in (P, q, A, l, u))
+
+
 def solve_qp(
     P: jax.Array,
     q: jax.Array,
@@ -1363,12 +1373,7 @@ def solve_qp(
       infeasible or unbounded problems (then ``status`` says so).
     """
     s = _settings(settings, options)
-    P, q, A, l, u = (jnp.asarray(v) for v in (P, q, A, l, u))
-    if s.dtype is not None:
-        dt = jnp.dtype(s.dtype)
-    else:
-        dt = jnp.result_type(P, q, A, l, u, jnp.float32)
-    P, q, A, l, u = (v.astype(dt) for v in (P, q, A, l, u))
+    dt, (P, q, A, l, u) = _cast_problem(s, P, q, A, l, u)
     n = q.shape[-1]
     if P.shape != (n, n) or A.ndim != 2 or A.shape[1] != n or l.shape != (A.shape[0],):
         raise ValueError(
@@ -1389,18 +1394,11 @@ def solve_qp(
 
 
 # solve_qp_batch's default first pass for method "ipm": 6 steps, then the polish with 2
-# corrections (CPU, float32, 2048 of the benchmark's problems: 12 x 24 and 15 x 30 both fastest
-# there among 5-8 steps and 1-3 corrections, every problem within 1e-4 of quadprog)
+# corrections. CPU, float32, 2048 of the benchmark's problems (docs/qp.md, "Batches"): among 5-7
+# steps with 1-3 corrections, 6 / 1 and 7 / 1 were faster by 5-20 %, but 6 / 1 confirmed a 15 x 30
+# polish 8.6e-4 from quadprog's x (within the float32 tolerance), and in an earlier run 7 / 1
+# one of 12 x 24; 6 / 2 kept every problem of both sizes within 1e-4 of quadprog in both runs.
 _BATCH_FIRST_IPM = 6
-
-
-def _cast_problem(s: QPSettings, P, q, A, l, u):
-    P, q, A, l, u = (jnp.asarray(v) for v in (P, q, A, l, u))
-    if s.dtype is not None:
-        dt = jnp.dtype(s.dtype)
-    else:
-        dt = jnp.result_type(P, q, A, l, u, jnp.float32)
-    return dt, tuple(v.astype(dt) for v in (P, q, A, l, u))
 
 
 def solve_qp_batch(
@@ -1425,11 +1423,13 @@ def solve_qp_batch(
     "admm": ``first_iter`` ADMM iterations); the problems it did not solve are gathered, at
     most ``tail_size`` at a time, into a small batch that :func:`solve_qp` solves with the full
     ``settings`` from the start, and scattered back. Each problem's result is therefore the
-    first pass's where that solved it (a KKT-verified polish, or converged residuals, within
-    the same tolerances) and otherwise exactly ``solve_qp``'s (status codes, infeasibility
-    certificates and ``iterations`` included: the tail's own count, the first pass's spent
-    steps aside). Derivatives are those of :func:`solve_qp` (implicit, at each problem's final
-    active set). No warm start and no ``active`` mask: for those, vmap :func:`solve_qp`.
+    first pass's where that solved it (method "ipm": a KKT-verified polish, the optimum that
+    ``solve_qp`` finds to the polish's KKT tolerance, or without a polish converged residuals;
+    "admm": ``SOLVED`` by ``solve_qp`` with ``max_iter = first_iter``) and otherwise exactly
+    ``solve_qp``'s (status codes, infeasibility certificates and ``iterations`` included: the
+    tail's own count, the first pass's spent steps aside). Derivatives are those of
+    :func:`solve_qp` (implicit, at each problem's final active set). No warm start and no
+    ``active`` mask: for those, vmap :func:`solve_qp`.
 
     Args:
       P: (B, n, n), q: (B, n), A: (B, m, n), l, u: (B, m): the problems, as :func:`solve_qp`'s.
