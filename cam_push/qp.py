@@ -701,7 +701,61 @@ def _max_step(v, dv, mask):
     return jnp.minimum(1.0, jnp.min(ratio, initial=1.0))
 
 
-def _spd_inverse(M, unroll=False):
+def _gj_pivot(S, j, idx, tiny):
+    """One Gauss-Jordan step of the in-place inverse: eliminate pivot ``j`` of ``S``."""
+    p = S[j, j]
+    p = jnp.where(jnp.abs(p) > tiny, p, tiny)  # clamp before the divide (breakdown only)
+    r = S[j, :] / p
+    c = S[:, j]
+    upd = S - c[:, None] * r[None, :]
+    rj = idx[:, None] == j
+    cj = idx[None, :] == j
+    return jnp.where(
+        rj & cj, 1.0 / p, jnp.where(rj, r[None, :], jnp.where(cj, -c[:, None] / p, upd))
+    )
+
+
+# Pivots per pass of the unrolled Gauss-Jordan inverse (see _spd_inverse). 2: on an H100
+# (float32, B = 65536) a 24 x 24 inverse took 0.037 us per matrix against 0.047 one pivot at a
+# time (3: 0.034, 4: 0.030), solve_qp_batch 0.948 against 1.018 us per QP at 12 x 24 and 1.469
+# against 1.616 at 15 x 30 (4: 0.975 / 1.459); float32 accuracy on ill-conditioned matrices
+# as with single pivots at 2, worse at 4 (a 12 x 12 at cond 1e6: worst of 50 relative errors
+# 1e1 against 2e-2).
+_GJ_BLOCK = 2
+
+
+def _gj_block(S, j0, b, tiny):
+    """Eliminate the pivots ``j0 .. j0 + b - 1`` of ``S`` in one pass (static ``j0``, ``b``).
+
+    The same arithmetic as ``b`` single steps, grouped: the b x b pivot block's own inverse
+    (single steps on b x b), then the rest of the matrix updated by the rank-b term
+    ``S - C Pi R`` written as b outer products, so that it is one elementwise pass over S
+    instead of b (under vmap each pass reads and writes the whole batch of matrices).
+    """
+    k = S.shape[0]
+    J = slice(j0, j0 + b)
+    Pi = S[J, J]
+    ib = jnp.arange(b)
+    for j in range(b):
+        Pi = _gj_pivot(Pi, j, ib, tiny)
+    C = S[:, J]  # (k, b)
+    R = S[J, :]  # (b, k)
+    PR = sum(Pi[:, a][:, None] * R[a][None, :] for a in range(b))  # (b, k): Pi R
+    CP = sum(C[:, a][:, None] * Pi[a][None, :] for a in range(b))  # (k, b): C Pi
+    upd = S - sum(C[:, a][:, None] * PR[a][None, :] for a in range(b))
+    rows = jnp.pad(PR, ((j0, k - j0 - b), (0, 0)))
+    cols = jnp.pad(-CP, ((0, 0), (j0, k - j0 - b)))
+    blk = jnp.pad(Pi, ((j0, k - j0 - b), (j0, k - j0 - b)))
+    idx = jnp.arange(k)
+    inJ = (idx >= j0) & (idx < j0 + b)
+    return jnp.where(
+        inJ[:, None] & inJ[None, :],
+        blk,
+        jnp.where(inJ[:, None], rows, jnp.where(inJ[None, :], cols, upd)),
+    )
+
+
+def _spd_inverse(M, unroll=False, block=None):
     """Inverse of a symmetric positive definite (k, k) matrix by Gauss-Jordan elimination on its
     Jacobi-scaled form (no pivoting: every pivot of an SPD matrix is a positive Schur
     complement).
@@ -711,7 +765,8 @@ def _spd_inverse(M, unroll=False):
     point loop beside the ADMM's factorizations) deadlocked it on 2 cores; on GPU it is k fused
     rank-1 updates instead of a batched library call per iteration. The Jacobi scaling makes the
     pivots O(1), so rows with huge diagonals (inactive constraints, ``1 / Sigma`` large) neither
-    overflow nor swamp the others.
+    overflow nor swamp the others. Unrolled, ``block`` (static; None: ``_GJ_BLOCK``) pivots are
+    eliminated per pass (:func:`_gj_block`).
     """
     k = M.shape[0]
     if k == 0:  # a problem without rows: nothing to invert (and nothing to index)
@@ -723,20 +778,15 @@ def _spd_inverse(M, unroll=False):
     d = 1.0 / jnp.sqrt(jnp.maximum(jnp.diag(M), tiny))
     S = d[:, None] * M * d[None, :]
     idx = jnp.arange(k)
-
-    def body(j, S):
-        p = S[j, j]
-        p = jnp.where(jnp.abs(p) > tiny, p, tiny)  # clamp before the divide (breakdown only)
-        r = S[j, :] / p
-        c = S[:, j]
-        upd = S - c[:, None] * r[None, :]
-        rj = idx[:, None] == j
-        cj = idx[None, :] == j
-        return jnp.where(
-            rj & cj, 1.0 / p, jnp.where(rj, r[None, :], jnp.where(cj, -c[:, None] / p, upd))
+    block = _GJ_BLOCK if block is None else block
+    if unroll and block > 1:
+        for j0 in range(0, k, block):
+            S = _gj_block(S, j0, min(block, k - j0), tiny)
+        Sinv = S
+    else:
+        Sinv = lax.fori_loop(
+            0, k, lambda j, S: _gj_pivot(S, j, idx, tiny), S, unroll=_unroll(unroll, k)
         )
-
-    Sinv = lax.fori_loop(0, k, body, S, unroll=_unroll(unroll, k))
     Minv = d[:, None] * Sinv * d[None, :]
     return 0.5 * (Minv + Minv.T)
 

@@ -154,6 +154,43 @@ def test_spd_inverse_matches_numpy():
         Minv = np.asarray(jax.jit(qp._spd_inverse)(jnp.asarray(M)))
         np.testing.assert_allclose(Minv @ M, np.eye(k), atol=1e-7 * cond)
         np.testing.assert_allclose(Minv, Minv.T, atol=0)
+        # unrolled, several pivots per pass (the GPU default; k need not divide by the block)
+        for block in (1, 2, 3, 4):
+            f = jax.jit(lambda M, b=block: qp._spd_inverse(M, True, b))
+            Mb = np.asarray(f(jnp.asarray(M)))
+            np.testing.assert_allclose(Mb @ M, np.eye(k), atol=1e-7 * cond)
+            np.testing.assert_allclose(Mb, Minv, rtol=0, atol=1e-9 * cond * np.abs(Minv).max())
+
+
+def test_blocked_spd_inverse_float32_as_accurate_as_single_pivots():
+    """The default block of the unrolled inverse keeps single pivots' float32 accuracy on
+    ill-conditioned, badly scaled SPD matrices (the IPM's Schur matrices are such)."""
+    rng = np.random.default_rng(1)
+    for k in (12, 24):
+        Ms, refs = [], []
+        for _ in range(30):
+            Q, _ = np.linalg.qr(rng.standard_normal((k, k)))
+            d = np.exp(rng.uniform(-6, 6, k))
+            M = d[:, None] * (Q * np.geomspace(1.0, 1e-5, k)) @ Q.T * d[None, :]
+            Ms.append(M)
+            refs.append((d, np.linalg.inv(M)))
+        M32 = jnp.asarray(np.stack(Ms), jnp.float32)
+
+        def errors(block, M32=M32, refs=refs):
+            f = jax.jit(jax.vmap(lambda A: qp._spd_inverse(A, True, block)))
+            X = np.asarray(f(M32), np.float64)
+            return np.array(
+                [
+                    np.linalg.norm(d[:, None] * (x - r) * d[None, :])
+                    / np.linalg.norm(d[:, None] * r * d[None, :])
+                    for x, (d, r) in zip(X, refs, strict=True)
+                ]
+            )
+
+        one, dflt = errors(1), errors(qp._GJ_BLOCK)
+        assert np.median(one) < 1e-2  # cond 1e5 in float32: a few digits
+        assert np.median(dflt) <= 2.0 * np.median(one)
+        assert np.max(dflt) <= 4.0 * np.max(one)
 
 
 def test_ipm_stops_at_the_last_finite_iterate_on_breakdown():
