@@ -1449,6 +1449,14 @@ def solve_qp(
 # polish 8.6e-4 from quadprog's x (within the float32 tolerance), and in an earlier run 7 / 1
 # one of 12 x 24; 6 / 2 kept every problem of both sizes within 1e-4 of quadprog in both runs.
 _BATCH_FIRST_IPM = 6
+# The first pass's polish refines each solve once (QPSettings.polish_refine_iter, at most this):
+# its results count only where KKT-verified, and on the benchmark's 512 problems per size
+# (CPU, float32, 6 steps, 2 corrections) 0, 1, 2 and 3 refinements left the same 8 / 23
+# problems unsolved, the solved ones within 6.7e-6 / 9.1e-7 / 7.8e-7 / 1.5e-6 of quadprog
+# (12 x 24). Each refinement is a triangular solve with every factorization of the polish: on an
+# H100 (float32, B = 65536) 3 -> 1 took solve_qp_batch from 0.948 to 0.848 us per QP at 12 x 24
+# and from 1.470 to 1.333 at 15 x 30, every problem still within 1.2e-6 of quadprog.
+_BATCH_FIRST_REFINE = 1
 
 
 def solve_qp_batch(
@@ -1469,12 +1477,13 @@ def solve_qp_batch(
     ``jax.vmap(solve_qp)`` runs every stage as long as the batch's slowest problem needs it
     (under ``vmap`` a loop's finished problems are masked, not removed). Here a first pass
     solves the whole batch with a short budget (method "ipm": ``first_iter`` interior-point
-    steps, then the polish with ``first_corrections`` active-set corrections, no ADMM; method
-    "admm": ``first_iter`` ADMM iterations); the problems it did not solve are gathered, at
-    most ``tail_size`` at a time, into a small batch that :func:`solve_qp` solves with the full
-    ``settings`` from the start, and scattered back. Each problem's result is therefore the
-    first pass's where that solved it (method "ipm": a KKT-verified polish, the optimum that
-    ``solve_qp`` finds to the polish's KKT tolerance, or without a polish converged residuals;
+    steps, then the polish with ``first_corrections`` active-set corrections and one
+    refinement per solve, no ADMM; method "admm": ``first_iter`` ADMM iterations); the
+    problems it did not solve are gathered, at most ``tail_size`` at a time, into a small
+    batch that :func:`solve_qp` solves with the full ``settings`` from the start, and
+    scattered back. Each problem's result is therefore the first pass's where that solved it
+    (method "ipm": a KKT-verified polish, the optimum that ``solve_qp`` finds to the polish's
+    KKT tolerance, or without a polish converged residuals;
     "admm": ``SOLVED`` by ``solve_qp`` with ``max_iter = first_iter``) and otherwise exactly
     ``solve_qp``'s (status codes, infeasibility certificates and ``iterations`` included: the
     tail's own count, the first pass's spent steps aside). Derivatives are those of
@@ -1520,6 +1529,7 @@ def solve_qp_batch(
             ipm_max_iter=first_iter,
             ipm_polish_after=None,
             polish_active_set_iter=first_corrections,
+            polish_refine_iter=min(s.polish_refine_iter, _BATCH_FIRST_REFINE),
         )
     else:
         first_iter = max(1, s.max_iter // 8) if first_iter is None else first_iter
