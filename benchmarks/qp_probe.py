@@ -1,0 +1,226 @@
+"""Where the QP solver's GPU time goes: stage timings of the interior-point path and A/B runs
+of its internal constants, each printed as one JSON line and written to ``--json``.
+
+Parts (``--parts``, comma-separated):
+  stages   the pieces of ``solve_qp_batch``'s first pass (scaling, the fixed system, one and
+           six interior-point steps, the polish with 0 / 2 / 4 corrections) and batched
+           primitives (Gauss-Jordan inverse, LU factor + solves, matvecs), per size and batch;
+  blocks   the unrolled Gauss-Jordan inverse with 1-4 pivots per pass (``qp._GJ_BLOCK``),
+           alone and inside ``solve_qp_batch``, with its accuracy against ``--refs``;
+  refine   ``solve_qp_batch`` with 3 and 1 refinements of the first pass's polish solves
+           (``qp._BATCH_FIRST_REFINE``), compiled once each and timed alternately twice.
+
+Times are medians of ``--reps`` calls divided by the batch (us per QP or per matrix). The
+problems are the benchmark's (``random_qp_batch(1000 + n, 512, n, m)``) tiled to the batch;
+``--refs`` is the quadprog reference file of ``qp_bench.py --refs``. Used for
+docs/performance.md's thirty-sixth session section, e.g.::
+
+    python benchmarks/qp_probe.py --parts stages --batch 16384,65536 --json OUT/probe.json
+    python benchmarks/qp_probe.py --parts blocks,refine --batch 65536 --refs .whl/qp_refs.npz
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.linalg import lu_factor, lu_solve
+
+from cam_push import qp as Q
+from cam_push._bench_qp import _tile, random_qp_batch
+
+SIZES = ((12, 24), (15, 30))
+
+
+class Probe:
+    def __init__(self, reps: int, path: str | None):
+        self.reps, self.path, self.rows = reps, path, []
+
+    def time(self, g, args) -> float:
+        ts = []
+        for _ in range(self.reps):
+            t0 = time.perf_counter()
+            jax.block_until_ready(g(*args))
+            ts.append(time.perf_counter() - t0)
+        return float(np.median(ts))
+
+    def row(self, **row):
+        print(json.dumps(row), flush=True)
+        self.rows.append(row)
+        if self.path:  # after every row: a run cut short keeps what it measured
+            with open(self.path, "w") as f:
+                json.dump(self.rows, f, indent=1)
+
+    def run(self, name, f, args, **extra):
+        g = jax.jit(f)
+        out = jax.block_until_ready(g(*args))
+        B = jax.tree_util.tree_leaves(args)[0].shape[0]
+        self.row(name=name, B=B, us_per=1e6 * self.time(g, args) / B, **extra)
+        return out
+
+
+def problems(n, m, B, dt):
+    return tuple(jnp.asarray(a, dt) for a in _tile(random_qp_batch(1000 + n, 512, n, m), B))
+
+
+def accuracy(x, ref):
+    x = np.asarray(x, np.float64)
+    rr = ref[np.arange(x.shape[0]) % len(ref)]
+    err = np.max(np.abs(x - rr), 1) / (1 + np.max(np.abs(rr), 1))
+    return dict(pass_1e4=float(np.mean(err <= 1e-4)), max_err=float(err.max()))
+
+
+def spd_batch(B, k, dt, seed=0):
+    X = jax.random.normal(jax.random.PRNGKey(seed), (B, k, k), dt)
+    return X @ jnp.swapaxes(X, 1, 2) + k * jnp.eye(k, dtype=dt)
+
+
+def stages(pr: Probe, B, dt):
+    s = Q.QPSettings(method="ipm", polish_active_set_iter=4)
+    un = s.unrolled()
+    ea, er = s.eps_for(dt)
+    for n, m in SIZES:
+        prob = problems(n, m, B, dt)
+        t = f"{n}x{m}"
+        pr.run(f"{t} vmap solve_qp", jax.vmap(lambda *a: Q.solve_qp(*a, settings=s).x), prob)
+        pr.run(f"{t} solve_qp_batch", lambda *a: Q.solve_qp_batch(*a, settings=s).x, prob)
+        sc = pr.run(
+            f"{t} scale",
+            jax.vmap(lambda P, q, A, l, u: Q._scale_problem(0.5 * (P + P.T), q, A, l, u, s)),
+            prob,
+        )
+        ks = pr.run(f"{t} ipm_system", jax.vmap(lambda sc: Q._ipm_system(sc, un)), (sc,))
+        st = pr.run(f"{t} ipm_init", jax.vmap(lambda sc: Q._ipm_init(sc, ea, er)), (sc,))
+
+        def steps(st, sc, ks, k):
+            for _ in range(k):
+                st = Q._ipm_measure(Q._ipm_step(st, sc, ks, un), sc, ea, er)
+            return st
+
+        pr.run(f"{t} 1 step", jax.vmap(lambda *a: steps(*a, 1)), (st, sc, ks))
+        st6 = pr.run(f"{t} 6 steps", jax.vmap(lambda *a: steps(*a, 6)), (st, sc, ks))
+        for c in (0, 2, 4):
+            sa = Q.QPSettings(method="ipm", polish_active_set_iter=c)
+
+            def polish(ist, sc, sa=sa):
+                zi = jnp.clip(jnp.where(sc.free, sc.A @ ist.x, ist.w), sc.l, sc.u)
+                return Q._polish_checked(ist.x, zi, ist.y, sc, sa, ea, er)
+
+            pr.run(f"{t} polish, {c} corrections", jax.vmap(polish), (st6, sc))
+        for k in (n, m, n + m):
+            M = spd_batch(B, k, dt)
+            b = M[:, 0]
+            pr.run(f"k={k} gauss-jordan inverse", jax.vmap(lambda M: Q._spd_inverse(M, un)), (M,))
+            pr.run(
+                f"k={k} lu_factor + solve", jax.vmap(lambda M, b: lu_solve(lu_factor(M), b)), (M, b)
+            )
+            pr.run(
+                f"k={k} lu_factor + 3 solves",
+                jax.vmap(
+                    lambda M, b: sum(lu_solve(f, b * i) for f in [lu_factor(M)] for i in range(3))
+                ),
+                (M, b),
+            )
+            pr.run(
+                f"k={k} 6 matvecs",
+                jax.vmap(lambda M, b: sum(M @ (b * i) for i in range(6))),
+                (M, b),
+            )
+
+
+def blocks(pr: Probe, B, dt, refs):
+    default = Q._GJ_BLOCK
+    for k in (24, 30):
+        M = spd_batch(B, k, dt, 1)
+        for b in (1, 2, 3, 4):
+            pr.run(
+                f"k={k} gauss-jordan, {b} pivots per pass",
+                jax.vmap(lambda M, b=b: Q._spd_inverse(M, True, b)),
+                (M,),
+            )
+    try:
+        for n, m in SIZES:
+            prob = problems(n, m, B, dt)
+            for b in (1, 2, 3, 4):
+                Q._GJ_BLOCK = b  # read when the solve is traced (run compiles it right away)
+                s = Q.QPSettings(method="ipm", polish_active_set_iter=4)
+                sol = pr.run(
+                    f"{n}x{m} solve_qp_batch, block {b}",
+                    lambda *a, s=s: Q.solve_qp_batch(*a, settings=s),
+                    prob,
+                )
+                pr.rows[-1].update(accuracy(sol.x, refs[f"{n}x{m}"]))
+    finally:
+        Q._GJ_BLOCK = default
+
+
+def refine(pr: Probe, B, dt, refs):
+    default = Q._BATCH_FIRST_REFINE
+    try:
+        for n, m in SIZES:
+            prob = problems(n, m, B, dt)
+            compiled = {}
+            for r in (3, 1):
+                Q._BATCH_FIRST_REFINE = r  # read at trace time: compile now
+                s = Q.QPSettings(method="ipm", polish_active_set_iter=4)
+                g = jax.jit(lambda *a, s=s: Q.solve_qp_batch(*a, settings=s))
+                compiled[r] = (g, jax.block_until_ready(g(*prob)))
+            for rep in range(2):
+                for r, (g, sol) in compiled.items():
+                    pr.row(
+                        name=f"{n}x{m} solve_qp_batch, first-pass refinements {r}",
+                        B=B,
+                        rep=rep,
+                        us_per=1e6 * pr.time(g, prob) / B,
+                        **accuracy(sol.x, refs[f"{n}x{m}"]),
+                    )
+    finally:
+        Q._BATCH_FIRST_REFINE = default
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--parts", default="stages,blocks,refine")
+    ap.add_argument("--batch", default="65536", help="comma-separated batch sizes")
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--dtype", choices=("float32", "float64"), default="float32")
+    ap.add_argument(
+        "--refs", default=".whl/qp_refs.npz", help="quadprog references (blocks, refine)"
+    )
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args(argv)
+    parts = a.parts.split(",")
+    bad = sorted(set(parts) - {"stages", "blocks", "refine"})
+    if bad:
+        ap.error(f"--parts: unknown {bad}; allowed: stages, blocks, refine")
+    try:
+        batches = [int(b) for b in a.batch.split(",")]
+    except ValueError:
+        batches = [0]
+    if min(batches) < 1:
+        ap.error(f"--batch: comma-separated positive integers, got {a.batch!r}")
+    if a.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    dt = jnp.dtype(a.dtype)
+    refs = None
+    if {"blocks", "refine"} & set(parts):
+        if not os.path.exists(a.refs):
+            ap.error(f"--refs: no file {a.refs} (write it with qp_bench.py --refs)")
+        refs = dict(np.load(a.refs))
+    pr = Probe(a.reps, a.json)
+    for B in batches:
+        if "stages" in parts:
+            stages(pr, B, dt)
+        if "blocks" in parts:
+            blocks(pr, B, dt, refs)
+        if "refine" in parts:
+            refine(pr, B, dt, refs)
+
+
+if __name__ == "__main__":
+    main()
