@@ -727,10 +727,11 @@ _GJ_BLOCK = 2
 def _gj_block(S, j0, b, tiny):
     """Eliminate the pivots ``j0 .. j0 + b - 1`` of ``S`` in one pass (static ``j0``, ``b``).
 
-    The same arithmetic as ``b`` single steps, grouped: the b x b pivot block's own inverse
-    (single steps on b x b), then the rest of the matrix updated by the rank-b term
+    Mathematically ``b`` single steps, reassociated: the b x b pivot block's own inverse
+    ``Pi`` (single steps on b x b), then the rest of the matrix updated by the rank-b term
     ``S - C Pi R`` written as b outer products, so that it is one elementwise pass over S
-    instead of b (under vmap each pass reads and writes the whole batch of matrices).
+    instead of b (under vmap each pass reads and writes the whole batch of matrices). The
+    reassociation costs float32 accuracy as b grows (see ``_GJ_BLOCK``).
     """
     k = S.shape[0]
     J = slice(j0, j0 + b)
@@ -762,11 +763,11 @@ def _spd_inverse(M, unroll=False, block=None):
 
     Written with plain array operations rather than LAPACK: jaxlib's batched LAPACK kernels on
     CPU each block on the shared intra-op thread pool, and two running at once (the interior-
-    point loop beside the ADMM's factorizations) deadlocked it on 2 cores; on GPU it is k fused
-    rank-1 updates instead of a batched library call per iteration. The Jacobi scaling makes the
-    pivots O(1), so rows with huge diagonals (inactive constraints, ``1 / Sigma`` large) neither
-    overflow nor swamp the others. Unrolled, ``block`` (static; None: ``_GJ_BLOCK``) pivots are
-    eliminated per pass (:func:`_gj_block`).
+    point loop beside the ADMM's factorizations) deadlocked it on 2 cores; on GPU it is fused
+    rank-1 (unrolled: rank-``block``) updates instead of a batched library call per iteration.
+    The Jacobi scaling makes the pivots O(1), so rows with huge diagonals (inactive
+    constraints, ``1 / Sigma`` large) neither overflow nor swamp the others. Unrolled,
+    ``block`` (static; None: ``_GJ_BLOCK``) pivots are eliminated per pass (:func:`_gj_block`).
     """
     k = M.shape[0]
     if k == 0:  # a problem without rows: nothing to invert (and nothing to index)
@@ -1477,7 +1478,7 @@ def solve_qp_batch(
     ``jax.vmap(solve_qp)`` runs every stage as long as the batch's slowest problem needs it
     (under ``vmap`` a loop's finished problems are masked, not removed). Here a first pass
     solves the whole batch with a short budget (method "ipm": ``first_iter`` interior-point
-    steps, then the polish with ``first_corrections`` active-set corrections and one
+    steps, then the polish with ``first_corrections`` active-set corrections and at most one
     refinement per solve, no ADMM; method "admm": ``first_iter`` ADMM iterations); the
     problems it did not solve are gathered, at most ``tail_size`` at a time, into a small
     batch that :func:`solve_qp` solves with the full ``settings`` from the start, and
