@@ -2,11 +2,12 @@
 of its internal constants, each printed as one JSON line and written to ``--json``.
 
 Parts (``--parts``, comma-separated):
-  stages   the pieces of ``solve_qp_batch``'s first pass (scaling, the fixed system, one and
-           six interior-point steps, the polish with 0 / 2 / 4 corrections) and batched
+  stages   ``vmap(solve_qp)``, ``solve_qp_batch``, its first pass alone and that pass's pieces
+           (scaling, the fixed system, one and six interior-point steps, the polish with
+           0 / 2 / 4 corrections, the step's m x m inverse beside an n x n one) and batched
            primitives (Gauss-Jordan inverse, LU factor + solves, matvecs), per size and batch;
   blocks   the unrolled Gauss-Jordan inverse with 1-4 pivots per pass (``qp._GJ_BLOCK``),
-           alone and inside ``solve_qp_batch``, with its accuracy against ``--refs``;
+           alone and inside ``solve_qp_batch`` (unrolled), with its accuracy against ``--refs``;
   refine   ``solve_qp_batch`` with 3 and 1 refinements of the first pass's polish solves
            (``qp._BATCH_FIRST_REFINE``), compiled once each and timed alternately twice.
 
@@ -22,6 +23,7 @@ docs/performance.md's thirty-sixth session section, e.g.::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import time
@@ -56,10 +58,12 @@ class Probe:
             with open(self.path, "w") as f:
                 json.dump(self.rows, f, indent=1)
 
-    def run(self, name, f, args, **extra):
+    def run(self, name, f, args, check=None):
+        """Time ``jit(f)(*args)``; ``check(out)`` (a dict) adds fields to the row."""
         g = jax.jit(f)
         out = jax.block_until_ready(g(*args))
         B = jax.tree_util.tree_leaves(args)[0].shape[0]
+        extra = {} if check is None else check(out)
         self.row(name=name, B=B, us_per=1e6 * self.time(g, args) / B, **extra)
         return out
 
@@ -84,11 +88,25 @@ def stages(pr: Probe, B, dt):
     s = Q.QPSettings(method="ipm", polish_active_set_iter=4)
     un = s.unrolled()
     ea, er = s.eps_for(dt)
+    # solve_qp_batch's default first pass (its settings as solve_qp_batch derives them)
+    s1 = dataclasses.replace(
+        s,
+        ipm_max_iter=Q._BATCH_FIRST_IPM,
+        ipm_polish_after=None,
+        polish_active_set_iter=2,
+        polish_refine_iter=min(s.polish_refine_iter, Q._BATCH_FIRST_REFINE),
+    )
     for n, m in SIZES:
         prob = problems(n, m, B, dt)
         t = f"{n}x{m}"
         pr.run(f"{t} vmap solve_qp", jax.vmap(lambda *a: Q.solve_qp(*a, settings=s).x), prob)
         pr.run(f"{t} solve_qp_batch", lambda *a: Q.solve_qp_batch(*a, settings=s).x, prob)
+        # solve_qp_batch's default first pass alone
+        pr.run(
+            f"{t} first pass",
+            jax.vmap(lambda *a: Q._solve_qp_primal(*a, None, s1, fallback=False)[2].x),
+            prob,
+        )
         sc = pr.run(
             f"{t} scale",
             jax.vmap(lambda P, q, A, l, u: Q._scale_problem(0.5 * (P + P.T), q, A, l, u, s)),
@@ -112,6 +130,19 @@ def stages(pr: Probe, B, dt):
                 return Q._polish_checked(ist.x, zi, ist.y, sc, sa, ea, er)
 
             pr.run(f"{t} polish, {c} corrections", jax.vmap(polish), (st6, sc))
+        # the step's m x m inverse against the n x n one of the primal-space form (not kept:
+        # docs/performance.md), on the same scaled problems
+        sig = jnp.abs(jax.random.normal(jax.random.PRNGKey(2), (B, m), dt)) + 0.1
+        pr.run(
+            f"{t} m x m inverse (G + D)",
+            jax.vmap(lambda G, d: Q._spd_inverse(G + jnp.diag(d), un)),
+            (ks.G, sig),
+        )
+        pr.run(
+            f"{t} n x n inverse (P + A' D^-1 A)",
+            jax.vmap(lambda P, A, d: Q._spd_inverse(P + A.T @ (d[:, None] * A), un)),
+            (sc.P, sc.A, sig),
+        )
         for k in (n, m, n + m):
             M = spd_batch(B, k, dt)
             b = M[:, 0]
@@ -148,13 +179,15 @@ def blocks(pr: Probe, B, dt, refs):
             prob = problems(n, m, B, dt)
             for b in (1, 2, 3, 4):
                 Q._GJ_BLOCK = b  # read when the solve is traced (run compiles it right away)
-                s = Q.QPSettings(method="ipm", polish_active_set_iter=4)
-                sol = pr.run(
+                # unrolled: the blocks apply only there (the GPU default; forced on CPU)
+                s = Q.QPSettings(method="ipm", polish_active_set_iter=4, unroll=True)
+                ref = refs[f"{n}x{m}"]
+                pr.run(
                     f"{n}x{m} solve_qp_batch, block {b}",
                     lambda *a, s=s: Q.solve_qp_batch(*a, settings=s),
                     prob,
+                    check=lambda sol, ref=ref: accuracy(sol.x, ref),
                 )
-                pr.rows[-1].update(accuracy(sol.x, refs[f"{n}x{m}"]))
     finally:
         Q._GJ_BLOCK = default
 
