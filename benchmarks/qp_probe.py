@@ -9,7 +9,11 @@ Parts (``--parts``, comma-separated):
   blocks   the unrolled Gauss-Jordan inverse with 1-4 pivots per pass (``qp._GJ_BLOCK``),
            alone and inside ``solve_qp_batch`` (unrolled), with its accuracy against ``--refs``;
   refine   ``solve_qp_batch`` with 3 and 1 refinements of the first pass's polish solves
-           (``qp._BATCH_FIRST_REFINE``), compiled once each and timed alternately twice.
+           (``qp._BATCH_FIRST_REFINE``), compiled once each and timed alternately twice;
+  split    ``solve_qp_batch`` with and without its correction stage (``correction_size`` 0),
+           over first passes of 6-8 steps and correction / tail trips of B/8 - B/64
+           problems, compiled once each and timed in turn twice, with the first pass alone
+           (its polish verified, no corrections) and how many problems it leaves.
 
 Times are medians of ``--reps`` calls divided by the batch (us per QP or per matrix). The
 problems are the benchmark's (``random_qp_batch(1000 + n, 512, n, m)``) tiled to the batch;
@@ -216,21 +220,89 @@ def refine(pr: Probe, B, dt, refs):
         Q._BATCH_FIRST_REFINE = default
 
 
+# (first_iter, B / correction_size (0: no correction stage), B / tail_size)
+SPLITS = (
+    (6, 0, 16),
+    (6, 8, 16),
+    (6, 16, 16),
+    (7, 8, 16),
+    (7, 16, 16),
+    (8, 8, 16),
+    (8, 16, 16),
+    (7, 8, 32),
+    (7, 16, 64),
+)
+
+
+def split(pr: Probe, B, dt, refs):
+    s = Q.QPSettings(method="ipm", polish_active_set_iter=4)
+    for n, m in SIZES:
+        prob = problems(n, m, B, dt)
+        for k in (6, 7, 8):
+            s1 = dataclasses.replace(
+                s,
+                ipm_max_iter=k,
+                ipm_polish_after=None,
+                polish_active_set_iter=0,
+                polish_refine_iter=min(s.polish_refine_iter, Q._BATCH_FIRST_REFINE),
+            )
+            f = jax.vmap(
+                lambda *a, s1=s1: (
+                    Q._solve_qp_primal(*a, None, s1, fallback=False, iterate=True, verify=True)[
+                        2
+                    ].status
+                )
+            )
+            pr.run(
+                f"{n}x{m} first pass alone, {k} steps, verified polish",
+                f,
+                prob,
+                check=lambda st: dict(unverified=int(np.sum(np.asarray(st) != Q.SOLVED))),
+            )
+        compiled = {}
+        for k, cdiv, tdiv in SPLITS:
+            cs = 0 if cdiv == 0 else -(-B // cdiv)
+            g = jax.jit(
+                lambda *a, k=k, cs=cs, ts=-(-B // tdiv): Q.solve_qp_batch(
+                    *a, settings=s, first_iter=k, correction_size=cs, tail_size=ts
+                )
+            )
+            t0 = time.perf_counter()
+            sol = jax.block_until_ready(g(*prob))
+            compiled[(k, cdiv, tdiv)] = (g, sol, time.perf_counter() - t0)
+        for rep in range(2):
+            for (k, cdiv, tdiv), (g, sol, first_s) in compiled.items():
+                pr.row(
+                    name=f"{n}x{m} solve_qp_batch, {k} steps, corrections "
+                    + ("in the first pass" if cdiv == 0 else f"B/{cdiv}")
+                    + f", tail B/{tdiv}",
+                    B=B,
+                    rep=rep,
+                    us_per=1e6 * pr.time(g, prob) / B,
+                    first_s=first_s,
+                    unsolved=int(np.sum(np.asarray(sol.status) != Q.SOLVED)),
+                    it_mean=float(np.mean(np.asarray(sol.iterations))),
+                    **accuracy(sol.x, refs[f"{n}x{m}"]),
+                )
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--parts", default="stages,blocks,refine")
+    ap.add_argument("--parts", default="stages,blocks,refine,split")
     ap.add_argument("--batch", default="65536", help="comma-separated batch sizes")
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--dtype", choices=("float32", "float64"), default="float32")
     ap.add_argument(
-        "--refs", default=".whl/qp_refs.npz", help="quadprog references (blocks, refine)"
+        "--refs",
+        default=".whl/qp_refs.npz",
+        help="quadprog references (blocks, refine, split)",
     )
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     parts = a.parts.split(",")
-    bad = sorted(set(parts) - {"stages", "blocks", "refine"})
+    bad = sorted(set(parts) - {"stages", "blocks", "refine", "split"})
     if bad:
-        ap.error(f"--parts: unknown {bad}; allowed: stages, blocks, refine")
+        ap.error(f"--parts: unknown {bad}; allowed: stages, blocks, refine, split")
     try:
         batches = [int(b) for b in a.batch.split(",")]
     except ValueError:
@@ -241,7 +313,7 @@ def main(argv=None):
         jax.config.update("jax_enable_x64", True)
     dt = jnp.dtype(a.dtype)
     refs = None
-    if {"blocks", "refine"} & set(parts):
+    if {"blocks", "refine", "split"} & set(parts):
         if not os.path.exists(a.refs):
             ap.error(f"--refs: no file {a.refs} (write it with qp_bench.py --refs)")
         refs = dict(np.load(a.refs))
@@ -253,6 +325,8 @@ def main(argv=None):
             blocks(pr, B, dt, refs)
         if "refine" in parts:
             refine(pr, B, dt, refs)
+        if "split" in parts:
+            split(pr, B, dt, refs)
 
 
 if __name__ == "__main__":

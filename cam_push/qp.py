@@ -1049,7 +1049,7 @@ def _row_kkt_errors(ax, yp, lower, upper, l, u, l_inf, u_inf, eq, q):
     return v_lo, v_up, r_act, w / (1.0 + _inf_norm(q))
 
 
-def _polish(x_admm, z_admm, y_admm, sc: _Scaled, s: QPSettings, delta):
+def _polish(x_admm, z_admm, y_admm, sc: _Scaled, s: QPSettings, delta, verify=False):
     """Solve the KKT system at the ADMM active set (scaled problem), then up to
     ``polish_active_set_iter`` single-row corrections of that set.
 
@@ -1068,11 +1068,15 @@ def _polish(x_admm, z_admm, y_admm, sc: _Scaled, s: QPSettings, delta):
     A candidate is returned only when it is KKT-optimal (every error of :func:`_kkt_errors`
     below :func:`_polish_kkt_tol`); otherwise the first solve is returned, so the result with
     corrections differs from the one without only where a verified optimum was found.
+
+    Returns ``(x, y, lower, upper, verified)``: ``verified`` () bool, the returned candidate
+    is KKT-optimal; None where nothing tested it (no corrections and not ``verify``, static,
+    or no rows, where the solve is exact).
     """
     lower, upper = _active_sets(z_admm, y_admm, sc.l, sc.u, sc.l_inf, sc.u_inf)
     xp, yp = _polish_solve(lower, upper, sc, s, delta)
-    if s.polish_active_set_iter <= 0 or sc.l.shape[0] == 0:
-        return xp, yp, lower, upper
+    if sc.l.shape[0] == 0 or (s.polish_active_set_iter <= 0 and not verify):
+        return xp, yp, lower, upper, None
     dt = sc.P.dtype
     tol = _polish_kkt_tol(dt)
     tiny = jnp.finfo(dt).tiny
@@ -1099,6 +1103,8 @@ def _polish(x_admm, z_admm, y_admm, sc: _Scaled, s: QPSettings, delta):
     # cho_factor was seen to hang in block_until_ready (5 of 8 runs of a small repro).
     first = (xp, yp, lower, upper)
     v_lo, v_up, w, done = errors(*first)
+    if s.polish_active_set_iter <= 0:
+        return (*first, done)
 
     def correct(c):
         k, cur, v_lo, v_up, w, _ = c
@@ -1127,7 +1133,7 @@ def _polish(x_admm, z_admm, y_admm, sc: _Scaled, s: QPSettings, delta):
         correct,
         (k0, first, v_lo, v_up, w, done),
     )
-    return _tree_where(done, cur, first)
+    return (*_tree_where(done, cur, first), done)
 
 
 class _Polished(NamedTuple):
@@ -1143,11 +1149,15 @@ class _Polished(NamedTuple):
     ok: jax.Array  # () bool, finite, right signs and both residuals within the tolerances
 
 
-def _polish_checked(x, z, y, sc: _Scaled, s: QPSettings, eps_abs, eps_rel) -> _Polished:
+def _polish_checked(
+    x, z, y, sc: _Scaled, s: QPSettings, eps_abs, eps_rel, verify=False
+) -> _Polished:
     """:func:`_polish` from the scaled iterate (x, z, y), with the residuals and checks that
-    decide whether it replaces that iterate."""
+    decide whether it replaces that iterate. ``verify`` (static): ``ok`` also asks for a
+    KKT-optimal candidate (:func:`_polish`'s test), not only for residuals within the
+    tolerances."""
     dt = sc.P.dtype
-    xp, yp, lower, upper = _polish(x, z, y, sc, s, s.delta_for(dt))
+    xp, yp, lower, upper, verified = _polish(x, z, y, sc, s, s.delta_for(dt), verify)
     zp = jnp.clip(sc.A @ xp, sc.l, sc.u)
     r_prim, n_prim, r_dual, n_dual, _, _ = _residuals(xp, zp, yp, sc)
     # Duals of the reduced system must have the right sign for the active side.
@@ -1161,6 +1171,8 @@ def _polish_checked(x, z, y, sc: _Scaled, s: QPSettings, eps_abs, eps_rel) -> _P
         & (r_prim <= eps_abs + eps_rel * n_prim)
         & (r_dual <= eps_abs + eps_rel * n_dual)
     )
+    if verify and verified is not None:
+        ok = ok & verified
     return _Polished(xp, zp, yp, r_prim, r_dual, finite, sign_ok, ok)
 
 
@@ -1181,11 +1193,17 @@ def _finite_or(v, fallback):
     return jnp.where(jnp.isfinite(v), v, fallback)
 
 
-def _solve_qp_primal(P, q, A, l, u, init, s: QPSettings, skip=None, fallback=True):
-    """Primal solve (never differentiated). Returns a QPSolution with unscaled x, y, z.
+def _solve_qp_primal(
+    P, q, A, l, u, init, s: QPSettings, skip=None, fallback=True, iterate=False, verify=False
+):
+    """Primal solve (never differentiated). Returns ``(lower, upper, QPSolution)``: the final
+    active sides (scaled problem) and the solution with unscaled x, y, z.
     ``skip``: () bool or None, see ``solve_qp``'s ``active``. ``fallback`` (static; method
     "ipm" only): False runs no ADMM stage, a problem the IPM path did not solve ends with
-    ``MAX_ITER_REACHED`` (:func:`solve_qp_batch`'s first pass)."""
+    ``MAX_ITER_REACHED`` (:func:`solve_qp_batch`'s first pass). ``iterate`` (static; method
+    "ipm" only) also returns the last interior-point iterate as an :class:`_Iterate`, for
+    :func:`_polish_again`; ``verify`` (static) counts the IPM path's polish only where its
+    candidate is KKT-optimal (:func:`_polish_checked`)."""
     dt = P.dtype
     n, m = P.shape[0], A.shape[0]
     eps_abs, eps_rel = s.eps_for(dt)
@@ -1204,6 +1222,8 @@ def _solve_qp_primal(P, q, A, l, u, init, s: QPSettings, skip=None, fallback=Tru
         rho0 = jnp.asarray(s.rho, dt) if init.rho is None else init.rho.astype(dt)
         rho0 = jnp.clip(_finite_or(rho0, s.rho), s.rho_min, s.rho_max)
 
+    if iterate and s.method != "ipm":
+        raise ValueError("iterate=True needs method 'ipm'")
     ipm_iter = 0
     status0 = None
     if s.method == "ipm":
@@ -1231,7 +1251,7 @@ def _solve_qp_primal(P, q, A, l, u, init, s: QPSettings, skip=None, fallback=Tru
         def polished(ist):
             zi = jnp.clip(jnp.where(sc.free, sc.A @ ist.x, ist.w), sc.l, sc.u)
             if s.polish:
-                return _polish_checked(ist.x, zi, ist.y, sc, s, eps_abs, eps_rel)
+                return _polish_checked(ist.x, zi, ist.y, sc, s, eps_abs, eps_rel, verify)
             # no polish asked for: only the IPM's own convergence counts
             return _Polished(
                 ist.x, zi, ist.y, ist.primal_residual, ist.dual_residual, *[jnp.zeros((), bool)] * 3
@@ -1312,9 +1332,17 @@ def _solve_qp_primal(P, q, A, l, u, init, s: QPSettings, skip=None, fallback=Tru
             # (larger) correction budget
             ok = pol.ok if s.polish else ist.converged
             fin = frozen._replace(status=jnp.where(ok, SOLVED, MAX_ITER_REACHED).astype(jnp.int32))
-    xs, zs, ys = fin.x, fin.z, fin.y
-    status, r_prim, r_dual = fin.status, fin.primal_residual, fin.dual_residual
+    out = _unscaled(fin, sc, ipm_iter)
+    if iterate:
+        return (*out, _Iterate(ist.x, zi, ist.y))
+    return out
 
+
+def _unscaled(fin: _Final, sc: _Scaled, ipm_iter=0):
+    """``(lower, upper, QPSolution)`` of a final scaled iterate: the active sides for the
+    derivative and the solution in the problem's own units (``ipm_iter`` interior-point
+    steps are added to the count)."""
+    xs, zs, ys = fin.x, fin.z, fin.y
     # Active sides for the derivative: OSQP rule on the final (scaled) iterate; on a polished
     # solution inactive rows have y = 0 exactly and active ones z = l or u exactly.
     lower, upper = _active_sets(zs, ys, sc.l, sc.u, sc.l_inf, sc.u_inf)
@@ -1328,13 +1356,47 @@ def _solve_qp_primal(P, q, A, l, u, init, s: QPSettings, skip=None, fallback=Tru
             x=x,
             y=y,
             z=z,
-            status=status,
-            primal_residual=r_prim,
-            dual_residual=r_dual,
+            status=fin.status,
+            primal_residual=fin.primal_residual,
+            dual_residual=fin.dual_residual,
             iterations=fin.iterations + ipm_iter,
             rho=fin.rho,
         ),
     )
+
+
+class _Iterate(NamedTuple):
+    """An interior-point iterate as the polish takes it (scaled): x (n,), z (m,) (the rows'
+    values clipped to [l, u]), y (m,)."""
+
+    x: jax.Array
+    z: jax.Array
+    y: jax.Array
+
+
+def _polish_again(P, q, A, l, u, it: _Iterate, ipm_iter, s: QPSettings):
+    """:func:`solve_qp_batch`'s correction stage for one problem: the polish from the first
+    pass's interior-point iterate ``it`` again, now with ``s.polish_active_set_iter``
+    corrections. The problem is scaled again (the same deterministic scaling as the first
+    pass's), so the result is the one the first pass would have had with those corrections.
+    Returns ``(lower, upper, QPSolution)``: ``SOLVED`` where the polish is KKT-verified, else
+    ``MAX_ITER_REACHED`` (left to the caller's full solve)."""
+    dt = P.dtype
+    eps_abs, eps_rel = s.eps_for(dt)
+    sc = _scale_problem(0.5 * (P + P.T), q, A, l, u, s)
+    pol = _polish_checked(it.x, it.z, it.y, sc, s, eps_abs, eps_rel)
+    status = jnp.where(pol.ok, SOLVED, MAX_ITER_REACHED).astype(jnp.int32)
+    fin = _Final(
+        pol.x,
+        pol.z,
+        pol.y,
+        status,
+        pol.primal_residual,
+        pol.dual_residual,
+        jnp.zeros((), jnp.int32),
+        jnp.asarray(s.rho, dt),
+    )
+    return _unscaled(fin, sc, ipm_iter)
 
 
 @jax.custom_jvp
@@ -1470,21 +1532,25 @@ def solve_qp_batch(
     settings: QPSettings | None = None,
     first_iter: int | None = None,
     first_corrections: int = 2,
+    correction_size: int | None = None,
     tail_size: int | None = None,
     **options,
 ) -> QPSolution:
-    """Solve a batch of QPs (leading axis B) with its slow tail compacted.
+    """Solve a batch of QPs (leading axis B) with its slow problems compacted.
 
     ``jax.vmap(solve_qp)`` runs every stage as long as the batch's slowest problem needs it
     (under ``vmap`` a loop's finished problems are masked, not removed). Here a first pass
     solves the whole batch with a short budget (method "ipm": ``first_iter`` interior-point
-    steps, then the polish with ``first_corrections`` active-set corrections and at most one
-    refinement per solve, no ADMM; method "admm": ``first_iter`` ADMM iterations); the
-    problems it did not solve are gathered, at most ``tail_size`` at a time, into a small
-    batch that :func:`solve_qp` solves with the full ``settings`` from the start, and
-    scattered back. Each problem's result is therefore the first pass's where that solved it
-    (method "ipm": a KKT-verified polish, the optimum that ``solve_qp`` finds to the polish's
-    KKT tolerance, or without a polish converged residuals;
+    steps, then the polish at the active set they point to, at most one refinement per solve,
+    no ADMM; method "admm": ``first_iter`` ADMM iterations). Method "ipm": the problems whose
+    polish did not verify are gathered, at most ``correction_size`` at a time, and
+    polished again from the same interior-point iterate with ``first_corrections`` active-set
+    corrections (each a factorization, which a whole batch would pay for as long as its
+    slowest problem needs them). The problems still unsolved then are gathered, at most
+    ``tail_size`` at a time, into a small batch that :func:`solve_qp` solves with the full
+    ``settings`` from the start, and scattered back. Each problem's result is therefore the
+    first pass's where that solved it (method "ipm": a KKT-verified polish, the optimum that
+    ``solve_qp`` finds to the polish's KKT tolerance, or without a polish converged residuals;
     "admm": ``SOLVED`` by ``solve_qp`` with ``max_iter = first_iter``) and otherwise exactly
     ``solve_qp``'s (status codes, infeasibility certificates and ``iterations`` included: the
     tail's own count, the first pass's spent steps aside). Derivatives are those of
@@ -1499,6 +1565,10 @@ def solve_qp_batch(
         ``max_iter // 8`` ADMM iterations).
       first_corrections: the first pass's active-set corrections of the polish (static,
         method "ipm"; a corrected candidate is kept only where it is KKT-optimal).
+      correction_size: problems per trip of the correction stage (static, method "ipm";
+        None: ``ceil(B / 8)``). It runs ``ceil(unverified / correction_size)`` trips. 0: no
+        correction stage, the first pass corrects the whole batch's polish (as long as its
+        slowest problem needs).
       tail_size: problems per tail solve (static; None: ``ceil(B / 16)``). The tail loop runs
         ``ceil(unsolved / tail_size)`` times.
 
@@ -1523,47 +1593,92 @@ def solve_qp_batch(
         raise ValueError(f"first_corrections must be >= 0, got {first_corrections}")
     if first_iter is not None and first_iter < 1:
         raise ValueError(f"first_iter must be >= 1, got {first_iter}")
+    if tail_size is not None and tail_size < 1:
+        raise ValueError(f"tail_size must be >= 1, got {tail_size}")
+    if correction_size is not None and correction_size < 0:
+        raise ValueError(f"correction_size must be >= 0, got {correction_size}")
+    # the correction stage: method "ipm" with a polish, corrections asked for and rows to
+    # correct (without rows the polish has no corrections)
+    split = s.method == "ipm" and s.polish and first_corrections > 0 and m > 0
+    split = split and correction_size != 0
     if s.method == "ipm":
         first_iter = min(_BATCH_FIRST_IPM, s.ipm_max_iter) if first_iter is None else first_iter
         s1 = dataclasses.replace(
             s,
             ipm_max_iter=first_iter,
             ipm_polish_after=None,
-            polish_active_set_iter=first_corrections,
+            polish_active_set_iter=0 if split else first_corrections,
             polish_refine_iter=min(s.polish_refine_iter, _BATCH_FIRST_REFINE),
         )
     else:
         first_iter = max(1, s.max_iter // 8) if first_iter is None else first_iter
         s1 = dataclasses.replace(s, max_iter=first_iter)
     tail = -(-B // 16) if tail_size is None else tail_size
-    if tail < 1:
-        raise ValueError(f"tail_size must be >= 1, got {tail_size}")
     tail = min(tail, B) if B else 1
+    corr = -(-B // 8) if correction_size is None else correction_size
+    corr = min(corr, B) if B else 1
 
     sg = lax.stop_gradient
     prob = tuple(sg(v) for v in (P, q, A, l, u))
-    first = jax.vmap(lambda *a: _solve_qp_primal(*a, None, s1, fallback=False))
+
+    def slots(need, size):
+        """Indices of at most ``size`` problems with ``need``; unused slots (fewer problems
+        left than ``size``) take problem 0 again, and their scatter index B is out of range,
+        so ``put`` drops them."""
+        idx = jnp.nonzero(need, size=size, fill_value=0)[0]
+        return idx, jnp.where(jnp.arange(size) < jnp.sum(need), idx, B)
+
+    def put(a, idx_s, b):
+        return jax.tree_util.tree_map(lambda a, b: a.at[idx_s].set(b, mode="drop"), a, b)
+
+    if split:
+        # the first pass counts a polish only where KKT-optimal: the others are polished
+        # again with corrections, which a candidate within the residual tolerances but not
+        # optimal gets in the unsplit pass too (_polish keeps the first solve only where no
+        # correction verified)
+        first = jax.vmap(
+            lambda *a: _solve_qp_primal(*a, None, s1, fallback=False, iterate=True, verify=True)
+        )
+        lower, upper, sol, it = first(*prob)
+        s2 = dataclasses.replace(s1, polish_active_set_iter=first_corrections)
+        again = jax.vmap(lambda *a: _polish_again(*a, s2))
+
+        def correct(c):
+            lower, upper, sol, pending = c
+            idx, idx_s = slots(pending, corr)
+            lo_c, up_c, sol_c = again(
+                *(v[idx] for v in prob),
+                jax.tree_util.tree_map(lambda v: v[idx], it),
+                sol.iterations[idx],
+            )
+            return (
+                put(lower, idx_s, lo_c),
+                put(upper, idx_s, up_c),
+                put(sol, idx_s, sol_c),
+                pending.at[idx_s].set(False, mode="drop"),
+            )
+
+        lower, upper, sol, _ = lax.while_loop(
+            lambda c: jnp.any(c[3]),
+            correct,
+            (lower, upper, sol, sol.status == MAX_ITER_REACHED),
+        )
+    else:
+        first = jax.vmap(lambda *a: _solve_qp_primal(*a, None, s1, fallback=False))
+        lower, upper, sol = first(*prob)
     full = jax.vmap(lambda *a: _solve_qp_primal(*a, None, s))
-    lower, upper, sol = first(*prob)
     # the first pass ends an IPM problem it did not solve, or an ADMM one out of iterations,
     # with MAX_ITER_REACHED; certified infeasible ones keep their status
     need = sol.status == MAX_ITER_REACHED
 
     def tail_solve(c):
         lower, upper, sol, need = c
-        idx = jnp.nonzero(need, size=tail, fill_value=0)[0]
-        # unused slots (fewer problems left than tail) solve problem 0 again and are dropped
-        # by the scatter (index B is out of range)
-        idx_s = jnp.where(jnp.arange(tail) < jnp.sum(need), idx, B)
+        idx, idx_s = slots(need, tail)
         lo_t, up_t, sol_t = full(*(v[idx] for v in prob))
-
-        def put(a, b):
-            return a.at[idx_s].set(b, mode="drop")
-
         return (
-            put(lower, lo_t),
-            put(upper, up_t),
-            jax.tree_util.tree_map(put, sol, sol_t),
+            put(lower, idx_s, lo_t),
+            put(upper, idx_s, up_t),
+            put(sol, idx_s, sol_t),
             need.at[idx_s].set(False, mode="drop"),
         )
 

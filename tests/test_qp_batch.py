@@ -1,8 +1,11 @@
-"""Tests of cam_push.qp.solve_qp_batch: a first pass over the whole batch, the unsolved tail
-compacted and solved by solve_qp (the same problem buckets as test_qp.py and test_qp_ipm.py).
+"""Tests of cam_push.qp.solve_qp_batch: a first pass over the whole batch, the polish's
+corrections on the compacted unverified problems, the unsolved tail compacted and solved by
+solve_qp (the same problem buckets as test_qp.py and test_qp_ipm.py).
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import jax
 import numpy as np
@@ -18,10 +21,13 @@ from test_qp import (
 )
 
 from cam_push.qp import (
+    _BATCH_FIRST_REFINE,
     DUAL_INFEASIBLE,
     MAX_ITER_REACHED,
     PRIMAL_INFEASIBLE,
     SOLVED,
+    QPSettings,
+    _solve_qp_primal,
     solve_qp,
     solve_qp_batch,
 )
@@ -29,6 +35,7 @@ from cam_push.qp import (
 IPM = {"method": "ipm", "polish_active_set_iter": 4}
 FIRST = 3  # a short first pass, so that the tail holds feasible problems too
 TAIL = 5  # fewer than the tail's problems: the tail loop runs several times
+CORR = 6  # fewer than the correction stage's problems: it runs several trips too
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +46,9 @@ def mixed():
     prim, dual = _infeasible_batch(11, 8)
     batch = tuple(np.concatenate(v) for v in zip(probs, prim, dual, strict=True))
     ref = jax.jit(jax.vmap(lambda *a: solve_qp(*a, **IPM)))(*batch)
-    f = jax.jit(lambda *a: solve_qp_batch(*a, first_iter=FIRST, tail_size=TAIL, **IPM))
+    f = jax.jit(
+        lambda *a: solve_qp_batch(*a, first_iter=FIRST, tail_size=TAIL, correction_size=CORR, **IPM)
+    )
     return batch, ref, f(*batch)
 
 
@@ -72,6 +81,43 @@ def test_batch_tail_is_solve_qp(mixed):
     np.testing.assert_array_equal(it[tail], it_ref[tail])
     np.testing.assert_allclose(np.asarray(sol.x)[tail], np.asarray(ref.x)[tail], atol=1e-12)
     assert np.all(np.asarray(sol.status)[first] == SOLVED)
+
+
+def test_batch_correction_stage_is_the_first_pass_corrections(mixed):
+    """The correction stage polishes the problems the first pass did not verify again, from
+    the same iterate, with the corrections: exactly what corrections inside the first pass
+    over the whole batch (correction_size=0) give, here in several trips of CORR problems of
+    which some were solved there (their iteration count is the first pass's)."""
+    batch, _, sol = mixed
+    unsplit = jax.jit(
+        lambda *a: solve_qp_batch(*a, first_iter=FIRST, tail_size=TAIL, correction_size=0, **IPM)
+    )(*batch)
+    for name in ("status", "iterations"):
+        np.testing.assert_array_equal(getattr(sol, name), getattr(unsplit, name), err_msg=name)
+    # the same operations per problem, in other programs: equal up to rounding at most
+    for name in ("x", "y", "z", "primal_residual", "dual_residual"):
+        a, b = np.asarray(getattr(sol, name)), np.asarray(getattr(unsplit, name))
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12, err_msg=name)
+    # the problems the first pass sent to the correction stage: its polish, verified, without
+    # corrections
+    s1 = dataclasses.replace(
+        QPSettings(**IPM),
+        ipm_max_iter=FIRST,
+        ipm_polish_after=None,
+        polish_active_set_iter=0,
+        polish_refine_iter=min(QPSettings().polish_refine_iter, _BATCH_FIRST_REFINE),
+    )
+    first = jax.jit(
+        jax.vmap(lambda *a: _solve_qp_primal(*a, None, s1, fallback=False, verify=True)[2])
+    )(*batch)
+    sent = np.asarray(first.status) == MAX_ITER_REACHED
+    assert sent.sum() > 2 * CORR
+    it, st = np.asarray(sol.iterations), np.asarray(sol.status)
+    corrected = sent & (st == SOLVED) & (it == np.asarray(first.iterations))
+    assert corrected.sum() >= 3, corrected.sum()
+    # and where the first pass verified a polish, that is the result
+    kept = ~sent
+    np.testing.assert_allclose(np.asarray(sol.x)[kept], np.asarray(first.x)[kept], atol=1e-12)
 
 
 def test_batch_jvp_matches_finite_differences():
@@ -111,6 +157,7 @@ def test_batch_bad_arguments_raise():
         ({"first_iter": 0}, "first_iter"),
         ({"tail_size": 0}, "tail_size"),
         ({"first_corrections": -1}, "first_corrections"),
+        ({"correction_size": -1}, "correction_size"),
     ):
         with pytest.raises(ValueError, match=field):
             solve_qp_batch(*probs, **kw, **IPM)
