@@ -67,6 +67,10 @@
 #                 jit(solve_qp_batch) (the slow tail compacted) with first passes of 6 / 5 / 7
 #                 steps and 2 corrections and of 6 / 7 steps and 1, and jaxopt's BoxOSQP (lu),
 #                 one process
+#   probe_qp_split  solve_qp_batch with and without its correction stage (2026-12-22,
+#                 thirty-seventh session), first passes of 6-8 steps, correction / tail trips of
+#                 B/8 - B/64, and the first pass alone with how many problems it leaves
+#                 (benchmarks/qp_probe.py --parts split, B = 65536, float32), one process
 #
 # Every step's outputs except sweep chunk files are also packed into $OUT/all.tgz (when $OUT is
 # set, as on the lent device) after each step and every 60 s, so a run cut short still returns.
@@ -322,6 +326,10 @@ step_bench_qp_batch() { # solve_qp_batch: the first pass for all, the unsolved t
     --jaxopt-max-seconds 4 --no-cpu-solvers --refs .whl/qp_refs.npz --our-methods ipm \
     --our-active-set-iter 4 --our-entry vmap,batch:6:2,batch:5:2,batch:7:2,batch:6:1,batch:7:1 \
     --json "$R/qp_batch.json"
+}
+step_probe_qp_split() { # solve_qp_batch's correction stage against corrections for all
+  timed probe_qp_split python3 benchmarks/qp_probe.py --parts split --batch 65536 --reps 3 \
+    --refs .whl/qp_refs.npz --json "$R/qp_split.json"
 }
 step_bench_qp() {
   timed bench_qp python3 benchmarks/qp_bench.py --dtype float32,float64 --reps 5 --budget 3 \
