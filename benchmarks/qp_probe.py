@@ -13,7 +13,8 @@ Parts (``--parts``, comma-separated):
   split    ``solve_qp_batch`` with and without its correction stage (``correction_size`` 0),
            over first passes of 6-8 steps and correction / tail trips of B/8 - B/64
            problems, compiled once each and timed in turn twice, with the first pass alone
-           (its polish verified, no corrections) and how many problems it leaves.
+           (its polish verified, no corrections), how many problems it leaves, and one
+           correction trip alone (B/8 of them, 0 and 2 corrections).
 
 Times are medians of ``--reps`` calls divided by the batch (us per QP or per matrix). The
 problems are the benchmark's (``random_qp_batch(1000 + n, 512, n, m)``) tiled to the batch;
@@ -234,6 +235,39 @@ SPLITS = (
 )
 
 
+def trip(pr: Probe, B, prob, s1, status, size):
+    """One trip of the correction stage alone: ``ceil(B / 8)`` of the problems the first pass
+    (settings ``s1``) left, polished again from its iterate with 0 and 2 corrections; us per
+    problem of the trip and per problem of the whole batch."""
+    C = -(-B // 8)
+    left = np.flatnonzero(status != Q.SOLVED)
+    if left.size == 0:
+        return
+    idx = jnp.asarray(left[np.arange(C) % left.size])
+    full = jax.jit(
+        jax.vmap(lambda *a: Q._solve_qp_primal(*a, None, s1, fallback=False, iterate=True))
+    )
+    _, _, sol, it = full(*prob)
+    args = (
+        *(v[idx] for v in prob),
+        jax.tree_util.tree_map(lambda v: v[idx], it),
+        sol.iterations[idx],
+    )
+    for c in (0, 2):
+        s2 = dataclasses.replace(s1, polish_active_set_iter=c)
+        g = jax.jit(jax.vmap(lambda *a, s2=s2: Q._polish_again(*a, s2)[2].status))
+        st2 = jax.block_until_ready(g(*args))
+        t = pr.time(g, args)
+        pr.row(
+            name=f"{size} correction trip alone, B/8 problems, {c} corrections",
+            B=B,
+            trip=C,
+            us_per=1e6 * t / C,
+            us_per_batch_qp=1e6 * t / B,
+            still_unverified=int(np.sum(np.asarray(st2) != Q.SOLVED)),
+        )
+
+
 def split(pr: Probe, B, dt, refs):
     s = Q.QPSettings(method="ipm", polish_active_set_iter=4)
     for n, m in SIZES:
@@ -253,12 +287,14 @@ def split(pr: Probe, B, dt, refs):
                     ].status
                 )
             )
-            pr.run(
+            st = pr.run(
                 f"{n}x{m} first pass alone, {k} steps, verified polish",
                 f,
                 prob,
                 check=lambda st: dict(unverified=int(np.sum(np.asarray(st) != Q.SOLVED))),
             )
+            if k == Q._BATCH_FIRST_IPM:
+                trip(pr, B, prob, s1, np.asarray(st), f"{n}x{m}")
         compiled = {}
         for k, cdiv, tdiv in SPLITS:
             cs = 0 if cdiv == 0 else -(-B // cdiv)
