@@ -1049,7 +1049,7 @@ def _row_kkt_errors(ax, yp, lower, upper, l, u, l_inf, u_inf, eq, q):
     return v_lo, v_up, r_act, w / (1.0 + _inf_norm(q))
 
 
-def _polish(x_admm, z_admm, y_admm, sc: _Scaled, s: QPSettings, delta, verify=False):
+def _polish(x_admm, z_admm, y_admm, sc: _Scaled, s: QPSettings, delta, verify=False, first_xy=None):
     """Solve the KKT system at the ADMM active set (scaled problem), then up to
     ``polish_active_set_iter`` single-row corrections of that set.
 
@@ -1069,12 +1069,18 @@ def _polish(x_admm, z_admm, y_admm, sc: _Scaled, s: QPSettings, delta, verify=Fa
     below :func:`_polish_kkt_tol`); otherwise the first solve is returned, so the result with
     corrections differs from the one without only where a verified optimum was found.
 
+    ``first_xy``: None, or ``(x, y)`` of the first solve at the set the iterate points to,
+    already computed (:func:`_polish_again`: the first pass's), which is then not solved again.
+
     Returns ``(x, y, lower, upper, verified)``: ``verified`` () bool, the returned candidate
     is KKT-optimal; None where nothing tested it (no corrections and not ``verify``, static,
     or no rows, where the solve is exact).
     """
     lower, upper = _active_sets(z_admm, y_admm, sc.l, sc.u, sc.l_inf, sc.u_inf)
-    xp, yp = _polish_solve(lower, upper, sc, s, delta)
+    if first_xy is None:
+        xp, yp = _polish_solve(lower, upper, sc, s, delta)
+    else:
+        xp, yp = first_xy
     if sc.l.shape[0] == 0 or (s.polish_active_set_iter <= 0 and not verify):
         return xp, yp, lower, upper, None
     dt = sc.P.dtype
@@ -1150,14 +1156,14 @@ class _Polished(NamedTuple):
 
 
 def _polish_checked(
-    x, z, y, sc: _Scaled, s: QPSettings, eps_abs, eps_rel, verify=False
+    x, z, y, sc: _Scaled, s: QPSettings, eps_abs, eps_rel, verify=False, first_xy=None
 ) -> _Polished:
     """:func:`_polish` from the scaled iterate (x, z, y), with the residuals and checks that
     decide whether it replaces that iterate. ``verify`` (static): ``ok`` also asks for a
     KKT-optimal candidate (:func:`_polish`'s test), not only for residuals within the
-    tolerances."""
+    tolerances. ``first_xy``: see :func:`_polish`."""
     dt = sc.P.dtype
-    xp, yp, lower, upper, verified = _polish(x, z, y, sc, s, s.delta_for(dt), verify)
+    xp, yp, lower, upper, verified = _polish(x, z, y, sc, s, s.delta_for(dt), verify, first_xy)
     zp = jnp.clip(sc.A @ xp, sc.l, sc.u)
     r_prim, n_prim, r_dual, n_dual, _, _ = _residuals(xp, zp, yp, sc)
     # Duals of the reduced system must have the right sign for the active side.
@@ -1334,7 +1340,9 @@ def _solve_qp_primal(
             fin = frozen._replace(status=jnp.where(ok, SOLVED, MAX_ITER_REACHED).astype(jnp.int32))
     out = _unscaled(fin, sc, ipm_iter)
     if iterate:
-        return (*out, _Iterate(ist.x, zi, ist.y))
+        # pol.x, pol.y: the first polish solve, at the set this iterate points to (where the
+        # problem resumed the IPM in a second phase, that of its last iterate)
+        return (*out, _Iterate(ist.x, zi, ist.y, pol.x, pol.y))
     return out
 
 
@@ -1367,24 +1375,30 @@ def _unscaled(fin: _Final, sc: _Scaled, ipm_iter=0):
 
 class _Iterate(NamedTuple):
     """An interior-point iterate as the polish takes it (scaled): x (n,), z (m,) (the rows'
-    values clipped to [l, u]), y (m,)."""
+    values clipped to [l, u]), y (m,); with the polish's first solve from it, xp (n,), yp
+    (m,) (the KKT solution at the set it points to)."""
 
     x: jax.Array
     z: jax.Array
     y: jax.Array
+    xp: jax.Array
+    yp: jax.Array
 
 
 def _polish_again(P, q, A, l, u, it: _Iterate, ipm_iter, s: QPSettings):
     """:func:`solve_qp_batch`'s correction stage for one problem: the polish from the first
     pass's interior-point iterate ``it`` again, now with ``s.polish_active_set_iter``
-    corrections. The problem is scaled again (the same deterministic scaling as the first
-    pass's), so the result is the one the first pass would have had with those corrections.
-    Returns ``(lower, upper, QPSolution)``: ``SOLVED`` where the polish is KKT-verified, else
-    ``MAX_ITER_REACHED`` (left to the caller's full solve)."""
+    corrections, from the first pass's first solve (``it.xp``, ``it.yp``). The problem is
+    scaled again (the same deterministic scaling as the first pass's), so the result is the
+    one the first pass would have had with those corrections. Returns ``(lower, upper,
+    QPSolution)``: ``SOLVED`` where the polish passes the first pass's checks (as there
+    without ``verify``: a corrected candidate only where KKT-optimal, else the first one
+    within the tolerances), else ``MAX_ITER_REACHED`` (left to the caller's full solve)."""
     dt = P.dtype
     eps_abs, eps_rel = s.eps_for(dt)
     sc = _scale_problem(0.5 * (P + P.T), q, A, l, u, s)
-    pol = _polish_checked(it.x, it.z, it.y, sc, s, eps_abs, eps_rel)
+    # the first solve is the first pass's (not factored again)
+    pol = _polish_checked(it.x, it.z, it.y, sc, s, eps_abs, eps_rel, first_xy=(it.xp, it.yp))
     status = jnp.where(pol.ok, SOLVED, MAX_ITER_REACHED).astype(jnp.int32)
     fin = _Final(
         pol.x,
@@ -1600,7 +1614,7 @@ def solve_qp_batch(
     # the correction stage: method "ipm" with a polish, corrections asked for and rows to
     # correct (without rows the polish has no corrections)
     split = s.method == "ipm" and s.polish and first_corrections > 0 and m > 0
-    split = split and correction_size != 0
+    split = split and correction_size != 0 and B > 0
     if s.method == "ipm":
         first_iter = min(_BATCH_FIRST_IPM, s.ipm_max_iter) if first_iter is None else first_iter
         s1 = dataclasses.replace(
@@ -1613,10 +1627,8 @@ def solve_qp_batch(
     else:
         first_iter = max(1, s.max_iter // 8) if first_iter is None else first_iter
         s1 = dataclasses.replace(s, max_iter=first_iter)
-    tail = -(-B // 16) if tail_size is None else tail_size
-    tail = min(tail, B) if B else 1
-    corr = -(-B // 8) if correction_size is None else correction_size
-    corr = min(corr, B) if B else 1
+    tail = min(-(-B // 16) if tail_size is None else tail_size, B)
+    corr = min(-(-B // 8) if correction_size is None else correction_size, B)
 
     sg = lax.stop_gradient
     prob = tuple(sg(v) for v in (P, q, A, l, u))
@@ -1682,9 +1694,10 @@ def solve_qp_batch(
             need.at[idx_s].set(False, mode="drop"),
         )
 
-    lower, upper, sol, _ = lax.while_loop(
-        lambda c: jnp.any(c[3]), tail_solve, (lower, upper, sol, need)
-    )
+    if B:  # an empty batch has no tail (and nothing to gather)
+        lower, upper, sol, _ = lax.while_loop(
+            lambda c: jnp.any(c[3]), tail_solve, (lower, upper, sol, need)
+        )
     x, y = jax.vmap(_implicit_qp)(P, q, A, l, u, sol.x, sol.y, lower.astype(dt), upper.astype(dt))
     return sol._replace(x=x, y=y)
 

@@ -161,3 +161,11 @@ def test_batch_bad_arguments_raise():
     ):
         with pytest.raises(ValueError, match=field):
             solve_qp_batch(*probs, **kw, **IPM)
+
+
+def test_batch_empty():
+    """An empty batch gives empty results (no correction stage, no tail to gather)."""
+    n, m = 4, 6
+    P, q, A = np.zeros((0, n, n)), np.zeros((0, n)), np.zeros((0, m, n))
+    sol = solve_qp_batch(P, q, A, np.zeros((0, m)), np.zeros((0, m)), **IPM)
+    assert sol.x.shape == (0, n) and sol.y.shape == (0, m) and sol.status.shape == (0,)
