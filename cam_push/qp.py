@@ -1633,15 +1633,30 @@ def solve_qp_batch(
     sg = lax.stop_gradient
     prob = tuple(sg(v) for v in (P, q, A, l, u))
 
-    def slots(need, size):
-        """Indices of at most ``size`` problems with ``need``; unused slots (fewer problems
-        left than ``size``) take problem 0 again, and their scatter index B is out of range,
-        so ``put`` drops them."""
-        idx = jnp.nonzero(need, size=size, fill_value=0)[0]
-        return idx, jnp.where(jnp.arange(size) < jnp.sum(need), idx, B)
+    def compacted(solve, args, size, out):
+        """Re-solve the problems ``out`` leaves with ``MAX_ITER_REACHED``, at most ``size`` at a
+        time: ``solve(*args(idx))`` on the gathered indices ``idx`` gives their new
+        ``(lower, upper, QPSolution)``, scattered back into ``out``. The loop runs
+        ``ceil(count / size)`` trips; unused slots of the last one (fewer problems left than
+        ``size``) take problem 0 again, and their scatter index B is out of range, so they are
+        dropped."""
 
-    def put(a, idx_s, b):
-        return jax.tree_util.tree_map(lambda a, b: a.at[idx_s].set(b, mode="drop"), a, b)
+        def trip(c):
+            res, need = c
+            idx = jnp.nonzero(need, size=size, fill_value=0)[0]
+            idx_s = jnp.where(jnp.arange(size) < jnp.sum(need), idx, B)
+            new = solve(*args(idx))
+            res = jax.tree_util.tree_map(lambda a, b: a.at[idx_s].set(b, mode="drop"), res, new)
+            return res, need.at[idx_s].set(False, mode="drop")
+
+        if not B:  # an empty batch has nothing to re-solve (and nothing to gather)
+            return out
+        return lax.while_loop(
+            lambda c: jnp.any(c[1]), trip, (out, out[2].status == MAX_ITER_REACHED)
+        )[0]
+
+    def gather(idx, *extra):
+        return (*(v[idx] for v in prob), *jax.tree_util.tree_map(lambda v: v[idx], extra))
 
     if split:
         # the first pass counts a polish only where KKT-optimal: the others are polished
@@ -1651,53 +1666,18 @@ def solve_qp_batch(
         first = jax.vmap(
             lambda *a: _solve_qp_primal(*a, None, s1, fallback=False, iterate=True, verify=True)
         )
-        lower, upper, sol, it = first(*prob)
+        *out, it = first(*prob)
         s2 = dataclasses.replace(s1, polish_active_set_iter=first_corrections)
         again = jax.vmap(lambda *a: _polish_again(*a, s2))
-
-        def correct(c):
-            lower, upper, sol, pending = c
-            idx, idx_s = slots(pending, corr)
-            lo_c, up_c, sol_c = again(
-                *(v[idx] for v in prob),
-                jax.tree_util.tree_map(lambda v: v[idx], it),
-                sol.iterations[idx],
-            )
-            return (
-                put(lower, idx_s, lo_c),
-                put(upper, idx_s, up_c),
-                put(sol, idx_s, sol_c),
-                pending.at[idx_s].set(False, mode="drop"),
-            )
-
-        lower, upper, sol, _ = lax.while_loop(
-            lambda c: jnp.any(c[3]),
-            correct,
-            (lower, upper, sol, sol.status == MAX_ITER_REACHED),
-        )
+        steps = out[2].iterations  # the first pass's interior-point steps
+        out = compacted(again, lambda idx: gather(idx, it, steps), corr, tuple(out))
     else:
-        first = jax.vmap(lambda *a: _solve_qp_primal(*a, None, s1, fallback=False))
-        lower, upper, sol = first(*prob)
+        out = jax.vmap(lambda *a: _solve_qp_primal(*a, None, s1, fallback=False))(*prob)
+    # the first pass (and its correction stage) ends an IPM problem it did not solve, or an
+    # ADMM one out of iterations, with MAX_ITER_REACHED; certified infeasible ones keep their
+    # status. Those go to the tail: solve_qp with the full settings.
     full = jax.vmap(lambda *a: _solve_qp_primal(*a, None, s))
-    # the first pass ends an IPM problem it did not solve, or an ADMM one out of iterations,
-    # with MAX_ITER_REACHED; certified infeasible ones keep their status
-    need = sol.status == MAX_ITER_REACHED
-
-    def tail_solve(c):
-        lower, upper, sol, need = c
-        idx, idx_s = slots(need, tail)
-        lo_t, up_t, sol_t = full(*(v[idx] for v in prob))
-        return (
-            put(lower, idx_s, lo_t),
-            put(upper, idx_s, up_t),
-            put(sol, idx_s, sol_t),
-            need.at[idx_s].set(False, mode="drop"),
-        )
-
-    if B:  # an empty batch has no tail (and nothing to gather)
-        lower, upper, sol, _ = lax.while_loop(
-            lambda c: jnp.any(c[3]), tail_solve, (lower, upper, sol, need)
-        )
+    lower, upper, sol = compacted(full, gather, tail, out)
     x, y = jax.vmap(_implicit_qp)(P, q, A, l, u, sol.x, sol.y, lower.astype(dt), upper.astype(dt))
     return sol._replace(x=x, y=y)
 
