@@ -1557,14 +1557,15 @@ def solve_qp_batch(
     solves the whole batch with a short budget (method "ipm": ``first_iter`` interior-point
     steps, then the polish at the active set they point to, at most one refinement per solve,
     no ADMM; method "admm": ``first_iter`` ADMM iterations). Method "ipm": the problems whose
-    polish did not verify are gathered, at most ``correction_size`` at a time, and
+    first polish is not KKT-verified are gathered, at most ``correction_size`` at a time, and
     polished again from the same interior-point iterate with ``first_corrections`` active-set
     corrections (each a factorization, which a whole batch would pay for as long as its
     slowest problem needs them). The problems still unsolved then are gathered, at most
     ``tail_size`` at a time, into a small batch that :func:`solve_qp` solves with the full
     ``settings`` from the start, and scattered back. Each problem's result is therefore the
-    first pass's where that solved it (method "ipm": a KKT-verified polish, the optimum that
-    ``solve_qp`` finds to the polish's KKT tolerance, or without a polish converged residuals;
+    first pass's (or its correction stage's) where that solved it (method "ipm": a polish
+    that passed its checks, the optimum that ``solve_qp`` finds to the polish's KKT
+    tolerance, or without a polish converged residuals;
     "admm": ``SOLVED`` by ``solve_qp`` with ``max_iter = first_iter``) and otherwise exactly
     ``solve_qp``'s (status codes, infeasibility certificates and ``iterations`` included: the
     tail's own count, the first pass's spent steps aside). Derivatives are those of
