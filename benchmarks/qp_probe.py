@@ -14,7 +14,10 @@ Parts (``--parts``, comma-separated):
            over first passes of 6-8 steps and correction / tail trips of B/8 - B/64
            problems, compiled once each and timed in turn twice, with the first pass alone
            (its polish verified, no corrections), how many problems it leaves, and one
-           correction trip alone (B/8 of them, 0 and 2 corrections).
+           correction trip alone (B/8 of them, 0 and 2 corrections);
+  first    the first pass's first polish solve by LU or through the IPM's Schur complement
+           and the refinements of its steps' predictor / corrector solves: the first pass
+           alone (7 steps) and ``solve_qp_batch`` in six configurations.
 
 Times are medians of ``--reps`` calls divided by the batch (us per QP or per matrix). The
 problems are the benchmark's (``random_qp_batch(1000 + n, 512, n, m)``) tiled to the batch;
@@ -94,13 +97,7 @@ def stages(pr: Probe, B, dt):
     un = s.unrolled()
     ea, er = s.eps_for(dt)
     # solve_qp_batch's default first pass (its settings as solve_qp_batch derives them)
-    s1 = dataclasses.replace(
-        s,
-        ipm_max_iter=Q._BATCH_FIRST_IPM,
-        ipm_polish_after=None,
-        polish_active_set_iter=2,
-        polish_refine_iter=min(s.polish_refine_iter, Q._BATCH_FIRST_REFINE),
-    )
+    s1 = Q._batch_first_settings(s, Q._BATCH_FIRST_IPM, 2)
     for n, m in SIZES:
         prob = problems(n, m, B, dt)
         t = f"{n}x{m}"
@@ -245,7 +242,11 @@ def trip(pr: Probe, B, prob, s1, status, size):
         return
     idx = jnp.asarray(left[np.arange(C) % left.size])
     full = jax.jit(
-        jax.vmap(lambda *a: Q._solve_qp_primal(*a, None, s1, fallback=False, iterate=True))
+        jax.vmap(
+            lambda *a: Q._solve_qp_primal(
+                *a, None, s1, fallback=False, iterate=True, schur_first=Q._BATCH_FIRST_SCHUR
+            )
+        )
     )
     _, _, sol, it = full(*prob)
     args = (
@@ -273,20 +274,8 @@ def split(pr: Probe, B, dt, refs):
     for n, m in SIZES:
         prob = problems(n, m, B, dt)
         for k in (6, 7, 8):
-            s1 = dataclasses.replace(
-                s,
-                ipm_max_iter=k,
-                ipm_polish_after=None,
-                polish_active_set_iter=0,
-                polish_refine_iter=min(s.polish_refine_iter, Q._BATCH_FIRST_REFINE),
-            )
-            f = jax.vmap(
-                lambda *a, s1=s1: (
-                    Q._solve_qp_primal(*a, None, s1, fallback=False, iterate=True, verify=True)[
-                        2
-                    ].status
-                )
-            )
+            s1 = Q._batch_first_settings(s, k, 0)
+            f = jax.vmap(lambda *a, s1=s1: first_status(s1, *a))
             st = pr.run(
                 f"{n}x{m} first pass alone, {k} steps, verified polish",
                 f,
@@ -322,9 +311,96 @@ def split(pr: Probe, B, dt, refs):
                 )
 
 
+def first_status(s1, *prob, schur=None):
+    """Status of solve_qp_batch's first pass (settings ``s1``) on one problem: SOLVED where its
+    polish is KKT-verified. ``schur``: its first solve through the Schur complement (None:
+    ``qp._BATCH_FIRST_SCHUR``)."""
+    schur = Q._BATCH_FIRST_SCHUR if schur is None else schur
+    return Q._solve_qp_primal(
+        *prob, None, s1, fallback=False, iterate=True, verify=True, schur_first=schur
+    )[2].status
+
+
+# (first solve, predictor refinements, corrector refinements) of the first pass
+FIRSTS = (("lu", 2, 2), ("schur", 2, 2), ("schur", 1, 2), ("schur", 1, 1))
+# (steps, first solve, predictor, corrector refinements, B / correction_size, B / tail_size)
+FIRST_BATCHES = (
+    (6, "lu", 2, 2, 8, 16),
+    (7, "lu", 2, 2, 8, 16),
+    (7, "schur", 2, 2, 8, 16),
+    (7, "schur", 1, 2, 8, 16),
+    (7, "schur", 1, 2, 8, 64),
+    (7, "schur", 1, 1, 8, 16),
+    (7, "schur", 1, 1, 6, 16),
+)
+
+
+def first_row(pr: Probe, B, size, prob, refs, key, entry, rep):
+    """One timed row of part ``first``: configuration ``key``, ``entry`` its (compiled
+    function, solution, compile seconds)."""
+    k, solve, p, c, cdiv, tdiv = key
+    g, sol, first_s = entry
+    pr.row(
+        name=f"{size} solve_qp_batch, {k} steps, {solve} first solve, "
+        f"refinements {p} / {c}, corrections B/{cdiv}, tail B/{tdiv}",
+        B=B,
+        rep=rep,
+        us_per=1e6 * pr.time(g, prob) / B,
+        first_s=first_s,
+        unsolved=int(np.sum(np.asarray(sol.status) != Q.SOLVED)),
+        it_mean=float(np.mean(np.asarray(sol.iterations))),
+        **accuracy(sol.x, refs[size]),
+    )
+
+
+def first(pr: Probe, B, dt, refs, sizes=SIZES, batches=FIRST_BATCHES, alone=True):
+    """The first pass's choices (thirty-eighth session): its first polish solve by LU or
+    through the IPM's Schur complement (``qp._BATCH_FIRST_SCHUR``) and the refinements of its
+    steps' predictor and corrector solves (``qp._BATCH_FIRST_IPM_REFINE``). The first pass alone
+    (7 steps, verified polish: time and how many problems it leaves), then ``solve_qp_batch``
+    in the configurations ``batches`` (default ``FIRST_BATCHES``), each timed once right after
+    its compile (a run cut short keeps those rows) and once more in turn after all compiled.
+    ``alone``: False skips the first-pass rows."""
+    s = Q.QPSettings(method="ipm", polish_active_set_iter=4)
+    default = (Q._BATCH_FIRST_SCHUR, Q._BATCH_FIRST_IPM_REFINE)
+    try:
+        for n, m in sizes:
+            prob = problems(n, m, B, dt)
+            for solve, p, c in FIRSTS if alone else ():
+                Q._BATCH_FIRST_IPM_REFINE = (p, c)  # read at trace time (run compiles now)
+                s1 = Q._batch_first_settings(s, 7, 0)
+                f = jax.vmap(lambda *a, s1=s1, sf=solve == "schur": first_status(s1, *a, schur=sf))
+                pr.run(
+                    f"{n}x{m} first pass alone, 7 steps, {solve} first solve, "
+                    f"refinements {p} / {c}",
+                    f,
+                    prob,
+                    check=lambda st: dict(unverified=int(np.sum(np.asarray(st) != Q.SOLVED))),
+                )
+            compiled = {}
+
+            for k, solve, p, c, cdiv, tdiv in batches:
+                Q._BATCH_FIRST_SCHUR = solve == "schur"
+                Q._BATCH_FIRST_IPM_REFINE = (p, c)
+                g = jax.jit(
+                    lambda *a, k=k, cs=-(-B // cdiv), ts=-(-B // tdiv): Q.solve_qp_batch(
+                        *a, settings=s, first_iter=k, correction_size=cs, tail_size=ts
+                    )
+                )
+                t0 = time.perf_counter()
+                sol = jax.block_until_ready(g(*prob))
+                key = (k, solve, p, c, cdiv, tdiv)
+                compiled[key] = (g, sol, time.perf_counter() - t0)
+                first_row(pr, B, f"{n}x{m}", prob, refs, key, compiled[key], 0)
+            for key, entry in compiled.items():
+                first_row(pr, B, f"{n}x{m}", prob, refs, key, entry, 1)
+    finally:
+        Q._BATCH_FIRST_SCHUR, Q._BATCH_FIRST_IPM_REFINE = default
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--parts", default="stages,blocks,refine,split")
+    ap.add_argument("--parts", default="stages,blocks,refine,split,first")
     ap.add_argument("--batch", default="65536", help="comma-separated batch sizes")
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--dtype", choices=("float32", "float64"), default="float32")
@@ -334,11 +410,19 @@ def main(argv=None):
         help="quadprog references (blocks, refine, split)",
     )
     ap.add_argument("--json", default=None)
+    ap.add_argument("--sizes", default=None, help="part first: e.g. 15x30 (default both)")
+    ap.add_argument(
+        "--first-batches",
+        default=None,
+        help="part first: configurations steps:lu|schur:predictor:corrector:B/corr:B/tail, "
+        "comma-separated (default FIRST_BATCHES)",
+    )
+    ap.add_argument("--no-first-alone", action="store_true", help="part first: no first-pass rows")
     a = ap.parse_args(argv)
     parts = a.parts.split(",")
-    bad = sorted(set(parts) - {"stages", "blocks", "refine", "split"})
+    bad = sorted(set(parts) - {"stages", "blocks", "refine", "split", "first"})
     if bad:
-        ap.error(f"--parts: unknown {bad}; allowed: stages, blocks, refine, split")
+        ap.error(f"--parts: unknown {bad}; allowed: stages, blocks, refine, split, first")
     try:
         batches = [int(b) for b in a.batch.split(",")]
     except ValueError:
@@ -349,10 +433,23 @@ def main(argv=None):
         jax.config.update("jax_enable_x64", True)
     dt = jnp.dtype(a.dtype)
     refs = None
-    if {"blocks", "refine", "split"} & set(parts):
+    if {"blocks", "refine", "split", "first"} & set(parts):
         if not os.path.exists(a.refs):
             ap.error(f"--refs: no file {a.refs} (write it with qp_bench.py --refs)")
         refs = dict(np.load(a.refs))
+    sizes, configs = SIZES, FIRST_BATCHES
+    try:
+        if a.sizes:
+            sizes = tuple(tuple(int(v) for v in t.split("x")) for t in a.sizes.split(","))
+        if a.first_batches:
+            configs = []
+            for spec in a.first_batches.split(","):
+                k, solve, p, c, cdiv, tdiv = spec.split(":")
+                if solve not in ("lu", "schur"):
+                    raise ValueError(solve)
+                configs.append((int(k), solve, int(p), int(c), int(cdiv), int(tdiv)))
+    except ValueError:
+        ap.error("--sizes NxM,...; --first-batches steps:lu|schur:p:c:div:div,...")
     pr = Probe(a.reps, a.json)
     for B in batches:
         if "stages" in parts:
@@ -363,6 +460,8 @@ def main(argv=None):
             refine(pr, B, dt, refs)
         if "split" in parts:
             split(pr, B, dt, refs)
+        if "first" in parts:
+            first(pr, B, dt, refs, sizes, configs, not a.no_first_alone)
 
 
 if __name__ == "__main__":

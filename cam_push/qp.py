@@ -154,6 +154,13 @@ class QPSettings:
         after 10 solved every one, 2.3x faster than one phase, docs/performance.md).
         ``None`` (or a value >= ``ipm_max_iter``): one phase to convergence, as before
         2026-12-21's thirty-third session.
+      ipm_refine_iter, ipm_predictor_refine_iter: iterative-refinement steps of each
+        interior-point step's corrector solve (the step taken) and predictor solve (the
+        affine-scaling direction, which sets the step length and the centring). The steps
+        solve through explicit inverses, accurate to about ``cond * eps``, which float32
+        needs to recover: with 0 / 1 / 2 predictor refinements the first pass of
+        :func:`solve_qp_batch` (6 steps, float32, 512 problems of 12 x 24) left 479 / 135 /
+        137 problems unverified (docs/qp.md).
       dtype: ``None`` keeps the promoted input dtype; ``"float32"`` / ``"float64"`` casts.
       f32_eps_floor: float32 cannot reach tighter residuals reliably; eps_abs/eps_rel are raised
         to at least this value for float32 inputs.
@@ -193,6 +200,8 @@ class QPSettings:
     method: str = "admm"
     ipm_max_iter: int = 40
     ipm_polish_after: int | None = 10
+    ipm_refine_iter: int = 2
+    ipm_predictor_refine_iter: int = 2
     dtype: str | None = None
     f32_eps_floor: float = 1e-4
     unroll: bool | None = None
@@ -212,6 +221,11 @@ class QPSettings:
             raise ValueError(f"alpha must be in (0, 2), got {self.alpha}")
         if self.max_iter < 1 or self.check_interval < 1:
             raise ValueError("max_iter and check_interval must be >= 1")
+        if self.ipm_refine_iter < 0 or self.ipm_predictor_refine_iter < 0:
+            raise ValueError(
+                "ipm_refine_iter and ipm_predictor_refine_iter must be >= 0, got "
+                f"{self.ipm_refine_iter} and {self.ipm_predictor_refine_iter}"
+            )
         if self.polish_active_set_iter < 0 or self.box_active_set_iter < 0:
             raise ValueError("polish_active_set_iter and box_active_set_iter must be >= 0")
         if self.unroll not in (None, False, True):
@@ -611,8 +625,8 @@ class IPMState(NamedTuple):
 _IPM_TAU = 0.995
 # See IPMState.near.
 _IPM_NEAR = 100.0
-# Iterative-refinement steps of each Newton solve (see _ipm_step).
-_IPM_REFINE = 2
+# Iterative-refinement steps of the polish's Schur-complement solve (_polish_solve_schur).
+_SCHUR_REFINE = 2
 
 
 def _ipm_delta(dt) -> float:
@@ -809,7 +823,7 @@ def _ipm_system(sc: _Scaled, unroll=False) -> _IPMSystem:
     return _IPMSystem(Pinv, Ar, 0.5 * (G + G.T))
 
 
-def _ipm_step(st: IPMState, sc: _Scaled, ks: _IPMSystem, unroll=False) -> IPMState:
+def _ipm_step(st: IPMState, sc: _Scaled, ks: _IPMSystem, unroll=False, refine=(2, 2)) -> IPMState:
     """One Mehrotra predictor-corrector step (both solves share one inverse).
 
     With Sigma = z_l / s_l + z_u / s_u per inequality row, the Newton system of
@@ -819,7 +833,8 @@ def _ipm_step(st: IPMState, sc: _Scaled, ks: _IPMSystem, unroll=False) -> IPMSta
     rows (whose A row is zeroed, so y stays 0). D > 0 makes it quasi-definite: eliminating dx
     leaves the SPD system ``(A P^-1 A' + D) dy = A P^-1 r1 - r2`` (m x m; ``A P^-1 A'`` is
     formed once, outside the loop), so each step is one m x m inversion (:func:`_spd_inverse`)
-    and matvecs.
+    and matvecs. ``refine`` (static): iterative-refinement steps of the predictor's and the
+    corrector's solve (``QPSettings.ipm_predictor_refine_iter``, ``ipm_refine_iter``).
     """
     dt = sc.P.dtype
     lo, hi, lf, uf = _ipm_rows(sc)
@@ -845,23 +860,23 @@ def _ipm_step(st: IPMState, sc: _Scaled, ks: _IPMSystem, unroll=False) -> IPMSta
         dy = Minv @ (ks.Ar @ (ks.Pinv @ r1) - r2)
         return ks.Pinv @ (r1 - ks.Ar.T @ dy), dy
 
-    def kkt(r1, r2):
+    def kkt(r1, r2, refine):
         dx, dy = kkt_once(r1, r2)
         # Iterative refinement against the system with the true P: the explicit inverses are
         # accurate to about cond * eps, which float32 needs to recover (float64 keeps it too,
         # at two matvecs a step).
-        for _ in range(_IPM_REFINE):
+        for _ in range(refine):
             e1 = r1 - (sc.P @ dx + ks.Ar.T @ dy)
             e2 = r2 - (ks.Ar @ dx - d22 * dy)
             ddx, ddy = kkt_once(e1, e2)
             dx, dy = dx + ddx, dy + ddy
         return dx, dy
 
-    def solve(r_l, r_u):
+    def solve(r_l, r_u, refine):
         corr = jnp.where(lo, r_l / sl, 0.0) - jnp.where(hi, r_u / su, 0.0)
         rhs2 = jnp.where(ineq, -r_p + (r_y - corr) / sig, -r_p)
         rhs2 = jnp.where(sc.free, 0.0, rhs2)
-        dx, dy = kkt(-r_d, rhs2)
+        dx, dy = kkt(-r_d, rhs2, refine)
         # dw from the row equation A dx - dw = -r_p (stable where Sigma is tiny); 0 on equality
         # rows (w = l stays), free rows carry no w.
         dw = jnp.where(ineq, sc.A @ dx + r_p, 0.0)
@@ -874,8 +889,11 @@ def _ipm_step(st: IPMState, sc: _Scaled, ks: _IPMSystem, unroll=False) -> IPMSta
         a_d = jnp.minimum(_max_step(zl, dzl, lo), _max_step(zu, dzu, hi))
         return jnp.minimum(a_p, a_d)
 
-    # predictor (affine scaling, sigma = 0)
-    _, _, dw_a, dzl_a, dzu_a = solve(jnp.where(lo, sl * zl, 0.0), jnp.where(hi, su * zu, 0.0))
+    # predictor (affine scaling, sigma = 0); its direction only sets the step length and
+    # the centring, so it is refined less than the corrector's (the step taken)
+    _, _, dw_a, dzl_a, dzu_a = solve(
+        jnp.where(lo, sl * zl, 0.0), jnp.where(hi, su * zu, 0.0), refine[0]
+    )
     a_aff = step_length(dw_a, dzl_a, dzu_a)
     mu_aff = (
         jnp.sum(jnp.where(lo, (sl + a_aff * dw_a) * (zl + a_aff * dzl_a), 0.0))
@@ -885,7 +903,7 @@ def _ipm_step(st: IPMState, sc: _Scaled, ks: _IPMSystem, unroll=False) -> IPMSta
     # corrector: centring plus Mehrotra's second-order term
     r_l = jnp.where(lo, sl * zl + dw_a * dzl_a - sigma * mu, 0.0)
     r_u = jnp.where(hi, su * zu - dw_a * dzu_a - sigma * mu, 0.0)
-    dx, dy, dw, dzl, dzu = solve(r_l, r_u)
+    dx, dy, dw, dzl, dzu = solve(r_l, r_u, refine[1])
     a = step_length(dw, dzl, dzu)
     return st._replace(
         iteration=st.iteration + 1,
@@ -912,7 +930,8 @@ def _ipm_iterate(
     frozen, and the loop runs no iteration when none has ``go``)."""
 
     def body(st):
-        new = _ipm_measure(_ipm_step(st, sc, ks, s.unrolled()), sc, eps_abs, eps_rel)
+        refine = (s.ipm_predictor_refine_iter, s.ipm_refine_iter)
+        new = _ipm_measure(_ipm_step(st, sc, ks, s.unrolled(), refine), sc, eps_abs, eps_rel)
         finite = jnp.all(
             jnp.stack([jnp.all(jnp.isfinite(v)) for v in (new.x, new.w, new.y, new.z_l, new.z_u)])
         )
@@ -1014,6 +1033,49 @@ def _polish_solve(lower, upper, sc: _Scaled, s: QPSettings, delta):
     return xp, jnp.where(active, yp, 0.0)
 
 
+def _polish_solve_schur(lower, upper, sc: _Scaled, ks: _IPMSystem, s: QPSettings, delta, refine):
+    """:func:`_polish_solve` through the interior-point method's Schur complement: the same
+    regularized KKT system ``[[P, A_a'], [A_a, -(I - D_a) - delta D_a]]`` (D_a = diag(active)),
+    with x eliminated by the IPM's ``P^-1`` (``ks.Pinv``, of ``P + delta_ipm I``), leaves the
+    SPD m x m system ``(D_a G D_a + delta D_a + I - D_a) y = D_a (A P^-1 r1) - r2`` (``G = A
+    P^-1 A'``, ``ks.G``: formed once for the IPM). One m x m Gauss-Jordan inverse
+    (:func:`_spd_inverse`) and matvecs instead of an LU factorization of the (n + m) matrix and
+    its triangular solves; ``refine`` (static) steps of iterative refinement against the
+    exact KKT matrix (delta 0, the true P) recover what ``delta_ipm`` and the explicit
+    inverses cost. Forming ``A_a P^-1 A_a'`` squares the conditioning where active rows are
+    nearly dependent, so :func:`solve_qp_batch` uses it only for the first pass's first solve,
+    whose candidate counts only where KKT-verified (the rest go to the LU-based corrections).
+
+    Args:
+      lower, upper: (m,) bool, the rows at their lower / upper bound.
+      sc: the scaled problem; ks: its :class:`_IPMSystem`; delta: the polish's regularization.
+
+    Returns ``(x (n,), y (m,))`` in scaled units, y 0 on the inactive rows.
+    """
+    dt = sc.P.dtype
+    active = lower | upper
+    a = active.astype(dt)
+    b = jnp.where(lower, sc.l, jnp.where(upper, sc.u, 0.0))
+    # free rows are never active (both bounds infinite), so D_a A = D_a Ar
+    Aa = a[:, None] * ks.Ar
+    S = a[:, None] * ks.G * a[None, :] + jnp.diag(delta * a + (1.0 - a))
+    Sinv = _spd_inverse(S, s.unrolled())
+
+    def once(r1, r2):
+        # y = S^-1 (A_a P^-1 r1 - r2), x = P^-1 (r1 - A_a' y)
+        v = ks.Pinv @ r1
+        y = Sinv @ (Aa @ v - r2)
+        return v - ks.Pinv @ (Aa.T @ y), y
+
+    r1, r2 = -sc.q, b
+    x, y = once(r1, r2)
+    for _ in range(refine):
+        # residuals of the exact system: P x + A_a' y = r1, A_a x - (I - D_a) y = r2
+        dx, dy = once(r1 - (sc.P @ x + Aa.T @ y), r2 - (Aa @ x - (1.0 - a) * y))
+        x, y = x + dx, y + dy
+    return x, jnp.where(active, y, 0.0)
+
+
 def _tree_where(c, a, b):
     return jax.tree_util.tree_map(lambda u, v: jnp.where(c, u, v), a, b)
 
@@ -1049,7 +1111,17 @@ def _row_kkt_errors(ax, yp, lower, upper, l, u, l_inf, u_inf, eq, q):
     return v_lo, v_up, r_act, w / (1.0 + _inf_norm(q))
 
 
-def _polish(x_admm, z_admm, y_admm, sc: _Scaled, s: QPSettings, delta, verify=False, first_xy=None):
+def _polish(
+    x_admm,
+    z_admm,
+    y_admm,
+    sc: _Scaled,
+    s: QPSettings,
+    delta,
+    verify=False,
+    first_xy=None,
+    schur=None,
+):
     """Solve the KKT system at the ADMM active set (scaled problem), then up to
     ``polish_active_set_iter`` single-row corrections of that set.
 
@@ -1071,16 +1143,21 @@ def _polish(x_admm, z_admm, y_admm, sc: _Scaled, s: QPSettings, delta, verify=Fa
 
     ``first_xy``: None, or ``(x, y)`` of the first solve at the set the iterate points to,
     already computed (:func:`_polish_again`: the first pass's), which is then not solved again.
+    ``schur``: None, or the interior-point :class:`_IPMSystem` of ``sc``: the first solve then
+    goes through its Schur complement (:func:`_polish_solve_schur`), the corrections' solves
+    stay LU.
 
     Returns ``(x, y, lower, upper, verified)``: ``verified`` () bool, the returned candidate
     is KKT-optimal; None where nothing tested it (no corrections and not ``verify``, static,
     or no rows, where the solve is exact).
     """
     lower, upper = _active_sets(z_admm, y_admm, sc.l, sc.u, sc.l_inf, sc.u_inf)
-    if first_xy is None:
-        xp, yp = _polish_solve(lower, upper, sc, s, delta)
-    else:
+    if first_xy is not None:
         xp, yp = first_xy
+    elif schur is not None:
+        xp, yp = _polish_solve_schur(lower, upper, sc, schur, s, delta, _SCHUR_REFINE)
+    else:
+        xp, yp = _polish_solve(lower, upper, sc, s, delta)
     if sc.l.shape[0] == 0 or (s.polish_active_set_iter <= 0 and not verify):
         return xp, yp, lower, upper, None
     dt = sc.P.dtype
@@ -1156,14 +1233,16 @@ class _Polished(NamedTuple):
 
 
 def _polish_checked(
-    x, z, y, sc: _Scaled, s: QPSettings, eps_abs, eps_rel, verify=False, first_xy=None
+    x, z, y, sc: _Scaled, s: QPSettings, eps_abs, eps_rel, verify=False, first_xy=None, schur=None
 ) -> _Polished:
     """:func:`_polish` from the scaled iterate (x, z, y), with the residuals and checks that
     decide whether it replaces that iterate. ``verify`` (static): ``ok`` also asks for a
     KKT-optimal candidate (:func:`_polish`'s test), not only for residuals within the
-    tolerances. ``first_xy``: see :func:`_polish`."""
+    tolerances. ``first_xy``, ``schur``: see :func:`_polish`."""
     dt = sc.P.dtype
-    xp, yp, lower, upper, verified = _polish(x, z, y, sc, s, s.delta_for(dt), verify, first_xy)
+    xp, yp, lower, upper, verified = _polish(
+        x, z, y, sc, s, s.delta_for(dt), verify, first_xy, schur
+    )
     zp = jnp.clip(sc.A @ xp, sc.l, sc.u)
     r_prim, n_prim, r_dual, n_dual, _, _ = _residuals(xp, zp, yp, sc)
     # Duals of the reduced system must have the right sign for the active side.
@@ -1200,7 +1279,18 @@ def _finite_or(v, fallback):
 
 
 def _solve_qp_primal(
-    P, q, A, l, u, init, s: QPSettings, skip=None, fallback=True, iterate=False, verify=False
+    P,
+    q,
+    A,
+    l,
+    u,
+    init,
+    s: QPSettings,
+    skip=None,
+    fallback=True,
+    iterate=False,
+    verify=False,
+    schur_first=False,
 ):
     """Primal solve (never differentiated). Returns ``(lower, upper, QPSolution)``: the final
     active sides (scaled problem) and the solution with unscaled x, y, z.
@@ -1209,7 +1299,9 @@ def _solve_qp_primal(
     ``MAX_ITER_REACHED`` (:func:`solve_qp_batch`'s first pass). ``iterate`` (static; method
     "ipm" only) also returns the last interior-point iterate as an :class:`_Iterate`, for
     :func:`_polish_again`; ``verify`` (static) counts the IPM path's polish only where its
-    candidate is KKT-optimal (:func:`_polish_checked`)."""
+    candidate is KKT-optimal (:func:`_polish_checked`); ``schur_first`` (static; method "ipm"
+    only) solves its first polish candidate through the IPM's Schur complement
+    (:func:`_polish_solve_schur`)."""
     dt = P.dtype
     n, m = P.shape[0], A.shape[0]
     eps_abs, eps_rel = s.eps_for(dt)
@@ -1257,7 +1349,10 @@ def _solve_qp_primal(
         def polished(ist):
             zi = jnp.clip(jnp.where(sc.free, sc.A @ ist.x, ist.w), sc.l, sc.u)
             if s.polish:
-                return _polish_checked(ist.x, zi, ist.y, sc, s, eps_abs, eps_rel, verify)
+                schur = ks if schur_first else None
+                return _polish_checked(
+                    ist.x, zi, ist.y, sc, s, eps_abs, eps_rel, verify, None, schur
+                )
             # no polish asked for: only the IPM's own convergence counts
             return _Polished(
                 ist.x, zi, ist.y, ist.primal_residual, ist.dual_residual, *[jnp.zeros((), bool)] * 3
@@ -1520,12 +1615,13 @@ def solve_qp(
     return sol._replace(x=x, y=y)
 
 
-# solve_qp_batch's default first pass for method "ipm": 6 steps, then the polish with 2
-# corrections. CPU, float32, 2048 of the benchmark's problems (docs/qp.md, "Batches"): among 5-7
-# steps with 1-3 corrections, 6 / 1 and 7 / 1 were faster by 5-20 %, but 6 / 1 confirmed a 15 x 30
-# polish 8.6e-4 from quadprog's x (within the float32 tolerance), and in an earlier run 7 / 1
-# one of 12 x 24; 6 / 2 kept every problem of both sizes within 1e-4 of quadprog in both runs.
-_BATCH_FIRST_IPM = 6
+# solve_qp_batch's default first pass for method "ipm": 7 steps, then the polish; the problems
+# it does not verify get 2 corrections in the correction stage. With corrections inside the pass
+# 6 steps were the best (docs/qp.md, "Batches"); with the stage, a seventh step cuts what the
+# pass leaves (12 x 24: 26.4 -> 9.4 %) and so the stage's trips (3 -> 1 of B / 8): on an H100
+# (float32, B = 65536, 2026-12-22, thirty-eighth session) 0.727 -> 0.640 us per QP at 12 x 24
+# (8 steps: 0.69), every problem within 1.2e-6 of quadprog (docs/performance.md).
+_BATCH_FIRST_IPM = 7
 # The first pass's polish refines each solve once (QPSettings.polish_refine_iter, at most this):
 # its results count only where KKT-verified, and on the benchmark's 512 problems per size
 # (CPU, float32, 6 steps, 2 corrections) 0, 1, 2 and 3 refinements left the same 8 / 23
@@ -1534,6 +1630,37 @@ _BATCH_FIRST_IPM = 6
 # H100 (float32, B = 65536) 3 -> 1 took solve_qp_batch from 0.948 to 0.848 us per QP at 12 x 24
 # and from 1.470 to 1.333 at 15 x 30, every problem still within 1.2e-6 of quadprog.
 _BATCH_FIRST_REFINE = 1
+# The first pass's first polish solve goes through the IPM's Schur complement
+# (_polish_solve_schur: an m x m Gauss-Jordan inverse instead of an (n + m) LU); its candidate
+# counts only where KKT-verified, the corrections' solves stay LU. On an H100 (float32,
+# B = 65536, 7 steps) the first pass took 0.585 -> 0.512 us per QP at 12 x 24 and 1.012 -> 0.937
+# at 15 x 30, leaving 9.6 % / 18.9 % unverified instead of 9.4 % / 18.4 % (CPU, 512 problems
+# per size: 49 / 97 against 48 / 95).
+_BATCH_FIRST_SCHUR = True
+# The first pass's interior-point steps refine the predictor's solve once (at most; the
+# corrector keeps QPSettings.ipm_refine_iter): (predictor, corrector) caps. Same H100 call:
+# the first pass 0.512 -> 0.472 us per QP (12 x 24) leaving 10.9 % instead of 9.6 %, and
+# solve_qp_batch 0.611 -> 0.569 (15 x 30: 1.096, against 1.221 with the thirty-seventh
+# session's defaults). No predictor refinement left 479 of 512 problems unverified on the CPU;
+# one on both solves (1, 1) was faster at 12 x 24 with trips of B / 6 (0.54) but slower at
+# 15 x 30 (1.18), where it leaves 24 %.
+_BATCH_FIRST_IPM_REFINE = (1, 2)
+
+
+def _batch_first_settings(s: QPSettings, steps: int, corrections: int) -> QPSettings:
+    """The settings of :func:`solve_qp_batch`'s first pass (method "ipm") from the tail's
+    ``s``: ``steps`` interior-point steps in one phase, then the polish with ``corrections``
+    active-set corrections, its solves refined at most ``_BATCH_FIRST_REFINE`` times and the
+    steps' at most ``_BATCH_FIRST_IPM_REFINE`` (read when called: trace time)."""
+    return dataclasses.replace(
+        s,
+        ipm_max_iter=steps,
+        ipm_polish_after=None,
+        polish_active_set_iter=corrections,
+        polish_refine_iter=min(s.polish_refine_iter, _BATCH_FIRST_REFINE),
+        ipm_predictor_refine_iter=min(s.ipm_predictor_refine_iter, _BATCH_FIRST_IPM_REFINE[0]),
+        ipm_refine_iter=min(s.ipm_refine_iter, _BATCH_FIRST_IPM_REFINE[1]),
+    )
 
 
 def solve_qp_batch(
@@ -1555,9 +1682,10 @@ def solve_qp_batch(
     ``jax.vmap(solve_qp)`` runs every stage as long as the batch's slowest problem needs it
     (under ``vmap`` a loop's finished problems are masked, not removed). Here a first pass
     solves the whole batch with a short budget (method "ipm": ``first_iter`` interior-point
-    steps, then the polish at the active set they point to, at most one refinement per solve,
-    no ADMM; method "admm": ``first_iter`` ADMM iterations). Method "ipm": the problems whose
-    first polish is not KKT-verified are gathered, at most ``correction_size`` at a time, and
+    steps, their predictor solves refined once, then the polish at the active set they point
+    to, its first solve through the steps' Schur complement, at most one refinement per LU
+    solve, no ADMM; method "admm": ``first_iter`` ADMM iterations). Method "ipm": the problems
+    whose first polish is not KKT-verified are gathered, at most ``correction_size`` at a time, and
     polished again from the same interior-point iterate with ``first_corrections`` active-set
     corrections (each a factorization, which a whole batch would pay for as long as its
     slowest problem needs them). The problems still unsolved then are gathered, at most
@@ -1576,7 +1704,7 @@ def solve_qp_batch(
       P: (B, n, n), q: (B, n), A: (B, m, n), l, u: (B, m): the problems, as :func:`solve_qp`'s.
       settings, options: as :func:`solve_qp` (the tail's settings; the first pass's are
         derived from them).
-      first_iter: the first pass's budget (static; None: 6 interior-point steps, or
+      first_iter: the first pass's budget (static; None: 7 interior-point steps, or
         ``max_iter // 8`` ADMM iterations).
       first_corrections: the first pass's active-set corrections of the polish (static,
         method "ipm"; a corrected candidate is kept only where it is KKT-optimal).
@@ -1618,16 +1746,11 @@ def solve_qp_batch(
     split = split and correction_size != 0 and B > 0
     if s.method == "ipm":
         first_iter = min(_BATCH_FIRST_IPM, s.ipm_max_iter) if first_iter is None else first_iter
-        s1 = dataclasses.replace(
-            s,
-            ipm_max_iter=first_iter,
-            ipm_polish_after=None,
-            polish_active_set_iter=0 if split else first_corrections,
-            polish_refine_iter=min(s.polish_refine_iter, _BATCH_FIRST_REFINE),
-        )
+        s1 = _batch_first_settings(s, first_iter, 0 if split else first_corrections)
     else:
         first_iter = max(1, s.max_iter // 8) if first_iter is None else first_iter
         s1 = dataclasses.replace(s, max_iter=first_iter)
+    schur = s.method == "ipm" and _BATCH_FIRST_SCHUR
     tail = min(-(-B // 16) if tail_size is None else tail_size, B)
     corr = min(-(-B // 8) if correction_size is None else correction_size, B)
 
@@ -1665,7 +1788,9 @@ def solve_qp_batch(
         # optimal gets in the unsplit pass too (_polish keeps the first solve only where no
         # correction verified)
         first = jax.vmap(
-            lambda *a: _solve_qp_primal(*a, None, s1, fallback=False, iterate=True, verify=True)
+            lambda *a: _solve_qp_primal(
+                *a, None, s1, fallback=False, iterate=True, verify=True, schur_first=schur
+            )
         )
         *out, it = first(*prob)
         s2 = dataclasses.replace(s1, polish_active_set_iter=first_corrections)
@@ -1673,7 +1798,9 @@ def solve_qp_batch(
         steps = out[2].iterations  # the first pass's interior-point steps
         out = compacted(again, lambda idx: gather(idx, it, steps), corr, tuple(out))
     else:
-        out = jax.vmap(lambda *a: _solve_qp_primal(*a, None, s1, fallback=False))(*prob)
+        out = jax.vmap(
+            lambda *a: _solve_qp_primal(*a, None, s1, fallback=False, schur_first=schur)
+        )(*prob)
     # the first pass (and its correction stage) ends an IPM problem it did not solve, or an
     # ADMM one out of iterations, with MAX_ITER_REACHED; certified infeasible ones keep their
     # status. Those go to the tail: solve_qp with the full settings.

@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from test_qp import (
@@ -20,13 +21,23 @@ from test_qp import (
     assert_matches_reference,
 )
 
+from cam_push._bench_qp import random_qp_batch
 from cam_push.qp import (
-    _BATCH_FIRST_REFINE,
+    _BATCH_FIRST_IPM_REFINE,
+    _BATCH_FIRST_SCHUR,
+    _SCHUR_REFINE,
     DUAL_INFEASIBLE,
     MAX_ITER_REACHED,
     PRIMAL_INFEASIBLE,
     SOLVED,
     QPSettings,
+    _active_sets,
+    _batch_first_settings,
+    _ipm,
+    _ipm_system,
+    _polish_solve,
+    _polish_solve_schur,
+    _scale_problem,
     _solve_qp_primal,
     solve_qp,
     solve_qp_batch,
@@ -100,15 +111,13 @@ def test_batch_correction_stage_is_the_first_pass_corrections(mixed):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12, err_msg=name)
     # the problems the first pass sent to the correction stage: its polish, verified, without
     # corrections
-    s1 = dataclasses.replace(
-        QPSettings(**IPM),
-        ipm_max_iter=FIRST,
-        ipm_polish_after=None,
-        polish_active_set_iter=0,
-        polish_refine_iter=min(QPSettings().polish_refine_iter, _BATCH_FIRST_REFINE),
-    )
+    s1 = _batch_first_settings(QPSettings(**IPM), FIRST, 0)
     first = jax.jit(
-        jax.vmap(lambda *a: _solve_qp_primal(*a, None, s1, fallback=False, verify=True)[2])
+        jax.vmap(
+            lambda *a: _solve_qp_primal(
+                *a, None, s1, fallback=False, verify=True, schur_first=_BATCH_FIRST_SCHUR
+            )[2]
+        )
     )(*batch)
     sent = np.asarray(first.status) == MAX_ITER_REACHED
     assert sent.sum() > 2 * CORR
@@ -169,3 +178,68 @@ def test_batch_empty():
     P, q, A = np.zeros((0, n, n)), np.zeros((0, n)), np.zeros((0, m, n))
     sol = solve_qp_batch(P, q, A, np.zeros((0, m)), np.zeros((0, m)), **IPM)
     assert sol.x.shape == (0, n) and sol.y.shape == (0, m) and sol.status.shape == (0,)
+
+
+def test_polish_schur_solve_is_the_kkt_solution():
+    """The first pass's first polish solve through the IPM's Schur complement
+    (_polish_solve_schur) is the KKT solution at the active set the interior-point iterate
+    points to: that of the LU solve (_polish_solve) and numpy's solve of the exact KKT system
+    [[P, A_W'], [A_W, 0]] of the active rows W (float64, scaled problems of bucket 0, padded
+    with free variables and free rows)."""
+    probs, _ = _bucket_problems(3, 40, *BUCKETS[0], 6)
+    s = QPSettings(**IPM)
+
+    def solves(P, q, A, l, u):
+        sc = _scale_problem(0.5 * (P + P.T), q, A, l, u, s)
+        ist = _ipm(sc, s, *s.eps_for(P.dtype))
+        z = jnp.clip(jnp.where(sc.free, sc.A @ ist.x, ist.w), sc.l, sc.u)
+        lower, upper = _active_sets(z, ist.y, sc.l, sc.u, sc.l_inf, sc.u_inf)
+        delta = s.delta_for(P.dtype)
+        lu = _polish_solve(lower, upper, sc, s, delta)
+        schur = _polish_solve_schur(lower, upper, sc, _ipm_system(sc), s, delta, _SCHUR_REFINE)
+        return lower, upper, sc.P, sc.q, sc.A, sc.l, sc.u, lu, schur
+
+    lower, upper, P, q, A, l, u, (x_lu, y_lu), (x_s, y_s) = jax.tree_util.tree_map(
+        np.asarray, jax.jit(jax.vmap(solves))(*probs)
+    )
+    checked = 0
+    for i in range(len(q)):
+        W = np.flatnonzero(lower[i] | upper[i])
+        n = q.shape[1]
+        K = np.block([[P[i], A[i][W].T], [A[i][W], np.zeros((W.size, W.size))]])
+        if np.linalg.cond(K) > 1e8:  # nearly dependent active rows: no sharp reference
+            continue
+        b = np.where(lower[i], l[i], u[i])[W]
+        sol = np.linalg.solve(K, np.concatenate([-q[i], b]))
+        y_ref = np.zeros(A.shape[1])
+        y_ref[W] = sol[n:]
+        scale = 1.0 + np.abs(sol).max()
+        for x, y in ((x_s[i], y_s[i]), (x_lu[i], y_lu[i])):
+            assert np.abs(x - sol[:n]).max() <= 1e-9 * scale
+            assert np.abs(y - y_ref).max() <= 1e-9 * scale
+        checked += 1
+    assert checked >= 30, checked
+
+
+def test_batch_first_pass_refines_the_predictor():
+    """The first pass's steps refine the predictor's solve once (_BATCH_FIRST_IPM_REFINE): in
+    float32 its explicit inverses need it, without it far more of the first pass's polishes
+    fail the KKT test (the settings reach the steps: QPSettings.ipm_predictor_refine_iter)."""
+    probs = tuple(np.asarray(v, np.float32) for v in random_qp_batch(1012, 64, 12, 24))
+    s1 = _batch_first_settings(QPSettings(**IPM), 7, 0)
+    assert (s1.ipm_predictor_refine_iter, s1.ipm_refine_iter) == _BATCH_FIRST_IPM_REFINE
+    left = {}
+    for p in (0, s1.ipm_predictor_refine_iter):
+        sp = dataclasses.replace(s1, ipm_predictor_refine_iter=p)
+        f = jax.jit(
+            jax.vmap(
+                lambda *a, sp=sp: (
+                    _solve_qp_primal(*a, None, sp, fallback=False, verify=True, schur_first=True)[
+                        2
+                    ].status
+                )
+            )
+        )
+        left[p] = int(np.sum(np.asarray(f(*probs)) != SOLVED))
+    print("first pass unverified by predictor refinements:", left)
+    assert left[0] >= 2 * left[1] + 10, left

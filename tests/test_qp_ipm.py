@@ -225,6 +225,9 @@ def test_ipm_settings_are_validated():
         QPSettings(method="simplex")
     with pytest.raises(ValueError, match="ipm_max_iter"):
         QPSettings(method="ipm", ipm_max_iter=0)
+    for field in ("ipm_refine_iter", "ipm_predictor_refine_iter"):
+        with pytest.raises(ValueError, match=field):
+            QPSettings(method="ipm", **{field: -1})
     assert "ipm" in qp.METHODS
 
 
