@@ -296,19 +296,13 @@ def split(pr: Probe, B, dt, refs):
             sol = jax.block_until_ready(g(*prob))
             compiled[(k, cdiv, tdiv)] = (g, sol, time.perf_counter() - t0)
         for rep in range(2):
-            for (k, cdiv, tdiv), (g, sol, first_s) in compiled.items():
-                pr.row(
-                    name=f"{n}x{m} solve_qp_batch, {k} steps, corrections "
+            for (k, cdiv, tdiv), entry in compiled.items():
+                name = (
+                    f"{n}x{m} solve_qp_batch, {k} steps, corrections "
                     + ("in the first pass" if cdiv == 0 else f"B/{cdiv}")
-                    + f", tail B/{tdiv}",
-                    B=B,
-                    rep=rep,
-                    us_per=1e6 * pr.time(g, prob) / B,
-                    first_s=first_s,
-                    unsolved=int(np.sum(np.asarray(sol.status) != Q.SOLVED)),
-                    it_mean=float(np.mean(np.asarray(sol.iterations))),
-                    **accuracy(sol.x, refs[f"{n}x{m}"]),
+                    + f", tail B/{tdiv}"
                 )
+                batch_row(pr, name, B, prob, refs[f"{n}x{m}"], entry, rep)
 
 
 def first_status(s1, *prob, schur=None):
@@ -335,22 +329,30 @@ FIRST_BATCHES = (
 )
 
 
-def first_row(pr: Probe, B, size, prob, refs, key, entry, rep):
-    """One timed row of part ``first``: configuration ``key``, ``entry`` its (compiled
-    function, solution, compile seconds)."""
-    k, solve, p, c, cdiv, tdiv = key
+def batch_row(pr: Probe, name, B, prob, ref, entry, rep):
+    """One timed ``solve_qp_batch`` row: ``entry`` is (compiled function, its solution, compile
+    seconds), ``ref`` the quadprog solutions."""
     g, sol, first_s = entry
     pr.row(
-        name=f"{size} solve_qp_batch, {k} steps, {solve} first solve, "
-        f"refinements {p} / {c}, corrections B/{cdiv}, tail B/{tdiv}",
+        name=name,
         B=B,
         rep=rep,
         us_per=1e6 * pr.time(g, prob) / B,
         first_s=first_s,
         unsolved=int(np.sum(np.asarray(sol.status) != Q.SOLVED)),
         it_mean=float(np.mean(np.asarray(sol.iterations))),
-        **accuracy(sol.x, refs[size]),
+        **accuracy(sol.x, ref),
     )
+
+
+def first_row(pr: Probe, B, size, prob, refs, key, entry, rep):
+    """One timed row of part ``first``: configuration ``key``."""
+    k, solve, p, c, cdiv, tdiv = key
+    name = (
+        f"{size} solve_qp_batch, {k} steps, {solve} first solve, "
+        f"refinements {p} / {c}, corrections B/{cdiv}, tail B/{tdiv}"
+    )
+    batch_row(pr, name, B, prob, refs[size], entry, rep)
 
 
 def first(pr: Probe, B, dt, refs, sizes=SIZES, batches=FIRST_BATCHES, alone=True):
