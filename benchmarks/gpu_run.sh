@@ -71,10 +71,13 @@
 #                 thirty-seventh session), first passes of 6-8 steps, correction / tail trips of
 #                 B/8 - B/64, and the first pass alone with how many problems it leaves
 #                 (benchmarks/qp_probe.py --parts split, B = 65536, float32), one process
-#   probe_qp_first  the first pass's first polish solve by LU or through the IPM's Schur
-#                 complement, and its steps' predictor / corrector refinements (2026-12-22,
-#                 thirty-eighth session): the first pass alone and solve_qp_batch in six
-#                 configurations (qp_probe.py --parts first, B = 65536, float32), one process
+#   probe_qp_first  the first pass's steps in the dual (default) or primal form, its first
+#                 polish solve (LU or the IPM's Schur complement) and its steps' predictor /
+#                 corrector refinements (2026-12-22, thirty-eighth session): the first pass
+#                 alone and solve_qp_batch, the defaults against primal-form first passes
+#                 (qp_probe.py --parts first, B = 65536, float32), one process; both sizes
+#                 take about 10 min (20 compiles of ~30 s): QP_SIZES=12x24 (then 15x30) runs one,
+#                 into OUTDIR/qp_first_<sizes>.json
 #
 # Every step's outputs except sweep chunk files are also packed into $OUT/all.tgz (when $OUT is
 # set, as on the lent device) after each step and every 60 s, so a run cut short still returns.
@@ -335,9 +338,10 @@ step_probe_qp_split() { # solve_qp_batch's correction stage against corrections 
   timed probe_qp_split python3 benchmarks/qp_probe.py --parts split --batch 65536 --reps 3 \
     --refs .whl/qp_refs.npz --json "$R/qp_split.json"
 }
-step_probe_qp_first() { # the first pass's first solve and its steps' refinements
+step_probe_qp_first() { # the first pass's form, first solve and its steps' refinements
   timed probe_qp_first python3 benchmarks/qp_probe.py --parts first --batch 65536 --reps 3 \
-    --refs .whl/qp_refs.npz --json "$R/qp_first.json"
+    --refs .whl/qp_refs.npz ${QP_SIZES:+--sizes "$QP_SIZES"} \
+    --json "$R/qp_first_${QP_SIZES:-all}.json"
 }
 step_bench_qp() {
   timed bench_qp python3 benchmarks/qp_bench.py --dtype float32,float64 --reps 5 --budget 3 \

@@ -15,9 +15,10 @@ Parts (``--parts``, comma-separated):
            problems, compiled once each and timed in turn twice, with the first pass alone
            (its polish verified, no corrections), how many problems it leaves, and one
            correction trip alone (B/8 of them, 0 and 2 corrections);
-  first    the first pass's first polish solve by LU or through the IPM's Schur complement
-           and the refinements of its steps' predictor / corrector solves: the first pass
-           alone (7 steps) and ``solve_qp_batch`` in six configurations.
+  first    the first pass's steps in the dual or primal form, its first polish solve by LU or
+           through the IPM's Schur complement and the refinements of its steps' predictor /
+           corrector solves: the first pass alone and ``solve_qp_batch`` (``FIRSTS``,
+           ``FIRST_BATCHES``; ``--sizes``, ``--first-batches``, ``--no-first-alone``).
 
 Times are medians of ``--reps`` calls divided by the batch (us per QP or per matrix). The
 problems are the benchmark's (``random_qp_batch(1000 + n, 512, n, m)``) tiled to the batch;
@@ -315,17 +316,25 @@ def first_status(s1, *prob, schur=None):
     )[2].status
 
 
-# (first solve, predictor refinements, corrector refinements) of the first pass
-FIRSTS = (("lu", 2, 2), ("schur", 2, 2), ("schur", 1, 2), ("schur", 1, 1))
-# (steps, first solve, predictor, corrector refinements, B / correction_size, B / tail_size)
+# The first pass alone: (steps, form of the steps' Newton system, first polish solve,
+# predictor refinements, corrector refinements)
+FIRSTS = (
+    (7, "dual", "schur", 1, 2),
+    (7, "primal", "schur", 1, 2),
+    (8, "primal", "schur", 1, 2),
+    (8, "primal", "schur", 1, 1),
+)
+# solve_qp_batch: (steps, form, first solve, predictor, corrector refinements,
+# B / correction_size, B / tail_size); the first row is the defaults (thirty-eighth session).
+# The thirty-eighth session's runs (results/bench/h100_2026-12-22_s38/first*.json, code
+# f7472aa) had no form (all dual) and other rows.
 FIRST_BATCHES = (
-    (6, "lu", 2, 2, 8, 16),
-    (7, "lu", 2, 2, 8, 16),
-    (7, "schur", 2, 2, 8, 16),
-    (7, "schur", 1, 2, 8, 16),
-    (7, "schur", 1, 2, 8, 64),
-    (7, "schur", 1, 1, 8, 16),
-    (7, "schur", 1, 1, 6, 16),
+    (7, "dual", "schur", 1, 2, 8, 16),
+    (8, "primal", "schur", 1, 2, 8, 16),
+    (7, "primal", "schur", 1, 2, 8, 16),
+    (9, "primal", "schur", 1, 2, 8, 16),
+    (8, "primal", "schur", 1, 2, 6, 16),
+    (8, "primal", "schur", 1, 1, 8, 16),
 )
 
 
@@ -347,43 +356,44 @@ def batch_row(pr: Probe, name, B, prob, ref, entry, rep):
 
 def first_row(pr: Probe, B, size, prob, refs, key, entry, rep):
     """One timed row of part ``first``: configuration ``key``."""
-    k, solve, p, c, cdiv, tdiv = key
+    k, form, solve, p, c, cdiv, tdiv = key
     name = (
-        f"{size} solve_qp_batch, {k} steps, {solve} first solve, "
+        f"{size} solve_qp_batch, {k} {form} steps, {solve} first solve, "
         f"refinements {p} / {c}, corrections B/{cdiv}, tail B/{tdiv}"
     )
     batch_row(pr, name, B, prob, refs[size], entry, rep)
 
 
 def first(pr: Probe, B, dt, refs, sizes=SIZES, batches=FIRST_BATCHES, alone=True):
-    """The first pass's choices (thirty-eighth session): its first polish solve by LU or
-    through the IPM's Schur complement (``qp._BATCH_FIRST_SCHUR``) and the refinements of its
-    steps' predictor and corrector solves (``qp._BATCH_FIRST_IPM_REFINE``). The first pass alone
-    (7 steps, verified polish: time and how many problems it leaves), then ``solve_qp_batch``
-    in the configurations ``batches`` (default ``FIRST_BATCHES``), each timed once right after
-    its compile (a run cut short keeps those rows) and once more in turn after all compiled.
-    ``alone``: False skips the first-pass rows."""
+    """The first pass's choices: the form of its steps' Newton system (``qp._BATCH_FIRST_FORM``,
+    dual or primal), its first polish solve by LU or through the IPM's Schur complement
+    (``qp._BATCH_FIRST_SCHUR``) and the refinements of its steps' predictor and corrector solves
+    (``qp._BATCH_FIRST_IPM_REFINE``). The first pass alone (``FIRSTS``; verified polish: time
+    and how many problems it leaves), then ``solve_qp_batch`` in the configurations ``batches``
+    (default ``FIRST_BATCHES``), each timed once right after its compile (a run cut short keeps
+    those rows) and once more in turn after all compiled. ``alone``: False skips the first-pass
+    rows. The tail keeps the settings' (dual) form and 2 / 2 refinements."""
     s = Q.QPSettings(method="ipm", polish_active_set_iter=4)
-    default = (Q._BATCH_FIRST_SCHUR, Q._BATCH_FIRST_IPM_REFINE)
+    default = (Q._BATCH_FIRST_SCHUR, Q._BATCH_FIRST_IPM_REFINE, Q._BATCH_FIRST_FORM)
     try:
         for n, m in sizes:
             prob = problems(n, m, B, dt)
-            for solve, p, c in FIRSTS if alone else ():
-                Q._BATCH_FIRST_IPM_REFINE = (p, c)  # read at trace time (run compiles now)
-                s1 = Q._batch_first_settings(s, 7, 0)
+            for k, form, solve, p, c in FIRSTS if alone else ():
+                # read at trace time (run compiles right away)
+                Q._BATCH_FIRST_IPM_REFINE, Q._BATCH_FIRST_FORM = (p, c), form
+                s1 = Q._batch_first_settings(s, k, 0)
                 f = jax.vmap(lambda *a, s1=s1, sf=solve == "schur": first_status(s1, *a, schur=sf))
                 pr.run(
-                    f"{n}x{m} first pass alone, 7 steps, {solve} first solve, "
+                    f"{n}x{m} first pass alone, {k} {form} steps, {solve} first solve, "
                     f"refinements {p} / {c}",
                     f,
                     prob,
                     check=lambda st: dict(unverified=int(np.sum(np.asarray(st) != Q.SOLVED))),
                 )
             compiled = {}
-
-            for k, solve, p, c, cdiv, tdiv in batches:
+            for k, form, solve, p, c, cdiv, tdiv in batches:
                 Q._BATCH_FIRST_SCHUR = solve == "schur"
-                Q._BATCH_FIRST_IPM_REFINE = (p, c)
+                Q._BATCH_FIRST_IPM_REFINE, Q._BATCH_FIRST_FORM = (p, c), form
                 g = jax.jit(
                     lambda *a, k=k, cs=-(-B // cdiv), ts=-(-B // tdiv): Q.solve_qp_batch(
                         *a, settings=s, first_iter=k, correction_size=cs, tail_size=ts
@@ -391,13 +401,13 @@ def first(pr: Probe, B, dt, refs, sizes=SIZES, batches=FIRST_BATCHES, alone=True
                 )
                 t0 = time.perf_counter()
                 sol = jax.block_until_ready(g(*prob))
-                key = (k, solve, p, c, cdiv, tdiv)
+                key = (k, form, solve, p, c, cdiv, tdiv)
                 compiled[key] = (g, sol, time.perf_counter() - t0)
                 first_row(pr, B, f"{n}x{m}", prob, refs, key, compiled[key], 0)
             for key, entry in compiled.items():
                 first_row(pr, B, f"{n}x{m}", prob, refs, key, entry, 1)
     finally:
-        Q._BATCH_FIRST_SCHUR, Q._BATCH_FIRST_IPM_REFINE = default
+        Q._BATCH_FIRST_SCHUR, Q._BATCH_FIRST_IPM_REFINE, Q._BATCH_FIRST_FORM = default
 
 
 def main(argv=None):
@@ -416,8 +426,8 @@ def main(argv=None):
     ap.add_argument(
         "--first-batches",
         default=None,
-        help="part first: configurations steps:lu|schur:predictor:corrector:B/corr:B/tail, "
-        "comma-separated (default FIRST_BATCHES)",
+        help="part first: configurations steps:dual|primal:lu|schur:predictor:corrector:"
+        "B/corr:B/tail, comma-separated (default FIRST_BATCHES)",
     )
     ap.add_argument("--no-first-alone", action="store_true", help="part first: no first-pass rows")
     a = ap.parse_args(argv)
@@ -446,12 +456,12 @@ def main(argv=None):
         if a.first_batches:
             configs = []
             for spec in a.first_batches.split(","):
-                k, solve, p, c, cdiv, tdiv = spec.split(":")
-                if solve not in ("lu", "schur"):
-                    raise ValueError(solve)
-                configs.append((int(k), solve, int(p), int(c), int(cdiv), int(tdiv)))
+                k, form, solve, p, c, cdiv, tdiv = spec.split(":")
+                if solve not in ("lu", "schur") or form not in Q.IPM_FORMS:
+                    raise ValueError(spec)
+                configs.append((int(k), form, solve, int(p), int(c), int(cdiv), int(tdiv)))
     except ValueError:
-        ap.error("--sizes NxM,...; --first-batches steps:lu|schur:p:c:div:div,...")
+        ap.error("--sizes NxM,...; --first-batches steps:dual|primal:lu|schur:p:c:div:div,...")
     pr = Probe(a.reps, a.json)
     for B in batches:
         if "stages" in parts:

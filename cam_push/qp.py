@@ -49,6 +49,7 @@ from jax.scipy.linalg import cho_factor, cho_solve, lu_factor, lu_solve
 
 __all__ = [
     "DUAL_INFEASIBLE",
+    "IPM_FORMS",
     "LINEAR_SOLVERS",
     "MAX_ITER_REACHED",
     "METHODS",
@@ -84,6 +85,8 @@ _INF = 1e20
 LINEAR_SOLVERS = ("inverse", "inverse_refined", "cholesky")
 # ``QPSettings.method`` values.
 METHODS = ("admm", "ipm")
+# Forms of the interior-point Newton system (QPSettings.ipm_form).
+IPM_FORMS = ("dual", "primal")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -161,6 +164,13 @@ class QPSettings:
         needs to recover: with 0 / 1 / 2 predictor refinements the first pass of
         :func:`solve_qp_batch` (6 steps, float32, 512 problems of 12 x 24) left 479 / 135 /
         137 problems unverified (docs/qp.md).
+      ipm_form: how each interior-point step solves its Newton system: ``"dual"`` (the m x m
+        system ``(A P^-1 A' + D) dy = ...``, ``A P^-1 A'`` formed once) or ``"primal"`` (the
+        n x n system ``(P + A' D^-1 A) dx = ...``, formed every step: a smaller inverse where
+        m > n, but ``D^-1`` spans many decades near a solution, so in float32 its steps are less
+        accurate). The refinements above are against the same full system in both. In float32
+        on the benchmark's 512 problems of 12 x 24 (CPU), :func:`solve_qp_batch`'s first pass
+        left 53 problems unverified after 8 primal steps, 46 after 7 dual ones (docs/qp.md).
       dtype: ``None`` keeps the promoted input dtype; ``"float32"`` / ``"float64"`` casts.
       f32_eps_floor: float32 cannot reach tighter residuals reliably; eps_abs/eps_rel are raised
         to at least this value for float32 inputs.
@@ -202,6 +212,7 @@ class QPSettings:
     ipm_polish_after: int | None = 10
     ipm_refine_iter: int = 2
     ipm_predictor_refine_iter: int = 2
+    ipm_form: str = "dual"
     dtype: str | None = None
     f32_eps_floor: float = 1e-4
     unroll: bool | None = None
@@ -221,6 +232,8 @@ class QPSettings:
             raise ValueError(f"alpha must be in (0, 2), got {self.alpha}")
         if self.max_iter < 1 or self.check_interval < 1:
             raise ValueError("max_iter and check_interval must be >= 1")
+        if self.ipm_form not in IPM_FORMS:
+            raise ValueError(f"ipm_form must be one of {IPM_FORMS}, got {self.ipm_form!r}")
         if self.ipm_refine_iter < 0 or self.ipm_predictor_refine_iter < 0:
             raise ValueError(
                 "ipm_refine_iter and ipm_predictor_refine_iter must be >= 0, got "
@@ -823,7 +836,9 @@ def _ipm_system(sc: _Scaled, unroll=False) -> _IPMSystem:
     return _IPMSystem(Pinv, Ar, 0.5 * (G + G.T))
 
 
-def _ipm_step(st: IPMState, sc: _Scaled, ks: _IPMSystem, unroll=False, refine=(2, 2)) -> IPMState:
+def _ipm_step(
+    st: IPMState, sc: _Scaled, ks: _IPMSystem, unroll=False, refine=(2, 2), form="dual"
+) -> IPMState:
     """One Mehrotra predictor-corrector step (both solves share one inverse).
 
     With Sigma = z_l / s_l + z_u / s_u per inequality row, the Newton system of
@@ -835,6 +850,9 @@ def _ipm_step(st: IPMState, sc: _Scaled, ks: _IPMSystem, unroll=False, refine=(2
     formed once, outside the loop), so each step is one m x m inversion (:func:`_spd_inverse`)
     and matvecs. ``refine`` (static): iterative-refinement steps of the predictor's and the
     corrector's solve (``QPSettings.ipm_predictor_refine_iter``, ``ipm_refine_iter``).
+    ``form`` (static, ``QPSettings.ipm_form``): "primal" eliminates dy instead, leaving the n x n
+    SPD system ``(P + delta I + A' D^-1 A) dx = r1 + A' D^-1 r2`` (formed and inverted every
+    step; ``dy = D^-1 (A dx - r2)``).
     """
     dt = sc.P.dtype
     lo, hi, lf, uf = _ipm_rows(sc)
@@ -852,13 +870,26 @@ def _ipm_step(st: IPMState, sc: _Scaled, ks: _IPMSystem, unroll=False, refine=(2
     # it underflows in float32 (a row far from its bounds with a vanishing multiplier).
     sig = jnp.maximum(sig, jnp.finfo(dt).tiny)
     d22 = jnp.where(ineq, 1.0 / sig, 0.0) + jnp.where(sc.free, 1.0, _ipm_delta(dt))
-    Minv = _spd_inverse(ks.G + jnp.diag(d22), unroll)
+    if form == "dual":
+        Minv = _spd_inverse(ks.G + jnp.diag(d22), unroll)
 
-    def kkt_once(r1, r2):
-        # [[P, Ar'], [Ar, -D]] [dx; dy] = [r1; r2]:
-        # dy = (G + D)^-1 (Ar P^-1 r1 - r2), dx = P^-1 (r1 - Ar' dy)
-        dy = Minv @ (ks.Ar @ (ks.Pinv @ r1) - r2)
-        return ks.Pinv @ (r1 - ks.Ar.T @ dy), dy
+        def kkt_once(r1, r2):
+            # [[P, Ar'], [Ar, -D]] [dx; dy] = [r1; r2]:
+            # dy = (G + D)^-1 (Ar P^-1 r1 - r2), dx = P^-1 (r1 - Ar' dy)
+            dy = Minv @ (ks.Ar @ (ks.Pinv @ r1) - r2)
+            return ks.Pinv @ (r1 - ks.Ar.T @ dy), dy
+
+    else:
+        # D >= delta on every row, so D^-1 <= 1 / delta stays finite; free rows' Ar rows are 0
+        dinv = 1.0 / d22
+        n = sc.P.shape[0]
+        H = sc.P + _ipm_delta(dt) * jnp.eye(n, dtype=dt) + ks.Ar.T @ (dinv[:, None] * ks.Ar)
+        Hinv = _spd_inverse(0.5 * (H + H.T), unroll)
+
+        def kkt_once(r1, r2):
+            # dx = (P + Ar' D^-1 Ar)^-1 (r1 + Ar' D^-1 r2), dy = D^-1 (Ar dx - r2)
+            dx = Hinv @ (r1 + ks.Ar.T @ (dinv * r2))
+            return dx, dinv * (ks.Ar @ dx - r2)
 
     def kkt(r1, r2, refine):
         dx, dy = kkt_once(r1, r2)
@@ -931,7 +962,8 @@ def _ipm_iterate(
 
     def body(st):
         refine = (s.ipm_predictor_refine_iter, s.ipm_refine_iter)
-        new = _ipm_measure(_ipm_step(st, sc, ks, s.unrolled(), refine), sc, eps_abs, eps_rel)
+        step = _ipm_step(st, sc, ks, s.unrolled(), refine, s.ipm_form)
+        new = _ipm_measure(step, sc, eps_abs, eps_rel)
         finite = jnp.all(
             jnp.stack([jnp.all(jnp.isfinite(v)) for v in (new.x, new.w, new.y, new.z_l, new.z_u)])
         )
@@ -1645,13 +1677,18 @@ _BATCH_FIRST_SCHUR = True
 # one on both solves (1, 1) was faster at 12 x 24 with trips of B / 6 (0.54) but slower at
 # 15 x 30 (1.18), where it leaves 24 %.
 _BATCH_FIRST_IPM_REFINE = (1, 2)
+# The first pass's Newton-system form (QPSettings.ipm_form), None: the settings' (the tail's).
+# "primal" is a candidate not yet timed on a GPU: on the CPU 8 primal steps left about as many
+# problems as 7 dual ones (docs/qp.md, "Batches").
+_BATCH_FIRST_FORM = None
 
 
 def _batch_first_settings(s: QPSettings, steps: int, corrections: int) -> QPSettings:
     """The settings of :func:`solve_qp_batch`'s first pass (method "ipm") from the tail's
     ``s``: ``steps`` interior-point steps in one phase, then the polish with ``corrections``
     active-set corrections, its solves refined at most ``_BATCH_FIRST_REFINE`` times and the
-    steps' at most ``_BATCH_FIRST_IPM_REFINE`` (read when called: trace time)."""
+    steps' at most ``_BATCH_FIRST_IPM_REFINE``, in the form ``_BATCH_FIRST_FORM`` (None: the
+    settings'); read when called, i.e. at trace time."""
     return dataclasses.replace(
         s,
         ipm_max_iter=steps,
@@ -1660,6 +1697,7 @@ def _batch_first_settings(s: QPSettings, steps: int, corrections: int) -> QPSett
         polish_refine_iter=min(s.polish_refine_iter, _BATCH_FIRST_REFINE),
         ipm_predictor_refine_iter=min(s.ipm_predictor_refine_iter, _BATCH_FIRST_IPM_REFINE[0]),
         ipm_refine_iter=min(s.ipm_refine_iter, _BATCH_FIRST_IPM_REFINE[1]),
+        ipm_form=s.ipm_form if _BATCH_FIRST_FORM is None else _BATCH_FIRST_FORM,
     )
 
 

@@ -21,6 +21,7 @@ from test_qp import (
     assert_matches_reference,
 )
 
+from cam_push import qp
 from cam_push._bench_qp import random_qp_batch
 from cam_push.qp import (
     _BATCH_FIRST_IPM_REFINE,
@@ -243,3 +244,16 @@ def test_batch_first_pass_refines_the_predictor():
         left[p] = int(np.sum(np.asarray(f(*probs)) != SOLVED))
     print("first pass unverified by predictor refinements:", left)
     assert left[0] >= 2 * left[1] + 10, left
+
+
+def test_batch_first_pass_in_the_primal_form(monkeypatch):
+    """qp._BATCH_FIRST_FORM = "primal": the first pass's steps in the primal form, the tail's
+    in the settings' (dual) form; every problem still solved to quadprog's answer (float32,
+    the benchmark's problems, the same tolerance as the default first pass)."""
+    monkeypatch.setattr(qp, "_BATCH_FIRST_FORM", "primal")  # read at trace time
+    s = QPSettings(**IPM)
+    assert _batch_first_settings(s, 8, 0).ipm_form == "primal" and s.ipm_form == "dual"
+    probs = tuple(np.asarray(v, np.float32) for v in random_qp_batch(1012, 64, 12, 24))
+    sol = jax.jit(lambda *a: solve_qp_batch(*a, first_iter=8, correction_size=16, **IPM))(*probs)
+    assert np.all(np.asarray(sol.status) == SOLVED)
+    assert_matches_reference(*probs, x=np.asarray(sol.x, np.float64), min_pass_rate=1.0)

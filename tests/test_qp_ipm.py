@@ -228,6 +228,8 @@ def test_ipm_settings_are_validated():
     for field in ("ipm_refine_iter", "ipm_predictor_refine_iter"):
         with pytest.raises(ValueError, match=field):
             QPSettings(method="ipm", **{field: -1})
+    with pytest.raises(ValueError, match="ipm_form"):
+        QPSettings(method="ipm", ipm_form="normal")
     assert "ipm" in qp.METHODS
 
 
@@ -282,3 +284,50 @@ def test_ipm_mixed_batch_keeps_the_solved_problems(ipm_sets):
     np.testing.assert_array_equal(st[:k], np.asarray(sol.status[:k]))
     np.testing.assert_allclose(np.asarray(s.x[:k]), np.asarray(sol.x[:k]), rtol=0, atol=1e-9)
     np.testing.assert_array_equal(np.asarray(s.iterations[:k]), np.asarray(sol.iterations[:k]))
+
+
+def test_ipm_primal_form_step_is_the_dual_step():
+    """QPSettings.ipm_form: the primal n x n form of the Newton system gives the same step as the
+    dual m x m form (float64, from the same iterates of bucket 0's problems, padded with free
+    variables and free rows). Both solve the same regularized system and refine against the
+    same true one; with 4 refinements they agree to 1e-12 (with the default 2, to 2e-8 on a
+    first step from the start point: the refinement's residual contraction differs). Not the
+    equality rows' duals: the primal form recovers them as ``(A dx - r2) / delta``, which
+    amplifies dx's rounding by ``1 / delta`` (1e10 in float64; the next steps' dual residual
+    corrects them)."""
+    probs, _ = _bucket_problems(5, 16, *BUCKETS[0], 6)
+    s = QPSettings(method="ipm")
+    ea, er = s.eps_for(jnp.float64)
+
+    def steps(P, q, A, l, u):
+        sc = qp._scale_problem(0.5 * (P + P.T), q, A, l, u, s)
+        ks = qp._ipm_system(sc)
+        st = qp._ipm_init(sc, ea, er)
+        out = []
+        for _ in range(4):  # from the start and from three later iterates
+            dual = qp._ipm_step(st, sc, ks, refine=(4, 4), form="dual")
+            primal = qp._ipm_step(st, sc, ks, refine=(4, 4), form="primal")
+            out.append((dual, primal))
+            st = qp._ipm_measure(dual, sc, ea, er)
+        return out, sc.eq
+
+    out, eq = jax.jit(jax.vmap(steps))(*probs)
+    eq = np.asarray(eq)
+    assert eq.any() and (~eq).any()
+    for dual, primal in out:
+        for name in ("x", "w", "y", "z_l", "z_u"):
+            a, b = np.asarray(getattr(dual, name)), np.asarray(getattr(primal, name))
+            scale = 1.0 + np.abs(a).max(axis=1, keepdims=True)
+            err = np.abs(a - b) / scale
+            if name == "y":
+                err = np.where(eq, 0.0, err)
+            np.testing.assert_array_less(err, 1e-10, err_msg=name)
+
+
+def test_ipm_primal_form_matches_quadprog():
+    """solve_qp with the primal form's steps, float64: the answers of quadprog and daqp."""
+    probs, _ = _bucket_problems(6, 40, *BUCKETS[0], 6)
+    sol = jax.jit(jax.vmap(lambda *a: solve_qp(*a, method="ipm", ipm_form="primal")))(*probs)
+    assert np.mean(np.asarray(sol.status) == SOLVED) >= 0.99
+    assert np.asarray(sol.iterations).mean() <= 20  # no ADMM fallback to speak of
+    assert_matches_reference(*probs, x=np.asarray(sol.x), min_pass_rate=0.99)
