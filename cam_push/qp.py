@@ -170,7 +170,7 @@ class QPSettings:
         m > n, but ``D^-1`` spans many decades near a solution, so in float32 its steps are less
         accurate). The refinements above are against the same full system in both. In float32
         on the benchmark's 512 problems of 12 x 24 (CPU), :func:`solve_qp_batch`'s first pass
-        left 53 problems unverified after 8 primal steps, 46 after 7 dual ones (docs/qp.md).
+        left 56 problems unverified after 8 primal steps, 46 after 7 dual ones (docs/qp.md).
       dtype: ``None`` keeps the promoted input dtype; ``"float32"`` / ``"float64"`` casts.
       f32_eps_floor: float32 cannot reach tighter residuals reliably; eps_abs/eps_rel are raised
         to at least this value for float32 inputs.
