@@ -104,11 +104,9 @@ def stages(pr: Probe, B, dt):
         t = f"{n}x{m}"
         pr.run(f"{t} vmap solve_qp", jax.vmap(lambda *a: Q.solve_qp(*a, settings=s).x), prob)
         pr.run(f"{t} solve_qp_batch", lambda *a: Q.solve_qp_batch(*a, settings=s).x, prob)
-        # solve_qp_batch's default first pass alone
+        # solve_qp_batch's first pass alone, without a correction stage (correction_size=0)
         pr.run(
-            f"{t} first pass",
-            jax.vmap(lambda *a: Q._solve_qp_primal(*a, None, s1, fallback=False)[2].x),
-            prob,
+            f"{t} first pass", jax.vmap(lambda *a: Q._batch_first_pass(*a, s1, False)[2].x), prob
         )
         sc = pr.run(
             f"{t} scale",
@@ -242,13 +240,7 @@ def trip(pr: Probe, B, prob, s1, status, size):
     if left.size == 0:
         return
     idx = jnp.asarray(left[np.arange(C) % left.size])
-    full = jax.jit(
-        jax.vmap(
-            lambda *a: Q._solve_qp_primal(
-                *a, None, s1, fallback=False, iterate=True, schur_first=Q._BATCH_FIRST_SCHUR
-            )
-        )
-    )
+    full = jax.jit(jax.vmap(lambda *a: Q._batch_first_pass(*a, s1, True)))
     _, _, sol, it = full(*prob)
     args = (
         *(v[idx] for v in prob),
@@ -310,10 +302,7 @@ def first_status(s1, *prob, schur=None):
     """Status of solve_qp_batch's first pass (settings ``s1``) on one problem: SOLVED where its
     polish is KKT-verified. ``schur``: its first solve through the Schur complement (None:
     ``qp._BATCH_FIRST_SCHUR``)."""
-    schur = Q._BATCH_FIRST_SCHUR if schur is None else schur
-    return Q._solve_qp_primal(
-        *prob, None, s1, fallback=False, iterate=True, verify=True, schur_first=schur
-    )[2].status
+    return Q._batch_first_pass(*prob, s1, True, schur)[2].status
 
 
 # The first pass alone: (steps, form of the steps' Newton system, first polish solve,

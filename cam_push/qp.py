@@ -1701,6 +1701,20 @@ def _batch_first_settings(s: QPSettings, steps: int, corrections: int) -> QPSett
     )
 
 
+def _batch_first_pass(P, q, A, l, u, s1: QPSettings, split: bool, schur: bool | None = None):
+    """:func:`solve_qp_batch`'s first pass on one problem, settings ``s1``
+    (:func:`_batch_first_settings`), no ADMM stage. ``split`` (static; method "ipm"): a polish
+    counts only where KKT-verified and the last interior-point iterate is returned too, for
+    the correction stage (:func:`_polish_again`): ``(lower, upper, QPSolution, _Iterate)``;
+    else ``(lower, upper, QPSolution)``. ``schur`` (static): the first polish candidate
+    through the IPM's Schur complement (None: ``_BATCH_FIRST_SCHUR`` for method "ipm")."""
+    if schur is None:
+        schur = s1.method == "ipm" and _BATCH_FIRST_SCHUR
+    return _solve_qp_primal(
+        P, q, A, l, u, None, s1, fallback=False, iterate=split, verify=split, schur_first=schur
+    )
+
+
 def solve_qp_batch(
     P: jax.Array,
     q: jax.Array,
@@ -1788,7 +1802,6 @@ def solve_qp_batch(
     else:
         first_iter = max(1, s.max_iter // 8) if first_iter is None else first_iter
         s1 = dataclasses.replace(s, max_iter=first_iter)
-    schur = s.method == "ipm" and _BATCH_FIRST_SCHUR
     tail = min(-(-B // 16) if tail_size is None else tail_size, B)
     corr = min(-(-B // 8) if correction_size is None else correction_size, B)
 
@@ -1825,20 +1838,13 @@ def solve_qp_batch(
         # again with corrections, which a candidate within the residual tolerances but not
         # optimal gets in the unsplit pass too (_polish keeps the first solve only where no
         # correction verified)
-        first = jax.vmap(
-            lambda *a: _solve_qp_primal(
-                *a, None, s1, fallback=False, iterate=True, verify=True, schur_first=schur
-            )
-        )
-        *out, it = first(*prob)
+        *out, it = jax.vmap(lambda *a: _batch_first_pass(*a, s1, True))(*prob)
         s2 = dataclasses.replace(s1, polish_active_set_iter=first_corrections)
         again = jax.vmap(lambda *a: _polish_again(*a, s2))
         steps = out[2].iterations  # the first pass's interior-point steps
         out = compacted(again, lambda idx: gather(idx, it, steps), corr, tuple(out))
     else:
-        out = jax.vmap(
-            lambda *a: _solve_qp_primal(*a, None, s1, fallback=False, schur_first=schur)
-        )(*prob)
+        out = jax.vmap(lambda *a: _batch_first_pass(*a, s1, False))(*prob)
     # the first pass (and its correction stage) ends an IPM problem it did not solve, or an
     # ADMM one out of iterations, with MAX_ITER_REACHED; certified infeasible ones keep their
     # status. Those go to the tail: solve_qp with the full settings.

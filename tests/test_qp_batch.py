@@ -25,7 +25,6 @@ from cam_push import qp
 from cam_push._bench_qp import random_qp_batch
 from cam_push.qp import (
     _BATCH_FIRST_IPM_REFINE,
-    _BATCH_FIRST_SCHUR,
     _SCHUR_REFINE,
     DUAL_INFEASIBLE,
     MAX_ITER_REACHED,
@@ -33,13 +32,13 @@ from cam_push.qp import (
     SOLVED,
     QPSettings,
     _active_sets,
+    _batch_first_pass,
     _batch_first_settings,
     _ipm,
     _ipm_system,
     _polish_solve,
     _polish_solve_schur,
     _scale_problem,
-    _solve_qp_primal,
     solve_qp,
     solve_qp_batch,
 )
@@ -113,13 +112,7 @@ def test_batch_correction_stage_is_the_first_pass_corrections(mixed):
     # the problems the first pass sent to the correction stage: its polish, verified, without
     # corrections
     s1 = _batch_first_settings(QPSettings(**IPM), FIRST, 0)
-    first = jax.jit(
-        jax.vmap(
-            lambda *a: _solve_qp_primal(
-                *a, None, s1, fallback=False, verify=True, schur_first=_BATCH_FIRST_SCHUR
-            )[2]
-        )
-    )(*batch)
+    first = jax.jit(jax.vmap(lambda *a: _batch_first_pass(*a, s1, True)[2]))(*batch)
     sent = np.asarray(first.status) == MAX_ITER_REACHED
     assert sent.sum() > 2 * CORR
     it, st = np.asarray(sol.iterations), np.asarray(sol.status)
@@ -232,15 +225,7 @@ def test_batch_first_pass_refines_the_predictor():
     left = {}
     for p in (0, s1.ipm_predictor_refine_iter):
         sp = dataclasses.replace(s1, ipm_predictor_refine_iter=p)
-        f = jax.jit(
-            jax.vmap(
-                lambda *a, sp=sp: (
-                    _solve_qp_primal(*a, None, sp, fallback=False, verify=True, schur_first=True)[
-                        2
-                    ].status
-                )
-            )
-        )
+        f = jax.jit(jax.vmap(lambda *a, sp=sp: _batch_first_pass(*a, sp, True, True)[2].status))
         left[p] = int(np.sum(np.asarray(f(*probs)) != SOLVED))
     print("first pass unverified by predictor refinements:", left)
     assert left[0] >= 2 * left[1] + 10, left
