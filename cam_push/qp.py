@@ -749,6 +749,12 @@ def _gj_pivot(S, j, idx, tiny):
 # as with single pivots at 2, worse at 4 (a 12 x 12 at cond 1e6: worst of 50 relative errors
 # 1e1 against 2e-2).
 _GJ_BLOCK = 2
+# The primal form's n x n matrix (QPSettings.ipm_form) one pivot at a time: its
+# ``A' D^-1 A`` term (D^-1 up to 1 / delta on equality rows) makes neighbouring columns nearly
+# parallel, and the 2 x 2 pivot blocks' reassociated update then loses float32 accuracy (CPU,
+# float32, 512 problems of 12 x 24, 8 primal first-pass steps, unrolled: 225 unverified with
+# 2 pivots per pass, 72 with 1; the dual form 49 / 50).
+_GJ_BLOCK_PRIMAL = 1
 
 
 def _gj_block(S, j0, b, tiny):
@@ -884,7 +890,7 @@ def _ipm_step(
         dinv = 1.0 / d22
         n = sc.P.shape[0]
         H = sc.P + _ipm_delta(dt) * jnp.eye(n, dtype=dt) + ks.Ar.T @ (dinv[:, None] * ks.Ar)
-        Hinv = _spd_inverse(0.5 * (H + H.T), unroll)
+        Hinv = _spd_inverse(0.5 * (H + H.T), unroll, _GJ_BLOCK_PRIMAL)
 
         def kkt_once(r1, r2):
             # dx = (P + Ar' D^-1 Ar)^-1 (r1 + Ar' D^-1 r2), dy = D^-1 (Ar dx - r2)

@@ -242,3 +242,20 @@ def test_batch_first_pass_in_the_primal_form(monkeypatch):
     sol = jax.jit(lambda *a: solve_qp_batch(*a, first_iter=8, correction_size=16, **IPM))(*probs)
     assert np.all(np.asarray(sol.status) == SOLVED)
     assert_matches_reference(*probs, x=np.asarray(sol.x, np.float64), min_pass_rate=1.0)
+
+
+def test_primal_form_inverse_one_pivot_at_a_time(monkeypatch):
+    """The primal form's n x n inverse, unrolled (as on a GPU), eliminates one pivot per pass
+    (qp._GJ_BLOCK_PRIMAL): with the dual form's 2 per pass its float32 accuracy breaks down
+    and far more of the first pass's polishes fail the KKT test (read at trace time)."""
+    monkeypatch.setattr(qp, "_BATCH_FIRST_FORM", "primal")
+    probs = tuple(np.asarray(v, np.float32) for v in random_qp_batch(7, 128, 12, 24))
+    s1 = _batch_first_settings(QPSettings(**IPM, unroll=True), 8, 0)
+    assert qp._GJ_BLOCK_PRIMAL == 1
+    left = {}
+    for block in (1, 2):
+        monkeypatch.setattr(qp, "_GJ_BLOCK_PRIMAL", block)
+        f = jax.jit(jax.vmap(lambda *a: _batch_first_pass(*a, s1, True)[2].status))
+        left[block] = int(np.sum(np.asarray(f(*probs)) != SOLVED))
+    print("primal first pass unverified by pivots per pass:", left)
+    assert left[2] >= 2 * left[1] + 10, left
