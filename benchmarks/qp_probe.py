@@ -309,22 +309,22 @@ def first_status(s1, *prob, schur=None):
 # predictor refinements, corrector refinements)
 FIRSTS = (
     (7, "dual", "schur", 1, 2),
+    (7, "primal", "schur", 1, 2),
     (8, "primal", "schur", 1, 2),
-    (9, "primal", "schur", 1, 2),
-    (8, "primal", "schur", 2, 2),
+    (7, "primal", "schur", 1, 1),
 )
 # solve_qp_batch: (steps, form, first solve, predictor, corrector refinements,
 # B / correction_size, B / tail_size); the first row is the defaults (thirty-eighth session).
 # Earlier runs (results/bench/h100_2026-12-22_s38/first*.json, code f7472aa: no form, all
-# dual; results/bench/h200_2026-12-23_s39/qp_first_12x24.json, code 274e49b: the primal form's
-# inverse with 2 pivots per pass) had other rows.
+# dual; results/bench/h200_2026-12-23_s39/qp_first_12x24_uncapped.json, code 274e49b: the
+# primal form uncapped, qp._ipm_primal_cap) had other rows.
 FIRST_BATCHES = (
     (7, "dual", "schur", 1, 2, 8, 16),
+    (7, "primal", "schur", 1, 2, 8, 16),
     (8, "primal", "schur", 1, 2, 8, 16),
-    (8, "primal", "schur", 1, 2, 6, 16),
-    (9, "primal", "schur", 1, 2, 8, 16),
-    (9, "primal", "schur", 1, 2, 6, 16),
-    (8, "primal", "schur", 2, 2, 6, 16),
+    (8, "primal", "schur", 1, 2, 16, 16),
+    (7, "primal", "schur", 1, 1, 8, 16),
+    (7, "primal", "schur", 1, 2, 6, 16),
 )
 
 

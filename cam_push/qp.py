@@ -642,6 +642,22 @@ _IPM_NEAR = 100.0
 _SCHUR_REFINE = 2
 
 
+# The primal form's cap on D^-1 in float32 (QPSettings.ipm_form; see _ipm_primal_cap).
+_IPM_PRIMAL_CAP_F32 = 1e4
+
+
+def _ipm_primal_cap(dt) -> float:
+    """Largest ``D^-1`` the primal form's n x n matrix ``P + delta I + A' D^-1 A`` takes (scaled
+    units): float32 1e4 (``_IPM_PRIMAL_CAP_F32``), float64 none. Uncapped, equality rows
+    (``D = delta``, so ``D^-1 = 1e6``) and nearly active rows make it so ill-conditioned that
+    its float32 inverse is no preconditioner at all; capped, the inverse solves a nearby
+    system and the step's iterative refinement against the true one (``D`` uncapped)
+    converges where that row's Schur complement is well above 1 / cap. CPU, float32, 512
+    problems of 12 x 24, 8 primal first-pass steps, unrolled inverse: 225 polishes unverified
+    uncapped, 27 capped (1e3: 25, 1e2: 33); 7 steps 45 against the dual form's 49."""
+    return _IPM_PRIMAL_CAP_F32 if jnp.dtype(dt) == jnp.float32 else float("inf")
+
+
 def _ipm_delta(dt) -> float:
     """Regularization of the interior-point KKT matrix (scaled units), added to P and to every
     row's D: keeps a singular P, dependent equality rows and more nearly-active rows than n
@@ -749,12 +765,6 @@ def _gj_pivot(S, j, idx, tiny):
 # as with single pivots at 2, worse at 4 (a 12 x 12 at cond 1e6: worst of 50 relative errors
 # 1e1 against 2e-2).
 _GJ_BLOCK = 2
-# The primal form's n x n matrix (QPSettings.ipm_form) one pivot at a time: its
-# ``A' D^-1 A`` term (D^-1 up to 1 / delta on equality rows) makes neighbouring columns nearly
-# parallel, and the 2 x 2 pivot blocks' reassociated update then loses float32 accuracy (CPU,
-# float32, 512 problems of 12 x 24, 8 primal first-pass steps, unrolled: 225 unverified with
-# 2 pivots per pass, 72 with 1; the dual form 49 / 50).
-_GJ_BLOCK_PRIMAL = 1
 
 
 def _gj_block(S, j0, b, tiny):
@@ -858,7 +868,8 @@ def _ipm_step(
     corrector's solve (``QPSettings.ipm_predictor_refine_iter``, ``ipm_refine_iter``).
     ``form`` (static, ``QPSettings.ipm_form``): "primal" eliminates dy instead, leaving the n x n
     SPD system ``(P + delta I + A' D^-1 A) dx = r1 + A' D^-1 r2`` (formed and inverted every
-    step; ``dy = D^-1 (A dx - r2)``).
+    step; ``dy = D^-1 (A dx - r2)``; in float32 with ``D^-1`` capped, :func:`_ipm_primal_cap`,
+    so that only its refinement solves the true system).
     """
     dt = sc.P.dtype
     lo, hi, lf, uf = _ipm_rows(sc)
@@ -886,14 +897,17 @@ def _ipm_step(
             return ks.Pinv @ (r1 - ks.Ar.T @ dy), dy
 
     else:
-        # D >= delta on every row, so D^-1 <= 1 / delta stays finite; free rows' Ar rows are 0
-        dinv = 1.0 / d22
+        # D >= delta on every row, so D^-1 <= 1 / delta stays finite; free rows' Ar rows are 0.
+        # In float32 D^-1 is capped (_ipm_primal_cap): kkt_once then solves a nearby system,
+        # the refinement below the true one.
+        dinv = jnp.minimum(1.0 / d22, _ipm_primal_cap(dt))
         n = sc.P.shape[0]
         H = sc.P + _ipm_delta(dt) * jnp.eye(n, dtype=dt) + ks.Ar.T @ (dinv[:, None] * ks.Ar)
-        Hinv = _spd_inverse(0.5 * (H + H.T), unroll, _GJ_BLOCK_PRIMAL)
+        Hinv = _spd_inverse(0.5 * (H + H.T), unroll)
 
         def kkt_once(r1, r2):
-            # dx = (P + Ar' D^-1 Ar)^-1 (r1 + Ar' D^-1 r2), dy = D^-1 (Ar dx - r2)
+            # dx = (P + Ar' D^-1 Ar)^-1 (r1 + Ar' D^-1 r2), dy = D^-1 (Ar dx - r2) (D^-1
+            # capped)
             dx = Hinv @ (r1 + ks.Ar.T @ (dinv * r2))
             return dx, dinv * (ks.Ar @ dx - r2)
 

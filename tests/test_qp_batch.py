@@ -244,18 +244,19 @@ def test_batch_first_pass_in_the_primal_form(monkeypatch):
     assert_matches_reference(*probs, x=np.asarray(sol.x, np.float64), min_pass_rate=1.0)
 
 
-def test_primal_form_inverse_one_pivot_at_a_time(monkeypatch):
-    """The primal form's n x n inverse, unrolled (as on a GPU), eliminates one pivot per pass
-    (qp._GJ_BLOCK_PRIMAL): with the dual form's 2 per pass its float32 accuracy breaks down
-    and far more of the first pass's polishes fail the KKT test (read at trace time)."""
+def test_primal_form_caps_its_matrix_in_float32(monkeypatch):
+    """The primal form's n x n matrix caps D^-1 in float32 (qp._ipm_primal_cap): uncapped
+    (equality rows' D^-1 = 1 / delta), its unrolled float32 inverse (as on a GPU) is too
+    inaccurate for the steps' refinement, and far more of the first pass's polishes fail the
+    KKT test (read at trace time)."""
     monkeypatch.setattr(qp, "_BATCH_FIRST_FORM", "primal")
+    assert qp._ipm_primal_cap(jnp.float32) == 1e4 and qp._ipm_primal_cap(jnp.float64) == np.inf
     probs = tuple(np.asarray(v, np.float32) for v in random_qp_batch(7, 128, 12, 24))
     s1 = _batch_first_settings(QPSettings(**IPM, unroll=True), 8, 0)
-    assert qp._GJ_BLOCK_PRIMAL == 1
     left = {}
-    for block in (1, 2):
-        monkeypatch.setattr(qp, "_GJ_BLOCK_PRIMAL", block)
+    for cap in (1e4, np.inf):
+        monkeypatch.setattr(qp, "_IPM_PRIMAL_CAP_F32", cap)
         f = jax.jit(jax.vmap(lambda *a: _batch_first_pass(*a, s1, True)[2].status))
-        left[block] = int(np.sum(np.asarray(f(*probs)) != SOLVED))
-    print("primal first pass unverified by pivots per pass:", left)
-    assert left[2] >= 2 * left[1] + 10, left
+        left[cap] = int(np.sum(np.asarray(f(*probs)) != SOLVED))
+    print("primal first pass unverified by cap:", left)
+    assert left[np.inf] >= 2 * left[1e4] + 10, left
