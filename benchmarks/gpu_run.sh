@@ -63,10 +63,10 @@
 #                 QPSettings.ipm_polish_after 10 (the default since 2026-12-21's thirty-third
 #                 session: polish after 10 steps, the rest resume), 8 and none (one phase to
 #                 convergence, as before), beside jaxopt's BoxOSQP (lu) in the same process
-#   bench_qp_batch  float32 IPM rows at B = 4096, 16384, 65536: jit(vmap(solve_qp)) beside
-#                 jit(solve_qp_batch) (the slow tail compacted) with first passes of 6 / 5 / 7
-#                 steps and 2 corrections and of 6 / 7 steps and 1, and jaxopt's BoxOSQP (lu),
-#                 one process
+#   bench_qp_batch  float32 IPM rows at B = 4096, 16384, 65536 (QP_BATCHES): jit(vmap(solve_qp))
+#                 beside jit(solve_qp_batch) with its defaults (QP_ENTRIES, qp_bench.py
+#                 --our-entry; before 2026-12-23 also first passes of 6 / 5 / 7 steps and
+#                 2 corrections and of 6 / 7 steps and 1), and jaxopt's BoxOSQP (lu), one process
 #   probe_qp_split  solve_qp_batch with and without its correction stage (2026-12-22,
 #                 thirty-seventh session), first passes of 6-8 steps, correction / tail trips of
 #                 B/8 - B/64, and the first pass alone with how many problems it leaves
@@ -329,9 +329,9 @@ step_bench_qp_polish_after() { # the IPM's two phases: the polish cuts the slow 
 }
 step_bench_qp_batch() { # solve_qp_batch: the first pass for all, the unsolved tail compacted
   timed bench_qp_batch python3 benchmarks/qp_bench.py --sizes 12x24,15x30 \
-    --dtype float32 --batch 4096,16384,65536 --reps 3 --budget 1 --jaxopt-variants lu \
-    --jaxopt-max-seconds 4 --no-cpu-solvers --refs .whl/qp_refs.npz --our-methods ipm \
-    --our-active-set-iter 4 --our-entry vmap,batch:6:2,batch:5:2,batch:7:2,batch:6:1,batch:7:1 \
+    --dtype float32 --batch "${QP_BATCHES:-4096,16384,65536}" --reps 3 --budget 1 \
+    --jaxopt-variants lu --jaxopt-max-seconds 4 --no-cpu-solvers --refs .whl/qp_refs.npz \
+    --our-methods ipm --our-active-set-iter 4 --our-entry "${QP_ENTRIES:-vmap,batch}" \
     --json "$R/qp_batch.json"
 }
 step_probe_qp_split() { # solve_qp_batch's correction stage against corrections for all

@@ -1689,18 +1689,21 @@ _BATCH_FIRST_REFINE = 1
 # at 15 x 30, leaving 9.6 % / 18.9 % unverified instead of 9.4 % / 18.4 % (CPU, 512 problems
 # per size: 49 / 97 against 48 / 95).
 _BATCH_FIRST_SCHUR = True
-# The first pass's interior-point steps refine the predictor's solve once (at most; the
-# corrector keeps QPSettings.ipm_refine_iter): (predictor, corrector) caps. Same H100 call:
-# the first pass 0.512 -> 0.472 us per QP (12 x 24) leaving 10.9 % instead of 9.6 %, and
-# solve_qp_batch 0.611 -> 0.569 (15 x 30: 1.096, against 1.221 with the thirty-seventh
-# session's defaults). No predictor refinement left 479 of 512 problems unverified on the CPU;
-# one on both solves (1, 1) was faster at 12 x 24 with trips of B / 6 (0.54) but slower at
-# 15 x 30 (1.18), where it leaves 24 %.
-_BATCH_FIRST_IPM_REFINE = (1, 2)
-# The first pass's Newton-system form (QPSettings.ipm_form), None: the settings' (the tail's).
-# "primal" is a candidate not yet timed on a GPU: on the CPU 8 primal steps left about as many
-# problems as 7 dual ones (docs/qp.md, "Batches").
-_BATCH_FIRST_FORM = None
+# The first pass's interior-point steps refine each solve once (at most; caps of
+# QPSettings.ipm_predictor_refine_iter, ipm_refine_iter): (predictor, corrector). With the dual
+# form (1, 2) was the best (H100, float32, B = 65536, thirty-eighth session: solve_qp_batch
+# 0.611 -> 0.569 us per QP at 12 x 24 against (2, 2); (1, 1) 0.54 but 1.18 at 15 x 30); no
+# predictor refinement left 479 of 512 problems unverified on the CPU. With the primal form
+# (1, 1) is the best at both sizes: 0.353 / 0.716 us against 0.369 / 0.745 with (1, 2)
+# (H100, 2026-12-23, thirty-ninth session).
+_BATCH_FIRST_IPM_REFINE = (1, 1)
+# The first pass's Newton-system form (QPSettings.ipm_form; None: the settings', which the tail
+# keeps): "primal", an n x n matrix formed and inverted per step instead of m x m (D^-1 capped
+# in float32, _ipm_primal_cap). Same H100 call, 7 steps, refinements (1, 1): the first pass
+# 0.462 -> 0.253 us per QP at 12 x 24 (0.870 -> 0.507 at 15 x 30), leaving 9.8 % / 19.1 %
+# unverified against the dual form's 10.9 % / 19.9 %; solve_qp_batch 0.558 -> 0.353 us
+# (1.083 -> 0.716), every problem within 2.7e-6 of quadprog (docs/performance.md).
+_BATCH_FIRST_FORM = "primal"
 
 
 def _batch_first_settings(s: QPSettings, steps: int, corrections: int) -> QPSettings:
@@ -1754,23 +1757,22 @@ def solve_qp_batch(
     ``jax.vmap(solve_qp)`` runs every stage as long as the batch's slowest problem needs it
     (under ``vmap`` a loop's finished problems are masked, not removed). Here a first pass
     solves the whole batch with a short budget (method "ipm": ``first_iter`` interior-point
-    steps, their predictor solves refined once, then the polish at the active set they point
-    to, its first solve through the steps' Schur complement, at most one refinement per LU
-    solve, no ADMM; method "admm": ``first_iter`` ADMM iterations). Method "ipm": the problems
-    whose first polish is not KKT-verified are gathered, at most ``correction_size`` at a time, and
-    polished again from the same interior-point iterate with ``first_corrections`` active-set
-    corrections (each a factorization, which a whole batch would pay for as long as its
-    slowest problem needs them). The problems still unsolved then are gathered, at most
+    steps in the primal n x n form, their solves refined once, then the polish at the active set
+    they point to, its first solve through the steps' Schur complement, at most one refinement
+    per LU solve, no ADMM; method "admm": ``first_iter`` ADMM iterations). Method "ipm": the
+    problems whose first polish is not KKT-verified are gathered, at most ``correction_size`` at
+    a time, and polished again from the same interior-point iterate with ``first_corrections``
+    active-set corrections (each a factorization, which a whole batch would pay for as long as
+    its slowest problem needs them). The problems still unsolved then are gathered, at most
     ``tail_size`` at a time, into a small batch that :func:`solve_qp` solves with the full
     ``settings`` from the start, and scattered back. Each problem's result is therefore the
-    first pass's (or its correction stage's) where that solved it (method "ipm": a polish
-    that passed its checks, the optimum that ``solve_qp`` finds to the polish's KKT
-    tolerance, or without a polish converged residuals;
-    "admm": ``SOLVED`` by ``solve_qp`` with ``max_iter = first_iter``) and otherwise exactly
-    ``solve_qp``'s (status codes, infeasibility certificates and ``iterations`` included: the
-    tail's own count, the first pass's spent steps aside). Derivatives are those of
-    :func:`solve_qp` (implicit, at each problem's final active set). No warm start and no
-    ``active`` mask: for those, vmap :func:`solve_qp`.
+    first pass's (or its correction stage's) where that solved it (method "ipm": a polish that
+    passed its checks, the optimum that ``solve_qp`` finds to the polish's KKT tolerance, or
+    without a polish converged residuals; "admm": ``SOLVED`` by ``solve_qp`` with ``max_iter =
+    first_iter``) and otherwise exactly ``solve_qp``'s (status codes, infeasibility certificates
+    and ``iterations`` included: the tail's own count, the first pass's spent steps aside).
+    Derivatives are those of :func:`solve_qp` (implicit, at each problem's final active set). No
+    warm start and no ``active`` mask: for those, vmap :func:`solve_qp`.
 
     Args:
       P: (B, n, n), q: (B, n), A: (B, m, n), l, u: (B, m): the problems, as :func:`solve_qp`'s.

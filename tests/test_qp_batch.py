@@ -215,31 +215,36 @@ def test_polish_schur_solve_is_the_kkt_solution():
     assert checked >= 30, checked
 
 
-def test_batch_first_pass_refines_the_predictor():
-    """The first pass's steps refine the predictor's solve once (_BATCH_FIRST_IPM_REFINE): in
-    float32 its explicit inverses need it, without it far more of the first pass's polishes
-    fail the KKT test (the settings reach the steps: QPSettings.ipm_predictor_refine_iter)."""
+def test_batch_first_pass_dual_form_refines_the_predictor(monkeypatch):
+    """The first pass's steps in the dual form (qp._BATCH_FIRST_FORM = None: the settings')
+    need the predictor's solve refined: in float32 its explicit m x m inverse is too
+    inaccurate without, and far more of the first pass's polishes fail the KKT test (the
+    settings reach the steps: QPSettings.ipm_predictor_refine_iter). Read at trace time."""
+    monkeypatch.setattr(qp, "_BATCH_FIRST_FORM", None)
     probs = tuple(np.asarray(v, np.float32) for v in random_qp_batch(1012, 64, 12, 24))
     s1 = _batch_first_settings(QPSettings(**IPM), 7, 0)
     assert (s1.ipm_predictor_refine_iter, s1.ipm_refine_iter) == _BATCH_FIRST_IPM_REFINE
+    assert s1.ipm_form == "dual"
     left = {}
-    for p in (0, s1.ipm_predictor_refine_iter):
+    for p in (0, 1):
         sp = dataclasses.replace(s1, ipm_predictor_refine_iter=p)
         f = jax.jit(jax.vmap(lambda *a, sp=sp: _batch_first_pass(*a, sp, True, True)[2].status))
         left[p] = int(np.sum(np.asarray(f(*probs)) != SOLVED))
-    print("first pass unverified by predictor refinements:", left)
+    print("dual first pass unverified by predictor refinements:", left)
     assert left[0] >= 2 * left[1] + 10, left
 
 
-def test_batch_first_pass_in_the_primal_form(monkeypatch):
-    """qp._BATCH_FIRST_FORM = "primal": the first pass's steps in the primal form, the tail's
-    in the settings' (dual) form; every problem still solved to quadprog's answer (float32,
-    the benchmark's problems, the same tolerance as the default first pass)."""
-    monkeypatch.setattr(qp, "_BATCH_FIRST_FORM", "primal")  # read at trace time
+@pytest.mark.parametrize("form", ["primal", None])
+def test_batch_first_pass_forms(monkeypatch, form):
+    """The first pass's steps in the primal form (the default, qp._BATCH_FIRST_FORM) or the
+    settings' (dual) form, the tail's always in the settings' form: every problem solved to
+    quadprog's answer (float32, the benchmark's problems, the first pass's default budget)."""
     s = QPSettings(**IPM)
-    assert _batch_first_settings(s, 8, 0).ipm_form == "primal" and s.ipm_form == "dual"
+    assert qp._BATCH_FIRST_FORM == "primal" and s.ipm_form == "dual"
+    monkeypatch.setattr(qp, "_BATCH_FIRST_FORM", form)  # read at trace time
+    assert _batch_first_settings(s, 7, 0).ipm_form == (form or "dual")
     probs = tuple(np.asarray(v, np.float32) for v in random_qp_batch(1012, 64, 12, 24))
-    sol = jax.jit(lambda *a: solve_qp_batch(*a, first_iter=8, correction_size=16, **IPM))(*probs)
+    sol = jax.jit(lambda *a: solve_qp_batch(*a, correction_size=16, **IPM))(*probs)
     assert np.all(np.asarray(sol.status) == SOLVED)
     assert_matches_reference(*probs, x=np.asarray(sol.x, np.float64), min_pass_rate=1.0)
 
@@ -249,7 +254,7 @@ def test_primal_form_caps_its_matrix_in_float32(monkeypatch):
     (equality rows' D^-1 = 1 / delta), its unrolled float32 inverse (as on a GPU) is too
     inaccurate for the steps' refinement, and far more of the first pass's polishes fail the
     KKT test (read at trace time)."""
-    monkeypatch.setattr(qp, "_BATCH_FIRST_FORM", "primal")
+    assert qp._BATCH_FIRST_FORM == "primal"
     assert qp._ipm_primal_cap(jnp.float32) == 1e4 and qp._ipm_primal_cap(jnp.float64) == np.inf
     probs = tuple(np.asarray(v, np.float32) for v in random_qp_batch(7, 128, 12, 24))
     s1 = _batch_first_settings(QPSettings(**IPM, unroll=True), 8, 0)
