@@ -71,13 +71,14 @@
 #                 thirty-seventh session), first passes of 6-8 steps, correction / tail trips of
 #                 B/8 - B/64, and the first pass alone with how many problems it leaves
 #                 (benchmarks/qp_probe.py --parts split, B = 65536, float32), one process
-#   probe_qp_first  the first pass's steps in the dual (default) or primal form, its first
-#                 polish solve (LU or the IPM's Schur complement) and its steps' predictor /
-#                 corrector refinements (2026-12-22, thirty-eighth session): the first pass
-#                 alone and solve_qp_batch, the defaults against primal-form first passes
-#                 (qp_probe.py --parts first, B = 65536, float32), one process; both sizes
-#                 take about 10 min (20 compiles of ~30 s): QP_SIZES=12x24 (then 15x30) runs one,
-#                 into OUTDIR/qp_first_<sizes>.json
+#   probe_qp_first  the first pass's steps in the primal (default since 2026-12-23) or dual
+#                 form, its first polish solve (LU or the IPM's Schur complement) and its
+#                 steps' predictor / corrector refinements: the first pass alone and
+#                 solve_qp_batch, the defaults against other first passes (qp_probe.py
+#                 FIRSTS / FIRST_BATCHES: now the primal form's refinements 0 / 1 and 0 / 0;
+#                 --parts first, B = 65536, float32), one process; both sizes about 6 min on a
+#                 warm H100 (20 compiles of 15-30 s): QP_SIZES=12x24 (or 15x30) runs one, into
+#                 OUTDIR/qp_first_<sizes>.json
 #
 # Every step's outputs except sweep chunk files are also packed into $OUT/all.tgz (when $OUT is
 # set, as on the lent device) after each step and every 60 s, so a run cut short still returns.

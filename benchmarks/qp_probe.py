@@ -308,23 +308,25 @@ def first_status(s1, *prob, schur=None):
 # The first pass alone: (steps, form of the steps' Newton system, first polish solve,
 # predictor refinements, corrector refinements)
 FIRSTS = (
-    (7, "dual", "schur", 1, 2),
-    (7, "primal", "schur", 1, 2),
-    (8, "primal", "schur", 1, 2),
     (7, "primal", "schur", 1, 1),
+    (7, "primal", "schur", 0, 1),
+    (7, "primal", "schur", 0, 0),
+    (8, "primal", "schur", 0, 0),
 )
 # solve_qp_batch: (steps, form, first solve, predictor, corrector refinements,
-# B / correction_size, B / tail_size); the first row is the defaults (thirty-eighth session).
-# Earlier runs (results/bench/h100_2026-12-22_s38/first*.json, code f7472aa: no form, all
-# dual; results/bench/h200_2026-12-23_s39/qp_first_12x24_uncapped.json, code 274e49b: the
-# primal form uncapped, qp._ipm_primal_cap) had other rows.
+# B / correction_size, B / tail_size); the first row is the defaults (thirty-ninth session),
+# the last the thirty-eighth session's. Earlier runs had other rows:
+# results/bench/h100_2026-12-22_s38/first*.json (code f7472aa: no form, all dual),
+# results/bench/h200_2026-12-23_s39/qp_first_12x24_uncapped.json (code 274e49b: the primal
+# form uncapped, qp._ipm_primal_cap), results/bench/h100_2026-12-23_s39/qp_first.json (code
+# 56b6070: the dual-form defaults against primal first passes with 1 / 2 and 1 / 1).
 FIRST_BATCHES = (
-    (7, "dual", "schur", 1, 2, 8, 16),
-    (7, "primal", "schur", 1, 2, 8, 16),
-    (8, "primal", "schur", 1, 2, 8, 16),
-    (8, "primal", "schur", 1, 2, 16, 16),
     (7, "primal", "schur", 1, 1, 8, 16),
-    (7, "primal", "schur", 1, 2, 6, 16),
+    (7, "primal", "schur", 0, 1, 8, 16),
+    (7, "primal", "schur", 0, 0, 8, 16),
+    (8, "primal", "schur", 0, 0, 8, 16),
+    (8, "primal", "schur", 0, 0, 16, 16),
+    (7, "dual", "schur", 1, 2, 8, 16),
 )
 
 
