@@ -168,3 +168,25 @@ def test_motion_qps_from_simulation_match_quadprog(sampled_motion_problems):
     # the sample is not trivial: some ticks have velocity bounds active
     at_bound = np.isclose(x_loop, lo, atol=1e-9) | np.isclose(x_loop, hi, atol=1e-9)
     assert at_bound.any()
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_batch_solves_match_quadprog(sampled_problems, dtype):
+    """solve_qp_batch (method "ipm": the primal-form first pass, the correction stage, the
+    tail) on the sampled wrench QPs, as cold solves: every one solved, float64 within 1e-6 of
+    quadprog, float32 within the float32 bound on these cond ~2e6 problems (see the test
+    above)."""
+    from cam_push import qp
+
+    prob, _, _, _ = sampled_problems
+    args = [np.asarray(a, dtype) for a in (prob.P, prob.q, prob.A, prob.l, prob.u)]
+    sol = jax.jit(
+        lambda *a: qp.solve_qp_batch(*a, method="ipm", polish_active_set_iter=4, correction_size=8)
+    )(*args)
+    assert np.all(np.asarray(sol.status) == qp.SOLVED)
+    x = np.asarray(sol.x, np.float64)
+    errs = assert_matches_reference(
+        prob.P, prob.q, prob.A, prob.l, prob.u, x=x, tol=3e-2, references=("quadprog",)
+    )
+    print(dtype.__name__, "max error vs quadprog", float(np.max(errs["quadprog"])))
+    assert float(np.max(errs["quadprog"])) < (1e-6 if dtype == np.float64 else 3e-2)
