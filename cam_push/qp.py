@@ -654,7 +654,8 @@ def _ipm_primal_cap(dt) -> float:
     system and the step's iterative refinement against the true one (``D`` uncapped)
     converges where that row's Schur complement is well above 1 / cap. CPU, float32, 512
     problems of 12 x 24, 8 primal first-pass steps, unrolled inverse: 225 polishes unverified
-    uncapped, 27 capped (1e3: 25, 1e2: 33); 7 steps 45 against the dual form's 49."""
+    uncapped, 27 capped (one pivot per pass: 1e4 26, 1e3 25, 1e2 33); 7 steps 45 against the
+    dual form's 49."""
     return _IPM_PRIMAL_CAP_F32 if jnp.dtype(dt) == jnp.float32 else float("inf")
 
 
