@@ -167,10 +167,11 @@ class QPSettings:
       ipm_form: how each interior-point step solves its Newton system: ``"dual"`` (the m x m
         system ``(A P^-1 A' + D) dy = ...``, ``A P^-1 A'`` formed once) or ``"primal"`` (the
         n x n system ``(P + A' D^-1 A) dx = ...``, formed every step: a smaller inverse where
-        m > n, but ``D^-1`` spans many decades near a solution, so in float32 its steps are less
-        accurate). The refinements above are against the same full system in both. In float32
-        on the benchmark's 512 problems of 12 x 24 (CPU), :func:`solve_qp_batch`'s first pass
-        left 56 problems unverified after 8 primal steps, 46 after 7 dual ones (docs/qp.md).
+        m > n; ``D^-1`` spans many decades near a solution, so in float32 it is capped at 1e4
+        in the matrix, ``_ipm_primal_cap``). The refinements above are against the same full
+        system in both. In float32 on the benchmark's 512 problems of 12 x 24 (CPU, unrolled),
+        :func:`solve_qp_batch`'s first pass left 45 problems unverified after 7 primal steps,
+        49 after 7 dual ones; it takes its steps in the primal form (docs/qp.md, "Batches").
       dtype: ``None`` keeps the promoted input dtype; ``"float32"`` / ``"float64"`` casts.
       f32_eps_floor: float32 cannot reach tighter residuals reliably; eps_abs/eps_rel are raised
         to at least this value for float32 inputs.
