@@ -326,6 +326,8 @@ FIRST_BATCHES = (
     (7, "primal", "schur", 0, 0, 8, 16),
     (8, "primal", "schur", 0, 0, 8, 16),
     (8, "primal", "schur", 0, 0, 16, 16),
+    (7, "primal", "schur", 1, 1, 8, 32),
+    (7, "primal", "schur", 1, 1, 8, 64),
     (7, "dual", "schur", 1, 2, 8, 16),
 )
 
