@@ -75,10 +75,10 @@
 #                 form, its first polish solve (LU or the IPM's Schur complement) and its
 #                 steps' predictor / corrector refinements: the first pass alone and
 #                 solve_qp_batch, the defaults against other first passes (qp_probe.py
-#                 FIRSTS / FIRST_BATCHES: now the primal form's refinements 0 / 1 and 0 / 0;
-#                 --parts first, B = 65536, float32), one process; both sizes about 6 min on a
-#                 warm H100 (20 compiles of 15-30 s): QP_SIZES=12x24 (or 15x30) runs one, into
-#                 OUTDIR/qp_first_<sizes>.json
+#                 FIRSTS / FIRST_BATCHES: now the primal form's refinements 0 / 1 and 0 / 0,
+#                 tails of B/32 and B/64; --parts first, B = 65536, float32), one process;
+#                 both sizes about 7 min on an H100 (24 compiles of 15-30 s): QP_SIZES=12x24
+#                 (or 15x30) runs one, into OUTDIR/qp_first_<sizes>.json
 #
 # Every step's outputs except sweep chunk files are also packed into $OUT/all.tgz (when $OUT is
 # set, as on the lent device) after each step and every 60 s, so a run cut short still returns.
