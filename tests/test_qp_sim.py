@@ -185,8 +185,8 @@ def test_batch_solves_match_quadprog(sampled_problems, dtype):
     )(*args)
     assert np.all(np.asarray(sol.status) == qp.SOLVED)
     x = np.asarray(sol.x, np.float64)
+    tol = 1e-6 if dtype == np.float64 else 3e-2  # measured 2.5e-11 / 1.1e-2
     errs = assert_matches_reference(
-        prob.P, prob.q, prob.A, prob.l, prob.u, x=x, tol=3e-2, references=("quadprog",)
+        prob.P, prob.q, prob.A, prob.l, prob.u, x=x, tol=tol, references=("quadprog",)
     )
     print(dtype.__name__, "max error vs quadprog", float(np.max(errs["quadprog"])))
-    assert float(np.max(errs["quadprog"])) < (1e-6 if dtype == np.float64 else 3e-2)
