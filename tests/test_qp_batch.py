@@ -215,6 +215,14 @@ def test_polish_schur_solve_is_the_kkt_solution():
     assert checked >= 30, checked
 
 
+def _first_pass_unverified(s1, probs) -> int:
+    """How many of ``probs`` solve_qp_batch's first pass (settings ``s1``, Schur first solve)
+    leaves with its polish not KKT-verified (compiled afresh: module constants are read at
+    trace time)."""
+    f = jax.jit(jax.vmap(lambda *a: _batch_first_pass(*a, s1, True, True)[2].status))
+    return int(np.sum(np.asarray(f(*probs)) != SOLVED))
+
+
 def test_batch_first_pass_dual_form_refines_the_predictor(monkeypatch):
     """The first pass's steps in the dual form (qp._BATCH_FIRST_FORM = None: the settings')
     need the predictor's solve refined: in float32 its explicit m x m inverse is too
@@ -227,9 +235,9 @@ def test_batch_first_pass_dual_form_refines_the_predictor(monkeypatch):
     assert s1.ipm_form == "dual"
     left = {}
     for p in (0, 1):
-        sp = dataclasses.replace(s1, ipm_predictor_refine_iter=p)
-        f = jax.jit(jax.vmap(lambda *a, sp=sp: _batch_first_pass(*a, sp, True, True)[2].status))
-        left[p] = int(np.sum(np.asarray(f(*probs)) != SOLVED))
+        left[p] = _first_pass_unverified(
+            dataclasses.replace(s1, ipm_predictor_refine_iter=p), probs
+        )
     print("dual first pass unverified by predictor refinements:", left)
     assert left[0] >= 2 * left[1] + 10, left
 
@@ -261,7 +269,6 @@ def test_primal_form_caps_its_matrix_in_float32(monkeypatch):
     left = {}
     for cap in (1e4, np.inf):
         monkeypatch.setattr(qp, "_IPM_PRIMAL_CAP_F32", cap)
-        f = jax.jit(jax.vmap(lambda *a: _batch_first_pass(*a, s1, True)[2].status))
-        left[cap] = int(np.sum(np.asarray(f(*probs)) != SOLVED))
+        left[cap] = _first_pass_unverified(s1, probs)
     print("primal first pass unverified by cap:", left)
     assert left[np.inf] >= 2 * left[1e4] + 10, left
