@@ -16,9 +16,11 @@ Parts (``--parts``, comma-separated):
            (its polish verified, no corrections), how many problems it leaves, and one
            correction trip alone (B/8 of them, 0 and 2 corrections);
   first    the first pass's steps in the dual or primal form, its first polish solve by LU or
-           through the IPM's Schur complement and the refinements of its steps' predictor /
-           corrector solves: the first pass alone and ``solve_qp_batch`` (``FIRSTS``,
-           ``FIRST_BATCHES``; ``--sizes``, ``--first-batches``, ``--no-first-alone``).
+           through the IPM's Schur complement (m x m, or its n x n gathered active rows), the
+           refinements of its steps' predictor / corrector solves and how its small matrix
+           products are written (``qp._MATVEC``): the first pass alone and
+           ``solve_qp_batch`` (``FIRSTS``, ``FIRST_BATCHES``; ``--sizes``,
+           ``--first-batches``, ``--no-first-alone``).
 
 Times are medians of ``--reps`` calls divided by the batch (us per QP or per matrix). The
 problems are the benchmark's (``random_qp_batch(1000 + n, 512, n, m)``) tiled to the batch;
@@ -305,31 +307,41 @@ def first_status(s1, *prob, schur=None):
     return Q._batch_first_pass(*prob, s1, True, schur)[2].status
 
 
-# The first pass alone: (steps, form of the steps' Newton system, first polish solve,
-# predictor refinements, corrector refinements)
+# The first pass alone: (steps, form of the steps' Newton system, first polish solve ("lu",
+# "schur": the m x m Schur system, "schur-n": its first n active rows gathered, n x n,
+# qp._SCHUR_ROWS), predictor refinements, corrector refinements, matrix products
+# (qp._MATVEC: "dot" or "sum"))
 FIRSTS = (
-    (7, "primal", "schur", 1, 1),
-    (7, "primal", "schur", 0, 1),
-    (7, "primal", "schur", 0, 0),
-    (8, "primal", "schur", 0, 0),
+    (7, "primal", "schur", 1, 1, "dot"),
+    (7, "primal", "schur-n", 1, 1, "dot"),
+    (7, "primal", "schur-n", 1, 1, "sum"),
+    (7, "primal", "schur-n", 0, 0, "dot"),
 )
-# solve_qp_batch: (steps, form, first solve, predictor, corrector refinements,
-# B / correction_size, B / tail_size); the first row is the defaults (thirty-ninth session),
-# the last the thirty-eighth session's. Earlier runs had other rows:
-# results/bench/h100_2026-12-22_s38/first*.json (code f7472aa: no form, all dual),
-# results/bench/h200_2026-12-23_s39/qp_first_12x24_uncapped.json (code 274e49b: the primal
-# form uncapped, qp._ipm_primal_cap), results/bench/h100_2026-12-23_s39/qp_first.json (code
-# 56b6070: the dual-form defaults against primal first passes with 1 / 2 and 1 / 1).
+# solve_qp_batch: (steps, form, first solve, predictor, corrector refinements, matrix products,
+# B / correction_size, B / tail_size); the first row is the defaults (thirty-ninth session).
+# Earlier runs had other rows: results/bench/h100_2026-12-22_s38/first*.json (code f7472aa:
+# no form, all dual), results/bench/h200_2026-12-23_s39/qp_first_12x24_uncapped.json (code
+# 274e49b: the primal form uncapped, qp._ipm_primal_cap), results/bench/h100_2026-12-23_s39/
+# qp_first.json (code 56b6070: the dual-form defaults against primal first passes with 1 / 2
+# and 1 / 1).
 FIRST_BATCHES = (
-    (7, "primal", "schur", 1, 1, 8, 16),
-    (7, "primal", "schur", 0, 1, 8, 16),
-    (7, "primal", "schur", 0, 0, 8, 16),
-    (8, "primal", "schur", 0, 0, 8, 16),
-    (8, "primal", "schur", 0, 0, 16, 16),
-    (7, "primal", "schur", 1, 1, 8, 32),
-    (7, "primal", "schur", 1, 1, 8, 64),
-    (7, "dual", "schur", 1, 2, 8, 16),
+    (7, "primal", "schur", 1, 1, "dot", 8, 16),
+    (7, "primal", "schur-n", 1, 1, "dot", 8, 16),
+    (7, "primal", "schur-n", 1, 1, "dot", 6, 64),
+    (7, "primal", "schur-n", 1, 1, "sum", 6, 64),
+    (7, "primal", "schur-n", 0, 0, "dot", 6, 64),
+    (7, "primal", "schur-n", 1, 1, "dot", 8, 64),
+    (6, "primal", "schur-n", 1, 1, "dot", 4, 64),
 )
+SOLVES = ("lu", "schur", "schur-n")
+MATVECS = ("dot", "sum")
+
+
+def _set_first(form, solve, p, c, mv):
+    """Set the module constants of solve_qp_batch's first pass (read at trace time)."""
+    Q._BATCH_FIRST_SCHUR = solve != "lu"
+    Q._SCHUR_ROWS = "gathered" if solve == "schur-n" else "all"
+    Q._BATCH_FIRST_IPM_REFINE, Q._BATCH_FIRST_FORM, Q._MATVEC = (p, c), form, mv
 
 
 def batch_row(pr: Probe, name, B, prob, ref, entry, rep):
@@ -350,10 +362,10 @@ def batch_row(pr: Probe, name, B, prob, ref, entry, rep):
 
 def first_row(pr: Probe, B, size, prob, refs, key, entry, rep):
     """One timed row of part ``first``: configuration ``key``."""
-    k, form, solve, p, c, cdiv, tdiv = key
+    k, form, solve, p, c, mv, cdiv, tdiv = key
     name = (
         f"{size} solve_qp_batch, {k} {form} steps, {solve} first solve, "
-        f"refinements {p} / {c}, corrections B/{cdiv}, tail B/{tdiv}"
+        f"refinements {p} / {c}, {mv} products, corrections B/{cdiv}, tail B/{tdiv}"
     )
     batch_row(pr, name, B, prob, refs[size], entry, rep)
 
@@ -361,33 +373,39 @@ def first_row(pr: Probe, B, size, prob, refs, key, entry, rep):
 def first(pr: Probe, B, dt, refs, sizes=SIZES, batches=FIRST_BATCHES, alone=True):
     """The first pass's choices: the form of its steps' Newton system (``qp._BATCH_FIRST_FORM``,
     dual or primal), its first polish solve by LU or through the IPM's Schur complement
-    (``qp._BATCH_FIRST_SCHUR``) and the refinements of its steps' predictor and corrector solves
-    (``qp._BATCH_FIRST_IPM_REFINE``). The first pass alone (``FIRSTS``; verified polish: time
+    (``qp._BATCH_FIRST_SCHUR``; its rows, ``qp._SCHUR_ROWS``), the refinements of its steps'
+    predictor and corrector solves (``qp._BATCH_FIRST_IPM_REFINE``) and its matrix products
+    (``qp._MATVEC``; the tail's too). The first pass alone (``FIRSTS``; verified polish: time
     and how many problems it leaves), then ``solve_qp_batch`` in the configurations ``batches``
     (default ``FIRST_BATCHES``), each timed once right after its compile (a run cut short keeps
     those rows) and once more in turn after all compiled. ``alone``: False skips the first-pass
     rows. The tail keeps the settings' (dual) form and 2 / 2 refinements."""
     s = Q.QPSettings(method="ipm", polish_active_set_iter=4)
-    default = (Q._BATCH_FIRST_SCHUR, Q._BATCH_FIRST_IPM_REFINE, Q._BATCH_FIRST_FORM)
+    default = (
+        Q._BATCH_FIRST_SCHUR,
+        Q._SCHUR_ROWS,
+        Q._BATCH_FIRST_IPM_REFINE,
+        Q._BATCH_FIRST_FORM,
+        Q._MATVEC,
+    )
     try:
         for n, m in sizes:
             prob = problems(n, m, B, dt)
-            for k, form, solve, p, c in FIRSTS if alone else ():
-                # read at trace time (run compiles right away)
-                Q._BATCH_FIRST_IPM_REFINE, Q._BATCH_FIRST_FORM = (p, c), form
+            for k, form, solve, p, c, mv in FIRSTS if alone else ():
+                _set_first(form, solve, p, c, mv)  # read at trace time (run compiles right away)
                 s1 = Q._batch_first_settings(s, k, 0)
-                f = jax.vmap(lambda *a, s1=s1, sf=solve == "schur": first_status(s1, *a, schur=sf))
+                f = jax.vmap(lambda *a, s1=s1, sf=solve != "lu": first_status(s1, *a, schur=sf))
                 pr.run(
                     f"{n}x{m} first pass alone, {k} {form} steps, {solve} first solve, "
-                    f"refinements {p} / {c}",
+                    f"refinements {p} / {c}, {mv} products",
                     f,
                     prob,
                     check=lambda st: dict(unverified=int(np.sum(np.asarray(st) != Q.SOLVED))),
                 )
             compiled = {}
-            for k, form, solve, p, c, cdiv, tdiv in batches:
-                Q._BATCH_FIRST_SCHUR = solve == "schur"
-                Q._BATCH_FIRST_IPM_REFINE, Q._BATCH_FIRST_FORM = (p, c), form
+            for key in batches:
+                k, form, solve, p, c, mv, cdiv, tdiv = key
+                _set_first(form, solve, p, c, mv)
                 g = jax.jit(
                     lambda *a, k=k, cs=-(-B // cdiv), ts=-(-B // tdiv): Q.solve_qp_batch(
                         *a, settings=s, first_iter=k, correction_size=cs, tail_size=ts
@@ -395,13 +413,18 @@ def first(pr: Probe, B, dt, refs, sizes=SIZES, batches=FIRST_BATCHES, alone=True
                 )
                 t0 = time.perf_counter()
                 sol = jax.block_until_ready(g(*prob))
-                key = (k, form, solve, p, c, cdiv, tdiv)
                 compiled[key] = (g, sol, time.perf_counter() - t0)
                 first_row(pr, B, f"{n}x{m}", prob, refs, key, compiled[key], 0)
             for key, entry in compiled.items():
                 first_row(pr, B, f"{n}x{m}", prob, refs, key, entry, 1)
     finally:
-        Q._BATCH_FIRST_SCHUR, Q._BATCH_FIRST_IPM_REFINE, Q._BATCH_FIRST_FORM = default
+        (
+            Q._BATCH_FIRST_SCHUR,
+            Q._SCHUR_ROWS,
+            Q._BATCH_FIRST_IPM_REFINE,
+            Q._BATCH_FIRST_FORM,
+            Q._MATVEC,
+        ) = default
 
 
 def main(argv=None):
@@ -420,8 +443,8 @@ def main(argv=None):
     ap.add_argument(
         "--first-batches",
         default=None,
-        help="part first: configurations steps:dual|primal:lu|schur:predictor:corrector:"
-        "B/corr:B/tail, comma-separated (default FIRST_BATCHES)",
+        help="part first: configurations steps:dual|primal:lu|schur|schur-n:predictor:"
+        "corrector:dot|sum:B/corr:B/tail, comma-separated (default FIRST_BATCHES)",
     )
     ap.add_argument("--no-first-alone", action="store_true", help="part first: no first-pass rows")
     a = ap.parse_args(argv)
@@ -450,12 +473,15 @@ def main(argv=None):
         if a.first_batches:
             configs = []
             for spec in a.first_batches.split(","):
-                k, form, solve, p, c, cdiv, tdiv = spec.split(":")
-                if solve not in ("lu", "schur") or form not in Q.IPM_FORMS:
+                k, form, solve, p, c, mv, cdiv, tdiv = spec.split(":")
+                if solve not in SOLVES or form not in Q.IPM_FORMS or mv not in MATVECS:
                     raise ValueError(spec)
-                configs.append((int(k), form, solve, int(p), int(c), int(cdiv), int(tdiv)))
+                configs.append((int(k), form, solve, int(p), int(c), mv, int(cdiv), int(tdiv)))
     except ValueError:
-        ap.error("--sizes NxM,...; --first-batches steps:dual|primal:lu|schur:p:c:div:div,...")
+        ap.error(
+            "--sizes NxM,...; --first-batches "
+            "steps:dual|primal:lu|schur|schur-n:p:c:dot|sum:div:div,..."
+        )
     pr = Probe(a.reps, a.json)
     for B in batches:
         if "stages" in parts:

@@ -425,12 +425,34 @@ def _kkt_solve(F, b, s: QPSettings):
     return cho_solve((F, True), b)
 
 
+# How the interior-point path's small matrix products are written (_mv, _mm; read at trace
+# time): "dot", jnp.matmul (under vmap a batched dot: on a GPU a library or Triton kernel of
+# its own each), or "sum", a broadcast multiply and a reduction, which XLA fuses with the
+# elementwise work around it.
+_MATVEC = "dot"
+
+
+def _mv(M, v):
+    """``M @ v`` for (k, j) ``M`` and (j,) ``v``, written as ``_MATVEC`` says (pass ``M.T``
+    for ``M' v``: a transpose inside the reduction's fusion)."""
+    if _MATVEC == "sum":
+        return jnp.sum(M * v[None, :], axis=1)
+    return M @ v
+
+
+def _mm(X, Y):
+    """``X @ Y`` for (k, j) ``X`` and (j, l) ``Y``, written as ``_MATVEC`` says."""
+    if _MATVEC == "sum":
+        return jnp.sum(X[:, :, None] * Y[None, :, :], axis=1)
+    return X @ Y
+
+
 def _residuals(x, z, y, sc: _Scaled):
     """Unscaled residuals and normalizers from scaled iterates."""
     Dinv_E = 1.0 / sc.E
-    Ax = sc.A @ x
-    Px = sc.P @ x
-    Aty = sc.A.T @ y
+    Ax = _mv(sc.A, x)
+    Px = _mv(sc.P, x)
+    Aty = _mv(sc.A.T, y)
     # unscaled: A x = E^-1 (As xs), z = E^-1 zs, Px+q+A'y = D^-1 c^-1 (Ps xs + qs + As' ys)
     r_prim = _inf_norm(Dinv_E * (Ax - z))
     n_prim = jnp.maximum(_inf_norm(Dinv_E * Ax), _inf_norm(Dinv_E * z))
@@ -689,7 +711,7 @@ def _ipm_measure(st: IPMState, sc: _Scaled, eps_abs, eps_rel) -> IPMState:
     sl, su = _ipm_slacks(st.w, lo, hi, lf, uf)
     # OSQP's residuals with z = w (w is inside [l, u]: it is interior, or l on equality rows);
     # free rows' w is A x.
-    z = jnp.where(sc.free, sc.A @ st.x, st.w)
+    z = jnp.where(sc.free, _mv(sc.A, st.x), st.w)
     r_prim, n_prim, r_dual, n_dual, _, _ = _residuals(st.x, z, st.y, sc)
     # complementarity in unscaled units: slack / E times multiplier E / c
     comp = jnp.maximum(jnp.where(lo, sl * st.z_l, 0.0), jnp.where(hi, su * st.z_u, 0.0)) / sc.c
@@ -881,8 +903,8 @@ def _ipm_step(
     n_comp = jnp.maximum(jnp.sum(lo) + jnp.sum(hi), 1)
     mu = (jnp.sum(jnp.where(lo, sl * zl, 0.0)) + jnp.sum(jnp.where(hi, su * zu, 0.0))) / n_comp
 
-    r_d = sc.P @ x + sc.q + sc.A.T @ y
-    r_p = jnp.where(sc.free, 0.0, sc.A @ x - w)
+    r_d = _mv(sc.P, x) + sc.q + _mv(sc.A.T, y)
+    r_p = jnp.where(sc.free, 0.0, _mv(sc.A, x) - w)
     r_y = jnp.where(ineq, y + zl - zu, 0.0)
     sig = jnp.where(lo, zl / sl, 0.0) + jnp.where(hi, zu / su, 0.0)
     # Sigma > 0 on inequality rows (interior iterate); the clamp keeps 1 / Sigma finite where
@@ -895,8 +917,8 @@ def _ipm_step(
         def kkt_once(r1, r2):
             # [[P, Ar'], [Ar, -D]] [dx; dy] = [r1; r2]:
             # dy = (G + D)^-1 (Ar P^-1 r1 - r2), dx = P^-1 (r1 - Ar' dy)
-            dy = Minv @ (ks.Ar @ (ks.Pinv @ r1) - r2)
-            return ks.Pinv @ (r1 - ks.Ar.T @ dy), dy
+            dy = _mv(Minv, _mv(ks.Ar, _mv(ks.Pinv, r1)) - r2)
+            return _mv(ks.Pinv, r1 - _mv(ks.Ar.T, dy)), dy
 
     else:
         # D >= delta on every row, so D^-1 <= 1 / delta stays finite; free rows' Ar rows are 0.
@@ -904,14 +926,14 @@ def _ipm_step(
         # the refinement below the true one.
         dinv = jnp.minimum(1.0 / d22, _ipm_primal_cap(dt))
         n = sc.P.shape[0]
-        H = sc.P + _ipm_delta(dt) * jnp.eye(n, dtype=dt) + ks.Ar.T @ (dinv[:, None] * ks.Ar)
+        H = sc.P + _ipm_delta(dt) * jnp.eye(n, dtype=dt) + _mm(ks.Ar.T, dinv[:, None] * ks.Ar)
         Hinv = _spd_inverse(0.5 * (H + H.T), unroll)
 
         def kkt_once(r1, r2):
             # dx = (P + Ar' D^-1 Ar)^-1 (r1 + Ar' D^-1 r2), dy = D^-1 (Ar dx - r2) (D^-1
             # capped)
-            dx = Hinv @ (r1 + ks.Ar.T @ (dinv * r2))
-            return dx, dinv * (ks.Ar @ dx - r2)
+            dx = _mv(Hinv, r1 + _mv(ks.Ar.T, dinv * r2))
+            return dx, dinv * (_mv(ks.Ar, dx) - r2)
 
     def kkt(r1, r2, refine):
         dx, dy = kkt_once(r1, r2)
@@ -919,8 +941,8 @@ def _ipm_step(
         # accurate to about cond * eps, which float32 needs to recover (float64 keeps it too,
         # at two matvecs a step).
         for _ in range(refine):
-            e1 = r1 - (sc.P @ dx + ks.Ar.T @ dy)
-            e2 = r2 - (ks.Ar @ dx - d22 * dy)
+            e1 = r1 - (_mv(sc.P, dx) + _mv(ks.Ar.T, dy))
+            e2 = r2 - (_mv(ks.Ar, dx) - d22 * dy)
             ddx, ddy = kkt_once(e1, e2)
             dx, dy = dx + ddx, dy + ddy
         return dx, dy
@@ -932,7 +954,7 @@ def _ipm_step(
         dx, dy = kkt(-r_d, rhs2, refine)
         # dw from the row equation A dx - dw = -r_p (stable where Sigma is tiny); 0 on equality
         # rows (w = l stays), free rows carry no w.
-        dw = jnp.where(ineq, sc.A @ dx + r_p, 0.0)
+        dw = jnp.where(ineq, _mv(sc.A, dx) + r_p, 0.0)
         dzl = jnp.where(lo, (-r_l - zl * dw) / sl, 0.0)
         dzu = jnp.where(hi, (-r_u + zu * dw) / su, 0.0)
         return dx, dy, dw, dzl, dzu
@@ -1056,6 +1078,15 @@ def _active_sets(z, y, l, u, l_inf, u_inf):
     return lower, upper
 
 
+def _active_score(z, y, lower, sc: _Scaled):
+    """(m,) how clearly each row of the set :func:`_active_sets` gives is active: the margin of
+    its rule, ``-y - (z - l)`` on the lower side (``y - (u - z)`` on the upper one; inf on
+    equality rows, which every set keeps). Finite on the set's rows; elsewhere it may be -inf
+    (an infinite bound), never NaN (z is finite)."""
+    score = jnp.where(lower, -y - (z - sc.l), y - (sc.u - z))
+    return jnp.where(sc.eq, jnp.inf, score)
+
+
 def _kkt_matrix(P, A, active, delta):
     """[[P, A' Da], [Da A, -(I - Da) - delta Da]] with Da = diag(active): (n+m, n+m)."""
     m = A.shape[0]
@@ -1087,47 +1118,92 @@ def _polish_solve(lower, upper, sc: _Scaled, s: QPSettings, delta):
     return xp, jnp.where(active, yp, 0.0)
 
 
-def _polish_solve_schur(lower, upper, sc: _Scaled, ks: _IPMSystem, s: QPSettings, delta, refine):
+# Rows of the polish's Schur-complement system (_polish_solve_schur; read at trace time): "all",
+# the m x m system with the inactive rows an identity block, or "gathered", the candidate's
+# first min(n, m) active rows gathered into a k x k system (more active rows than variables
+# make the KKT system singular anyway; the rows left out are then simply not in the set).
+_SCHUR_ROWS = "all"
+
+
+def _polish_solve_schur(
+    lower, upper, sc: _Scaled, ks: _IPMSystem, s: QPSettings, delta, refine, score=None
+):
     """:func:`_polish_solve` through the interior-point method's Schur complement: the same
     regularized KKT system ``[[P, A_a'], [A_a, -(I - D_a) - delta D_a]]`` (D_a = diag(active)),
     with x eliminated by the IPM's ``P^-1`` (``ks.Pinv``, of ``P + delta_ipm I``), leaves the
-    SPD m x m system ``(D_a G D_a + delta D_a + I - D_a) y = D_a (A P^-1 r1) - r2`` (``G = A
-    P^-1 A'``, ``ks.G``: formed once for the IPM). One m x m Gauss-Jordan inverse
-    (:func:`_spd_inverse`) and matvecs instead of an LU factorization of the (n + m) matrix and
-    its triangular solves; ``refine`` (static) steps of iterative refinement against the
-    exact KKT matrix (delta 0, the true P) recover what ``delta_ipm`` and the explicit
-    inverses cost. Forming ``A_a P^-1 A_a'`` squares the conditioning where active rows are
-    nearly dependent, so :func:`solve_qp_batch` uses it only for the first pass's first solve,
-    whose candidate counts only where KKT-verified (the rest go to the LU-based corrections).
+    SPD system ``(A_a P^-1 A_a' + delta I) y_a = A_a P^-1 r1 - r2`` on the active rows (the
+    inactive ones have y = 0). One Gauss-Jordan inverse (:func:`_spd_inverse`) and matvecs
+    instead of an LU factorization of the (n + m) matrix and its triangular solves; ``refine``
+    (static) steps of iterative refinement against the exact KKT matrix (delta 0, the true P)
+    recover what ``delta_ipm`` and the explicit inverses cost. Forming ``A_a P^-1 A_a'``
+    squares the conditioning where active rows are nearly dependent, so
+    :func:`solve_qp_batch` uses it only for the first pass's first solve, whose candidate
+    counts only where KKT-verified (the rest go to the LU-based corrections).
+
+    ``_SCHUR_ROWS`` "all": the system is m x m, ``D_a G D_a + delta D_a + I - D_a`` with ``G =
+    A P^-1 A'`` (``ks.G``). "gathered" (n < m): at most ``n`` active rows are gathered into
+    an n x n system (padding slots: a zero row of A and a unit diagonal), whose inverse costs
+    (n / m)^3 of the m x m one, and ``G`` is not needed. Where more than n rows are active
+    (the set then holds nearly active rows besides the optimal ones, and its KKT system is
+    singular), the n of largest ``score`` are kept, the rest leave the set (returned
+    ``lower``, ``upper``): CPU, float32, 512 problems of 15 x 30 after 7 primal steps, 46
+    had such sets; the m x m solve left 98 problems unverified and 24 after 2 corrections,
+    keeping the first n by index 98 / 36, by score 71 / 3.
 
     Args:
       lower, upper: (m,) bool, the rows at their lower / upper bound.
       sc: the scaled problem; ks: its :class:`_IPMSystem`; delta: the polish's regularization.
+      score: None (the first n active rows by index) or (m,) the rows' :func:`_active_score`.
 
-    Returns ``(x (n,), y (m,))`` in scaled units, y 0 on the inactive rows.
+    Returns ``(x (n,), y (m,), lower, upper)`` in scaled units, y 0 on the inactive rows, and
+    the set solved for.
     """
     dt = sc.P.dtype
+    n, m = sc.A.shape[1], sc.A.shape[0]
     active = lower | upper
-    a = active.astype(dt)
     b = jnp.where(lower, sc.l, jnp.where(upper, sc.u, 0.0))
-    # free rows are never active (both bounds infinite), so D_a A = D_a Ar
-    Aa = a[:, None] * ks.Ar
-    S = a[:, None] * ks.G * a[None, :] + jnp.diag(delta * a + (1.0 - a))
+    if _SCHUR_ROWS == "gathered" and n < m:
+        if score is not None:
+            # keep the n active rows of largest score: rank_i = active rows ahead of i
+            # (larger score, ties by index), counted pairwise (m x m comparisons, no sort)
+            key = jnp.where(active, score, -jnp.inf)
+            i = jnp.arange(m)
+            ahead = (key[None, :] > key[:, None]) | (
+                (key[None, :] == key[:, None]) & (i[None, :] < i[:, None])
+            )
+            rank = jnp.sum(ahead & active[None, :], axis=1)
+            active = active & (rank < n)
+        idx = jnp.nonzero(active, size=n, fill_value=m)[0]  # (n,), m on the padding slots
+        a = (idx < m).astype(dt)
+        ic = jnp.minimum(idx, m - 1)  # an in-range index to gather from (masked by a)
+        # free rows are never active (both bounds infinite), so rows of A are those of Ar
+        Aa = a[:, None] * ks.Ar[ic]  # (n, n)
+        r2 = a * b[ic]
+        S = _mm(_mm(Aa, ks.Pinv), Aa.T) + jnp.diag(delta * a + (1.0 - a))
+        used = jnp.zeros(m, bool).at[idx].set(True, mode="drop")
+        lower, upper = lower & used, upper & used
+    else:
+        a = active.astype(dt)
+        Aa = a[:, None] * ks.Ar
+        r2 = b
+        S = a[:, None] * ks.G * a[None, :] + jnp.diag(delta * a + (1.0 - a))
     Sinv = _spd_inverse(S, s.unrolled())
 
     def once(r1, r2):
         # y = S^-1 (A_a P^-1 r1 - r2), x = P^-1 (r1 - A_a' y)
-        v = ks.Pinv @ r1
-        y = Sinv @ (Aa @ v - r2)
-        return v - ks.Pinv @ (Aa.T @ y), y
+        v = _mv(ks.Pinv, r1)
+        y = _mv(Sinv, _mv(Aa, v) - r2)
+        return v - _mv(ks.Pinv, _mv(Aa.T, y)), y
 
-    r1, r2 = -sc.q, b
+    r1 = -sc.q
     x, y = once(r1, r2)
     for _ in range(refine):
         # residuals of the exact system: P x + A_a' y = r1, A_a x - (I - D_a) y = r2
-        dx, dy = once(r1 - (sc.P @ x + Aa.T @ y), r2 - (Aa @ x - (1.0 - a) * y))
+        dx, dy = once(r1 - (_mv(sc.P, x) + _mv(Aa.T, y)), r2 - (_mv(Aa, x) - (1.0 - a) * y))
         x, y = x + dx, y + dy
-    return x, jnp.where(active, y, 0.0)
+    if _SCHUR_ROWS == "gathered" and n < m:
+        y = jnp.zeros(m, dt).at[idx].set(a * y, mode="drop")
+    return x, jnp.where(lower | upper, y, 0.0), lower, upper
 
 
 def _tree_where(c, a, b):
@@ -1148,7 +1224,9 @@ def _kkt_errors(xp, yp, lower, upper, sc: _Scaled):
     ``y < 0`` on an upper-active one; equality rows have no sign). Primal terms are relative to
     ``1 + |b_i|``, dual ones to ``1 + |q|_inf`` (scaled problem).
     """
-    return _row_kkt_errors(sc.A @ xp, yp, lower, upper, sc.l, sc.u, sc.l_inf, sc.u_inf, sc.eq, sc.q)
+    return _row_kkt_errors(
+        _mv(sc.A, xp), yp, lower, upper, sc.l, sc.u, sc.l_inf, sc.u_inf, sc.eq, sc.q
+    )
 
 
 def _row_kkt_errors(ax, yp, lower, upper, l, u, l_inf, u_inf, eq, q):
@@ -1195,7 +1273,8 @@ def _polish(
     below :func:`_polish_kkt_tol`); otherwise the first solve is returned, so the result with
     corrections differs from the one without only where a verified optimum was found.
 
-    ``first_xy``: None, or ``(x, y)`` of the first solve at the set the iterate points to,
+    ``first_xy``: None, or ``(x, y, lower, upper)`` of the first solve at the set the iterate
+    points to (as that solve returned it: a gathered Schur solve may leave rows out),
     already computed (:func:`_polish_again`: the first pass's), which is then not solved again.
     ``schur``: None, or the interior-point :class:`_IPMSystem` of ``sc``: the first solve then
     goes through its Schur complement (:func:`_polish_solve_schur`), the corrections' solves
@@ -1207,9 +1286,12 @@ def _polish(
     """
     lower, upper = _active_sets(z_admm, y_admm, sc.l, sc.u, sc.l_inf, sc.u_inf)
     if first_xy is not None:
-        xp, yp = first_xy
+        xp, yp, lower, upper = first_xy
     elif schur is not None:
-        xp, yp = _polish_solve_schur(lower, upper, sc, schur, s, delta, _SCHUR_REFINE)
+        score = _active_score(z_admm, y_admm, lower, sc)
+        xp, yp, lower, upper = _polish_solve_schur(
+            lower, upper, sc, schur, s, delta, _SCHUR_REFINE, score
+        )
     else:
         xp, yp = _polish_solve(lower, upper, sc, s, delta)
     if sc.l.shape[0] == 0 or (s.polish_active_set_iter <= 0 and not verify):
@@ -1284,6 +1366,8 @@ class _Polished(NamedTuple):
     finite: jax.Array  # () bool
     sign_ok: jax.Array  # () bool, duals of the active rows on the right side
     ok: jax.Array  # () bool, finite, right signs and both residuals within the tolerances
+    lower: jax.Array  # (m,) bool, the rows at their lower bound in the candidate's set
+    upper: jax.Array  # (m,) bool, at their upper bound
 
 
 def _polish_checked(
@@ -1312,7 +1396,7 @@ def _polish_checked(
     )
     if verify and verified is not None:
         ok = ok & verified
-    return _Polished(xp, zp, yp, r_prim, r_dual, finite, sign_ok, ok)
+    return _Polished(xp, zp, yp, r_prim, r_dual, finite, sign_ok, ok, lower, upper)
 
 
 class _Final(NamedTuple):
@@ -1409,7 +1493,13 @@ def _solve_qp_primal(
                 )
             # no polish asked for: only the IPM's own convergence counts
             return _Polished(
-                ist.x, zi, ist.y, ist.primal_residual, ist.dual_residual, *[jnp.zeros((), bool)] * 3
+                ist.x,
+                zi,
+                ist.y,
+                ist.primal_residual,
+                ist.dual_residual,
+                *[jnp.zeros((), bool)] * 3,
+                *[jnp.zeros(m, bool)] * 2,
             )
 
         pol = polished(ist)
@@ -1491,7 +1581,7 @@ def _solve_qp_primal(
     if iterate:
         # pol.x, pol.y: the first polish solve, at the set this iterate points to (where the
         # problem resumed the IPM in a second phase, that of its last iterate)
-        return (*out, _Iterate(ist.x, zi, ist.y, pol.x, pol.y))
+        return (*out, _Iterate(ist.x, zi, ist.y, pol.x, pol.y, pol.lower, pol.upper))
     return out
 
 
@@ -1525,13 +1615,15 @@ def _unscaled(fin: _Final, sc: _Scaled, ipm_iter=0):
 class _Iterate(NamedTuple):
     """An interior-point iterate as the polish takes it (scaled): x (n,), z (m,) (the rows'
     values clipped to [l, u]), y (m,); with the polish's first solve from it, xp (n,), yp
-    (m,) (the KKT solution at the set it points to)."""
+    (m,) (the KKT solution at the set it points to) and that set (lower, upper: (m,) bool)."""
 
     x: jax.Array
     z: jax.Array
     y: jax.Array
     xp: jax.Array
     yp: jax.Array
+    lower: jax.Array  # (m,) bool, the set xp, yp solve for (lower / upper side)
+    upper: jax.Array
 
 
 def _polish_again(P, q, A, l, u, it: _Iterate, ipm_iter, s: QPSettings):
@@ -1547,7 +1639,9 @@ def _polish_again(P, q, A, l, u, it: _Iterate, ipm_iter, s: QPSettings):
     eps_abs, eps_rel = s.eps_for(dt)
     sc = _scale_problem(0.5 * (P + P.T), q, A, l, u, s)
     # the first solve is the first pass's (not factored again)
-    pol = _polish_checked(it.x, it.z, it.y, sc, s, eps_abs, eps_rel, first_xy=(it.xp, it.yp))
+    pol = _polish_checked(
+        it.x, it.z, it.y, sc, s, eps_abs, eps_rel, first_xy=(it.xp, it.yp, it.lower, it.upper)
+    )
     status = jnp.where(pol.ok, SOLVED, MAX_ITER_REACHED).astype(jnp.int32)
     fin = _Final(
         pol.x,

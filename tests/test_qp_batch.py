@@ -31,6 +31,7 @@ from cam_push.qp import (
     PRIMAL_INFEASIBLE,
     SOLVED,
     QPSettings,
+    _active_score,
     _active_sets,
     _batch_first_pass,
     _batch_first_settings,
@@ -174,12 +175,15 @@ def test_batch_empty():
     assert sol.x.shape == (0, n) and sol.y.shape == (0, m) and sol.status.shape == (0,)
 
 
-def test_polish_schur_solve_is_the_kkt_solution():
+@pytest.mark.parametrize("rows", ["all", "gathered"])
+def test_polish_schur_solve_is_the_kkt_solution(monkeypatch, rows):
     """The first pass's first polish solve through the IPM's Schur complement
     (_polish_solve_schur) is the KKT solution at the active set the interior-point iterate
     points to: that of the LU solve (_polish_solve) and numpy's solve of the exact KKT system
     [[P, A_W'], [A_W, 0]] of the active rows W (float64, scaled problems of bucket 0, padded
-    with free variables and free rows)."""
+    with free variables and free rows). Gathered (qp._SCHUR_ROWS), a set of more than n rows
+    keeps its n of largest _active_score, and the solve is that of the set it returns."""
+    monkeypatch.setattr(qp, "_SCHUR_ROWS", rows)
     probs, _ = _bucket_problems(3, 40, *BUCKETS[0], 6)
     s = QPSettings(**IPM)
 
@@ -189,30 +193,44 @@ def test_polish_schur_solve_is_the_kkt_solution():
         z = jnp.clip(jnp.where(sc.free, sc.A @ ist.x, ist.w), sc.l, sc.u)
         lower, upper = _active_sets(z, ist.y, sc.l, sc.u, sc.l_inf, sc.u_inf)
         delta = s.delta_for(P.dtype)
+        score = _active_score(z, ist.y, lower, sc)
         lu = _polish_solve(lower, upper, sc, s, delta)
-        schur = _polish_solve_schur(lower, upper, sc, _ipm_system(sc), s, delta, _SCHUR_REFINE)
-        return lower, upper, sc.P, sc.q, sc.A, sc.l, sc.u, lu, schur
+        schur = _polish_solve_schur(
+            lower, upper, sc, _ipm_system(sc), s, delta, _SCHUR_REFINE, score
+        )
+        return lower, upper, score, sc.P, sc.q, sc.A, sc.l, sc.u, lu, schur
 
-    lower, upper, P, q, A, l, u, (x_lu, y_lu), (x_s, y_s) = jax.tree_util.tree_map(
-        np.asarray, jax.jit(jax.vmap(solves))(*probs)
-    )
-    checked = 0
+    out = jax.tree_util.tree_map(np.asarray, jax.jit(jax.vmap(solves))(*probs))
+    lower, upper, score, P, q, A, l, u, (x_lu, y_lu), (x_s, y_s, lo_s, up_s) = out
+    n = q.shape[1]
+    checked = kept = 0
     for i in range(len(q)):
-        W = np.flatnonzero(lower[i] | upper[i])
-        n = q.shape[1]
+        W_all = np.flatnonzero(lower[i] | upper[i])
+        W = np.flatnonzero(lo_s[i] | up_s[i])
+        if rows == "all" or W_all.size <= n:
+            assert np.array_equal(W, W_all)
+            assert np.array_equal(lo_s[i], lower[i]) and np.array_equal(up_s[i], upper[i])
+        else:  # the n rows of largest score, on their sides
+            assert np.array_equal(
+                W, np.sort(W_all[np.argsort(-score[i][W_all], kind="stable")[:n]])
+            )
+            assert not np.any(lo_s[i] & ~lower[i]) and not np.any(up_s[i] & ~upper[i])
+            kept += 1
         K = np.block([[P[i], A[i][W].T], [A[i][W], np.zeros((W.size, W.size))]])
         if np.linalg.cond(K) > 1e8:  # nearly dependent active rows: no sharp reference
             continue
-        b = np.where(lower[i], l[i], u[i])[W]
+        b = np.where(lo_s[i], l[i], u[i])[W]
         sol = np.linalg.solve(K, np.concatenate([-q[i], b]))
         y_ref = np.zeros(A.shape[1])
         y_ref[W] = sol[n:]
         scale = 1.0 + np.abs(sol).max()
-        for x, y in ((x_s[i], y_s[i]), (x_lu[i], y_lu[i])):
+        pairs = [(x_s[i], y_s[i])] + ([(x_lu[i], y_lu[i])] if W.size == W_all.size else [])
+        for x, y in pairs:
             assert np.abs(x - sol[:n]).max() <= 1e-9 * scale
             assert np.abs(y - y_ref).max() <= 1e-9 * scale
         checked += 1
     assert checked >= 30, checked
+    print(rows, "checked", checked, "truncated", kept)
 
 
 def _first_pass_unverified(s1, probs) -> int:
