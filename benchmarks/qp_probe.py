@@ -17,10 +17,10 @@ Parts (``--parts``, comma-separated):
            correction trip alone (B/8 of them, 0 and 2 corrections);
   first    the first pass's steps in the dual or primal form, its first polish solve by LU or
            through the IPM's Schur complement (m x m, or its n x n gathered active rows), the
-           refinements of its steps' predictor / corrector solves and how its small matrix
-           products are written (``qp._MATVEC``): the first pass alone and
-           ``solve_qp_batch`` (``FIRSTS``, ``FIRST_BATCHES``; ``--sizes``,
-           ``--first-batches``, ``--no-first-alone``).
+           refinements of its steps' predictor / corrector solves and the trips of its
+           correction stage and tail: the first pass alone and ``solve_qp_batch``
+           (``FIRSTS``, ``FIRST_BATCHES``; ``--sizes``, ``--first-batches``,
+           ``--no-first-alone``).
 
 Times are medians of ``--reps`` calls divided by the batch (us per QP or per matrix). The
 problems are the benchmark's (``random_qp_batch(1000 + n, 512, n, m)``) tiled to the batch;
@@ -308,40 +308,38 @@ def first_status(s1, *prob, schur=None):
 
 
 # The first pass alone: (steps, form of the steps' Newton system, first polish solve ("lu",
-# "schur": the m x m Schur system, "schur-n": its first n active rows gathered, n x n,
-# qp._SCHUR_ROWS), predictor refinements, corrector refinements, matrix products
-# (qp._MATVEC: "dot" or "sum"))
+# "schur": the m x m Schur system, "schur-n": its n active rows of largest score gathered,
+# n x n, qp._SCHUR_ROWS), predictor refinements, corrector refinements)
 FIRSTS = (
-    (7, "primal", "schur", 1, 1, "dot"),
-    (7, "primal", "schur-n", 1, 1, "dot"),
-    (7, "primal", "schur-n", 1, 1, "sum"),
-    (7, "primal", "schur-n", 0, 0, "dot"),
+    (7, "primal", "schur-n", 0, 0),
+    (7, "primal", "schur-n", 1, 1),
+    (7, "primal", "schur", 1, 1),
+    (8, "primal", "schur-n", 0, 0),
 )
-# solve_qp_batch: (steps, form, first solve, predictor, corrector refinements, matrix products,
-# B / correction_size, B / tail_size); the first row is the defaults (thirty-ninth session).
+# solve_qp_batch: (steps, form, first solve, predictor, corrector refinements,
+# B / correction_size, B / tail_size); the first row is the defaults (fortieth session).
 # Earlier runs had other rows: results/bench/h100_2026-12-22_s38/first*.json (code f7472aa:
 # no form, all dual), results/bench/h200_2026-12-23_s39/qp_first_12x24_uncapped.json (code
 # 274e49b: the primal form uncapped, qp._ipm_primal_cap), results/bench/h100_2026-12-23_s39/
 # qp_first.json (code 56b6070: the dual-form defaults against primal first passes with 1 / 2
-# and 1 / 1).
+# and 1 / 1), results/bench/h100_2026-12-23_s40/qp_first.json (code ee582f1: the gathered
+# Schur polish, trips of B/6 and B/64, matrix products as dot or as sum: sum, since removed,
+# was slower at 15 x 30).
 FIRST_BATCHES = (
-    (7, "primal", "schur", 1, 1, "dot", 8, 16),
-    (7, "primal", "schur-n", 1, 1, "dot", 8, 16),
-    (7, "primal", "schur-n", 1, 1, "dot", 6, 64),
-    (7, "primal", "schur-n", 1, 1, "sum", 6, 64),
-    (7, "primal", "schur-n", 0, 0, "dot", 6, 64),
-    (7, "primal", "schur-n", 1, 1, "dot", 8, 64),
-    (6, "primal", "schur-n", 1, 1, "dot", 4, 64),
+    (7, "primal", "schur-n", 0, 0, 6, 64),
+    (7, "primal", "schur-n", 0, 0, 8, 64),
+    (7, "primal", "schur-n", 0, 0, 6, 128),
+    (8, "primal", "schur-n", 0, 0, 8, 64),
+    (7, "primal", "schur", 1, 1, 8, 16),
 )
 SOLVES = ("lu", "schur", "schur-n")
-MATVECS = ("dot", "sum")
 
 
-def _set_first(form, solve, p, c, mv):
+def _set_first(form, solve, p, c):
     """Set the module constants of solve_qp_batch's first pass (read at trace time)."""
     Q._BATCH_FIRST_SCHUR = solve != "lu"
     Q._SCHUR_ROWS = "gathered" if solve == "schur-n" else "all"
-    Q._BATCH_FIRST_IPM_REFINE, Q._BATCH_FIRST_FORM, Q._MATVEC = (p, c), form, mv
+    Q._BATCH_FIRST_IPM_REFINE, Q._BATCH_FIRST_FORM = (p, c), form
 
 
 def batch_row(pr: Probe, name, B, prob, ref, entry, rep):
@@ -362,10 +360,10 @@ def batch_row(pr: Probe, name, B, prob, ref, entry, rep):
 
 def first_row(pr: Probe, B, size, prob, refs, key, entry, rep):
     """One timed row of part ``first``: configuration ``key``."""
-    k, form, solve, p, c, mv, cdiv, tdiv = key
+    k, form, solve, p, c, cdiv, tdiv = key
     name = (
         f"{size} solve_qp_batch, {k} {form} steps, {solve} first solve, "
-        f"refinements {p} / {c}, {mv} products, corrections B/{cdiv}, tail B/{tdiv}"
+        f"refinements {p} / {c}, corrections B/{cdiv}, tail B/{tdiv}"
     )
     batch_row(pr, name, B, prob, refs[size], entry, rep)
 
@@ -373,39 +371,38 @@ def first_row(pr: Probe, B, size, prob, refs, key, entry, rep):
 def first(pr: Probe, B, dt, refs, sizes=SIZES, batches=FIRST_BATCHES, alone=True):
     """The first pass's choices: the form of its steps' Newton system (``qp._BATCH_FIRST_FORM``,
     dual or primal), its first polish solve by LU or through the IPM's Schur complement
-    (``qp._BATCH_FIRST_SCHUR``; its rows, ``qp._SCHUR_ROWS``), the refinements of its steps'
-    predictor and corrector solves (``qp._BATCH_FIRST_IPM_REFINE``) and its matrix products
-    (``qp._MATVEC``; the tail's too). The first pass alone (``FIRSTS``; verified polish: time
-    and how many problems it leaves), then ``solve_qp_batch`` in the configurations ``batches``
-    (default ``FIRST_BATCHES``), each timed once right after its compile (a run cut short keeps
-    those rows) and once more in turn after all compiled. ``alone``: False skips the first-pass
-    rows. The tail keeps the settings' (dual) form and 2 / 2 refinements."""
+    (``qp._BATCH_FIRST_SCHUR``; its rows, ``qp._SCHUR_ROWS``) and the refinements of its
+    steps' predictor and corrector solves (``qp._BATCH_FIRST_IPM_REFINE``). The first pass
+    alone (``FIRSTS``; verified polish: time and how many problems it leaves), then
+    ``solve_qp_batch`` in the configurations ``batches`` (default ``FIRST_BATCHES``), each
+    timed once right after its compile (a run cut short keeps those rows) and once more in
+    turn after all compiled. ``alone``: False skips the first-pass rows. The tail keeps the
+    settings' (dual) form and 2 / 2 refinements."""
     s = Q.QPSettings(method="ipm", polish_active_set_iter=4)
     default = (
         Q._BATCH_FIRST_SCHUR,
         Q._SCHUR_ROWS,
         Q._BATCH_FIRST_IPM_REFINE,
         Q._BATCH_FIRST_FORM,
-        Q._MATVEC,
     )
     try:
         for n, m in sizes:
             prob = problems(n, m, B, dt)
-            for k, form, solve, p, c, mv in FIRSTS if alone else ():
-                _set_first(form, solve, p, c, mv)  # read at trace time (run compiles right away)
+            for k, form, solve, p, c in FIRSTS if alone else ():
+                _set_first(form, solve, p, c)  # read at trace time (run compiles right away)
                 s1 = Q._batch_first_settings(s, k, 0)
                 f = jax.vmap(lambda *a, s1=s1, sf=solve != "lu": first_status(s1, *a, schur=sf))
                 pr.run(
                     f"{n}x{m} first pass alone, {k} {form} steps, {solve} first solve, "
-                    f"refinements {p} / {c}, {mv} products",
+                    f"refinements {p} / {c}",
                     f,
                     prob,
                     check=lambda st: dict(unverified=int(np.sum(np.asarray(st) != Q.SOLVED))),
                 )
             compiled = {}
             for key in batches:
-                k, form, solve, p, c, mv, cdiv, tdiv = key
-                _set_first(form, solve, p, c, mv)
+                k, form, solve, p, c, cdiv, tdiv = key
+                _set_first(form, solve, p, c)
                 g = jax.jit(
                     lambda *a, k=k, cs=-(-B // cdiv), ts=-(-B // tdiv): Q.solve_qp_batch(
                         *a, settings=s, first_iter=k, correction_size=cs, tail_size=ts
@@ -423,7 +420,6 @@ def first(pr: Probe, B, dt, refs, sizes=SIZES, batches=FIRST_BATCHES, alone=True
             Q._SCHUR_ROWS,
             Q._BATCH_FIRST_IPM_REFINE,
             Q._BATCH_FIRST_FORM,
-            Q._MATVEC,
         ) = default
 
 
@@ -444,7 +440,7 @@ def main(argv=None):
         "--first-batches",
         default=None,
         help="part first: configurations steps:dual|primal:lu|schur|schur-n:predictor:"
-        "corrector:dot|sum:B/corr:B/tail, comma-separated (default FIRST_BATCHES)",
+        "corrector:B/corr:B/tail, comma-separated (default FIRST_BATCHES)",
     )
     ap.add_argument("--no-first-alone", action="store_true", help="part first: no first-pass rows")
     a = ap.parse_args(argv)
@@ -473,14 +469,13 @@ def main(argv=None):
         if a.first_batches:
             configs = []
             for spec in a.first_batches.split(","):
-                k, form, solve, p, c, mv, cdiv, tdiv = spec.split(":")
-                if solve not in SOLVES or form not in Q.IPM_FORMS or mv not in MATVECS:
+                k, form, solve, p, c, cdiv, tdiv = spec.split(":")
+                if solve not in SOLVES or form not in Q.IPM_FORMS:
                     raise ValueError(spec)
-                configs.append((int(k), form, solve, int(p), int(c), mv, int(cdiv), int(tdiv)))
+                configs.append((int(k), form, solve, int(p), int(c), int(cdiv), int(tdiv)))
     except ValueError:
         ap.error(
-            "--sizes NxM,...; --first-batches "
-            "steps:dual|primal:lu|schur|schur-n:p:c:dot|sum:div:div,..."
+            "--sizes NxM,...; --first-batches steps:dual|primal:lu|schur|schur-n:p:c:div:div,..."
         )
     pr = Probe(a.reps, a.json)
     for B in batches:

@@ -425,34 +425,12 @@ def _kkt_solve(F, b, s: QPSettings):
     return cho_solve((F, True), b)
 
 
-# How the interior-point path's small matrix products are written (_mv, _mm; read at trace
-# time): "dot", jnp.matmul (under vmap a batched dot: on a GPU a library or Triton kernel of
-# its own each), or "sum", a broadcast multiply and a reduction, which XLA fuses with the
-# elementwise work around it.
-_MATVEC = "dot"
-
-
-def _mv(M, v):
-    """``M @ v`` for (k, j) ``M`` and (j,) ``v``, written as ``_MATVEC`` says (pass ``M.T``
-    for ``M' v``: a transpose inside the reduction's fusion)."""
-    if _MATVEC == "sum":
-        return jnp.sum(M * v[None, :], axis=1)
-    return M @ v
-
-
-def _mm(X, Y):
-    """``X @ Y`` for (k, j) ``X`` and (j, l) ``Y``, written as ``_MATVEC`` says."""
-    if _MATVEC == "sum":
-        return jnp.sum(X[:, :, None] * Y[None, :, :], axis=1)
-    return X @ Y
-
-
 def _residuals(x, z, y, sc: _Scaled):
     """Unscaled residuals and normalizers from scaled iterates."""
     Dinv_E = 1.0 / sc.E
-    Ax = _mv(sc.A, x)
-    Px = _mv(sc.P, x)
-    Aty = _mv(sc.A.T, y)
+    Ax = sc.A @ x
+    Px = sc.P @ x
+    Aty = sc.A.T @ y
     # unscaled: A x = E^-1 (As xs), z = E^-1 zs, Px+q+A'y = D^-1 c^-1 (Ps xs + qs + As' ys)
     r_prim = _inf_norm(Dinv_E * (Ax - z))
     n_prim = jnp.maximum(_inf_norm(Dinv_E * Ax), _inf_norm(Dinv_E * z))
@@ -711,7 +689,7 @@ def _ipm_measure(st: IPMState, sc: _Scaled, eps_abs, eps_rel) -> IPMState:
     sl, su = _ipm_slacks(st.w, lo, hi, lf, uf)
     # OSQP's residuals with z = w (w is inside [l, u]: it is interior, or l on equality rows);
     # free rows' w is A x.
-    z = jnp.where(sc.free, _mv(sc.A, st.x), st.w)
+    z = jnp.where(sc.free, sc.A @ st.x, st.w)
     r_prim, n_prim, r_dual, n_dual, _, _ = _residuals(st.x, z, st.y, sc)
     # complementarity in unscaled units: slack / E times multiplier E / c
     comp = jnp.maximum(jnp.where(lo, sl * st.z_l, 0.0), jnp.where(hi, su * st.z_u, 0.0)) / sc.c
@@ -903,8 +881,8 @@ def _ipm_step(
     n_comp = jnp.maximum(jnp.sum(lo) + jnp.sum(hi), 1)
     mu = (jnp.sum(jnp.where(lo, sl * zl, 0.0)) + jnp.sum(jnp.where(hi, su * zu, 0.0))) / n_comp
 
-    r_d = _mv(sc.P, x) + sc.q + _mv(sc.A.T, y)
-    r_p = jnp.where(sc.free, 0.0, _mv(sc.A, x) - w)
+    r_d = sc.P @ x + sc.q + sc.A.T @ y
+    r_p = jnp.where(sc.free, 0.0, sc.A @ x - w)
     r_y = jnp.where(ineq, y + zl - zu, 0.0)
     sig = jnp.where(lo, zl / sl, 0.0) + jnp.where(hi, zu / su, 0.0)
     # Sigma > 0 on inequality rows (interior iterate); the clamp keeps 1 / Sigma finite where
@@ -917,8 +895,8 @@ def _ipm_step(
         def kkt_once(r1, r2):
             # [[P, Ar'], [Ar, -D]] [dx; dy] = [r1; r2]:
             # dy = (G + D)^-1 (Ar P^-1 r1 - r2), dx = P^-1 (r1 - Ar' dy)
-            dy = _mv(Minv, _mv(ks.Ar, _mv(ks.Pinv, r1)) - r2)
-            return _mv(ks.Pinv, r1 - _mv(ks.Ar.T, dy)), dy
+            dy = Minv @ (ks.Ar @ (ks.Pinv @ r1) - r2)
+            return ks.Pinv @ (r1 - ks.Ar.T @ dy), dy
 
     else:
         # D >= delta on every row, so D^-1 <= 1 / delta stays finite; free rows' Ar rows are 0.
@@ -926,14 +904,14 @@ def _ipm_step(
         # the refinement below the true one.
         dinv = jnp.minimum(1.0 / d22, _ipm_primal_cap(dt))
         n = sc.P.shape[0]
-        H = sc.P + _ipm_delta(dt) * jnp.eye(n, dtype=dt) + _mm(ks.Ar.T, dinv[:, None] * ks.Ar)
+        H = sc.P + _ipm_delta(dt) * jnp.eye(n, dtype=dt) + ks.Ar.T @ (dinv[:, None] * ks.Ar)
         Hinv = _spd_inverse(0.5 * (H + H.T), unroll)
 
         def kkt_once(r1, r2):
             # dx = (P + Ar' D^-1 Ar)^-1 (r1 + Ar' D^-1 r2), dy = D^-1 (Ar dx - r2) (D^-1
             # capped)
-            dx = _mv(Hinv, r1 + _mv(ks.Ar.T, dinv * r2))
-            return dx, dinv * (_mv(ks.Ar, dx) - r2)
+            dx = Hinv @ (r1 + ks.Ar.T @ (dinv * r2))
+            return dx, dinv * (ks.Ar @ dx - r2)
 
     def kkt(r1, r2, refine):
         dx, dy = kkt_once(r1, r2)
@@ -941,8 +919,8 @@ def _ipm_step(
         # accurate to about cond * eps, which float32 needs to recover (float64 keeps it too,
         # at two matvecs a step).
         for _ in range(refine):
-            e1 = r1 - (_mv(sc.P, dx) + _mv(ks.Ar.T, dy))
-            e2 = r2 - (_mv(ks.Ar, dx) - d22 * dy)
+            e1 = r1 - (sc.P @ dx + ks.Ar.T @ dy)
+            e2 = r2 - (ks.Ar @ dx - d22 * dy)
             ddx, ddy = kkt_once(e1, e2)
             dx, dy = dx + ddx, dy + ddy
         return dx, dy
@@ -954,7 +932,7 @@ def _ipm_step(
         dx, dy = kkt(-r_d, rhs2, refine)
         # dw from the row equation A dx - dw = -r_p (stable where Sigma is tiny); 0 on equality
         # rows (w = l stays), free rows carry no w.
-        dw = jnp.where(ineq, _mv(sc.A, dx) + r_p, 0.0)
+        dw = jnp.where(ineq, sc.A @ dx + r_p, 0.0)
         dzl = jnp.where(lo, (-r_l - zl * dw) / sl, 0.0)
         dzu = jnp.where(hi, (-r_u + zu * dw) / su, 0.0)
         return dx, dy, dw, dzl, dzu
@@ -1122,7 +1100,7 @@ def _polish_solve(lower, upper, sc: _Scaled, s: QPSettings, delta):
 # the m x m system with the inactive rows an identity block, or "gathered", the candidate's
 # first min(n, m) active rows gathered into a k x k system (more active rows than variables
 # make the KKT system singular anyway; the rows left out are then simply not in the set).
-_SCHUR_ROWS = "all"
+_SCHUR_ROWS = "gathered"
 
 
 def _polish_solve_schur(
@@ -1179,7 +1157,7 @@ def _polish_solve_schur(
         # free rows are never active (both bounds infinite), so rows of A are those of Ar
         Aa = a[:, None] * ks.Ar[ic]  # (n, n)
         r2 = a * b[ic]
-        S = _mm(_mm(Aa, ks.Pinv), Aa.T) + jnp.diag(delta * a + (1.0 - a))
+        S = Aa @ ks.Pinv @ Aa.T + jnp.diag(delta * a + (1.0 - a))
         used = jnp.zeros(m, bool).at[idx].set(True, mode="drop")
         lower, upper = lower & used, upper & used
     else:
@@ -1191,15 +1169,15 @@ def _polish_solve_schur(
 
     def once(r1, r2):
         # y = S^-1 (A_a P^-1 r1 - r2), x = P^-1 (r1 - A_a' y)
-        v = _mv(ks.Pinv, r1)
-        y = _mv(Sinv, _mv(Aa, v) - r2)
-        return v - _mv(ks.Pinv, _mv(Aa.T, y)), y
+        v = ks.Pinv @ r1
+        y = Sinv @ (Aa @ v - r2)
+        return v - ks.Pinv @ (Aa.T @ y), y
 
     r1 = -sc.q
     x, y = once(r1, r2)
     for _ in range(refine):
         # residuals of the exact system: P x + A_a' y = r1, A_a x - (I - D_a) y = r2
-        dx, dy = once(r1 - (_mv(sc.P, x) + _mv(Aa.T, y)), r2 - (_mv(Aa, x) - (1.0 - a) * y))
+        dx, dy = once(r1 - (sc.P @ x + Aa.T @ y), r2 - (Aa @ x - (1.0 - a) * y))
         x, y = x + dx, y + dy
     if _SCHUR_ROWS == "gathered" and n < m:
         y = jnp.zeros(m, dt).at[idx].set(a * y, mode="drop")
@@ -1224,9 +1202,7 @@ def _kkt_errors(xp, yp, lower, upper, sc: _Scaled):
     ``y < 0`` on an upper-active one; equality rows have no sign). Primal terms are relative to
     ``1 + |b_i|``, dual ones to ``1 + |q|_inf`` (scaled problem).
     """
-    return _row_kkt_errors(
-        _mv(sc.A, xp), yp, lower, upper, sc.l, sc.u, sc.l_inf, sc.u_inf, sc.eq, sc.q
-    )
+    return _row_kkt_errors(sc.A @ xp, yp, lower, upper, sc.l, sc.u, sc.l_inf, sc.u_inf, sc.eq, sc.q)
 
 
 def _row_kkt_errors(ax, yp, lower, upper, l, u, l_inf, u_inf, eq, q):
@@ -1785,14 +1761,16 @@ _BATCH_FIRST_REFINE = 1
 # at 15 x 30, leaving 9.6 % / 18.9 % unverified instead of 9.4 % / 18.4 % (CPU, 512 problems
 # per size: 49 / 97 against 48 / 95).
 _BATCH_FIRST_SCHUR = True
-# The first pass's interior-point steps refine each solve once (at most; caps of
+# The first pass's interior-point steps refine their solves at most this often (caps of
 # QPSettings.ipm_predictor_refine_iter, ipm_refine_iter): (predictor, corrector). With the dual
-# form (1, 2) was the best (H100, float32, B = 65536, thirty-eighth session: solve_qp_batch
-# 0.611 -> 0.569 us per QP at 12 x 24 against (2, 2); (1, 1) 0.54 but 1.18 at 15 x 30); no
-# predictor refinement left 479 of 512 problems unverified on the CPU. With the primal form
-# (1, 1) is the best at both sizes: 0.353 / 0.716 us against 0.369 / 0.745 with (1, 2)
-# (H100, 2026-12-23, thirty-ninth session).
-_BATCH_FIRST_IPM_REFINE = (1, 1)
+# form (1, 2) was the best (H100, float32, B = 65536, thirty-eighth session; no predictor
+# refinement left 479 of 512 problems unverified on the CPU). With the primal form (D^-1
+# capped) the steps need none: 7 steps with (0, 0) leave as many problems unverified as with
+# (1, 1) (H100, B = 65536: 13.3 % at 15 x 30, 7.2 % against 7.4 % at 12 x 24), and
+# solve_qp_batch took 0.577 -> 0.518 us per QP at 15 x 30 and 0.282 -> 0.249 at 12 x 24
+# (gathered Schur polish, trips of B / 6 and B / 64; 2026-12-23, fortieth session). The tail
+# keeps the settings' refinements.
+_BATCH_FIRST_IPM_REFINE = (0, 0)
 # The first pass's Newton-system form (QPSettings.ipm_form; None: the settings', which the tail
 # keeps): "primal", an n x n matrix formed and inverted per step instead of m x m (D^-1 capped
 # in float32, _ipm_primal_cap). Same H100 call, 7 steps, refinements (1, 1): the first pass
@@ -1800,6 +1778,16 @@ _BATCH_FIRST_IPM_REFINE = (1, 1)
 # unverified against the dual form's 10.9 % / 19.9 %; solve_qp_batch 0.558 -> 0.353 us
 # (1.083 -> 0.716), every problem within 2.7e-6 of quadprog (docs/performance.md).
 _BATCH_FIRST_FORM = "primal"
+# solve_qp_batch's default trips: the correction stage gathers ceil(B / _BATCH_CORRECTION_DIV)
+# problems at a time, the tail ceil(B / _BATCH_TAIL_DIV). With the gathered Schur polish
+# (_SCHUR_ROWS) the first pass leaves 13.3 % of the benchmark's problems unverified at 15 x 30
+# (7.2 % at 12 x 24), and after the stage's 2 corrections 0.6 % (none) are left for the tail:
+# one trip of B / 6 and one of B / 64. On an H100 (float32, B = 65536, 2026-12-23, fortieth
+# session) 15 x 30 took 0.664 us per QP with trips of B / 8 and B / 16 (two correction
+# trips), 0.615 with B / 8 and B / 64, 0.577 with B / 6 and B / 64 (first-pass refinements
+# (1, 1); 12 x 24: 0.276 / 0.275 / 0.282, within the noise).
+_BATCH_CORRECTION_DIV = 6
+_BATCH_TAIL_DIV = 64
 
 
 def _batch_first_settings(s: QPSettings, steps: int, corrections: int) -> QPSettings:
@@ -1879,11 +1867,14 @@ def solve_qp_batch(
       first_corrections: the first pass's active-set corrections of the polish (static,
         method "ipm"; a corrected candidate is kept only where it is KKT-optimal).
       correction_size: problems per trip of the correction stage (static, method "ipm";
-        None: ``ceil(B / 8)``). It runs ``ceil(unverified / correction_size)`` trips. 0: no
+        None: ``ceil(B / _BATCH_CORRECTION_DIV)``, B / 6). It runs ``ceil(unverified /
+        correction_size)`` trips. 0: no
         correction stage, the first pass corrects the whole batch's polish (as long as its
         slowest problem needs).
-      tail_size: problems per tail solve (static; None: ``ceil(B / 16)``). The tail loop runs
-        ``ceil(unsolved / tail_size)`` times.
+      tail_size: problems per tail solve (static; None: ``ceil(B / _BATCH_TAIL_DIV)``, B /
+        64). The tail loop runs ``ceil(unsolved / tail_size)`` times, each as long as its
+        slowest problem needs: a batch with many infeasible problems (which all reach the
+        tail, for their certificates) is faster with a larger ``tail_size``.
 
     Returns:
       :class:`QPSolution` with a leading batch axis.
@@ -1920,8 +1911,8 @@ def solve_qp_batch(
     else:
         first_iter = max(1, s.max_iter // 8) if first_iter is None else first_iter
         s1 = dataclasses.replace(s, max_iter=first_iter)
-    tail = min(-(-B // 16) if tail_size is None else tail_size, B)
-    corr = min(-(-B // 8) if correction_size is None else correction_size, B)
+    tail = min(-(-B // _BATCH_TAIL_DIV) if tail_size is None else tail_size, B)
+    corr = min(-(-B // _BATCH_CORRECTION_DIV) if correction_size is None else correction_size, B)
 
     sg = lax.stop_gradient
     prob = tuple(sg(v) for v in (P, q, A, l, u))
