@@ -339,7 +339,7 @@ def _set_first(form, solve, p, c):
     """Set the module constants of solve_qp_batch's first pass (read at trace time)."""
     Q._BATCH_FIRST_SCHUR = solve != "lu"
     Q._SCHUR_ROWS = "gathered" if solve == "schur-n" else "all"
-    Q._BATCH_FIRST_IPM_REFINE, Q._BATCH_FIRST_FORM = (p, c), form
+    Q._BATCH_FIRST_IPM_REFINE, Q._BATCH_FIRST_FORM = {form: (p, c)}, form
 
 
 def batch_row(pr: Probe, name, B, prob, ref, entry, rep):

@@ -1761,16 +1761,16 @@ _BATCH_FIRST_REFINE = 1
 # at 15 x 30, leaving 9.6 % / 18.9 % unverified instead of 9.4 % / 18.4 % (CPU, 512 problems
 # per size: 49 / 97 against 48 / 95).
 _BATCH_FIRST_SCHUR = True
-# The first pass's interior-point steps refine their solves at most this often (caps of
-# QPSettings.ipm_predictor_refine_iter, ipm_refine_iter): (predictor, corrector). With the dual
-# form (1, 2) was the best (H100, float32, B = 65536, thirty-eighth session; no predictor
-# refinement left 479 of 512 problems unverified on the CPU). With the primal form (D^-1
-# capped) the steps need none: 7 steps with (0, 0) leave as many problems unverified as with
-# (1, 1) (H100, B = 65536: 13.3 % at 15 x 30, 7.2 % against 7.4 % at 12 x 24), and
-# solve_qp_batch took 0.577 -> 0.518 us per QP at 15 x 30 and 0.282 -> 0.249 at 12 x 24
-# (gathered Schur polish, trips of B / 6 and B / 64; 2026-12-23, fortieth session). The tail
-# keeps the settings' refinements.
-_BATCH_FIRST_IPM_REFINE = (0, 0)
+# The first pass's interior-point steps refine their solves at most this often, by the form
+# of their Newton system (caps of QPSettings.ipm_predictor_refine_iter, ipm_refine_iter):
+# (predictor, corrector). With the dual form (1, 2) was the best (H100, float32, B = 65536,
+# thirty-eighth session; no predictor refinement left 479 of 512 problems unverified on the
+# CPU). With the primal form (D^-1 capped) the steps need none: 7 steps with (0, 0) leave as
+# many problems unverified as with (1, 1) (H100, B = 65536: 13.3 % at 15 x 30, 7.2 % against
+# 7.4 % at 12 x 24), and solve_qp_batch took 0.577 -> 0.518 us per QP at 15 x 30 and 0.282 ->
+# 0.249 at 12 x 24 (gathered Schur polish, trips of B / 6 and B / 64; 2026-12-23, fortieth
+# session). The tail keeps the settings' refinements.
+_BATCH_FIRST_IPM_REFINE = {"primal": (0, 0), "dual": (1, 2)}
 # The first pass's Newton-system form (QPSettings.ipm_form; None: the settings', which the tail
 # keeps): "primal", an n x n matrix formed and inverted per step instead of m x m (D^-1 capped
 # in float32, _ipm_primal_cap). Same H100 call, 7 steps, refinements (1, 1): the first pass
@@ -1794,17 +1794,19 @@ def _batch_first_settings(s: QPSettings, steps: int, corrections: int) -> QPSett
     """The settings of :func:`solve_qp_batch`'s first pass (method "ipm") from the tail's
     ``s``: ``steps`` interior-point steps in one phase, then the polish with ``corrections``
     active-set corrections, its solves refined at most ``_BATCH_FIRST_REFINE`` times and the
-    steps' at most ``_BATCH_FIRST_IPM_REFINE``, in the form ``_BATCH_FIRST_FORM`` (None: the
-    settings'); read when called, i.e. at trace time."""
+    steps' at most ``_BATCH_FIRST_IPM_REFINE`` (of their form), in the form
+    ``_BATCH_FIRST_FORM`` (None: the settings'); read when called, i.e. at trace time."""
+    form = s.ipm_form if _BATCH_FIRST_FORM is None else _BATCH_FIRST_FORM
+    refine = _BATCH_FIRST_IPM_REFINE[form]
     return dataclasses.replace(
         s,
         ipm_max_iter=steps,
         ipm_polish_after=None,
         polish_active_set_iter=corrections,
         polish_refine_iter=min(s.polish_refine_iter, _BATCH_FIRST_REFINE),
-        ipm_predictor_refine_iter=min(s.ipm_predictor_refine_iter, _BATCH_FIRST_IPM_REFINE[0]),
-        ipm_refine_iter=min(s.ipm_refine_iter, _BATCH_FIRST_IPM_REFINE[1]),
-        ipm_form=s.ipm_form if _BATCH_FIRST_FORM is None else _BATCH_FIRST_FORM,
+        ipm_predictor_refine_iter=min(s.ipm_predictor_refine_iter, refine[0]),
+        ipm_refine_iter=min(s.ipm_refine_iter, refine[1]),
+        ipm_form=form,
     )
 
 
@@ -1838,25 +1840,25 @@ def solve_qp_batch(
 ) -> QPSolution:
     """Solve a batch of QPs (leading axis B) with its slow problems compacted.
 
-    ``jax.vmap(solve_qp)`` runs every stage as long as the batch's slowest problem needs it
-    (under ``vmap`` a loop's finished problems are masked, not removed). Here a first pass
-    solves the whole batch with a short budget (method "ipm": ``first_iter`` interior-point
-    steps in the primal n x n form, their solves refined once, then the polish at the active set
-    they point to, its first solve through the steps' Schur complement, at most one refinement
-    per LU solve, no ADMM; method "admm": ``first_iter`` ADMM iterations). Method "ipm": the
-    problems whose first polish is not KKT-verified are gathered, at most ``correction_size`` at
-    a time, and polished again from the same interior-point iterate with ``first_corrections``
-    active-set corrections (each a factorization, which a whole batch would pay for as long as
-    its slowest problem needs them). The problems still unsolved then are gathered, at most
-    ``tail_size`` at a time, into a small batch that :func:`solve_qp` solves with the full
-    ``settings`` from the start, and scattered back. Each problem's result is therefore the
+    ``jax.vmap(solve_qp)`` runs every stage as long as the batch's slowest problem needs it (under
+    ``vmap`` a loop's finished problems are masked, not removed). Here a first pass solves the whole
+    batch with a short budget (method "ipm": ``first_iter`` interior-point steps in the primal n x n
+    form, their solves unrefined, then the polish at the active set they point to, its first solve
+    through an n x n Schur system of at most n of its rows (:func:`_polish_solve_schur`), at most
+    one refinement per LU solve, no ADMM; method "admm": ``first_iter`` ADMM iterations). Method
+    "ipm": the problems whose first polish is not KKT-verified are gathered, at most
+    ``correction_size`` at a time, and polished again from the same interior-point iterate with
+    ``first_corrections`` active-set corrections (each a factorization, which a whole batch would
+    pay for as long as its slowest problem needs them). The problems still unsolved then are
+    gathered, at most ``tail_size`` at a time, into a small batch that :func:`solve_qp` solves with
+    the full ``settings`` from the start, and scattered back. Each problem's result is therefore the
     first pass's (or its correction stage's) where that solved it (method "ipm": a polish that
-    passed its checks, the optimum that ``solve_qp`` finds to the polish's KKT tolerance, or
-    without a polish converged residuals; "admm": ``SOLVED`` by ``solve_qp`` with ``max_iter =
-    first_iter``) and otherwise exactly ``solve_qp``'s (status codes, infeasibility certificates
-    and ``iterations`` included: the tail's own count, the first pass's spent steps aside).
-    Derivatives are those of :func:`solve_qp` (implicit, at each problem's final active set). No
-    warm start and no ``active`` mask: for those, vmap :func:`solve_qp`.
+    passed its checks, the optimum that ``solve_qp`` finds to the polish's KKT tolerance, or without
+    a polish converged residuals; "admm": ``SOLVED`` by ``solve_qp`` with ``max_iter = first_iter``)
+    and otherwise exactly ``solve_qp``'s (status codes, infeasibility certificates and
+    ``iterations`` included: the tail's own count, the first pass's spent steps aside). Derivatives
+    are those of :func:`solve_qp` (implicit, at each problem's final active set). No warm start and
+    no ``active`` mask: for those, vmap :func:`solve_qp`.
 
     Args:
       P: (B, n, n), q: (B, n), A: (B, m, n), l, u: (B, m): the problems, as :func:`solve_qp`'s.

@@ -249,7 +249,8 @@ def test_batch_first_pass_dual_form_refines_the_predictor(monkeypatch):
     monkeypatch.setattr(qp, "_BATCH_FIRST_FORM", None)
     probs = tuple(np.asarray(v, np.float32) for v in random_qp_batch(1012, 64, 12, 24))
     s1 = _batch_first_settings(QPSettings(**IPM), 7, 0)
-    assert (s1.ipm_predictor_refine_iter, s1.ipm_refine_iter) == _BATCH_FIRST_IPM_REFINE
+    refine = (s1.ipm_predictor_refine_iter, s1.ipm_refine_iter)
+    assert refine == _BATCH_FIRST_IPM_REFINE["dual"] == (1, 2)
     assert s1.ipm_form == "dual"
     left = {}
     for p in (0, 1):
