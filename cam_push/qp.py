@@ -1097,9 +1097,10 @@ def _polish_solve(lower, upper, sc: _Scaled, s: QPSettings, delta):
 
 
 # Rows of the polish's Schur-complement system (_polish_solve_schur; read at trace time): "all",
-# the m x m system with the inactive rows an identity block, or "gathered", the candidate's
-# first min(n, m) active rows gathered into a k x k system (more active rows than variables
-# make the KKT system singular anyway; the rows left out are then simply not in the set).
+# the m x m system with the inactive rows an identity block, or "gathered", at most n active
+# rows (the n of largest _active_score where more are active) in an n x n system. Gathered,
+# solve_qp_batch took 0.730 -> 0.664 us per QP at 15 x 30 and 0.358 -> 0.276 at 12 x 24 (H100,
+# float32, B = 65536, 2026-12-23, fortieth session; docs/qp.md, "Batches").
 _SCHUR_ROWS = "gathered"
 
 
@@ -1870,9 +1871,8 @@ def solve_qp_batch(
         method "ipm"; a corrected candidate is kept only where it is KKT-optimal).
       correction_size: problems per trip of the correction stage (static, method "ipm";
         None: ``ceil(B / _BATCH_CORRECTION_DIV)``, B / 6). It runs ``ceil(unverified /
-        correction_size)`` trips. 0: no
-        correction stage, the first pass corrects the whole batch's polish (as long as its
-        slowest problem needs).
+        correction_size)`` trips. 0: no correction stage, the first pass corrects the whole
+        batch's polish (as long as its slowest problem needs).
       tail_size: problems per tail solve (static; None: ``ceil(B / _BATCH_TAIL_DIV)``, B /
         64). The tail loop runs ``ceil(unsolved / tail_size)`` times, each as long as its
         slowest problem needs: a batch with many infeasible problems (which all reach the

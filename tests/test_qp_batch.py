@@ -175,35 +175,43 @@ def test_batch_empty():
     assert sol.x.shape == (0, n) and sol.y.shape == (0, m) and sol.status.shape == (0,)
 
 
-@pytest.mark.parametrize("rows", ["all", "gathered"])
-def test_polish_schur_solve_is_the_kkt_solution(monkeypatch, rows):
+@pytest.mark.parametrize(
+    "rows, enlarged", [("all", False), ("gathered", False), ("gathered", True)]
+)
+def test_polish_schur_solve_is_the_kkt_solution(monkeypatch, rows, enlarged):
     """The first pass's first polish solve through the IPM's Schur complement
     (_polish_solve_schur) is the KKT solution at the active set the interior-point iterate
     points to: that of the LU solve (_polish_solve) and numpy's solve of the exact KKT system
     [[P, A_W'], [A_W, 0]] of the active rows W (float64, scaled problems of bucket 0, padded
     with free variables and free rows). Gathered (qp._SCHUR_ROWS), a set of more than n rows
-    keeps its n of largest _active_score, and the solve is that of the set it returns."""
+    keeps its n of largest score, and the solve is that of the set it returns: ``enlarged``
+    adds every inactive row with a finite lower bound to the lower set (scores random, inf on
+    equality rows), so that many sets hold more than n rows."""
     monkeypatch.setattr(qp, "_SCHUR_ROWS", rows)
-    probs, _ = _bucket_problems(3, 40, *BUCKETS[0], 6)
+    probs, _ = _bucket_problems(3, 120, *BUCKETS[0], 6)
+    rand = np.random.default_rng(5).uniform(size=probs[3].shape)  # (B, m)
     s = QPSettings(**IPM)
 
-    def solves(P, q, A, l, u):
+    def solves(P, q, A, l, u, rand):
         sc = _scale_problem(0.5 * (P + P.T), q, A, l, u, s)
         ist = _ipm(sc, s, *s.eps_for(P.dtype))
         z = jnp.clip(jnp.where(sc.free, sc.A @ ist.x, ist.w), sc.l, sc.u)
         lower, upper = _active_sets(z, ist.y, sc.l, sc.u, sc.l_inf, sc.u_inf)
         delta = s.delta_for(P.dtype)
         score = _active_score(z, ist.y, lower, sc)
+        if enlarged:
+            lower = lower | (~(lower | upper) & ~sc.l_inf & ~sc.eq)
+            score = jnp.where(sc.eq, jnp.inf, rand)
         lu = _polish_solve(lower, upper, sc, s, delta)
         schur = _polish_solve_schur(
             lower, upper, sc, _ipm_system(sc), s, delta, _SCHUR_REFINE, score
         )
         return lower, upper, score, sc.P, sc.q, sc.A, sc.l, sc.u, lu, schur
 
-    out = jax.tree_util.tree_map(np.asarray, jax.jit(jax.vmap(solves))(*probs))
+    out = jax.tree_util.tree_map(np.asarray, jax.jit(jax.vmap(solves))(*probs, rand))
     lower, upper, score, P, q, A, l, u, (x_lu, y_lu), (x_s, y_s, lo_s, up_s) = out
     n = q.shape[1]
-    checked = kept = 0
+    checked = kept = kept_checked = 0
     for i in range(len(q)):
         W_all = np.flatnonzero(lower[i] | upper[i])
         W = np.flatnonzero(lo_s[i] | up_s[i])
@@ -229,8 +237,11 @@ def test_polish_schur_solve_is_the_kkt_solution(monkeypatch, rows):
             assert np.abs(x - sol[:n]).max() <= 1e-9 * scale
             assert np.abs(y - y_ref).max() <= 1e-9 * scale
         checked += 1
-    assert checked >= 30, checked
-    print(rows, "checked", checked, "truncated", kept)
+        kept_checked += W.size < W_all.size
+    print(rows, "enlarged" if enlarged else "", "checked", checked, "truncated", kept, kept_checked)
+    assert checked >= (20 if enlarged else 30), checked
+    if enlarged:
+        assert kept_checked >= 6, (kept, kept_checked)  # 33 of 120 larger than n, 9 checked
 
 
 def _first_pass_unverified(s1, probs) -> int:
