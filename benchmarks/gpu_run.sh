@@ -72,13 +72,14 @@
 #                 B/8 - B/64, and the first pass alone with how many problems it leaves
 #                 (benchmarks/qp_probe.py --parts split, B = 65536, float32), one process
 #   probe_qp_first  the first pass's steps in the primal (default since 2026-12-23) or dual
-#                 form, its first polish solve (LU or the IPM's Schur complement) and its
-#                 steps' predictor / corrector refinements: the first pass alone and
-#                 solve_qp_batch, the defaults against other first passes (qp_probe.py
-#                 FIRSTS / FIRST_BATCHES: now the primal form's refinements 0 / 1 and 0 / 0,
-#                 tails of B/32 and B/64; --parts first, B = 65536, float32), one process;
-#                 both sizes about 7 min on an H100 (24 compiles of 15-30 s): QP_SIZES=12x24
-#                 (or 15x30) runs one, into OUTDIR/qp_first_<sizes>.json
+#                 form, its first polish solve (LU, the IPM's m x m Schur complement or its
+#                 n x n gathered rows), its steps' predictor / corrector refinements and the
+#                 stage's and tail's trips: the first pass alone and solve_qp_batch, the
+#                 defaults against other first passes (qp_probe.py FIRSTS / FIRST_BATCHES:
+#                 now trips of B/8 and B/128, 8 steps, the thirty-ninth session's defaults;
+#                 --parts first, B = 65536, float32), one process; both sizes about 5 min on
+#                 an H100 (18 compiles of 20-28 s; 22 took 440 s): QP_SIZES=12x24 (or 15x30)
+#                 runs one, into OUTDIR/qp_first_<sizes>.json
 #
 # Every step's outputs except sweep chunk files are also packed into $OUT/all.tgz (when $OUT is
 # set, as on the lent device) after each step and every 60 s, so a run cut short still returns.
