@@ -1141,7 +1141,8 @@ def _polish_solve_schur(
     n, m = sc.A.shape[1], sc.A.shape[0]
     active = lower | upper
     b = jnp.where(lower, sc.l, jnp.where(upper, sc.u, 0.0))
-    if _SCHUR_ROWS == "gathered" and n < m:
+    gathered = _SCHUR_ROWS == "gathered" and n < m  # static
+    if gathered:
         if score is not None:
             # keep the n active rows of largest score: rank_i = active rows ahead of i
             # (larger score, ties by index), counted pairwise (m x m comparisons, no sort)
@@ -1180,7 +1181,7 @@ def _polish_solve_schur(
         # residuals of the exact system: P x + A_a' y = r1, A_a x - (I - D_a) y = r2
         dx, dy = once(r1 - (sc.P @ x + Aa.T @ y), r2 - (Aa @ x - (1.0 - a) * y))
         x, y = x + dx, y + dy
-    if _SCHUR_ROWS == "gathered" and n < m:
+    if gathered:
         y = jnp.zeros(m, dt).at[idx].set(a * y, mode="drop")
     return x, jnp.where(lower | upper, y, 0.0), lower, upper
 
