@@ -170,8 +170,9 @@ class QPSettings:
         m > n; ``D^-1`` spans many decades near a solution, so in float32 it is capped at 1e4
         in the matrix, ``_ipm_primal_cap``). The refinements above are against the same full
         system in both. In float32 on the benchmark's 512 problems of 12 x 24 (CPU, unrolled),
-        :func:`solve_qp_batch`'s first pass left 45 problems unverified after 7 primal steps,
-        49 after 7 dual ones; it takes its steps in the primal form (docs/qp.md, "Batches").
+        :func:`solve_qp_batch`'s first pass (m x m Schur polish) left 45 problems unverified
+        after 7 primal steps, 49 after 7 dual ones; it takes its steps in the primal form
+        (docs/qp.md, "Batches").
       dtype: ``None`` keeps the promoted input dtype; ``"float32"`` / ``"float64"`` casts.
       f32_eps_floor: float32 cannot reach tighter residuals reliably; eps_abs/eps_rel are raised
         to at least this value for float32 inputs.
@@ -1229,7 +1230,7 @@ def _polish(
     s: QPSettings,
     delta,
     verify=False,
-    first_xy=None,
+    first_solve=None,
     schur=None,
 ):
     """Solve the KKT system at the ADMM active set (scaled problem), then up to
@@ -1251,7 +1252,7 @@ def _polish(
     below :func:`_polish_kkt_tol`); otherwise the first solve is returned, so the result with
     corrections differs from the one without only where a verified optimum was found.
 
-    ``first_xy``: None, or ``(x, y, lower, upper)`` of the first solve at the set the iterate
+    ``first_solve``: None, or ``(x, y, lower, upper)`` of the first solve at the set the iterate
     points to (as that solve returned it: a gathered Schur solve may leave rows out),
     already computed (:func:`_polish_again`: the first pass's), which is then not solved again.
     ``schur``: None, or the interior-point :class:`_IPMSystem` of ``sc``: the first solve then
@@ -1263,8 +1264,8 @@ def _polish(
     or no rows, where the solve is exact).
     """
     lower, upper = _active_sets(z_admm, y_admm, sc.l, sc.u, sc.l_inf, sc.u_inf)
-    if first_xy is not None:
-        xp, yp, lower, upper = first_xy
+    if first_solve is not None:
+        xp, yp, lower, upper = first_solve
     elif schur is not None:
         score = _active_score(z_admm, y_admm, lower, sc)
         xp, yp, lower, upper = _polish_solve_schur(
@@ -1349,15 +1350,24 @@ class _Polished(NamedTuple):
 
 
 def _polish_checked(
-    x, z, y, sc: _Scaled, s: QPSettings, eps_abs, eps_rel, verify=False, first_xy=None, schur=None
+    x,
+    z,
+    y,
+    sc: _Scaled,
+    s: QPSettings,
+    eps_abs,
+    eps_rel,
+    verify=False,
+    first_solve=None,
+    schur=None,
 ) -> _Polished:
     """:func:`_polish` from the scaled iterate (x, z, y), with the residuals and checks that
     decide whether it replaces that iterate. ``verify`` (static): ``ok`` also asks for a
     KKT-optimal candidate (:func:`_polish`'s test), not only for residuals within the
-    tolerances. ``first_xy``, ``schur``: see :func:`_polish`."""
+    tolerances. ``first_solve``, ``schur``: see :func:`_polish`."""
     dt = sc.P.dtype
     xp, yp, lower, upper, verified = _polish(
-        x, z, y, sc, s, s.delta_for(dt), verify, first_xy, schur
+        x, z, y, sc, s, s.delta_for(dt), verify, first_solve, schur
     )
     zp = jnp.clip(sc.A @ xp, sc.l, sc.u)
     r_prim, n_prim, r_dual, n_dual, _, _ = _residuals(xp, zp, yp, sc)
@@ -1618,7 +1628,7 @@ def _polish_again(P, q, A, l, u, it: _Iterate, ipm_iter, s: QPSettings):
     sc = _scale_problem(0.5 * (P + P.T), q, A, l, u, s)
     # the first solve is the first pass's (not factored again)
     pol = _polish_checked(
-        it.x, it.z, it.y, sc, s, eps_abs, eps_rel, first_xy=(it.xp, it.yp, it.lower, it.upper)
+        it.x, it.z, it.y, sc, s, eps_abs, eps_rel, first_solve=(it.xp, it.yp, it.lower, it.upper)
     )
     status = jnp.where(pol.ok, SOLVED, MAX_ITER_REACHED).astype(jnp.int32)
     fin = _Final(
