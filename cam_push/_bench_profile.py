@@ -9,8 +9,8 @@ the input of every stage:
 * ``dynamics``: ``dynamics.centroidal_frame`` + ``inertia_matrix`` + ``paper_dynamics`` (CMM,
   Jacobians, the paper's coordinates);
 * ``cam_reference``: ``cam_reference.torque_limits`` + ``step`` (eqs. 22-27);
-* ``motion_opt``: ``motion_opt.step`` (eqs. 13-17, its box QP included) and ``motion_qp``,
-  the box QP alone (``qp.solve_box_qp``, warm-started as in the loop);
+* ``motion_opt``: ``motion_opt.step`` (eqs. 13-17', its QP included) and ``motion_qp``,
+  the QP alone (``motion_opt.solve_problem``, warm-started as in the loop);
 * ``balance``: ``wbc.balance`` (eqs. 5-9, the wrench QP included) and ``wrench_qp``, the
   wrench QP alone (``qp.solve_qp``, warm-started as in the loop);
 * ``post``: push, recovery metrics, measured CoP and the running summary;
@@ -142,13 +142,20 @@ def _stage_functions(sim, first_tick: int):
         )  # fmt: skip
 
     def motion_qp(p, st, pd, l_ref):
-        """The box QP of this tick, solved as motion_opt.step solves it."""
+        """The motion QP of this tick, solved as motion_opt.step solves it."""
         b = motion_opt.box_problem(
-            p.motion, cfg.motion, sim.layout, sim.limits, st.motion, pd, sim.cmd, l_ref, dt
+            p.motion,
+            cfg.motion,
+            sim.layout,
+            sim.limits,
+            st.motion,
+            pd,
+            sim.cmd,
+            l_ref,
+            dt,
+            st.dx.qpos,
         )
-        return qp.solve_box_qp(
-            b.P, b.q, b.lo, b.hi, init=st.motion.qp, settings=cfg.motion.qp_settings
-        )
+        return motion_opt.solve_problem(b, cfg.motion, st.motion.qp)
 
     def wrench_qp(st, prob):
         return qp.solve_qp(

@@ -27,6 +27,17 @@ Modelling decisions (all repeated in the XML header so the model file is self-de
 * 27 torque motors (ctrl in N m) limited by the table's efforts.
 * Armature (reflected rotor inertia of harmonic-drive joints) and viscous damping are estimates,
   documented per joint group in ``_DRIVE``; the table has none.
+* Keyframes ``stand`` (double support) and ``stand_right`` (on the right leg, the left sole
+  lifted 0.07 m, flat) hold the soles flat at the table's hip width, the CoM over the support
+  centre (both soles, or the right sole) and the pelvis upright; the arms hang at the table's
+  calibration angles. Their remaining freedom, the knee bend (and in ``stand_right`` the swing
+  sole's lateral place, at least 0.02 m clear of the stance sole), is chosen for room in the
+  legs, both ways: the hip strategy rotates the pelvis in any direction while the balancer holds
+  the soles and the CoM, and every leg joint follows. The keyframe minimizes Liegeois'
+  joint-limit criterion over the 12 leg joints, the mean of ((q - q_mid) / half-range)^2
+  (A. Liegeois, IEEE Trans. SMC 1977), on a grid of 0.005 rad of knee and 0.005 m of swing-sole
+  place. ``_pelvis_rooms`` reports what this leaves: the pelvis rotation, per axis and sign, at
+  which a first leg joint reaches its limit.
 """
 
 from __future__ import annotations
@@ -104,8 +115,13 @@ _ARM_POSE = {
     "wrist_self_rotation": 0.0,
     "wrist_frontal": 0.0,
 }
-STAND_KNEE_RAD = 0.45
-SWING_LIFT_M = 0.07
+SWING_LIFT_M = 0.07  # swing-sole lift of stand_right (contact surface above the floor)
+SOLE_CLEARANCE_M = 0.02  # least lateral gap between the sole boxes in stand_right
+# Search grid of the keyframes' free parameters (knee bend rad, swing sole lateral offset m):
+# coarse steps, then the final resolution around the best coarse point.
+_KNEE_RANGE = (0.25, 1.25)
+_COARSE_KNEE, _FINE_KNEE = 0.05, 0.005
+_COARSE_Y, _FINE_Y = 0.01, 0.005
 
 
 def _fmt(v) -> str:
@@ -346,8 +362,70 @@ def _base_orientation_task():
     return f
 
 
+def _pelvis_rooms(m, q) -> np.ndarray:
+    """The pelvis rotations (rad) the legs admit at the posture ``q``, sorted: for each world
+    axis and sign, the rotation at which the first leg joint reaches a limit, with the soles, the
+    CoM and the other joints held (linearized through the task Jacobian of eq. 2)."""
+    import mujoco
+
+    d = mujoco.MjData(m)
+    d.qpos[:] = q
+    mujoco.mj_forward(m, d)
+    legs = [m.joint(n).id for g in ("right_leg", "left_leg") for n in JOINT_GROUPS[g]]
+    leg_dofs = [int(m.jnt_dofadr[j]) for j in legs]
+    free = [i for i in range(6, m.nv) if i not in leg_dofs]
+    jc = np.zeros((3, m.nv))
+    mujoco.mj_jacSubtreeCom(m, d, jc, 0)
+    rb = np.zeros((3, m.nv))
+    rb[:, 3:6] = d.xmat[1].reshape(3, 3)  # world angular velocity of the pelvis
+    rows = [jc, rb]
+    for site in ("right_sole", "left_sole"):
+        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        mujoco.mj_jacSite(m, d, jp, jr, m.site(site).id)
+        rows += [jp, jr]
+    sel = np.zeros((len(free), m.nv))
+    sel[np.arange(len(free)), free] = 1.0
+    # Leg joint rates per unit pelvis angular velocity (world axes): columns 3:6 of J_x^-1.
+    g = np.linalg.solve(np.vstack([*rows, sel]), np.eye(m.nv)[:, 3:6])[leg_dofs]
+    v = q[[m.jnt_qposadr[j] for j in legs]]
+    lo, hi = m.jnt_range[legs, 0], m.jnt_range[legs, 1]
+    out = []
+    for axis in range(3):
+        for sign in (1.0, -1.0):
+            rate = sign * g[:, axis]
+            room = np.where(rate > 0, hi - v, v - lo)
+            ok = np.abs(rate) > 1e-9
+            out.append(np.min(room[ok] / np.abs(rate[ok])))
+    return np.sort(np.array(out))
+
+
+def _centering(m, q) -> float:
+    """Liegeois' joint-limit criterion of the 12 leg joints at ``q``: the mean of
+    ``((q - q_mid) / half-range)^2`` (0: every joint mid-range, 1: as if all at a limit)."""
+    legs = [m.joint(n).id for g in ("right_leg", "left_leg") for n in JOINT_GROUPS[g]]
+    v = q[[m.jnt_qposadr[j] for j in legs]]
+    lo, hi = m.jnt_range[legs, 0], m.jnt_range[legs, 1]
+    return float(np.mean(((v - 0.5 * (lo + hi)) / (0.5 * (hi - lo))) ** 2))
+
+
+def _grid_min(solve, cost, grid_coarse, refine):
+    """The grid point of least ``cost(qpos)``: over ``grid_coarse`` (a list of parameter
+    tuples), then over ``refine(best)``. ``solve(params)`` returns a posture qpos or None."""
+    best, best_cost, best_q = None, np.inf, None
+    for grid in (grid_coarse, None):
+        for params in grid if grid is not None else refine(best):
+            q = solve(params)
+            if q is None:
+                continue
+            c = cost(q)
+            if c < best_cost:
+                best, best_cost, best_q = params, c, q
+    return best, best_q
+
+
 def solve_keyframes(xml: str) -> dict[str, np.ndarray]:
-    """Solve the ``stand`` and ``stand_right`` postures (qpos) for the model text ``xml``."""
+    """Solve the ``stand`` and ``stand_right`` postures (qpos) for the model text ``xml``
+    (the criterion is the module docstring's "Keyframes")."""
     import mujoco
 
     m = mujoco.MjModel.from_xml_string(xml)
@@ -373,44 +451,83 @@ def solve_keyframes(xml: str) -> dict[str, np.ndarray]:
 
         return f
 
-    # Sole heights: contact surface exactly on the floor (penetration is added afterwards).
-    d.qpos[:] = m.qpos0
-    set_arms(d.qpos)
-    # Initial guess near the solution: knees bent, hip and ankle pitch sharing the bend.
-    for leg in ("rl", "ll"):
-        d.qpos[m.jnt_qposadr[jid[f"j_{leg}_knee"]]] = STAND_KNEE_RAD
-        d.qpos[m.jnt_qposadr[jid[f"j_{leg}_sagittal"]]] = -STAND_KNEE_RAD / 2
-        d.qpos[m.jnt_qposadr[jid[f"j_{leg}_ankle_sagittal"]]] = -STAND_KNEE_RAD / 2
-    mujoco.mj_forward(m, d)
-    d.qpos[2] -= min(d.site("right_sole").xpos[2], d.site("left_sole").xpos[2])
-    mujoco.mj_forward(m, d)
-    half_width = abs(d.site("right_sole").xpos[1] - d.site("left_sole").xpos[1]) / 2
-    x_sole = 0.0
-    tasks = [
-        _site_task("right_sole", np.array([x_sole, -half_width, 0.0])),
-        _site_task("left_sole", np.array([x_sole, half_width, 0.0])),
-        _com_xy_task(np.array([x_sole, 0.0])),
-        _base_orientation_task(),
-        knee_task("j_rl_knee", STAND_KNEE_RAD),
-    ]
-    # 18 tasks for the 18 base + leg DoF: an exactly determined system (left knee follows).
-    err = _ik(m, d, tasks, leg_dofs("right_leg", "left_leg"))
-    if err > 1e-6:
-        raise RuntimeError(f"stand IK did not converge (residual {err:.3g})")
-    stand = d.qpos.copy()
+    def start(knee):
+        """Initial guess near a solution: knees bent, hip and ankle pitch sharing the bend,
+        the soles' contact surfaces on the floor."""
+        d.qpos[:] = m.qpos0
+        set_arms(d.qpos)
+        for leg in ("rl", "ll"):
+            d.qpos[m.jnt_qposadr[jid[f"j_{leg}_knee"]]] = knee
+            d.qpos[m.jnt_qposadr[jid[f"j_{leg}_sagittal"]]] = -knee / 2
+            d.qpos[m.jnt_qposadr[jid[f"j_{leg}_ankle_sagittal"]]] = -knee / 2
+        mujoco.mj_forward(m, d)
+        d.qpos[2] -= min(d.site("right_sole").xpos[2], d.site("left_sole").xpos[2])
+        mujoco.mj_forward(m, d)
 
-    tasks = [
-        _site_task("right_sole", np.array([x_sole, -half_width, 0.0])),
-        _site_task("left_sole", np.array([x_sole, half_width + 0.02, SWING_LIFT_M])),
-        _com_xy_task(np.array([x_sole, -half_width])),
-        _base_orientation_task(),
-        knee_task("j_rl_knee", STAND_KNEE_RAD),
-    ]
-    err = _ik(m, d, tasks, leg_dofs("right_leg", "left_leg"))
-    if err > 1e-6:
-        raise RuntimeError(f"stand_right IK did not converge (residual {err:.3g})")
-    stand_right = d.qpos.copy()
-    return {"stand": stand, "stand_right": stand_right}
+    start(0.5)
+    half_width = abs(d.site("right_sole").xpos[1] - d.site("left_sole").xpos[1]) / 2
+    sole_w = 2 * m.geom("right_sole").size[1]
+    x_sole = 0.0
+
+    def solve(tasks, knee):
+        start(knee)
+        # 18 tasks for the 18 base + leg DoF: an exactly determined system.
+        err = _ik(m, d, tasks, leg_dofs("right_leg", "left_leg"))
+        return d.qpos.copy() if err <= 1e-6 else None
+
+    def stand(params):
+        (knee,) = params
+        tasks = [
+            _site_task("right_sole", np.array([x_sole, -half_width, 0.0])),
+            _site_task("left_sole", np.array([x_sole, half_width, 0.0])),
+            _com_xy_task(np.array([x_sole, 0.0])),
+            _base_orientation_task(),
+            knee_task("j_rl_knee", knee),  # the left knee follows by symmetry
+        ]
+        return solve(tasks, knee)
+
+    def stand_right(params):
+        knee, y = params
+        if y - sole_w < -half_width + SOLE_CLEARANCE_M - 1e-12:
+            return None  # the swing sole would come closer than the clearance
+        tasks = [
+            _site_task("right_sole", np.array([x_sole, -half_width, 0.0])),
+            _site_task("left_sole", np.array([x_sole, y, SWING_LIFT_M])),
+            _com_xy_task(np.array([x_sole, -half_width])),
+            _base_orientation_task(),
+            knee_task("j_rl_knee", knee),
+        ]
+        return solve(tasks, knee)
+
+    def cost(q):
+        return _centering(m, q)
+
+    def steps(lo, hi, h):
+        return [round(lo + i * h, 6) for i in range(round((hi - lo) / h) + 1)]
+
+    knees = steps(*_KNEE_RANGE, _COARSE_KNEE)
+    _, q_stand = _grid_min(
+        stand,
+        cost,
+        [(k,) for k in knees],
+        lambda b: [(k,) for k in steps(b[0] - _COARSE_KNEE, b[0] + _COARSE_KNEE, _FINE_KNEE)],
+    )
+    if q_stand is None:
+        raise RuntimeError("stand IK did not converge")
+    ys = steps(-half_width + SOLE_CLEARANCE_M + sole_w, half_width + 0.06, _COARSE_Y)
+    _, q_right = _grid_min(
+        stand_right,
+        cost,
+        [(k, y) for k in knees for y in ys],
+        lambda b: [
+            (k, y)
+            for k in steps(b[0] - _COARSE_KNEE, b[0] + _COARSE_KNEE, _FINE_KNEE)
+            for y in steps(b[1] - _COARSE_Y, b[1] + _COARSE_Y, _FINE_Y)
+        ],
+    )
+    if q_right is None:
+        raise RuntimeError("stand_right IK did not converge")
+    return {"stand": q_stand, "stand_right": q_right}
 
 
 def _settle_depth(xml: str, qpos: np.ndarray) -> float:

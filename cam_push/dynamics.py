@@ -36,11 +36,14 @@ import mujoco
 import numpy as np
 from jax.scipy.linalg import lu_factor, lu_solve
 from mujoco import mjx
+from mujoco.mjx._src import smooth as mjx_smooth
+from mujoco.mjx._src.types import DisableBit
 
 from cam_push import toro
 
 __all__ = [
     "CentroidalFrame",
+    "CommandedMotion",
     "ModelIndex",
     "PaperDynamics",
     "body_jacobians",
@@ -49,6 +52,7 @@ __all__ = [
     "centroidal_frame",
     "com",
     "com_jacobian",
+    "commanded_motion",
     "inertia_matrix",
     "model_index",
     "nu_to_qvel",
@@ -56,6 +60,11 @@ __all__ = [
     "qvel_to_nu",
     "site_jacobian",
     "skew",
+    "task_jac_solve",
+    "task_jac_solve_qvel",
+    "task_jacobian_mj",
+    "task_jacobian_qvel",
+    "velocity_products",
 ]
 
 
@@ -304,6 +313,7 @@ class PaperDynamics(NamedTuple):
     task_jac_piv: jax.Array
     a_bar: jax.Array  # (3, nbar): A J^-1 of eq. (3), cam = a_bar @ xdot
     mass_matrix: jax.Array  # (nbar, nbar): M of eq. (1) in nu coordinates, T^-T M_qvel T^-1
+    mass_matrix_qvel: jax.Array  # (nv, nv): M_qvel, MuJoCo's inertia (armature included)
     adjoint: jax.Array  # (12, 6): Ad, sole twists' dependence on nu_c = (xdot_c, w_b)
     leg_jac: jax.Array  # (12, n): J', sole twists' dependence on qdot (eq. 9)
 
@@ -342,6 +352,30 @@ def _lu_solve(a, lu, piv, b, transpose=False):
     return one(b) if b.ndim == 1 else jax.vmap(one, in_axes=1, out_axes=1)(b)
 
 
+def task_jac_solve_qvel(pd: PaperDynamics, xdot: jax.Array) -> jax.Array:
+    """``qvel = J_x^-1 xdot``: ``xdot: (nbar,)`` or ``(nbar, r)`` task velocities (eq. 2 order),
+    ``qvel`` in MuJoCo's coordinates, same shape (the tick's LU of ``J_x``)."""
+    return _lu_solve(pd.task_jac_qvel, pd.task_jac_lu, pd.task_jac_piv, xdot)
+
+
+def task_jacobian_mj(m: mujoco.MjModel, d: mujoco.MjData, idx: ModelIndex) -> np.ndarray:
+    """``J_x: (nbar, nv)`` of eq. (2) from MuJoCo's C functions (numpy; ``d`` after
+    ``mj_forward`` or ``mj_kinematics`` + ``mj_comPos``): the rows of ``task_jacobian_qvel``,
+    for set-up code and as an independent reference."""
+    jc = np.zeros((3, m.nv))
+    mujoco.mj_jacSubtreeCom(m, d, jc, 0)
+    rb = np.zeros((3, m.nv))
+    rb[:, 3:6] = d.xmat[idx.base_body].reshape(3, 3)
+    rows = [jc, rb]
+    for s in idx.sole_sites:
+        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        mujoco.mj_jacSite(m, d, jp, jr, s)
+        rows += [jp, jr]
+    sel = np.zeros((len(idx.free_dofs), m.nv))
+    sel[np.arange(len(idx.free_dofs)), np.array(idx.free_dofs)] = 1.0
+    return np.vstack([*rows, sel])
+
+
 def task_jac_solve(frame: CentroidalFrame, pd: PaperDynamics, xdot: jax.Array) -> jax.Array:
     """``nu = J^-1 xdot`` of eq. (2): ``xdot: (nbar,)`` or ``(nbar, r)`` task velocities (or
     accelerations), ``nu`` in the paper's coordinates (``qvel_to_nu``), same shape. Solved as
@@ -378,6 +412,108 @@ def paper_dynamics(frame: CentroidalFrame, m_qvel: jax.Array, idx: ModelIndex) -
         task_jac_piv=piv,
         a_bar=a_bar,
         mass_matrix=0.5 * (m_nu + m_nu.T),
+        mass_matrix_qvel=m_qvel,
         adjoint=j[6:18, 0:6],
         leg_jac=j[6:18, 6:],
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# The commanded motion and its feedforward (eqs. 5, 8, 9, 20).
+
+
+class VelocityProducts(NamedTuple):
+    """The velocity-product terms of a motion with velocity ``v`` at the configuration of ``dx``
+    (qvel coordinates; both vanish at ``v = 0``)."""
+
+    jdot_v: jax.Array  # (nbar,) Jdot_x v: the task acceleration of eq. (2) at zero qacc
+    coriolis: jax.Array  # (nv,) C(q, v) v: MuJoCo's qfrc_bias at velocity v without gravity
+
+
+def velocity_products(
+    mx: mjx.Model, dx: mjx.Data, idx: ModelIndex, v: jax.Array
+) -> VelocityProducts:
+    """``Jdot_x v`` and ``C(q, v) v`` at the configuration of ``dx`` for the velocity ``v: (nv,)``.
+
+    ``dx`` needs the position stages (``mjx.fwd_position``); its own ``qvel`` is not used. The
+    spatial velocities and the motion axes' derivatives at ``v`` come from ``mjx.com_vel``
+    (MuJoCo's ``mj_comVel``: ``cvel``, ``cdof_dot``); ``C(q, v) v`` is ``mjx``'s recursive
+    Newton-Euler pass on them with gravity disabled (MuJoCo's ``mj_rne`` with ``flg_acc = 0``).
+
+    ``Jdot_x v`` row by row (eq. 2 order): a body's spatial acceleration at zero ``qacc`` is
+    ``cacc_b = sum_j cdof_dot_j v_j`` over the dofs that move it (the forward pass of
+    ``mj_rne``), and a point ``p`` of the body accelerates by
+    ``a_p = cacc_lin + cacc_ang x (p - c) + w_b x v_p`` (spatial to classical acceleration, as
+    ``mj_objectAcceleration``; ``c`` the subtree CoM the spatial vectors refer to, ``v_p`` the
+    point's velocity). The CoM rows are the mass-weighted ``a_p`` of the body COMs, the sole rows
+    ``(a_p, cacc_ang)`` of the sole sites. The base rows ``R_b w_b^B`` have
+    ``d/dt R_b w_b^B = w_b x w_b = 0`` at fixed ``qvel``, and the joint rows are constant.
+    """
+    dv = mjx_smooth.com_vel(mx, dx.replace(qvel=v))
+    no_gravity = mx.replace(
+        opt=mx.opt.replace(disableflags=mx.opt.disableflags | DisableBit.GRAVITY)
+    )
+    coriolis = mjx_smooth.rne(no_gravity, dv).qfrc_bias
+    dt = v.dtype
+    mask = jnp.asarray(np.array(idx.body_dof_mask, dtype=np.float64), dt)
+    cacc = mask @ (dv.cdof_dot * v[:, None])  # (nbody, 6): (angular; linear) at the root CoM
+    ref = dx.subtree_com[np.asarray(mx.body_rootid)]  # (nbody, 3)
+    w, lin = dv.cvel[:, :3], dv.cvel[:, 3:]
+
+    def point_acc(p, b):
+        r = p - ref[b]
+        vp = lin[b] + jnp.cross(w[b], r)
+        return cacc[b, 3:] + jnp.cross(cacc[b, :3], r) + jnp.cross(w[b], vp)
+
+    bodies = np.arange(idx.nbody)
+    a_bodies = jax.vmap(point_acc)(dx.xipos, bodies)
+    mass = mx.body_mass
+    a_com = jnp.einsum("b,bi->i", mass, a_bodies) / jnp.sum(mass)
+    soles = []
+    for site, body in zip(idx.sole_sites, idx.sole_bodies, strict=True):
+        soles += [point_acc(dx.site_xpos[site], body), cacc[body, :3]]
+    z3 = jnp.zeros(3, dt)
+    jdot_v = jnp.concatenate([a_com, z3, *soles, jnp.zeros(len(idx.free_dofs), dt)])
+    return VelocityProducts(jdot_v=jdot_v, coriolis=coriolis)
+
+
+class CommandedMotion(NamedTuple):
+    """The balancer's commanded motion (eq. 5) and the generalized force that realizes it.
+
+    ``J_x`` maps qvel to the task velocities of eq. (2); ``T`` maps qvel to ``nu``.
+    """
+
+    qvel: jax.Array  # (nv,) J_x^-1 xdot_cmd
+    qacc: jax.Array  # (nv,) J_x^-1 (xddot_cmd - Jdot_x qvel_cmd)
+    nu: jax.Array  # (nbar,) nu_cmd = T qvel_cmd = J^-1 xdot_cmd (eq. 5)
+    # (nbar,) M nudot_cmd + C nu_cmd in nu coordinates (the feedforward of eqs. 8, 9, 20),
+    # = T^-T (M_qvel qacc_cmd + C(q, qvel_cmd) qvel_cmd): rows 0:6 are w_ff = (f_ff, tau_ff_b),
+    # rows 6: the joints' part of eq. (9).
+    force: jax.Array
+
+
+def commanded_motion(
+    mx: mjx.Model,
+    dx: mjx.Data,
+    frame: CentroidalFrame,
+    pd: PaperDynamics,
+    idx: ModelIndex,
+    xdot: jax.Array,
+    xddot: jax.Array,
+) -> CommandedMotion:
+    """The commanded motion of the task velocities ``xdot: (nbar,)`` and accelerations
+    ``xddot: (nbar,)`` (eq. 2 order) and its feedforward, eqs. (5) and (20) complete.
+
+    ``nudot_cmd = J^-1 (xddot_cmd - Jdot nu_cmd)`` and the Coriolis term ``C nu_cmd`` of eq. (20)
+    are evaluated in qvel coordinates, where MuJoCo's recursive Newton-Euler gives them
+    (``velocity_products``), and mapped to the paper's coordinates by ``T^-T``: for
+    ``nu = T qvel`` the equations of motion transform as
+    ``M_nu nudot + C_nu nu = T^-T (M qacc + C(q, qvel) qvel)``. Along a commanded motion with
+    ``xddot_c = xdot_c = 0`` the CoM rows of the force vanish and its rows 3:6 are the rate of
+    change of the commanded CAM (eq. 21).
+    """
+    qvel = _lu_solve(pd.task_jac_qvel, pd.task_jac_lu, pd.task_jac_piv, xdot)
+    vp = velocity_products(mx, dx, idx, qvel)
+    qacc = _lu_solve(pd.task_jac_qvel, pd.task_jac_lu, pd.task_jac_piv, xddot - vp.jdot_v)
+    force = pd.t_inv.T @ (pd.mass_matrix_qvel @ qacc + vp.coriolis)
+    return CommandedMotion(qvel=qvel, qacc=qacc, nu=qvel_to_nu(frame, qvel), force=force)

@@ -383,7 +383,7 @@ def dof_series(sim: rollout.Simulator, rec, m: mujoco.MjModel | None = None) -> 
     ``xdot_opt``) and measured positions with their limits, relative to the start."""
     m = toro.load_model() if m is None else m
     lay = sim.layout
-    mcfg = sim.cfg.motion
+    lim = sim.limits
     t = np.asarray(rec.t)
     dt = float(sim.mx.opt.timestep)
     out = []
@@ -399,7 +399,6 @@ def dof_series(sim: rollout.Simulator, rec, m: mujoco.MjModel | None = None) -> 
         mujoco.mju_mulQuat(tmp, quat[k], q0inv)
         mujoco.mju_quat2Vel(rv[k], tmp, 1.0)
     j = 1  # hip angular velocity, y: position 1 of the layout
-    r = mcfg.hip_range_rad
     out.append(
         dict(
             name="hip pitch (y)",
@@ -407,7 +406,7 @@ def dof_series(sim: rollout.Simulator, rec, m: mujoco.MjModel | None = None) -> 
             unit_x="rad",
             j=j,
             meas=rv[:, 1],
-            lim=(-r, r),
+            lim=(float(lim.hip_lo[1]), float(lim.hip_hi[1])),
         )
     )
     if lay.n_swing:
@@ -419,7 +418,6 @@ def dof_series(sim: rollout.Simulator, rec, m: mujoco.MjModel | None = None) -> 
             d.qpos[:] = qpos[k]
             mujoco.mj_kinematics(m, d)
             xs[k] = d.site_xpos[sid, 0]
-        r = mcfg.swing_range_m
         out.append(
             dict(
                 name="swing (left) sole x",
@@ -427,7 +425,7 @@ def dof_series(sim: rollout.Simulator, rec, m: mujoco.MjModel | None = None) -> 
                 unit_x="m",
                 j=j,
                 meas=xs - xs[0],
-                lim=(-r, r),
+                lim=(float(lim.swing_lo[0]), float(lim.swing_hi[0])),
             )
         )
     name = toro.JOINT_GROUPS["right_arm"][0]

@@ -143,7 +143,7 @@ class Design(NamedTuple):
     kp: jax.Array  # () > 0, scaling of K_p, posture convergence gain (eq. 16)
     ql: jax.Array  # () > 0, scaling of Q_l, CAM task weight (eq. 13)
     qp: jax.Array  # () > 0, scaling of Q_p, posture task weight (eq. 13)
-    ka: jax.Array  # () > 0, scaling of K_a, limit-avoidance gain (eq. 17)
+    ka: jax.Array  # () > 0, scaling of K_a, limit-avoidance gain (eqs. 17, 17')
     mu: jax.Array  # () in (0, 2], friction coefficient assumed by the wrench QP (Sec. II-B)
 
 
@@ -167,6 +167,7 @@ class RolloutSummary(NamedTuple):
     cop_margin_min: jax.Array  # () m, min over ticks with contact of the measured CoP's signed
     # distance to the edge of the support rectangle (negative: outside); +inf without contact
     joint_limit_usage_max: jax.Array  # () max_t, joints |q - mid| / half-range (1: at a limit)
+    joint_speed_usage_max: jax.Array  # () max_t, joints |qdot| / velocity limit (1: at it)
     # The joints the motion optimization moves (motion_opt.layout; eqs. 15, 17 bound them):
     opt_joint_usage_max: jax.Array  # () max_t, those joints' |q - mid| / half-range (measured q)
     opt_speed_usage_max: jax.Array  # () max_t, their |qdot| / velocity limit (measured qdot)
@@ -262,15 +263,31 @@ class Simulator(NamedTuple):
     total_mass: jax.Array  # ()
     layout: motion_opt.Layout  # adjusted DoF of the motion optimization
     limits: motion_opt.MotionLimits
-    cop_box: jax.Array  # (2, 2) m, [[x_min, y_min], [x_max, y_max]] of the virtual foot (eq. 22)
+    # (2, 2) m, [[x_min, y_min], [x_max, y_max]]: the support rectangle of the virtual stance
+    # foot relative to its centre (the hull of both soles in double support, the stance sole in
+    # single support); the measured CoP's margin (RolloutSummary) is taken against it
+    support_box: jax.Array
     support_center: jax.Array  # (2,) m, world xy of the virtual foot at the start
+    half_gap: jax.Array  # () m, half the lateral distance of the sole centres (0: single support)
     joint_qpos: tuple[int, ...]  # qpos indices of the limited hinge joints
     joint_mid: jax.Array  # (n_lim,) rad, middle of their ranges
     joint_half: jax.Array  # (n_lim,) rad, half-widths of their ranges
+    joint_dofs: tuple[int, ...]  # qvel indices of the same joints
+    joint_rate: jax.Array  # (n_lim,) rad/s, their velocity limits (toro.velocity_limits)
 
     @property
     def n_steps(self) -> int:
         return round(self.cfg.horizon_s / float(self.mx.opt.timestep))
+
+    def virtual_foot_box(self, cop_margin: jax.Array) -> jax.Array:
+        """The CoP rectangle of eq. (22), ``(2, 2)`` m relative to the virtual foot centre: the
+        area the wrench QP lets the combined CoP reach, each sole's CoP within ``cop_margin``
+        (``BalancerParams``, traced) of its half-size (``wbc``'s CoP rows), so that eq. (23)'s
+        thresholds are fractions of the limit the balancer enforces."""
+        hx, hy = (cop_margin * h for h in toro.SOLE_HALF_SIZE)
+        return jnp.stack(
+            [jnp.stack([-hx, -hy - self.half_gap]), jnp.stack([hx, hy + self.half_gap])]
+        )
 
     def rollout(self, params: RolloutParams) -> RolloutResult:
         """Run one closed-loop rollout (pure; jit/vmap/jvp it).
@@ -343,7 +360,7 @@ def make_simulator(
     hx, hy = toro.SOLE_HALF_SIZE
     soles = np.asarray(frame.sole_pos)
     half_gap = 0.5 * abs(soles[0, 1] - soles[1, 1]) if cfg.support == "double" else 0.0
-    cop_box = np.array([[-hx, -hy - half_gap], [hx, hy + half_gap]])
+    support_box = np.array([[-hx, -hy - half_gap], [hx, hy + half_gap]])
     centre = soles[:, :2].mean(axis=0) if cfg.support == "double" else soles[0, :2]
     hinge = [
         j
@@ -351,6 +368,8 @@ def make_simulator(
         if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE and m.jnt_limited[j]
     ]
     rng = m.jnt_range[hinge]
+    motor_of = {int(m.actuator_trnid[i, 0]): i for i in range(m.nu)}
+    rate = toro.velocity_limits(m)[[motor_of[j] for j in hinge]]
     return Simulator(
         cfg=cfg,
         mx=mx,
@@ -362,12 +381,15 @@ def make_simulator(
         gravity=jnp.asarray(m.opt.gravity, dtype),
         total_mass=jnp.asarray(m.body_subtreemass[0], dtype),
         layout=lay,
-        limits=motion_opt.motion_limits(m, lay, dtype),
-        cop_box=jnp.asarray(cop_box, dtype),
+        limits=motion_opt.motion_limits(m, lay, cfg.motion, dtype),
+        support_box=jnp.asarray(support_box, dtype),
         support_center=jnp.asarray(centre, dtype),
+        half_gap=jnp.asarray(half_gap, dtype),
         joint_qpos=tuple(int(m.jnt_qposadr[j]) for j in hinge),
         joint_mid=jnp.asarray(rng.mean(axis=1), dtype),
         joint_half=jnp.asarray(0.5 * (rng[:, 1] - rng[:, 0]), dtype),
+        joint_dofs=tuple(int(m.jnt_dofadr[j]) for j in hinge),
+        joint_rate=jnp.asarray(rate, dtype),
     )
 
 
@@ -424,6 +446,7 @@ def apply_design(sim: Simulator, params: RolloutParams, design: Design) -> Rollo
         qp=base.qp * design.qp,
         kp=base.kp * design.kp,
         ka=base.ka * design.ka,
+        ka_leg=base.ka_leg * design.ka,
     )
     return params._replace(
         cam=params.cam._replace(alpha=design.alpha, beta=design.beta),  # keeps the bound l_max
@@ -500,6 +523,7 @@ def initial_state(sim: Simulator) -> RolloutState:
             hip_torque_peak=jnp.zeros((), dtype),
             cop_margin_min=jnp.asarray(jnp.inf, dtype),
             joint_limit_usage_max=jnp.zeros((), dtype),
+            joint_speed_usage_max=jnp.zeros((), dtype),
             opt_joint_usage_max=jnp.zeros((), dtype),
             opt_speed_usage_max=jnp.zeros((), dtype),
         ),
@@ -516,11 +540,12 @@ def _plant(sim: Simulator, params: RolloutParams) -> mjx.Model:
 
 def _cam_stage(sim: Simulator, params: RolloutParams, carry: RolloutState):
     """The CAM reference of this tick (eqs. 22-27) from the last tick's ankle torque and
-    vertical force: ``(CamRefState, CamRefOutput, tau_min (3,) N m, tau_max (3,) N m)``."""
+    vertical force: ``(CamRefState, CamRefOutput, tau_min (3,) N m, tau_max (3,) N m)``. The
+    limits of eq. (22) come from the CoP rectangle the wrench QP enforces
+    (``Simulator.virtual_foot_box``)."""
     cfg = sim.cfg
-    tau_min, tau_max = cam_reference.torque_limits(
-        carry.f_vz, sim.cop_box[0], sim.cop_box[1], cfg.tau_z_max
-    )
+    box = sim.virtual_foot_box(params.balancer.cop_margin)
+    tau_min, tau_max = cam_reference.torque_limits(carry.f_vz, box[0], box[1], cfg.tau_z_max)
     cam_state, cam_out = cam_reference.step(
         params.cam,
         carry.cam,
@@ -556,6 +581,7 @@ def _motion_stage(
             sim.cmd,
             l_ref,
             float(sim.mx.opt.timestep),
+            carry.dx.qpos,
             qp_active,
         )
     # Plain balancer: the reference generator still runs (it reports what the hip strategy
@@ -580,26 +606,28 @@ def _balance_stage(
     carry: RolloutState,
     frame: dynamics.CentroidalFrame,
     pd: dynamics.PaperDynamics,
-    dx: mjx.Data,
+    dxc: mjx.Data,
     cmd: wbc.Command,
     qp_active: jax.Array | None = None,
 ):
-    """The balancer (eqs. 5-9, its wrench QP included) at the measured state ``dx``:
-    ``(WbcState, WbcOutput)``. ``qp_active``: see ``_qp_active``."""
+    """The balancer (eqs. 5-9, its wrench QP included) at the measured state: ``dxc`` is the
+    controller's (nominal model's) data with the position stages evaluated, ``frame`` and
+    ``pd`` its quantities: ``(WbcState, WbcOutput)``. ``qp_active``: see ``_qp_active``."""
     return wbc.balance(
         params.balancer,
         sim.cfg.wbc,
         carry.wbc,
+        sim.mx,
+        dxc,
         frame,
         pd,
-        dx.qpos,
-        dx.qvel,
         cmd,
         sim.torque_limit,
         sim.gravity,
         sim.total_mass,
         sim.idx,
         qp_active,
+        feedforward=sim.cfg.cam_enabled,
     )
 
 
@@ -662,7 +690,7 @@ def _advance(
         cam_state, cam_out, tau_min, tau_max = _cam_stage(sim, params, carry)
         active = _qp_active(cfg, carry.metrics)
         mstate_opt, cmd, mout = _motion_stage(sim, params, carry, pd, cam_out.l_ref, active)
-        wstate, out = _balance_stage(sim, params, carry, frame, pd, dx, cmd, active)
+        wstate, out = _balance_stage(sim, params, carry, frame, pd, dxc, cmd, active)
         post = _post_stage(sim, params, mp, carry, dx, frame, out, t)
         dx = post.dx
         rec = None
@@ -728,13 +756,14 @@ def _finish(
 
 def _update_summary(sim, s: RolloutSummary, cam, tau_hip, cop, fz, qpos, qvel) -> RolloutSummary:
     """Fold one tick into the running peaks (see ``RolloutSummary``)."""
-    lo = sim.support_center + sim.cop_box[0]
-    hi = sim.support_center + sim.cop_box[1]
+    lo = sim.support_center + sim.support_box[0]
+    hi = sim.support_center + sim.support_box[1]
     edge = jnp.min(jnp.concatenate([cop - lo, hi - cop]))
     # Only ticks that carry weight: without contact the CoP is undefined (0 by convention).
     edge = jnp.where(fz > 0.1 * sim.total_mass * (-sim.gravity[2]), edge, jnp.inf)
     q = qpos[np.array(sim.joint_qpos)]
     usage = jnp.max(jnp.abs(q - sim.joint_mid) / sim.joint_half)
+    speed = jnp.max(jnp.abs(qvel[np.array(sim.joint_dofs)]) / sim.joint_rate)
     slots = np.array(sim.layout.joint_slots)  # the optimized joints, motion_opt.limits order
     lim = sim.limits
     q_opt = qpos[np.array(sim.idx.joint_qpos)[slots]]
@@ -751,6 +780,7 @@ def _update_summary(sim, s: RolloutSummary, cam, tau_hip, cop, fz, qpos, qvel) -
         hip_torque_peak=jnp.maximum(s.hip_torque_peak, hip),
         cop_margin_min=jnp.minimum(s.cop_margin_min, edge),
         joint_limit_usage_max=jnp.maximum(s.joint_limit_usage_max, usage),
+        joint_speed_usage_max=jnp.maximum(s.joint_speed_usage_max, speed),
         opt_joint_usage_max=jnp.maximum(s.opt_joint_usage_max, opt_usage),
         opt_speed_usage_max=jnp.maximum(s.opt_speed_usage_max, opt_speed),
     )

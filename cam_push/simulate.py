@@ -149,6 +149,7 @@ def run(cfg: config_mod.SimConfig) -> tuple[dict, pd.DataFrame, dict[str, float]
         "hip_torque_peak_Nm": float(peaks.hip_torque_peak),
         "cop_margin_min_m": float(peaks.cop_margin_min),
         "joint_limit_usage_max": float(peaks.joint_limit_usage_max),
+        "joint_speed_usage_max": float(peaks.joint_speed_usage_max),
         "opt_joint_usage_max": float(peaks.opt_joint_usage_max),
         "opt_speed_usage_max": float(peaks.opt_speed_usage_max),
     }

@@ -63,7 +63,8 @@ Columns: the parameters (``impulse_Ns``, ``direction_deg``, ``duration_s``, ``st
 ``push_height_offset_m``); the outcomes (``recovered``, ``margin``, ``status`` (recovered |
 fell | diverged | not_settled), ``fall_time_s``, ``cam_peak_{x,y,z}_Nms``,
 ``hip_torque_peak_Nm``, ``cop_margin_min_m``, ``joint_limit_usage_max``,
-``opt_joint_usage_max``, ``opt_speed_usage_max``); and ``case`` (row of the expansion),
+``joint_speed_usage_max``, ``opt_joint_usage_max``, ``opt_speed_usage_max``); and ``case`` (row
+of the expansion),
 ``chunk``, ``seed``. A rollout that diverged or produced NaN has status ``diverged`` and is
 never ``recovered``.
 """
@@ -630,6 +631,7 @@ def outcome_frame(m, s, n: int, cases: np.ndarray, chunk: int) -> pd.DataFrame:
     out["hip_torque_peak_Nm"] = s.hip_torque_peak[:n].astype(np.float64)
     out["cop_margin_min_m"] = s.cop_margin_min[:n].astype(np.float64)
     out["joint_limit_usage_max"] = s.joint_limit_usage_max[:n].astype(np.float64)
+    out["joint_speed_usage_max"] = s.joint_speed_usage_max[:n].astype(np.float64)
     out["opt_joint_usage_max"] = s.opt_joint_usage_max[:n].astype(np.float64)
     out["opt_speed_usage_max"] = s.opt_speed_usage_max[:n].astype(np.float64)
     out["chunk"] = np.full(n, chunk, np.int64)

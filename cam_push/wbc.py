@@ -5,26 +5,29 @@ and the commanded task-space trajectory (``Command``):
 
 1. CoM and hip impedance ``w_imp_c`` (eq. 6) and free-joint impedance ``tau_imp_f`` (eq. 7).
 2. Desired CoM wrench (eq. 8): ``w_des = w_ff - w_g - w_imp_c (- Ad_l^T w_imp_l)``, with the
-   feedforward ``w_ff = M_c nudot_cmd`` (eq. 20) and, in single support, the CoM-mapped wrench of
-   the swing foot's Cartesian impedance (paper Sec. IV-B, ref. [22]).
+   feedforward ``w_ff = M_c nudot_cmd + C_c nu_cmd`` (eq. 20, complete:
+   ``nudot_cmd = J^-1 (xddot_cmd - Jdot nu_cmd)``; ``dynamics.commanded_motion``) and, in single
+   support, the CoM-mapped wrench of the swing foot's Cartesian impedance (paper Sec. IV-B,
+   ref. [22]).
 3. Wrench distribution: a QP over the sole wrenches ``w_grf = (f_r, t_r, f_l, t_l)`` (world axes,
    at the sole contact-surface centres) minimizing ``|Ad^T w_grf - w_des|_Q^2 + reg |w_grf|^2``
    subject to unilateral contact, linearized Coulomb friction, bounded normal force, bounded
    torque about z and CoP inside each sole; solved by ``cam_push.qp``, warm-started every tick.
 4. Joint torques by eq. (9):
-   ``tau = M_q nudot_cmd - J'^T w_grf (- J'_l^T w_imp_l) - S_f^T tau_imp``, clipped to the motor
-   limits.
+   ``tau = M_q nudot_cmd + C_q nu_cmd - J'^T w_grf (- J'_l^T w_imp_l) - S_f^T tau_imp``, clipped
+   to the motor limits.
 
 Sign convention. ``w_imp = K (x - x_cmd) + D (xdot - xdot_cmd)`` grows with the error, and it is
 subtracted (eq. 4: ``M dnudot + C dnu = tau_ext - J^T w_imp``), so ``w_des`` is restoring.
 ``w_g = (m g0, 0)`` with ``g0 = (0, 0, -9.81)``: ``-w_g`` is the upward weight support.
 
-Approximations (documented, measured in ``tests/test_wbc.py``):
-
-* The Coriolis feedforward ``C nu_cmd`` (eqs. 8, 9, 20) is omitted: in balancing ``nu_cmd = 0``
-  (Sec. III-B), so it vanishes exactly; with the hip strategy it scales with the commanded joint
-  rates squared (< 1 rad/s), which the test bounds against the gravity torques.
-* ``nudot_cmd = J^-1 xddot_cmd``: the ``Jdot nu_cmd`` term is omitted for the same reason.
+Feedforward and the hip torque. With the hip strategy the command moves the trunk, arms (and the
+swing sole), so ``nu_cmd != 0``: the Coriolis term ``C nu_cmd`` and the ``Jdot nu_cmd`` part of
+the commanded acceleration are part of eq. (20). With them, and with the commanded CoM at rest
+(``xdot_c^cmd = xddot_c^cmd = 0``, Sec. III-B), ``f_ff = 0`` and the hip torque of eq. (19) is
+the rate of change of the commanded CAM, ``tau_hip = tau_ff_b = ldot_cmd`` (eq. 21;
+``tests/test_feedforward.py`` checks it against MuJoCo's C functions). A held posture (the plain
+balancer) has ``nu_cmd = 0`` and a zero feedforward, which ``balance(feedforward=False)`` skips.
 """
 
 from __future__ import annotations
@@ -35,9 +38,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from mujoco import mjx
 
 from cam_push import qp, toro
-from cam_push.dynamics import CentroidalFrame, ModelIndex, PaperDynamics, skew, task_jac_solve
+from cam_push.dynamics import CentroidalFrame, ModelIndex, PaperDynamics, commanded_motion, skew
 
 __all__ = [
     "SUPPORT_MODES",
@@ -317,29 +321,42 @@ def balance(
     params: BalancerParams,
     cfg: WbcConfig,
     state: WbcState,
+    mx: mjx.Model,
+    dx: mjx.Data,
     frame: CentroidalFrame,
     pd: PaperDynamics,
-    qpos: jax.Array,
-    qvel: jax.Array,
     cmd: Command,
     torque_limit: jax.Array,
     gravity: jax.Array,
     total_mass: jax.Array,
     idx: ModelIndex,
     qp_active: jax.Array | None = None,
+    feedforward: bool = True,
 ) -> tuple[WbcState, WbcOutput]:
-    """One balancer tick (eqs. 5-9). Shapes: ``qpos (nq,)``, ``qvel (nv,)``, ``torque_limit (n,)``
-    N m, ``gravity (3,)`` m/s^2, ``total_mass ()`` kg. ``qp_active``: () bool or None, False
-    skips the wrench QP (``qp.solve_qp``'s ``active``: the last tick's wrenches are reused)."""
+    """One balancer tick (eqs. 5-9).
+
+    Args:
+      mx, dx: the controller's model and its data at the measured state, position stages
+        evaluated (``mjx.fwd_position``); ``frame`` and ``pd`` are this tick's of ``(mx, dx)``.
+      torque_limit: (n,) N m; gravity: (3,) m/s^2; total_mass: () kg.
+      qp_active: () bool or None; False skips the wrench QP (``qp.solve_qp``'s ``active``: the
+        last tick's wrenches are reused).
+      feedforward: static; False when ``cmd`` holds a posture (zero rates and accelerations, the
+        plain balancer), whose feedforward of eq. (20) is exactly zero and is not computed.
+    """
     dt = frame.com.dtype
     contact = cfg.contact
     n = idx.n
     free_slots = idx.joint_slot(idx.free_dofs)
+    qpos, qvel = dx.qpos, dx.qvel
 
-    # Commanded velocities/accelerations in nu coordinates (eq. 5), both right-hand sides with
-    # the tick's one factorization of J_x (paper_dynamics, which also solves A_bar with it).
-    nus = task_jac_solve(frame, pd, jnp.stack([cmd.xdot, cmd.xddot], axis=1))
-    nu_cmd, nudot_cmd = nus[:, 0], nus[:, 1]
+    # Commanded velocities (eq. 5) and the feedforward of eqs. (8), (9), (20) in nu coordinates.
+    if feedforward:
+        motion = commanded_motion(mx, dx, frame, pd, idx, cmd.xdot, cmd.xddot)
+        nu_cmd, f_ff = motion.nu, motion.force
+    else:
+        nu_cmd = jnp.zeros(idx.nv, dt)
+        f_ff = jnp.zeros(idx.nv, dt)
 
     # Impedances (eqs. 6, 7).
     w_imp = jnp.concatenate(
@@ -354,7 +371,7 @@ def balance(
     tau_imp_f = params.kf * (qf - cmd.q_free) + params.df * (qdf - nu_cmd[6:][free_slots])
 
     # Desired CoM wrench (eq. 8): feedforward (eq. 20), gravity, impedance.
-    w_ff = pd.mass_matrix[0:6] @ nudot_cmd
+    w_ff = f_ff[0:6]
     w_g = jnp.concatenate([total_mass * gravity, jnp.zeros(3, dt)])
     w_des = w_ff - w_g - w_imp
     ad = pd.adjoint.reshape(2, 6, 6)  # sole twist = Ad_i nu_c + J'_i qdot
@@ -386,7 +403,7 @@ def balance(
     wrench = sol.x * prob.scale
 
     # Joint torques (eq. 9).
-    tau = pd.mass_matrix[6:] @ nudot_cmd - pd.leg_jac.T @ wrench
+    tau = f_ff[6:] - pd.leg_jac.T @ wrench
     if not contact[1]:
         tau = tau - jl[1].T @ w_swing
     tau = tau.at[free_slots].add(-tau_imp_f)

@@ -151,7 +151,7 @@ def test_make_simulator_float32_builds_without_truncation_warnings():
         "import jax; jax.config.update('jax_enable_x64', False)\n"
         "from cam_push import rollout\n"
         "sim = rollout.make_simulator(rollout.RolloutConfig())\n"
-        "print(sim.total_mass.dtype, sim.limits.q_lo.dtype, sim.cop_box.dtype)\n"
+        "print(sim.total_mass.dtype, sim.limits.q_lo.dtype, sim.support_box.dtype)\n"
         # the design defaults and the tuner's final design (written to tuned.yaml every
         # iteration) ask for float64 too
         "import numpy as np; from cam_push import tune\n"

@@ -18,6 +18,17 @@
 * 27 torque motors (ctrl in N m) limited by the table's efforts.
 * Armature (reflected rotor inertia of harmonic-drive joints) and viscous damping are estimates,
   documented per joint group in '_DRIVE'; the table has none.
+* Keyframes 'stand' (double support) and 'stand_right' (on the right leg, the left sole
+  lifted 0.07 m, flat) hold the soles flat at the table's hip width, the CoM over the support
+  centre (both soles, or the right sole) and the pelvis upright; the arms hang at the table's
+  calibration angles. Their remaining freedom, the knee bend (and in 'stand_right' the swing
+  sole's lateral place, at least 0.02 m clear of the stance sole), is chosen for room in the
+  legs, both ways: the hip strategy rotates the pelvis in any direction while the balancer holds
+  the soles and the CoM, and every leg joint follows. The keyframe minimizes Liegeois'
+  joint-limit criterion over the 12 leg joints, the mean of ((q - q_mid) / half-range)^2
+  (A. Liegeois, IEEE Trans. SMC 1977), on a grid of 0.005 rad of knee and 0.005 m of swing-sole
+  place. '_pelvis_rooms' reports what this leaves: the pelvis rotation, per axis and sign, at
+  which a first leg joint reaches its limit.
      Trunk mass scale for the 79.2 kg total: 1.03626845 (+0.7125 kg). -->
 <mujoco model="toro">
   <compiler angle="radian" autolimits="true"/>
@@ -234,7 +245,7 @@
     <numeric name="velocity_limits" data="1.9199 2.7402 2.7402 3.0718 2.0944 3.0718 1.9199 2.7402 2.7402 3.0718 2.0944 3.0718 2.7402 2.7402 2.7402 2.0944 2.0944 2.0944 2.0944 2.7402 2.7402 2.0944 2.0944 2.0944 2.0944 4.7124 4.7124"/>
   </custom>
   <keyframe>
-    <key name="stand" qpos="-0.024732462 0.002077157 1.133489604 1 -0 0 -0 -0.002197353 -0.211522789 0.000576454 0.45 0.002385903 -0.23847783 -0.002197139 -0.211776888 0.000577276 0.450558483 0.002386185 -0.238782215 0 0.261799388 0.261799388 -0.261799388 1.221730476 0 0 0.261799388 0.261799388 -0.261799388 1.221730476 0 0 0 0"/>
-    <key name="stand_right" qpos="-0.02993783 -0.136959997 1.119922961 1 -0 0 0 0.145443476 -0.216922806 -0.03760399 0.45 -0.157837212 -0.235753554 0.147698277 -0.454769763 -0.10758815 0.911181993 -0.217443867 -0.463582407 0 0.261799388 0.261799388 -0.261799388 1.221730476 0 0 0.261799388 0.261799388 -0.261799388 1.221730476 0 0 0 0"/>
+    <key name="stand" qpos="-0.0325481 0.002059151 1.088450033 1 0 0 -0 -0.002028302 -0.39796521 0.001119997 0.795 0.002670049 -0.397035837 -0.002028127 -0.398011342 0.001120569 0.795207629 0.002670332 -0.397197334 0 0.261799388 0.261799388 -0.261799388 1.221730476 0 0 0.261799388 0.261799388 -0.261799388 1.221730476 0 0 0 0"/>
+    <key name="stand_right" qpos="-0.033296794 -0.123793441 1.103739323 1 -0 0 0 0.128376497 -0.300078478 -0.047177288 0.605 -0.149249996 -0.307820242 0.015202566 -0.540119746 -0.015975758 1.069451481 -0.027131482 -0.529435892 0 0.261799388 0.261799388 -0.261799388 1.221730476 0 0 0.261799388 0.261799388 -0.261799388 1.221730476 0 0 0 0"/>
   </keyframe>
 </mujoco>
