@@ -77,7 +77,8 @@ def _prepare(args: argparse.Namespace, loader=None):
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    """Validate the config first (no files on bad input), then simulate and write results."""
+    """Validate the config first (no files on bad input), then simulate and write results; with
+    --video also DIR/run.mp4 (after the other files, so they are written even without OpenGL)."""
     from cam_push import config, simulate
 
     cfg, out = _prepare(args, config.load_config)
@@ -88,6 +89,87 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         f"{summary['status']} (margin {summary['margin']:.4f}); wrote {out}/summary.json, "
         "trajectory.parquet, run.png"
     )
+    if args.video:
+        from cam_push import video
+
+        _check_gl(args)
+        _write_video(args, [video.clip_from_outputs(summary, df)], out / "run.mp4")
+    return 0
+
+
+def _check_gl(args: argparse.Namespace) -> None:
+    """Raise the OpenGL error that ``_prepare_rendering`` found, if any."""
+    if getattr(args, "gl_error", None):
+        raise UsageError(args.gl_error)
+
+
+def _write_video(args: argparse.Namespace, clips, path) -> None:
+    """Render ``clips`` side by side into ``path`` and log the rendering speed."""
+    from cam_push import video
+
+    labels = " | ".join(c.label for c in clips)
+    _log(f"rendering {path} ({labels}; {args.video_settings.fps} fps) ...")
+    try:
+        st = video.write_video(clips, path, args.video_settings, log=_log)
+    except video.RenderError as e:
+        raise UsageError(str(e)) from None
+    _log(
+        f"rendered {st['frames']} frames ({st['duration_s']:g} s at {st['fps']} fps, "
+        f"{st['width']}x{st['height']}) in {st['wall_s']:.1f} s: {st['frames_per_s']:.1f} "
+        f"frames/s (MUJOCO_GL={st['gl']}); wrote {path} ({path.stat().st_size / 1e6:.2f} MB)"
+    )
+
+
+def _cmd_video(args: argparse.Namespace) -> int:
+    """Check every RUN, --label and --out first, then simulate the configs among the RUNs and
+    render them all side by side into one MP4."""
+    from pathlib import Path
+
+    from cam_push import config, video
+
+    out = Path(args.out)
+    if out.suffix.lower() != ".mp4":
+        raise UsageError(f"--out: must be a file name ending in .mp4, got {args.out!r}")
+    if out.is_dir():
+        raise UsageError(f"--out: {out} is a directory")
+    labels = args.label or [None] * len(args.runs)
+    if len(labels) != len(args.runs):
+        raise UsageError(
+            f"--label: give one per RUN ({len(args.runs)} RUNs), got {len(args.label)}"
+        )
+    sources = []
+    for run, label in zip(args.runs, labels, strict=True):
+        p = Path(run)
+        if p.is_dir():
+            try:
+                sources.append(video.load_clip(p, label))
+            except ValueError as e:
+                raise UsageError(f"RUN: {e}") from None
+        elif p.suffix.lower() in (".yaml", ".yml"):
+            try:
+                sources.append((config.load_config(p), label))
+            except config.ConfigError as e:
+                raise UsageError(f"{p}: {e}") from None
+        else:
+            raise UsageError(
+                f"RUN: {run!r} is neither a run directory (cam-push simulate CONFIG --out DIR) "
+                "nor a simulate YAML config"
+            )
+    _check_gl(args)
+    clips = []
+    for src in sources:
+        if isinstance(src, video.Clip):
+            clips.append(src)
+            continue
+        from cam_push import simulate
+        from cam_push._cache import enable_compilation_cache
+
+        enable_compilation_cache()
+        cfg, label = src
+        _log(f"simulating {cfg.name}: {cfg.support} support, {cfg.horizon_s:g} s ...")
+        summary, df, _poly = simulate.run(cfg)
+        clips.append(video.clip_from_outputs(summary, df, label))
+    _write_video(args, clips, out)
     return 0
 
 
@@ -113,15 +195,21 @@ def _cmd_region(args: argparse.Namespace) -> int:
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
-    """Run one of the paper's figures (fig3 | exp1 | exp2) and write its PNGs and JSON."""
+    """Run one of the paper's figures (fig3 | exp1 | exp2) and write its PNGs and JSON; with
+    --video also <target>.mp4 and <target>_frames.png (after the others)."""
     import time
 
-    from cam_push import reproduce
+    from cam_push import reproduce, video
 
     _, out = _prepare(args)
     t0 = time.perf_counter()
-    reproduce.run(args.target, out, log=_log)
+    settings = args.video_settings if not getattr(args, "gl_error", None) else None
+    try:
+        reproduce.run(args.target, out, log=_log, video_settings=settings)
+    except video.RenderError as e:
+        raise UsageError(str(e)) from None
     _log(f"{args.target} done in {time.perf_counter() - t0:.0f} s")
+    _check_gl(args)
     return 0
 
 
@@ -183,6 +271,13 @@ def build_parser() -> argparse.ArgumentParser:
     ps = sub.add_parser("simulate", help="one closed-loop push-recovery run")
     ps.add_argument("config", help="YAML config (see configs/simulate.yaml)")
     ps.add_argument("--out", required=True, help="output directory")
+    ps.add_argument(
+        "--video",
+        action="store_true",
+        help="also render the run into DIR/run.mp4 (real time, H.264; e.g. "
+        "cam-push simulate configs/simulate.yaml --out runs/exp1 --video)",
+    )
+    _video_options(ps)
     ps.set_defaults(func=_cmd_simulate)
     pr = sub.add_parser("region", help="max recoverable impulse per push direction (bisection)")
     pr.add_argument("config", help="YAML config (see configs/region.yaml)")
@@ -191,7 +286,36 @@ def build_parser() -> argparse.ArgumentParser:
     pp = sub.add_parser("reproduce", help="the paper's Fig. 3 and experiments #1, #2")
     pp.add_argument("target", choices=("fig3", "exp1", "exp2"), help="which figure")
     pp.add_argument("--out", required=True, help="output directory")
+    pp.add_argument(
+        "--video",
+        action="store_true",
+        help="exp1 and exp2: also render the run into DIR/<target>.mp4 and a strip of key frames "
+        "into DIR/<target>_frames.png (e.g. cam-push reproduce exp1 --out runs/repro --video)",
+    )
+    _video_options(pp)
     pp.set_defaults(func=_cmd_reproduce)
+    pv = sub.add_parser(
+        "video",
+        help="render finished runs side by side into one MP4 (e.g. CAM off vs on)",
+        description="Render runs side by side, on one clock, into one H.264 MP4, e.g. "
+        "cam-push video runs/cam_off runs/cam_on --out runs/off_vs_on.mp4",
+    )
+    pv.add_argument(
+        "runs",
+        nargs="+",
+        metavar="RUN",
+        help="a run directory written by cam-push simulate CONFIG --out DIR (it renders without "
+        "simulating again), or a simulate YAML config (simulated first), e.g. runs/cam_off",
+    )
+    pv.add_argument("--out", required=True, help="the MP4 to write, e.g. runs/off_vs_on.mp4")
+    pv.add_argument(
+        "--label",
+        action="append",
+        help="caption of a RUN, once per RUN in their order (default: the run's name and CAM "
+        "on/off), e.g. --label 'CAM off' --label 'CAM on'",
+    )
+    _video_options(pv)
+    pv.set_defaults(func=_cmd_video)
     pw = sub.add_parser("sweep", help="batched parameter sweep -> DIR/results.parquet (resumable)")
     pw.add_argument("config", help="YAML config (see configs/quickstart.yaml)")
     pw.add_argument("--out", required=True, help="output directory")
@@ -222,6 +346,53 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _video_options(p: argparse.ArgumentParser) -> None:
+    """--fps, --width, --height (read as text and checked by ``_prepare_rendering``)."""
+    p.add_argument(
+        "--fps",
+        default="30",
+        help="frames per second of the video, integer in [1, 120] (default 30; the video plays "
+        "in real time at any rate), e.g. --fps 60",
+    )
+    p.add_argument(
+        "--width",
+        default="640",
+        help="px, width of one run's picture, even, in [64, 1920] (default 640), e.g. --width 320",
+    )
+    p.add_argument(
+        "--height",
+        default="480",
+        help="px, height of the picture, even, in [48, 1080] (default 480), e.g. --height 240",
+    )
+
+
+def _prepare_rendering(args: argparse.Namespace) -> None:
+    """For a command that renders: check --fps/--width/--height (bad input: UsageError, before
+    anything runs) and choose the OpenGL backend before anything imports mujoco. No usable
+    OpenGL is not raised here: it is kept in ``args.gl_error`` for the command to raise after
+    it has written what needs no rendering."""
+    args.video_settings = None
+    args.gl_error = None
+    if not (getattr(args, "video", False) or args.command == "video"):
+        return
+    from cam_push import video
+
+    if args.command == "reproduce" and args.target == "fig3":
+        raise UsageError("--video: only exp1 and exp2 have a video (allowed targets: exp1, exp2)")
+    values = {}
+    for name in ("fps", "width", "height"):
+        text = str(getattr(args, name)).strip()
+        values[name] = int(text) if text.lstrip("+-").isdigit() else text
+    try:
+        args.video_settings = video.VideoSettings(**values)
+    except ValueError as e:
+        raise UsageError(f"--{e}") from None
+    try:
+        video.select_gl()
+    except video.RenderError as e:
+        args.gl_error = str(e)
+
+
 def _configure_precision() -> None:
     """float64 unless CAM_PUSH_PRECISION=float32 (the GPU speed setting, accuracy measured in
     docs/performance.md)."""
@@ -243,6 +414,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         _configure_precision()
+        _prepare_rendering(args)
         return int(args.func(args))
     except UsageError as e:
         print(f"cam-push: error: {e}", file=sys.stderr)

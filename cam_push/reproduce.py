@@ -14,8 +14,10 @@
   75 N peak, 22.5 N s (T = 0.471 s; the same formula, pi I / (2 F_peak)).
 
 Each writes PNGs and a JSON summary (recovered, margin, phase sequence per axis, peak CAM) into
-``DIR`` atomically. The functions that build parameters, extract phase boundaries and plot are
-pure and take numpy inputs, so they can be tested without a rollout.
+``DIR`` atomically; with ``--video`` exp1 and exp2 also write the run as ``<target>.mp4`` and a
+strip of its key frames as ``<target>_frames.png`` (``cam_push.video``). The functions that
+build parameters, extract phase boundaries and plot are pure and take numpy inputs, so they can
+be tested without a rollout.
 """
 
 from __future__ import annotations
@@ -516,10 +518,22 @@ def _write_json(path: Path, obj) -> None:
     simulate._atomic_write(path, lambda p: Path(p).write_text(json.dumps(obj, indent=2) + "\n"))
 
 
-def run(which: str, out: Path, log: Callable[[str], None] = lambda s: None) -> dict:
-    """Simulate ``which`` (fig3 | exp1 | exp2) and write its PNGs and ``<which>.json``."""
+def run(
+    which: str,
+    out: Path,
+    log: Callable[[str], None] = lambda s: None,
+    video_settings=None,
+) -> dict:
+    """Simulate ``which`` (fig3 | exp1 | exp2) and write its PNGs and ``<which>.json``.
+
+    With ``video_settings`` (a ``cam_push.video.VideoSettings``; exp1 and exp2 only) also the
+    run's video ``<which>.mp4`` and its key frames ``<which>_frames.png``, after the rest (a
+    ``video.RenderError`` leaves the figures and the JSON written).
+    """
     if which not in TARGETS:
         raise ValueError(f"unknown target {which!r} (allowed: {', '.join(TARGETS)})")
+    if video_settings is not None and which == "fig3":
+        raise ValueError("fig3 has no video (allowed: exp1, exp2)")
     exp = TARGETS[which]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -600,4 +614,33 @@ def run(which: str, out: Path, log: Callable[[str], None] = lambda s: None) -> d
     )
     _write_json(out / f"{which}.json", summary)
     log(f"{cap}; wrote {out}/{which}.png, {which}_dof.png, {which}.json")
+    if video_settings is not None:
+        write_videos(exp, rec, s, out, video_settings, log)
     return summary
+
+
+def write_videos(exp: Experiment, rec, s: dict, out: Path, settings, log) -> None:
+    """``<name>.mp4`` (the run, real time) and ``<name>_frames.png`` (its key frames) of one
+    experiment's run: ``rec`` its numpy ``Record``, ``s`` its ``summarize`` dict."""
+    from cam_push import video
+
+    clip = video.Clip(
+        label=f"{exp.name}: CAM on",
+        t=np.asarray(rec.t),
+        qpos=np.asarray(rec.qpos),
+        push_force=np.asarray(rec.push_force),
+        phase=np.asarray(rec.phase),
+        direction_deg=exp.direction_deg,
+        status=s["status"],
+        verdict=video.verdict_text(s["status"], s["margin"], s["fall_time_s"]),
+        cam_enabled=True,
+    )
+    path = out / f"{exp.name}.mp4"
+    log(f"rendering {path} ({settings.width}x{settings.height}, {settings.fps} fps) ...")
+    st = video.write_video([clip], path, settings, log=log)
+    moments = video.write_frame_strip(clip, out / f"{exp.name}_frames.png")
+    log(
+        f"rendered {st['frames']} frames in {st['wall_s']:.1f} s ({st['frames_per_s']:.1f} "
+        f"frames/s, MUJOCO_GL={st['gl']}); wrote {path} ({path.stat().st_size / 1e6:.2f} MB), "
+        f"{exp.name}_frames.png ({', '.join(c for c, _ in moments)})"
+    )

@@ -93,7 +93,10 @@ def support_polygon(sim: rollout.Simulator) -> dict[str, float]:
 
 
 def trajectory_frame(rec: rollout.Record) -> pd.DataFrame:
-    """The recorded time series as a table (a row per step; SI units in the column names' doc)."""
+    """The recorded time series as a table (a row per step; SI units as in ``rollout.Record``).
+
+    ``t`` is the start of the step; ``qpos_0 .. qpos_{nq-1}`` are MuJoCo's ``qpos`` at its end.
+    """
     r = jax.tree.map(np.asarray, rec)
     cols: dict[str, np.ndarray] = {"t": r.t}
     for name, arr in (("com", r.com), ("com_vel", r.com_vel), ("l_meas", r.cam)):
@@ -121,6 +124,10 @@ def trajectory_frame(rec: rollout.Record) -> pd.DataFrame:
     cols["qp_status"] = r.qp_status
     cols["qp_iterations"] = r.qp_iterations
     cols["motion_qp_iterations"] = r.motion_qp_iterations
+    # MuJoCo qpos at the end of each step (free joint: position m, quaternion; hinges: rad), so
+    # a finished run can be rendered (cam_push.video) without simulating again.
+    for k in range(r.qpos.shape[1]):
+        cols[f"qpos_{k}"] = r.qpos[:, k]
     return pd.DataFrame(cols)
 
 
