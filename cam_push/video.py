@@ -122,6 +122,9 @@ def select_gl() -> str:
 
     Raises:
         RenderError: no backend renders (a one-line message naming each backend's error).
+            ``MUJOCO_GL`` is then set to ``disable``: a broken backend can make ``import
+            mujoco`` itself fail (OSMesa without its library does), and the simulation, which
+            needs no OpenGL, still has to run.
     """
     requested = os.environ.get("MUJOCO_GL", "").strip().lower()
     if "mujoco" in sys.modules:
@@ -133,6 +136,7 @@ def select_gl() -> str:
             os.environ["MUJOCO_GL"] = backend
             return backend
         errors.append(f"MUJOCO_GL={backend}: {err}")
+    os.environ["MUJOCO_GL"] = "disable"
     raise RenderError(
         "no usable OpenGL for rendering (" + "; ".join(errors) + "); install EGL (libegl1) or "
         "OSMesa (libosmesa6), or set MUJOCO_GL to a backend that works"

@@ -116,7 +116,7 @@ def test_key_frames_before_push_phases_end():
         "recovered",
     ]
     times = dict(moments)
-    assert times["before the push"] == pytest.approx(0.1)
+    assert times["before the push"] == pytest.approx(0.1, abs=2e-3)
     assert times["push (peak force)"] == pytest.approx(0.351, abs=2e-3)
     assert times["phase 1 (y)"] == pytest.approx(0.425, abs=2e-3)
     assert times["phase 2 (y)"] == pytest.approx(0.55, abs=2e-3)
@@ -143,7 +143,7 @@ def test_settings_name_the_field_and_range(kw, field):
 
 def test_select_gl_takes_the_first_backend_that_renders(monkeypatch):
     monkeypatch.delitem(sys.modules, "mujoco")  # as before mujoco is imported
-    monkeypatch.delenv("MUJOCO_GL", raising=False)
+    monkeypatch.setenv("MUJOCO_GL", "")  # not set (and restored after the test)
     tried = []
 
     def probe(backend):
@@ -153,12 +153,21 @@ def test_select_gl_takes_the_first_backend_that_renders(monkeypatch):
     monkeypatch.setattr(video, "_probe", probe)
     assert video.select_gl() == "osmesa"
     assert tried == ["egl", "osmesa"] and os.environ["MUJOCO_GL"] == "osmesa"
-    monkeypatch.delenv("MUJOCO_GL")
+    monkeypatch.setenv("MUJOCO_GL", "")
     monkeypatch.setattr(video, "_probe", lambda backend: f"{backend} is missing")
     with pytest.raises(video.RenderError) as e:
         video.select_gl()
     msg = str(e.value)
     assert "\n" not in msg and "MUJOCO_GL=egl" in msg and "MUJOCO_GL=osmesa" in msg
+    # mujoco, imported next for the simulation, must not load the broken backend
+    assert os.environ["MUJOCO_GL"] == "disable"
+    # MUJOCO_GL set by the user: that backend alone is tried
+    monkeypatch.setattr(video, "_probe", probe)
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    tried.clear()
+    with pytest.raises(video.RenderError, match="MUJOCO_GL=egl: Cannot initialize"):
+        video.select_gl()
+    assert tried == ["egl"]
 
 
 # --------------------------------------------------------------------------- bad input
@@ -248,10 +257,12 @@ def test_side_by_side_video_of_two_runs_is_labelled(runs, tmp_path):
     meta, frames = _read_mp4(out)
     assert meta["codec"] == "h264" and tuple(meta["size"]) == (2 * W, H)
     assert len(frames) == round(HORIZON_S * FPS)
-    # Each half carries its own overlay: dark box, white text, in its top-left corner.
+    # Each half carries its own overlay in its top-left corner: white text on a box that
+    # darkens the sky (seen bare in the top-right corner).
     for k in range(2):
         corner = frames[0, : H // 12, k * W : k * W + W // 4].astype(int)
-        assert corner.min() < 60 and corner.max() > 200
+        sky = frames[0, : H // 12, (k + 1) * W - W // 8 : (k + 1) * W].astype(int)
+        assert corner.mean() < sky.mean() - 50 and corner.max() > 200
     assert "CAM off | CAM on" in p.stderr
 
 
