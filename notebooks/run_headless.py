@@ -5,11 +5,11 @@ machine has JAX, numpy, pandas and matplotlib, but no kernel).
 
 The code cells run in order in one namespace, with the working directory at the notebook's
 folder (as a kernel started there), matplotlib's non-interactive backend, and, when IPython is
-missing, ``IPython.display.display`` as a plain ``print``. ``--stop-before TEXT`` stops at the
-first markdown cell that starts with TEXT (e.g. ``"## 3."``: sections 1-2 only). Figures are
-saved by the notebook's own ``save`` (see its ``CAM_PUSH_FIGURES_DIR``); outputs are printed.
-The test suite executes the notebooks with a real kernel (tests/test_notebooks.py); this is for
-the full-size runs on a GPU.
+missing, ``IPython.display.display`` as a plain ``print`` (and ``Video`` as its file's path).
+``--stop-before TEXT`` stops at the first markdown cell that starts with TEXT (e.g. ``"## 3."``:
+sections 1-2 only). Figures are saved by the notebook's own ``save`` (see its
+``CAM_PUSH_FIGURES_DIR``); outputs are printed. The test suite executes the notebooks with a real
+kernel (tests/test_notebooks.py); this is for the full-size runs on a GPU.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ def _install_display_fallback() -> None:
         ipy = types.ModuleType("IPython")
         disp = types.ModuleType("IPython.display")
         disp.display = lambda *objs, **_: [print(o) for o in objs]
+        disp.Video = lambda data=None, **_: f"<video {data}>"
         ipy.display = disp
         # matplotlib probes sys.modules["IPython"] when one is there: get_ipython() for a REPL
         # display hook (None: no shell) and version_info (>= 8.24: it leaves the backend alone).
