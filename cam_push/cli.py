@@ -2,6 +2,8 @@
 
 Bad input never produces a traceback: it prints one line naming the field and what is allowed,
 and exits with status 2 (see ``cam_push.config.ConfigError``); no result file is written then.
+A command that renders (``--video``, ``cam-push video``) without a usable OpenGL also prints one
+line and exits with status 2, after writing the results that need no rendering.
 """
 
 from __future__ import annotations
@@ -314,7 +316,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="caption of a RUN, once per RUN in their order (default: the run's name and CAM "
         "on/off), e.g. --label 'CAM off' --label 'CAM on'",
     )
-    _video_options(pv)
+    _video_options(pv, with_video=False)
     pv.set_defaults(func=_cmd_video)
     pw = sub.add_parser("sweep", help="batched parameter sweep -> DIR/results.parquet (resumable)")
     pw.add_argument("config", help="YAML config (see configs/quickstart.yaml)")
@@ -346,23 +348,26 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _video_options(p: argparse.ArgumentParser) -> None:
+def _video_options(p: argparse.ArgumentParser, with_video: bool = True) -> None:
     """--fps, --width, --height (read as text and checked by ``_prepare_rendering``)."""
+    pre = "with --video: " if with_video else ""
     p.add_argument(
         "--fps",
         default="30",
-        help="frames per second of the video, integer in [1, 120] (default 30; the video plays "
-        "in real time at any rate), e.g. --fps 60",
+        help=f"{pre}frames per second of the video, integer in [1, 120] (default 30; the video "
+        "plays in real time at any rate), e.g. --fps 60",
     )
     p.add_argument(
         "--width",
         default="640",
-        help="px, width of one run's picture, even, in [64, 1920] (default 640), e.g. --width 320",
+        help=f"{pre}px, width of one run's picture, even, in [64, 1920] (default 640), e.g. "
+        "--width 320",
     )
     p.add_argument(
         "--height",
         default="480",
-        help="px, height of the picture, even, in [48, 1080] (default 480), e.g. --height 240",
+        help=f"{pre}px, height of the picture, even, in [48, 1080] (default 480), e.g. "
+        "--height 240",
     )
 
 

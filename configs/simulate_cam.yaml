@@ -1,0 +1,19 @@
+# cam-push simulate configs/simulate_cam.yaml --out runs/exp1_on --video
+# The paper's experiment #1 push (double support, from behind at hip height, 18 N s, 65 N peak:
+# duration = pi I / (2 F_peak) = 0.435 s), with the CAM hip strategy on: configs/simulate.yaml
+# with cam_enabled: true, to compare the two (cam-push video, README "Videos").
+name: exp1_cam
+support: double            # double | single_right
+horizon_s: 3.0             # s
+push:
+  start_s: 1.0             # s
+  impulse_Ns: 18.0         # N s
+  direction_deg: 0.0       # 0 = +x (from behind), 90 = +y (towards the robot's left)
+  duration_s: 0.435        # s, half-sine
+  height_offset_m: 0.0     # m, from hip height
+controller:
+  cam_enabled: true        # the CAM hip strategy (Sec. III)
+  alpha: 0.9               # eq. (23); scalar or {x: .., y: .., z: ..}
+  beta: 0.4                # eq. (27)
+  mu: 0.5                  # friction coefficient of the wrench distribution QP
+seed: 0
