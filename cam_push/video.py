@@ -10,7 +10,8 @@ and rendering never touches the physics.
   simulated time). Row ``i`` of a trajectory holds the state at the end of step ``i``
   (``t_i + dt``) and the push force during it; a frame shows the row whose end is nearest.
 * Picture: MuJoCo's own renderer (``mujoco.Renderer``, offscreen) draws the TORO model with a
-  visual-only chequered floor (0.5 m squares), a sky and a directional light (``render_model``;
+  visual-only chequered floor (0.5 m squares, translucent: the model's only contacts are the
+  soles', so a fallen robot sinks through it), a sky and a directional light (``render_model``;
   the kinematic tree is the physics model's). The camera tracks the robot's centre of mass from
   ``CAMERA_DISTANCE_M`` away, so the whole robot stays in view standing or fallen, and looks
   across the push (``camera_azimuth_deg``). World frame: z up, x forward at the keyframes.
@@ -73,7 +74,11 @@ ARROW_WIDTH_M = 0.04
 CAMERA_DISTANCE_M = 3.2  # from the tracked point; TORO's fovy of 45 deg sees 1.3 m above and
 # below it, and 1.8 m to either side at 4:3, so the robot is in view standing or lying
 CAMERA_ELEVATION_DEG = -12.0
-LOOKAT_Z_M = (0.45, 0.9)  # the tracked height: the CoM's, clipped to this range
+# The model's only contacts are sole-floor pairs, so a fallen robot sinks through the floor and
+# hangs from its soles: a translucent floor keeps it in view. The tracked height is the CoM's,
+# clipped to LOOKAT_Z_M: down to -0.4 m the camera (0.67 m above it) stays above the floor.
+LOOKAT_Z_M = (-0.4, 0.9)
+FLOOR_ALPHA = 0.55
 # The CAM reference's phases (cam_push.cam_reference: IDLE, GENERATION, REDUCTION,
 # POSTURE_RECOVERY), as the overlay writes them.
 PHASE_LABELS = ("idle", "1 generation", "2 reduction", "3 recovery")
@@ -344,8 +349,9 @@ def key_frames(clip: Clip) -> list[tuple[str, float]]:
 
 def render_model(width: int, height: int):
     """The TORO ``MjModel`` for pictures: the physics model's bodies, joints and geoms (so any
-    recorded ``qpos`` places it identically) plus a chequered floor, a sky, a directional light,
-    and an offscreen buffer of at least ``width`` x ``height`` px."""
+    recorded ``qpos`` places it identically) plus a chequered, translucent floor
+    (``FLOOR_ALPHA``), a sky, a directional light, and an offscreen buffer of at least
+    ``width`` x ``height`` px."""
     import mujoco
 
     from cam_push import toro
@@ -374,7 +380,7 @@ def render_model(width: int, height: int):
     )
     floor = spec.geom("floor")
     floor.material = "floor_check"
-    floor.rgba = [1.0, 1.0, 1.0, 1.0]
+    floor.rgba = [1.0, 1.0, 1.0, FLOOR_ALPHA]
     light = spec.worldbody.add_light()
     light.type = mujoco.mjtLightType.mjLIGHT_DIRECTIONAL
     light.dir = [0.3, 0.4, -1.0]
