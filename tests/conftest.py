@@ -45,3 +45,33 @@ def model_idx(toro_model) -> dynamics.ModelIndex:
 def mjx_forward():
     """``jax.jit(mjx.forward)``, compiled once for the whole session."""
     return jax.jit(mjx.forward)
+
+
+# A pushed CAM-on rollout per support, recorded (float64): 24 N s from the front over 0.1 s at
+# 0.3 s, 1.5 s in all. The hip strategy runs phases 1-3 on the y axis; shared by the tests that
+# check the controller at states of a real push (eq. 21, the motion QP against quadprog).
+CAM_PUSH = {"impulse_Ns": 24.0, "direction_deg": 180.0, "duration_s": 0.1, "start_s": 0.3}
+CAM_PUSH_HORIZON_S = 1.5
+
+
+@pytest.fixture(scope="session")
+def cam_push_record():
+    """``cam_push_record(support) -> (Simulator, Record)`` (numpy), computed once per support."""
+    from cam_push import rollout
+
+    cache = {}
+
+    def get(support: str):
+        if support not in cache:
+            sim = rollout.make_simulator(
+                rollout.RolloutConfig(
+                    support, horizon_s=CAM_PUSH_HORIZON_S, cam_enabled=True, record=True
+                )
+            )
+            p = rollout.default_params(sim)
+            push = p.push._replace(**{k: jax.numpy.asarray(v) for k, v in CAM_PUSH.items()})
+            res = rollout.to_numpy(jax.jit(sim.rollout)(p._replace(push=push)))
+            cache[support] = (sim, res.record)
+        return cache[support]
+
+    return get
