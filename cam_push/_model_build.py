@@ -362,43 +362,6 @@ def _base_orientation_task():
     return f
 
 
-def _pelvis_rooms(m, q) -> np.ndarray:
-    """The pelvis rotations (rad) the legs admit at the posture ``q``, sorted: for each world
-    axis and sign, the rotation at which the first leg joint reaches a limit, with the soles, the
-    CoM and the other joints held (linearized through the task Jacobian of eq. 2)."""
-    import mujoco
-
-    d = mujoco.MjData(m)
-    d.qpos[:] = q
-    mujoco.mj_forward(m, d)
-    legs = [m.joint(n).id for g in ("right_leg", "left_leg") for n in JOINT_GROUPS[g]]
-    leg_dofs = [int(m.jnt_dofadr[j]) for j in legs]
-    free = [i for i in range(6, m.nv) if i not in leg_dofs]
-    jc = np.zeros((3, m.nv))
-    mujoco.mj_jacSubtreeCom(m, d, jc, 0)
-    rb = np.zeros((3, m.nv))
-    rb[:, 3:6] = d.xmat[1].reshape(3, 3)  # world angular velocity of the pelvis
-    rows = [jc, rb]
-    for site in ("right_sole", "left_sole"):
-        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-        mujoco.mj_jacSite(m, d, jp, jr, m.site(site).id)
-        rows += [jp, jr]
-    sel = np.zeros((len(free), m.nv))
-    sel[np.arange(len(free)), free] = 1.0
-    # Leg joint rates per unit pelvis angular velocity (world axes): columns 3:6 of J_x^-1.
-    g = np.linalg.solve(np.vstack([*rows, sel]), np.eye(m.nv)[:, 3:6])[leg_dofs]
-    v = q[[m.jnt_qposadr[j] for j in legs]]
-    lo, hi = m.jnt_range[legs, 0], m.jnt_range[legs, 1]
-    out = []
-    for axis in range(3):
-        for sign in (1.0, -1.0):
-            rate = sign * g[:, axis]
-            room = np.where(rate > 0, hi - v, v - lo)
-            ok = np.abs(rate) > 1e-9
-            out.append(np.min(room[ok] / np.abs(rate[ok])))
-    return np.sort(np.array(out))
-
-
 def _centering(m, q) -> float:
     """Liegeois' joint-limit criterion of the 12 leg joints at ``q``: the mean of
     ``((q - q_mid) / half-range)^2`` (0: every joint mid-range, 1: as if all at a limit)."""
@@ -423,9 +386,15 @@ def _grid_min(solve, cost, grid_coarse, refine):
     return best, best_q
 
 
-def solve_keyframes(xml: str) -> dict[str, np.ndarray]:
-    """Solve the ``stand`` and ``stand_right`` postures (qpos) for the model text ``xml``
-    (the criterion is the module docstring's "Keyframes")."""
+def solve_keyframes(
+    xml: str, fixed: dict[str, tuple] | None = None
+) -> dict[str, tuple[tuple, np.ndarray]]:
+    """Solve the ``stand`` and ``stand_right`` postures for the model text ``xml`` (the
+    criterion is the module docstring's "Keyframes"): ``{name: (params, qpos)}`` with
+    ``params`` the free parameters, ``(knee,)`` rad for ``stand`` and ``(knee, swing_y)``
+    (rad, m) for ``stand_right``. ``fixed`` maps a name to its parameters to take instead of
+    the criterion's (qpos None where the IK finds no such posture)."""
+    fixed = {} if fixed is None else fixed
     import mujoco
 
     m = mujoco.MjModel.from_xml_string(xml)
@@ -506,28 +475,34 @@ def solve_keyframes(xml: str) -> dict[str, np.ndarray]:
         return [round(lo + i * h, 6) for i in range(round((hi - lo) / h) + 1)]
 
     knees = steps(*_KNEE_RANGE, _COARSE_KNEE)
-    _, q_stand = _grid_min(
-        stand,
-        cost,
-        [(k,) for k in knees],
-        lambda b: [(k,) for k in steps(b[0] - _COARSE_KNEE, b[0] + _COARSE_KNEE, _FINE_KNEE)],
-    )
-    if q_stand is None:
-        raise RuntimeError("stand IK did not converge")
+    out = {}
+    if "stand" in fixed:
+        out["stand"] = (fixed["stand"], stand(fixed["stand"]))
+    else:
+        out["stand"] = _grid_min(
+            stand,
+            cost,
+            [(k,) for k in knees],
+            lambda b: [(k,) for k in steps(b[0] - _COARSE_KNEE, b[0] + _COARSE_KNEE, _FINE_KNEE)],
+        )
     ys = steps(-half_width + SOLE_CLEARANCE_M + sole_w, half_width + 0.06, _COARSE_Y)
-    _, q_right = _grid_min(
-        stand_right,
-        cost,
-        [(k, y) for k in knees for y in ys],
-        lambda b: [
-            (k, y)
-            for k in steps(b[0] - _COARSE_KNEE, b[0] + _COARSE_KNEE, _FINE_KNEE)
-            for y in steps(b[1] - _COARSE_Y, b[1] + _COARSE_Y, _FINE_Y)
-        ],
-    )
-    if q_right is None:
-        raise RuntimeError("stand_right IK did not converge")
-    return {"stand": q_stand, "stand_right": q_right}
+    if "stand_right" in fixed:
+        out["stand_right"] = (fixed["stand_right"], stand_right(fixed["stand_right"]))
+    else:
+        out["stand_right"] = _grid_min(
+            stand_right,
+            cost,
+            [(k, y) for k in knees for y in ys],
+            lambda b: [
+                (k, y)
+                for k in steps(b[0] - _COARSE_KNEE, b[0] + _COARSE_KNEE, _FINE_KNEE)
+                for y in steps(b[1] - _COARSE_Y, b[1] + _COARSE_Y, _FINE_Y)
+            ],
+        )
+    for name, (_, q) in out.items():
+        if q is None and name not in fixed:
+            raise RuntimeError(f"{name} IK did not converge")
+    return out
 
 
 def _settle_depth(xml: str, qpos: np.ndarray) -> float:
@@ -555,8 +530,14 @@ def _settle_depth(xml: str, qpos: np.ndarray) -> float:
 def keyframes_xml(xml: str) -> str:
     """Return ``xml`` with a ``<keyframe>`` section holding ``stand`` and ``stand_right``."""
     keys = solve_keyframes(xml)
-    lines = ["  <keyframe>"]
-    for name, q in keys.items():
+    (knee,), _ = keys["stand"]
+    (knee_r, swing_y), _ = keys["stand_right"]
+    lines = [
+        f"  <!-- Keyframe parameters (Liegeois' criterion): stand knee {knee:.3f} rad;",
+        f"       stand_right stance knee {knee_r:.3f} rad, swing sole at y = {swing_y:.3f} m. -->",
+        "  <keyframe>",
+    ]
+    for name, (_, q) in keys.items():
         q = q.copy()
         q[2] -= _settle_depth(xml, q)
         lines.append(f'    <key name="{name}" qpos="{_fmt(np.round(q, 9))}"/>')

@@ -315,6 +315,8 @@ class MotionOptOutput(NamedTuple):
     qp_status: jax.Array  # () int32
     qp_iterations: jax.Array  # () int32, ADMM iterations of the QP (0: solved by active sets)
     qp_q: jax.Array  # (k,) linear term q of QP (13); with P = A_a^T Q_l A_a + Q_p, the whole QP
+    leg_lo: jax.Array  # (12,) bounds of the leg rows G xdot_a (17'), -inf/+inf without them
+    leg_hi: jax.Array  # (12,)
 
 
 def _n_rows(lay: Layout, cfg: MotionOptConfig) -> int:
@@ -553,5 +555,7 @@ def step(
         qp_status=sol.status,
         qp_iterations=sol.iterations,
         qp_q=q,
+        leg_lo=prob.leg_lo,
+        leg_hi=prob.leg_hi,
     )
     return new, cmd, out

@@ -205,6 +205,8 @@ class Record(NamedTuple):
     xdot_lo: jax.Array  # (T, k) their bounds (eq. 17)
     xdot_hi: jax.Array  # (T, k)
     motion_q: jax.Array  # (T, k) linear term of the motion-optimization QP (13) (zeros, CAM off)
+    motion_leg_lo: jax.Array  # (T, 12) bounds of its leg rows (17') (-inf / +inf: none)
+    motion_leg_hi: jax.Array  # (T, 12)
 
 
 class RolloutResult(NamedTuple):
@@ -596,6 +598,8 @@ def _motion_stage(
         qp_status=jnp.zeros((), jnp.int32),
         qp_iterations=jnp.zeros((), jnp.int32),
         qp_q=zk,
+        leg_lo=jnp.full(len(sim.layout.leg_dofs), -jnp.inf, dtype),
+        leg_hi=jnp.full(len(sim.layout.leg_dofs), jnp.inf, dtype),
     )
     return carry.motion, sim.cmd, mout
 
@@ -725,6 +729,8 @@ def _advance(
                 xdot_lo=mout.xdot_lo,
                 xdot_hi=mout.xdot_hi,
                 motion_q=mout.qp_q,
+                motion_leg_lo=mout.leg_lo,
+                motion_leg_hi=mout.leg_hi,
             )
         dx = _physics_after_control(mp, dx, cfg.contact_tangents)
         new = RolloutState(

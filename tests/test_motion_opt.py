@@ -21,6 +21,7 @@ from scipy.spatial.transform import Rotation
 from cam_push import dynamics, motion_opt, rollout, toro
 
 DT = 1e-3
+QPOS = jnp.asarray(toro.keyframe_qpos(toro.load_model(), "stand"))  # the measured state: stand
 N_HOLD = 1500  # ticks of constant large l_ref in the scan, then as many with l_ref = 0
 L_SMALL = np.array([0.01, -0.02, 0.015])  # N m s: keeps every bound of the box inactive
 L_LARGE = np.array([30.0, 30.0, 30.0])  # N m s: far beyond what the adjusted DoF can produce
@@ -37,10 +38,12 @@ class Setup(NamedTuple):
 
 @pytest.fixture(scope="module")
 def setup() -> Setup:
-    sim = rollout.make_simulator(rollout.RolloutConfig("double", horizon_s=0.01))
+    # The paper's box QP (15), (17): these tests check eq. (13)-(17) themselves; the leg rows
+    # (17') have their own tests below.
+    cfg = motion_opt.MotionOptConfig("double", leg_limits=False)
+    sim = rollout.make_simulator(rollout.RolloutConfig("double", horizon_s=0.01, motion=cfg))
     frame = dynamics.centroidal_frame(sim.mx, sim.dx0, sim.idx)
     pd = dynamics.paper_dynamics(frame, dynamics.inertia_matrix(sim.mx, sim.dx0), sim.idx)
-    cfg = motion_opt.MotionOptConfig("double")
     return Setup(
         sim=sim,
         m=toro.load_model(),
@@ -60,7 +63,7 @@ def jstep(setup):
 
     def f(params, state, l_ref):
         return motion_opt.step(
-            params, s.cfg, s.sim.layout, s.sim.limits, state, s.pd, s.sim.cmd, l_ref, DT
+            params, s.cfg, s.sim.layout, s.sim.limits, state, s.pd, s.sim.cmd, l_ref, DT, QPOS
         )
 
     f_jit = jax.jit(f)
@@ -108,7 +111,7 @@ def _closed_form(s: Setup, params, state, l_ref) -> np.ndarray:
 
 
 def _v_max(s: Setup) -> np.ndarray:
-    return np.concatenate([np.full(3, s.cfg.hip_rate_max), _np(s.sim.limits.qd_max)])
+    return np.concatenate([_np(s.sim.limits.hip_rate), _np(s.sim.limits.qd_max)])
 
 
 def _acc_max(s: Setup) -> np.ndarray:
@@ -177,7 +180,7 @@ def test_layout_maps_adjusted_dof_to_eq2_positions(setup, support):
         np.testing.assert_allclose(jx[list(lay.task[12:])], jp, atol=1e-10)
 
     # Joint limits of the adjusted joints, model order.
-    lim = motion_opt.motion_limits(m, lay)
+    lim = motion_opt.motion_limits(m, lay, motion_opt.MotionOptConfig(support))
     ids = [m.joint(n).id for n in names]
     np.testing.assert_array_equal(_np(lim.q_lo), m.jnt_range[ids, 0])
     np.testing.assert_array_equal(_np(lim.q_hi), m.jnt_range[ids, 1])
@@ -236,10 +239,9 @@ def test_large_l_ref_respects_box_velocity_and_acceleration_limits(setup, jstep,
     lim = s.sim.limits
     ka = _np(s.params.ka)
     e_hip = _orientation_error(_np(state.rot_base), _np(s.sim.cmd.rot_base))
-    rng = s.cfg.hip_range_rad
     q = _np(state.q_joints)
-    lo17 = np.maximum(ka * np.r_[-rng - e_hip, _np(lim.q_lo) - q], -_v_max(s))
-    hi17 = np.minimum(ka * np.r_[rng - e_hip, _np(lim.q_hi) - q], _v_max(s))
+    lo17 = np.maximum(ka * np.r_[_np(lim.hip_lo) - e_hip, _np(lim.q_lo) - q], -_v_max(s))
+    hi17 = np.minimum(ka * np.r_[_np(lim.hip_hi) - e_hip, _np(lim.q_hi) - q], _v_max(s))
     lo17 = np.minimum(lo17, hi17)
     a_lo, a_hi = _np(state.xdot) - _acc_max(s) * DT, _np(state.xdot) + _acc_max(s) * DT
     np.testing.assert_allclose(lo, np.clip(lo17, a_lo, a_hi), rtol=0, atol=1e-14)
@@ -326,7 +328,7 @@ def trace(setup) -> Trace:
     def run(params, state0, l_refs):
         def body(state, l_ref):
             new, _, out = motion_opt.step(
-                params, s.cfg, s.sim.layout, s.sim.limits, state, s.pd, s.sim.cmd, l_ref, DT
+                params, s.cfg, s.sim.layout, s.sim.limits, state, s.pd, s.sim.cmd, l_ref, DT, QPOS
             )
             e = motion_opt.orientation_error(new.rot_base, s.sim.cmd.rot_base)
             ys = (new.q_joints, e, out.xdot_opt, state.xdot, out.xdot_lo, out.xdot_hi)
@@ -348,15 +350,15 @@ def test_scan_stays_within_position_velocity_and_acceleration_limits(setup, trac
     # K_a (x_hi - x) with K_a dt < 1 can only approach a limit: never past it, at any tick.
     assert np.all(q_lo <= tr.q) and np.all(tr.q <= q_hi)
     # The hip "position" is the orientation error e = R_ref vee(skew(R_ref' R)), whose rate is not
-    # exactly w at large rotations (here |e| = 0.61 rad on three axes at once), so eq. (17) lets it
-    # overshoot its box slightly: measured 4.5e-5 rad past 0.35 rad.
-    assert np.all(np.abs(tr.e_hip) <= s.cfg.hip_range_rad + 1e-4)
+    # exactly w at large rotations, so eq. (17) lets it overshoot its box slightly.
+    hip_lo, hip_hi = _np(lim.hip_lo), _np(lim.hip_hi)
+    assert np.all(tr.e_hip >= hip_lo - 1e-3) and np.all(tr.e_hip <= hip_hi + 1e-3)
     # ... and the large l_ref does drive joints (and the hip) up against their limits, through
     # the velocity limits on the way (not a vacuous check).
     q_end = tr.q[N_HOLD - 1]
     gap = np.minimum(q_end - q_lo, q_hi - q_end)
     assert np.sum(gap < 0.02) >= 3, gap
-    assert np.abs(tr.e_hip[N_HOLD - 1]).max() > s.cfg.hip_range_rad - 0.02
+    assert np.abs(tr.e_hip[N_HOLD - 1]).min() > 0.3  # the hip turned far on every axis
     assert np.any(np.isclose(np.abs(tr.xdot[:N_HOLD]), _v_max(s), rtol=0, atol=1e-9))
 
 
@@ -373,7 +375,7 @@ def test_joint_limit_share_shrinks_the_velocity_and_position_bounds(setup):
     def run(params, state0, l_ref):
         def body(state, _):
             new, _, out = motion_opt.step(
-                params, cfg, s.sim.layout, s.sim.limits, state, s.pd, s.sim.cmd, l_ref, DT
+                params, cfg, s.sim.layout, s.sim.limits, state, s.pd, s.sim.cmd, l_ref, DT, QPOS
             )
             return new, (out.xdot_opt, new.q_joints)
 
@@ -383,7 +385,8 @@ def test_joint_limit_share_shrinks_the_velocity_and_position_bounds(setup):
     qd = _np(s.sim.limits.qd_max)
     assert np.all(np.abs(xdot[:, 3:]) <= 0.5 * qd + 1e-12)
     assert np.any(np.isclose(np.abs(xdot[:, 3:]), 0.5 * qd, rtol=0, atol=1e-9))
-    assert np.abs(xdot[:, :3]).max() > 0.5 * s.cfg.hip_rate_max  # the hip keeps its own limit
+    hip_rate = _np(s.sim.limits.hip_rate)
+    assert np.any(np.abs(xdot[:, :3]) > 0.5 * hip_rate)  # the hip keeps its own limit
     q_lo, q_hi = _np(s.sim.limits.q_lo), _np(s.sim.limits.q_hi)
     mid, half = 0.5 * (q_lo + q_hi), 0.5 * (q_hi - q_lo)
     usage = np.abs(q - mid) / half  # 1: at the model's limit
@@ -409,3 +412,109 @@ def test_scan_posture_task_returns_to_reference(setup, trace):
     dev = np.concatenate([-tr.e_hip, q_ref - tr.q], axis=1)
     v = np.sum(qp * dev**2, axis=1)[N_HOLD - 1 :]
     assert np.all(np.diff(v) <= 1e-12) and v[-1] < 0.8 * v[0], (v[0], v[-1])
+
+
+# --- limits from the model and the leg rows (17') -----------------------------------------------
+
+
+def _leg_rates(m, key: str) -> np.ndarray:
+    """Leg joint rates per unit task velocity at the keyframe: the leg rows of ``J_x^-1``
+    (MuJoCo's Jacobians), ``(12, nbar)``."""
+    idx = dynamics.model_index(m)
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key(key).id)
+    mujoco.mj_forward(m, d)
+    return np.linalg.inv(dynamics.task_jacobian_mj(m, d, idx))[list(idx.leg_dofs)]
+
+
+@pytest.mark.parametrize("support", ["double", "single_right"])
+def test_hip_and_swing_limits_are_the_legs(setup, support):
+    """The hip's limits are where a first leg joint reaches its range or velocity limit when the
+    pelvis turns alone (soles and CoM held), linearized at the keyframe; the swing sole's the
+    same for the sole moving alone, with the floor clearance and the gap to the stance sole."""
+    m = setup.m
+    cfg = motion_opt.MotionOptConfig(support)
+    idx = dynamics.model_index(m)
+    lay = motion_opt.layout(m, idx, support)
+    lim = motion_opt.motion_limits(m, lay, cfg)
+    g = _leg_rates(m, cfg.keyframe)
+    q = toro.keyframe_qpos(m, cfg.keyframe)[list(lay.leg_qpos)]
+    ids = [m.joint(n).id for n in toro.LEG_JOINTS]
+    lo, hi = m.jnt_range[ids, 0], m.jnt_range[ids, 1]
+    rate = toro.velocity_limits(m)[idx.joint_slot(idx.leg_dofs)]
+    for axis in range(3):
+        col = g[:, 3 + axis]
+        for bound in (_np(lim.hip_hi)[axis], _np(lim.hip_lo)[axis]):
+            after = q + col * bound
+            # at the bound a first leg joint is exactly at a limit, none past it
+            assert np.all(after >= lo - 1e-9) and np.all(after <= hi + 1e-9)
+            assert np.min(np.minimum(after - lo, hi - after)) == pytest.approx(0.0, abs=1e-9)
+        assert np.max(np.abs(col) * _np(lim.hip_rate)[axis] / rate) == pytest.approx(1.0)
+    if support == "double":
+        assert np.all(_np(lim.swing_lo) == 0) and np.all(_np(lim.swing_hi) == 0)
+        return
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("stand_right").id)
+    mujoco.mj_kinematics(m, d)
+    left, right = d.site(toro.SOLE_SITES[1]).xpos, d.site(toro.SOLE_SITES[0]).xpos
+    # the sole comes no closer than the clearance to the floor and to the stance sole
+    assert left[2] + _np(lim.swing_lo)[2] >= cfg.swing_clearance_m - 1e-9
+    gap = left[1] - right[1] - 2 * toro.SOLE_HALF_SIZE[1]
+    assert gap + _np(lim.swing_lo)[1] >= cfg.swing_clearance_m - 1e-9
+    for axis in range(3):
+        col = g[6:, 12 + axis]  # the left leg follows the swing sole
+        after = q[6:] + col * _np(lim.swing_hi)[axis]
+        assert np.all(after >= lo[6:] - 1e-9) and np.all(after <= hi[6:] + 1e-9)
+        assert np.max(np.abs(col) * _np(lim.swing_rate)[axis] / rate[6:]) == pytest.approx(1.0)
+    # Q_p of the swing sole: the joints' per (rad/s)^2 times (leg rad/s per sole m/s)^2
+    w = motion_opt.default_params(lay)
+    scale = np.linalg.norm(g[:, 12:15], axis=0)
+    np.testing.assert_allclose(lay.swing_rad_per_m, scale, rtol=1e-9)
+    np.testing.assert_allclose(_np(w.qp)[-3:], _np(w.qp)[3] * scale**2, rtol=1e-9)
+
+
+def test_leg_rows_bound_the_leg_joint_rates(setup):
+    """With the knees near their lower limit (0.03 rad above it), already straightening at
+    nearly the rate K_a,leg (q - q_lo) allows, and a CAM demand that asks for more of the same
+    motion, the QP with the leg rows (17') holds G xdot_a at that bound, matches quadprog on the
+    same QP, and differs from the box QP alone, which drives the knees past the bound."""
+    from test_qp import assert_matches_reference
+
+    s = setup
+    cfg = motion_opt.MotionOptConfig("double")
+    m = s.m
+    lay = s.sim.layout
+    lim = motion_opt.motion_limits(m, lay, cfg)
+    qpos = np.array(QPOS)
+    knees = [m.jnt_qposadr[m.joint(n).id] for n in ("j_rl_knee", "j_ll_knee")]
+    qpos[knees] = m.jnt_range[m.joint("j_rl_knee").id, 0] + 0.03
+    knee_rows = [list(toro.LEG_JOINTS).index(n) for n in ("j_rl_knee", "j_ll_knee")]
+    state = motion_opt.init_state(s.sim.cmd, lay, cfg)
+    prob = motion_opt.box_problem(
+        s.params, cfg, lay, lim, state, s.pd, s.sim.cmd, jnp.zeros(3), DT, jnp.asarray(qpos)
+    )
+    g_knee = _np(prob.G)[knee_rows[0]]
+    v_max = _v_max(s)
+    direction = -np.sign(g_knee) * v_max  # every adjusted DoF straightening the right knee
+    bound = 0.03 * float(_np(s.params.ka_leg)[knee_rows[0]])
+    state = state._replace(xdot=jnp.asarray(direction * 0.97 * bound / (np.abs(g_knee) @ v_max)))
+    a_a = _np(s.pd.a_bar)[:, list(lay.task)]
+    l_ref = a_a @ direction
+    l_ref = jnp.asarray(30.0 * l_ref / np.linalg.norm(l_ref))
+    args = (s.params, cfg, lay, lim, state, s.pd, s.sim.cmd, l_ref, DT, jnp.asarray(qpos))
+    prob = motion_opt.box_problem(*args)
+    _, _, out = motion_opt.step(*args)
+    G, leg_lo, leg_hi = (_np(v) for v in (prob.G, prob.leg_lo, prob.leg_hi))
+    x = _np(out.xdot_opt)
+    assert leg_lo[knee_rows[0]] == pytest.approx(-bound, rel=1e-9)  # (17'), not relaxed
+    assert np.all(G @ x >= leg_lo - 1e-6) and np.all(G @ x <= leg_hi + 1e-6)
+    assert (G @ x)[knee_rows[0]] == pytest.approx(-bound, abs=1e-6)  # the row is active
+    A = np.vstack([np.eye(len(x)), G])
+    lo_all = np.r_[_np(prob.lo), leg_lo]
+    hi_all = np.r_[_np(prob.hi), leg_hi]
+    # writable copies: quadprog rejects the read-only buffers of device arrays
+    P, q = np.array(prob.P), np.array(prob.q)
+    assert_matches_reference(P, q, A, lo_all, hi_all, x=x, tol=1e-6, references=("quadprog",))
+    # the box QP alone straightens the knee faster than the row allows
+    box = motion_opt.solve_problem(prob, s.cfg, motion_opt.init_state(s.sim.cmd, lay, s.cfg).qp)
+    assert (G @ _np(box.x))[knee_rows[0]] < -bound - 1e-3

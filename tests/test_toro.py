@@ -35,8 +35,8 @@ def test_mass_and_height(toro_model):
     d = mujoco.MjData(m)
     mujoco.mj_resetDataKeyframe(m, d, m.key("stand").id)
     mujoco.mj_forward(m, d)
-    # knees bent in `stand`; straight legs (zero pose) give the table's 1.742 m
-    assert 1.70 < d.site(toro.HEAD_SITE).xpos[2] < 1.74
+    # knees bent in `stand` (0.8 rad); straight legs (zero pose) give the table's 1.742 m
+    assert 1.62 < d.site(toro.HEAD_SITE).xpos[2] < 1.74
     d.qpos[:] = m.qpos0
     mujoco.mj_kinematics(m, d)
     sole_z = d.site("right_sole").xpos[2]
@@ -72,6 +72,8 @@ def test_keyframes_at_rest_in_contact(toro_model, key, n_contacts):
     assert np.allclose(com[:2], centre, atol=1e-6)
     if key == "stand_right":
         assert 0.05 <= soles[1].xpos[2] <= 0.10  # swing sole lifted 5-10 cm
+        gap = soles[1].xpos[1] - soles[0].xpos[1] - 2 * toro.SOLE_HALF_SIZE[1]
+        assert gap >= _model_build.SOLE_CLEARANCE_M - 1e-6  # clear of the stance sole
     # joints within their ranges
     for j in range(1, m.njnt):
         q = d.qpos[m.jnt_qposadr[j]]
@@ -94,16 +96,42 @@ def _run(m, key, seconds, pd: bool):
 
 def test_passive_model_falls(toro_model):
     _, z = _run(toro_model, "stand", 2.0, pd=False)
-    assert z.min() < 0.6  # the pelvis (1.13 m at rest) collapses
+    assert z.min() < 0.6  # the pelvis (1.09 m at rest) collapses
 
 
 def test_joint_pd_holds_stand(toro_model):
     d, z = _run(toro_model, "stand", 2.0, pd=True)
-    assert z.min() > 1.10 and np.isfinite(d.qpos).all()
-    assert abs(d.qpos[2] - z[0]) < 0.01
+    assert z.min() > z[0] - 0.02 and np.isfinite(d.qpos).all()
+    # the PD's static deflection under the stance's knee torque: about 1.2 cm
+    assert abs(d.qpos[2] - z[0]) < 0.02
     assert d.ncon == 8
 
 
 @pytest.mark.skipif(not TABLE.exists(), reason="parameter table not beside the checkout")
 def test_committed_mjcf_is_generated_from_table():
     assert _model_build.build(TABLE) == Path(toro.model_xml_path()).read_text()
+
+
+@pytest.mark.skipif(not TABLE.exists(), reason="parameter table not beside the checkout")
+def test_keyframes_minimize_the_joint_limit_criterion():
+    """The keyframes' free parameters minimize Liegeois' criterion on the leg joints: moving the
+    knee (and in stand_right the swing sole) one coarse step either way centres the leg joints
+    less; and the stance keeps every leg joint well inside its range."""
+    import json
+
+    xml = _model_build.build_mjcf(json.loads(TABLE.read_text()))
+    m = mujoco.MjModel.from_xml_string(xml)
+    keys = _model_build.solve_keyframes(xml)
+    dk, dy = _model_build._COARSE_KNEE, _model_build._COARSE_Y
+    for name, (params, q) in keys.items():
+        best = _model_build._centering(m, q)
+        steps = [(dk,), (-dk,)] if name == "stand" else [(dk, 0), (-dk, 0), (0, dy)]
+        for step in steps:
+            other = tuple(a + b for a, b in zip(params, step, strict=True))
+            _, q2 = _model_build.solve_keyframes(xml, {name: other})[name]
+            if q2 is not None:
+                assert _model_build._centering(m, q2) > best, (name, other)
+        for joint in toro.LEG_JOINTS:
+            j = m.joint(joint).id
+            v = q[m.jnt_qposadr[j]]
+            assert min(v - m.jnt_range[j, 0], m.jnt_range[j, 1] - v) > 0.1, (name, joint)
