@@ -213,31 +213,64 @@ def test_bench_profile_json(tmp_path):
     assert "tick_ms" not in r
 
 
+# What the stage-composition test below can promise. The staged physics and the tick are two
+# separately jitted programs of the same float64 computation: they fuse and round differently,
+# and each QP of the tick stops at the first check its stopping test passes, so the two may
+# return different iterates of the same QP. Carried through the tick, at the test's state:
+# * wrench QP (ADMM, eps_abs = eps_rel = 1e-5 in scaled units: forces in 100 N, torques in
+#   10 N m): its test is relative to |q| ~ 1.2e3 units, and P's curvature spans 1e-3 (reg, the
+#   internal wrench between the feet) to 2e3, so the test bounds the error along the weak
+#   directions by nothing useful. The earliest exit is: the first check, 25 iterations from
+#   the warm start, whose iterate lies 1.6e-4 units (1.4e-2 N) from the solution (measured
+#   with the polish off); a program returns that, a later iterate or the polished solution,
+#   so the two differ by <= 2 * 1.6e-4 units: 3.2e-2 N, 3.2e-3 N m.
+# * motion QP (box QP, eps 1e-7 on rad/s, |xdot| < 1; its exit iterate lies 2e-9 rad/s from
+#   the solution): 1e-7 rad/s, differenced over dt = 1 ms into the feedforward acceleration,
+#   1e-4 rad/s^2, times M_q's rows (|row| sums <= 11 kg m^2): 1e-3 N m.
+# * ctrl: tau = M_q nudot_cmd - J'^T w; a joint's 12 wrench rows of J' sum to <= 2.1 (lever
+#   arms <= 1 m): 2.1 * 3.2e-2 + 1e-3 ~ 7e-2 N m.
+# * qvel after one step: dt M^-1 dctrl, M's smallest eigenvalue 0.019 kg m^2 (the arms'
+#   armature, 0.03 kg m^2, less the coupling): 1e-3 * 7e-2 / 0.019 ~ 4e-3 rad/s. MJX's
+#   constraint solve stops at a gradient of 1e-8 meaninertia nv ~ 3e-6 N m, which adds
+#   dt 3e-6 / 0.019 ~ 2e-7 rad/s: negligible.
+# * qpos: dt qvel: 4e-6 rad (m).
+# * xfrc_applied: the push wrench, a closed form of the time and the kinematics (no solver):
+#   round-off only, 1e-9 N on 300 N.
+# Measured differences are far smaller (ctrl ~1e-9 N m on CPUs: both polishes reach the
+# solution to round-off), but that is the compilers' luck, not a promise. A missing or
+# mis-wired stage moves ctrl by >= 1.5 N m (measured at this state: CAM reference skipped
+# 92 N m, motion command skipped 24 N m, wrench QP skipped 1.6 N m, post stage skipped 1.6 N m
+# and the push's 5.8 N), 20x the tolerance and more.
+COMPOSE_ATOL = {"ctrl": 7e-2, "qvel": 4e-3, "qpos": 4e-6, "xfrc_applied": 1e-9}
+
+
 def test_profile_stages_compose_to_the_tick():
     """The profiled stages are the tick's: fed as the tick feeds them (``inputs``), the
     physics after ``post`` gives the state one ``rollout._advance`` tick gives (float64, one
-    pushed CAM rollout, mid-push)."""
+    pushed CAM rollout, mid-push with the hip strategy acting), to ``COMPOSE_ATOL``."""
     import jax
     import jax.numpy as jnp
 
     from cam_push import rollout
     from cam_push._bench_profile import _stage_functions
 
-    k = 40
+    k = 80
     sim = rollout.make_simulator(
-        rollout.RolloutConfig("double", horizon_s=0.06, cam_enabled=True), dtype=jnp.float64
+        rollout.RolloutConfig("double", horizon_s=0.1, cam_enabled=True), dtype=jnp.float64
     )
     p = rollout.default_params(sim)
-    p = p._replace(push=p.push._replace(impulse_Ns=jnp.asarray(15.0), start_s=jnp.asarray(0.02)))
+    p = p._replace(push=p.push._replace(impulse_Ns=jnp.asarray(40.0), start_s=jnp.asarray(0.02)))
     fns, inputs = _stage_functions(sim, k)
     with jax.default_matmul_precision("highest"):
         st = jax.jit(lambda p: sim.prefix(p, k))(p)
         staged = jax.jit(lambda p, st: fns["physics"](p, st, inputs(p, st)))(p, st)
         ticked = jax.jit(lambda p, st: fns["tick"](p, st, None))(p, st)
     assert float(jnp.abs(st.dx.qvel).max()) > 0.05  # the push is acting: not a standing robot
-    for name in ("qpos", "qvel", "ctrl", "xfrc_applied"):
+    # the CAM reference and the motion command act (hip strategy), so their stages count
+    assert float(jnp.abs(ticked.motion.xdot).max()) > 0.1
+    for name, atol in COMPOSE_ATOL.items():
         np.testing.assert_allclose(
-            getattr(staged, name), getattr(ticked.dx, name), rtol=1e-9, atol=1e-9, err_msg=name
+            getattr(staged, name), getattr(ticked.dx, name), rtol=0, atol=atol, err_msg=name
         )
 
 
