@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tolerances import FALL_TIME_ATOL, UPRIGHT_ATOL, UPRIGHT_RTOL, VERDICT_MARGIN
 
 from cam_push import metrics, rollout, simulate, toro
 
@@ -107,11 +108,15 @@ def test_plant_variation_changes_the_physics_not_the_controller():
     assert bool(res.metrics.recovered[nominal])
     assert slack["sole_slide"][slippery] < slack["sole_slide"][nominal] - 0.3
     assert slack["pelvis_height"][heavy] < slack["pelvis_height"][nominal]
-    # Without plant variation the same (nominal) run gives the same margin.
+    # Without plant variation the same (nominal) run gives the same margin: another compiled
+    # program (no plant model, no batch) of a push the robot rides out, so to round-off as
+    # tests/tolerances.py bounds it.
     sim0 = rollout.make_simulator(rollout.RolloutConfig(horizon_s=0.6))
     p0 = rollout.default_params(sim0)._replace(push=push)
     m0 = rollout.to_numpy(jax.jit(sim0.rollout)(p0)).metrics.margin
-    np.testing.assert_allclose(res.metrics.margin[nominal], m0, rtol=1e-9)
+    np.testing.assert_allclose(
+        res.metrics.margin[nominal], m0, rtol=UPRIGHT_RTOL, atol=UPRIGHT_ATOL
+    )
 
 
 def test_vmap_blocks_matches_vmap():
@@ -124,10 +129,14 @@ def test_vmap_blocks_matches_vmap():
     x = jnp.asarray(rng.standard_normal((7, 3)))
     t = (jnp.asarray(rng.standard_normal(7)), jnp.asarray(rng.standard_normal(7)))
     ref = jax.vmap(fn)(x, t)
+    # Other programs than ref's (one jitted scan over blocks against op-by-op dispatch): sin
+    # and the 3-term sum may round differently (fused or not, another summation order), by a
+    # few eps of the terms' sizes (|x| < 4 here): 1e-14. A row in the wrong block or place is
+    # off by O(1).
     for block in (None, 1, 3, 7, 16):
         out = jax.jit(rollout.vmap_blocks(fn, block))(x, t)
-        np.testing.assert_array_equal(out["a"], ref["a"])
-        np.testing.assert_array_equal(out["b"], ref["b"])
+        np.testing.assert_allclose(out["a"], ref["a"], rtol=0, atol=1e-14)
+        np.testing.assert_allclose(out["b"], ref["b"], rtol=0, atol=1e-14)
     # on the CPU backend the default runs blocks of CPU_BLOCK rows one after another
     big = jnp.zeros((3 * rollout.CPU_BLOCK + 1, 3))
     tb = (jnp.zeros(len(big)), jnp.zeros(len(big)))
@@ -185,16 +194,30 @@ def test_freeze_qps_after_fall_keeps_the_verdict():
         p = p._replace(push=p.push._replace(start_s=jnp.full(2, 0.05)))
         res[freeze] = rollout.to_numpy(rollout.batched(sim)(p))
     a, b = res[False], res[True]
-    fall = a.metrics.fall_time_s[1]
+    # Two compiled programs (the flag is traced into the QPs' ``active``), so what
+    # tests/tolerances.py promises: the verdicts where the margins are far from 0, the fall
+    # time to a tick, the ridden-out rollout to round-off. The fallen one's round-off grows
+    # exponentially while it falls (a 4-ulp nudge of the push: 2e-6 m at the fall), so before
+    # the fall it is compared to 1e-4, 50x that (measured, not derived: a fall has no bound);
+    # after the fall the frozen QPs move it by far more (measured 0.4 m).
+    fall = b.metrics.fall_time_s[1]
     assert a.metrics.status[1] == metrics.STATUS_FELL and fall < 0.35
     assert not np.isfinite(a.metrics.fall_time_s[0])
-    for name in ("recovered", "status", "fall_time_s"):
+    assert np.all(np.abs(a.metrics.margin) > VERDICT_MARGIN), a.metrics.margin
+    for name in ("recovered", "status"):
         np.testing.assert_array_equal(getattr(b.metrics, name), getattr(a.metrics, name))
-    np.testing.assert_allclose(b.record.qpos[0], a.record.qpos[0], rtol=0, atol=1e-9)
-    t = a.record.t[1]
+    np.testing.assert_allclose(
+        b.metrics.fall_time_s[1], a.metrics.fall_time_s[1], rtol=0, atol=FALL_TIME_ATOL
+    )
+    assert not np.isfinite(b.metrics.fall_time_s[0])
+    np.testing.assert_allclose(
+        b.record.qpos[0], a.record.qpos[0], rtol=UPRIGHT_RTOL, atol=UPRIGHT_ATOL
+    )
+    t = b.record.t[1]
     dt = float(sim.mx.opt.timestep)
-    before, after = t <= fall + 0.5 * dt, t > fall + 0.5 * dt  # the flag acts one tick later
-    np.testing.assert_allclose(b.record.qpos[1][before], a.record.qpos[1][before], atol=1e-9)
+    # the frozen program's own fall time: the flag acts one tick later
+    before, after = t <= fall + 0.5 * dt, t > fall + 0.5 * dt
+    np.testing.assert_allclose(b.record.qpos[1][before], a.record.qpos[1][before], atol=1e-4)
     assert after.sum() >= 50
     assert np.all(b.record.qp_status[1][after] == qp.SKIPPED)
     assert np.all(b.record.qp_iterations[1][after] == 0)
@@ -203,4 +226,4 @@ def test_freeze_qps_after_fall_keeps_the_verdict():
     assert not np.any(b.record.qp_status[0] == qp.SKIPPED)
     # without it the fallen robot's wrench QP works hard after the fall (why the option exists)
     assert a.record.qp_iterations[1][after].max() > 25
-    assert np.abs(b.record.qpos[1][after] - a.record.qpos[1][after]).max() > 1e-6
+    assert np.abs(b.record.qpos[1][after] - a.record.qpos[1][after]).max() > 1e-2
