@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 import pytest
+from tolerances import UPRIGHT_ATOL, UPRIGHT_RTOL, VERDICT_MARGIN
 
 from cam_push import cli, config, region, wbc
 from cam_push._controller_qp import ControllerQP
@@ -164,6 +165,21 @@ def _check_same_boundary(bis, mul, resolution, truth=None):
     assert np.all(np.maximum(bis.lo, mul.lo)[ok] < np.minimum(bis.hi, mul.hi)[ok])
 
 
+def _check_brackets_within_one(a, b):
+    """Two searches of the same cases by two compiled programs of the closed loop: the same
+    statuses at the range's ends (far from the boundary), and each recovered case's brackets
+    of the same width and equal or adjacent (one verdict flipped on round-off at the
+    boundary moves the search to the neighbouring bracket)."""
+    for k in ("ok_min", "ok_max"):
+        np.testing.assert_array_equal(getattr(a, k), getattr(b, k), err_msg=k)
+    ok = a.ok_min & ~a.ok_max
+    width_a, width_b = a.hi[ok] - a.lo[ok], b.hi[ok] - b.lo[ok]
+    np.testing.assert_allclose(width_a, width_b, rtol=1e-12)
+    same = (a.lo[ok] == b.lo[ok]) & (a.hi[ok] == b.hi[ok])
+    adjacent = (a.hi[ok] == b.lo[ok]) | (a.lo[ok] == b.hi[ok])
+    assert np.all(same | adjacent), (a.lo, a.hi, b.lo, b.hi)
+
+
 @pytest.mark.parametrize(("points", "resolution"), [(None, 0.5), (2, 0.5), (5, 0.7), (3, 100.0)])
 def test_multisection_matches_bisection_synthetic(runner_03, points, resolution):
     """A synthetic monotone boundary per direction (recovered iff impulse < threshold), some
@@ -282,22 +298,27 @@ def test_shared_prefix_continues_the_same_rollout(runner_03, prefix_runner_03):
     full = runner_03.run(p)
     cont = r.run_from(p, region._take_rows(r.prefix(q), jnp.asarray(1 - design_of)))
     assert 0 < int(np.sum(full.metrics.recovered)) < 8  # both outcomes among the pushes
-    np.testing.assert_array_equal(np.asarray(cont.metrics.recovered), full.metrics.recovered)
-    np.testing.assert_array_equal(np.asarray(cont.metrics.status), full.metrics.status)
     # Not bitwise: the split scan is another XLA program, and the round-off of its fusions
     # (~1e-15) grows while the robot falls (measured: margins 7.5e-4 apart at 50 N s, the
-    # same fall); the pushes it rides out keep every output at round-off.
+    # same fall); the pushes it rides out keep every output at round-off (tests/tolerances.py).
+    # The verdicts and statuses agree where the margins are far from 0 (measured: >= 0.35;
+    # the falls at 0.27 and 0.29 s, 10 ticks and more before the horizon's end).
+    assert np.all(np.abs(full.metrics.margin) > VERDICT_MARGIN), full.metrics.margin
+    np.testing.assert_array_equal(np.asarray(cont.metrics.recovered), full.metrics.recovered)
+    np.testing.assert_array_equal(np.asarray(cont.metrics.status), full.metrics.status)
     gentle = impulses <= 15.0
     for a, b in zip(jax.tree.leaves(cont), jax.tree.leaves(full), strict=True):
         a, b = np.asarray(a), np.asarray(b)
-        np.testing.assert_allclose(a[gentle], b[gentle], rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(a[gentle], b[gentle], rtol=UPRIGHT_RTOL, atol=UPRIGHT_ATOL)
     with_prefix = region.search_cases(cfg, "double", False, cases, print, r)
     without = region.search_cases(cfg, "double", False, cases, print, runner_03)
     got = (with_prefix.prefix_steps, with_prefix.prefix_calls, with_prefix.prefix_batch)
     assert got == (99, 1, 2)  # one call of a row per design
     assert (without.prefix_steps, without.prefix_calls) == (0, 0)
-    for k in ("lo", "hi", "ok_min", "ok_max"):
-        np.testing.assert_array_equal(getattr(with_prefix, k), getattr(without, k))
+    # The searches' verdicts are the two programs' too, at impulses near the boundary (margins
+    # of 0.01 at the brackets' ends, measured): a verdict within round-off of 0 would flip and
+    # move the final bracket by one, to the adjacent one, so brackets may be one apart.
+    _check_brackets_within_one(with_prefix, without)
 
 
 def test_shared_prefix_must_end_before_the_configs_push(prefix_runner_03):
