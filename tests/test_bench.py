@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from tolerances import UPRIGHT_ATOL, UPRIGHT_RTOL
 
 from cam_push import cli, region
 from cam_push._bench_region import batch_arg
@@ -45,6 +46,26 @@ GRID_REGION = [
     *("--batch", "8"),
 ]
 GRAD_KEYS = ("primal_s", "tangent_2_s", "ratio_2", "device", "batch", "steps", "dtype", "date")
+
+
+def _same_boundary_within_one(a: list[dict], b: list[dict]) -> None:
+    """Two maps' boundary rows from two compiled programs of the closed loop: the same
+    directions and statuses, and each ``ok`` direction's brackets of the same width and equal
+    or adjacent. The verdicts at the impulses next to the boundary are the two programs' own,
+    and one of them within round-off of 0 flips and moves the search to the neighbouring
+    bracket (test_region.py's ``_check_brackets_within_one``)."""
+    assert [r["direction_deg"] for r in a] == [r["direction_deg"] for r in b]
+    for ra, rb in zip(a, b, strict=True):
+        assert ra["status"] == rb["status"], (ra, rb)
+        if ra["status"] != "ok":
+            continue
+        wa = ra["upper_bracket_Ns"] - ra["max_impulse_Ns"]
+        wb = rb["upper_bracket_Ns"] - rb["max_impulse_Ns"]
+        assert wa == pytest.approx(wb, rel=1e-12), (ra, rb)
+        lo_a, hi_a, lo_b, hi_b = (
+            r[k] for r in (ra, rb) for k in ("max_impulse_Ns", "upper_bracket_Ns")
+        )
+        assert (lo_a, hi_a) == (lo_b, hi_b) or hi_a == lo_b or hi_b == lo_a, (ra, rb)
 
 
 def _bench(tmp_path: Path, name: str, *args: str) -> dict:
@@ -113,7 +134,8 @@ def test_bench_region_shared_prefix_same_boundary(region_runs, tmp_path, monkeyp
     assert 0 < shared["prefix_seconds"] < shared["round_seconds"][0]
     for k in ("rounds", "points_per_round", "compiled_batch", "calls"):
         assert shared[k] == multi[k], k
-    assert shared["boundary"] == multi["boundary"]
+    # the prefix and its continuation are other programs than the whole rollouts
+    _same_boundary_within_one(shared["boundary"], multi["boundary"])
 
 
 def test_bench_region_one_round_equals_multi_round(tmp_path):
@@ -126,6 +148,8 @@ def test_bench_region_one_round_equals_multi_round(tmp_path):
     assert (one["search"], one["points_per_round"], one["rounds"]) == ("multisection", 16, 1)
     assert (one["rounds_requested"], one["batch_requested"], one["compiled_batch"]) == (1, 8, 8)
     assert (one["rollouts"], one["calls"], one["simulated_rollouts"]) == (32, 4, 32)
+    # one compiled rollout (batch 8) simulates both searches' impulses, the same floats (the
+    # grids nest): the same compiled function on the same inputs, so the same brackets
     assert one["boundary"] == multi["boundary"]
     assert any(b["status"] == "ok" for b in one["boundary"]), one["boundary"]
     for b in one["boundary"]:
@@ -168,8 +192,10 @@ def test_bench_grad_json(tmp_path):
         assert math.isfinite(r[k]) and r[k] > 0, k
     for k in (2,):
         assert r[f"tangent_{k}_finite_fraction"] == 1.0
-        # the jvp's primal output is the primal
-        assert r[f"tangent_{k}_primal_max_abs_diff"] <= 1e-9
+        # the jvp's primal output is the primal: another compiled program of a rollout the
+        # robot stays up in (10 ticks), so to round-off as tests/tolerances.py bounds it; the
+        # margins are < 1
+        assert r[f"tangent_{k}_primal_max_abs_diff"] <= UPRIGHT_RTOL * 1.0 + UPRIGHT_ATOL
 
 
 def test_bench_rollout_json_one_bare_run_per_solver_list(tmp_path):
@@ -204,7 +230,9 @@ def test_bench_profile_json(tmp_path):
     st = r["stages"]
     assert set(st) == {"null", "cam_reference", "wrench_qp"}
     for name, x in st.items():
-        assert x["raw_ms_per_tick"] > 0 and x["compile_s"] >= 0, name
+        # compile_s is the first call's wall time less the second's: on a loaded machine a
+        # slow second call can make it negative, so only its finiteness is asserted
+        assert x["raw_ms_per_tick"] > 0 and math.isfinite(x["compile_s"]), name
         assert x["ms_per_tick"] == pytest.approx(
             max(x["raw_ms_per_tick"] - st["null"]["raw_ms_per_tick"], 0.0) if name != "null" else 0
         )
