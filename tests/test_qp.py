@@ -100,6 +100,56 @@ def assert_matches_reference(
     return out
 
 
+# Two compilations of one solve (jit against jit(vmap), another batch shape, unrolled inner
+# loops, an ``active`` argument) run the same iterations with other rounding: fusion and
+# summation order change each result by ~eps = 2.2e-16 relative, and the CPU's vector width
+# changes it from one machine to the next. What that can change (``assert_same_solve``):
+# * the exit: a residual that passes its test at a check by less than its round-off passes in
+#   one program and not in the other, which moves the exit by one check: ``check_interval``
+#   ADMM iterations, one interior-point iteration (``exit_slack``).
+# * the solution: the polish solves the KKT system at the active set the last iterate points
+#   to. Where it is accepted in both (status SOLVED, residuals <= POLISHED_RESIDUAL, asserted:
+#   measured <= 6e-14 on bucket 0), both x solve the problem's KKT conditions (P is positive
+#   definite: one solution) to that residual, so they lie within |K^-1| (r_a + r_b) of each
+#   other: on bucket 0 cond(K) <= 1.2e3 and |K| ~ 10 (measured), <= 2.4e-10 at the bound, the
+#   duals alike, z = Ax by |A| (~8) more. SAME_SOLVE_TOL (absolute; z: 10x) leaves 4x at the
+#   bound (measured: 0, the programs happened to round alike). Where no polish was accepted
+#   (an infeasible problem's last iterate) only x is compared, where both programs stopped at
+#   the same iteration, relative to 1 + |x|_inf: the ADMM's x settles there while its duals
+#   grow without bound and amplify round-off (measured: y 7e-8 apart, relative, at 8e3).
+POLISHED_RESIDUAL = 1e-12
+SAME_SOLVE_TOL = 1e-9
+
+
+def _row(sol: QPSolution, i: int) -> QPSolution:
+    """Problem ``i`` of a batched solution."""
+    return jax.tree.map(lambda v: v[i], sol)
+
+
+def assert_same_solve(a: QPSolution, b: QPSolution, exit_slack: int) -> None:
+    """``a``, ``b``: one problem or a batch of the same problems, solved by two compiled
+    programs of the same solver settings: the same statuses, exits at most ``exit_slack``
+    iterations apart, x, y, z within ``SAME_SOLVE_TOL`` where both are polished KKT points
+    and, where not, x within ``SAME_SOLVE_TOL (1 + |x|_inf)`` if both stopped at the same
+    iteration (see above)."""
+    st_a, st_b = np.asarray(a.status), np.asarray(b.status)
+    np.testing.assert_array_equal(st_a, st_b, err_msg="status")
+    it_a, it_b = np.asarray(a.iterations), np.asarray(b.iterations)
+    assert np.all(np.abs(it_a - it_b) <= exit_slack), (it_a, it_b)
+    solved = st_a == SOLVED
+    for s in (a, b):
+        r = np.maximum(np.asarray(s.primal_residual), np.asarray(s.dual_residual))
+        assert np.all(r[solved] <= POLISHED_RESIDUAL), r[solved]
+    same_exit = ~solved & (it_a == it_b)
+    for name, scale in (("x", 1.0), ("y", 1.0), ("z", 10.0)):
+        va, vb = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+        err = np.abs(va - vb).max(axis=-1)
+        size = 1.0 + np.maximum(np.abs(va), np.abs(vb)).max(axis=-1)
+        tol = SAME_SOLVE_TOL * scale * np.where(solved, 1.0, size)
+        bad = (solved | (same_exit & (name == "x"))) & (err > tol)
+        assert not np.any(bad), (name, err, tol)
+
+
 # ---------------------------------------------------------------------------------------------
 # Problem sets
 # ---------------------------------------------------------------------------------------------
@@ -190,9 +240,7 @@ def test_single_problem_and_batched_agree(random_sets):
     f = _single_solve
     for i in (0, 7, 31):
         s = f(*(a[i] for a in probs))
-        np.testing.assert_allclose(np.asarray(s.x), np.asarray(sol.x[i]), rtol=0, atol=1e-9)
-        assert int(s.status) == int(sol.status[i])
-        assert int(s.iterations) == int(sol.iterations[i])
+        assert_same_solve(s, _row(sol, i), QPSettings().check_interval)
 
 
 def test_without_polish_admm_alone_is_accurate(random_sets):
@@ -253,8 +301,10 @@ def test_polish_active_set_iter_recovers_loose_admm(random_sets):
         rates[k] = min(float(np.mean(e <= 1e-4)) for e in errs.values())
     print("pass rate at eps 1e-3, polish_active_set_iter 0 / 8:", rates)
     assert rates[8] >= 0.96 and rates[8] > rates[0]
-    # post-processing only: the same ADMM run, and the residuals reported are the returned point's
-    assert np.array_equal(np.asarray(sols[0].iterations), np.asarray(sol.iterations))
+    # post-processing only: the same ADMM run (in another compiled program: its exit may move
+    # by one check, see assert_same_solve), and the residuals reported are the returned point's
+    it0, it8 = np.asarray(sols[0].iterations), np.asarray(sol.iterations)
+    assert np.all(np.abs(it0 - it8) <= QPSettings().check_interval)
     P, q, A, _, _ = probs
     x, y = np.asarray(sol.x), np.asarray(sol.y)
     dual = np.einsum("bij,bj->bi", P, x) + q + np.einsum("bji,bj->bi", A, y)
@@ -319,13 +369,13 @@ def test_infeasible_and_unbounded_are_flagged():
     for s in (sp, sd):
         for leaf in (s.x, s.y, s.z, s.primal_residual, s.dual_residual):
             assert np.all(np.isfinite(np.asarray(leaf)))
-    # batched and single solves agree on infeasible problems too
+    # batched and single solves agree on infeasible problems too (their last iterates where
+    # both stopped at the same check)
     f = _single_solve
     for probs, sb in ((prim, sp), (dual, sd)):
         for i in (0, 5):
             s = f(*(a[i] for a in probs))
-            assert int(s.status) == int(sb.status[i])
-            np.testing.assert_allclose(np.asarray(s.x), np.asarray(sb.x[i]), rtol=1e-9, atol=1e-9)
+            assert_same_solve(s, _row(sb, i), QPSettings().check_interval)
 
 
 def test_gradients_finite_on_infeasible():
@@ -480,8 +530,11 @@ def test_inactive_problems_keep_their_warm_start(random_sets, method):
     out = with_arg(P, q2, A, l, u, init, active)
     ref = jax.jit(jax.vmap(lambda *a: solve_qp(*a[:5], init=a[5], **opts)))(P, q2, A, l, u, init)
     on, off = active, ~active
-    np.testing.assert_allclose(np.asarray(out.x)[on], np.asarray(ref.x)[on], rtol=0, atol=1e-10)
-    np.testing.assert_array_equal(np.asarray(out.status)[on], np.asarray(ref.status)[on])
+    # out and ref are two compiled programs (assert_same_solve); one interior-point iteration
+    # or one ADMM check is an exit that moved
+    slack = 1 if method == "ipm" else QPSettings().check_interval
+    pick = lambda s: jax.tree.map(lambda v: np.asarray(v)[on], s)  # noqa: E731
+    assert_same_solve(pick(out), pick(ref), slack)
     assert np.all(np.asarray(ref.status)[on] == SOLVED)
     np.testing.assert_allclose(np.asarray(out.x)[off], np.asarray(init.x)[off], atol=1e-12)
     np.testing.assert_allclose(np.asarray(out.y)[off], np.asarray(init.y)[off], atol=1e-12)
@@ -507,7 +560,8 @@ def test_inactive_problems_keep_their_warm_start(random_sets, method):
         (dq,),
     )
     assert np.all(np.asarray(tx)[off] == 0.0)
-    np.testing.assert_allclose(np.asarray(tx)[on], np.asarray(tr)[on], rtol=0, atol=1e-9)
+    # the tangents solve the KKT system at the same active set: its round-off, as x's
+    np.testing.assert_allclose(np.asarray(tx)[on], np.asarray(tr)[on], rtol=0, atol=SAME_SOLVE_TOL)
     assert np.abs(np.asarray(tr)[on]).max() > 1e-3
 
 
@@ -525,7 +579,11 @@ def test_inactive_box_problems_keep_their_warm_start(box_set, active_set_iter):
         P, q2, lb, ub, init
     )
     on, off = active, ~active
-    np.testing.assert_allclose(np.asarray(out.x)[on], np.asarray(ref.x)[on], rtol=0, atol=1e-10)
+    # two compiled programs: x to the polish's round-off (assert_same_solve; the box QP's
+    # polish, from the same kind of problems: cond(P) <= 1e3)
+    np.testing.assert_allclose(
+        np.asarray(out.x)[on], np.asarray(ref.x)[on], rtol=0, atol=SAME_SOLVE_TOL
+    )
     assert np.all(np.asarray(ref.status)[on] == SOLVED)
     np.testing.assert_allclose(np.asarray(out.x)[off], np.asarray(init.x)[off], atol=1e-12)
     assert np.all(np.asarray(out.status)[off] == SKIPPED)
@@ -548,10 +606,9 @@ def test_unrolled_inner_loops_give_the_same_solutions(random_sets, method):
     loops = jax.jit(jax.vmap(lambda *a: solve_qp(*a, **opts)))(*args)
     unrolled = jax.jit(jax.vmap(lambda *a: solve_qp(*a, unroll=True, **opts)))(*args)
     assert np.all(np.asarray(loops.status) == SOLVED)
-    np.testing.assert_array_equal(np.asarray(unrolled.status), np.asarray(loops.status))
-    np.testing.assert_allclose(np.asarray(unrolled.x), np.asarray(loops.x), rtol=0, atol=1e-9)
-    it_l, it_u = np.asarray(loops.iterations), np.asarray(unrolled.iterations)
-    assert np.abs(it_u - it_l).max() <= QPSettings().check_interval  # one chunk at most
+    # exits one chunk apart at most (an interior-point exit moves by less), x to the polish's
+    # round-off
+    assert_same_solve(unrolled, loops, QPSettings().check_interval)
 
 
 def test_settings_are_static_and_validated():
@@ -650,8 +707,11 @@ def test_box_qp_unrolled_gives_the_same_solutions(box_set):
     loops = _batched_box(P, q, lb, ub)
     unrolled = jax.jit(jax.vmap(lambda *a: solve_box_qp(*a, unroll=True)))(P, q, lb, ub)
     assert np.all(np.asarray(loops.status) == SOLVED)
+    # two compiled programs: the same statuses, x to the polish's round-off (assert_same_solve)
     np.testing.assert_array_equal(np.asarray(unrolled.status), np.asarray(loops.status))
-    np.testing.assert_allclose(np.asarray(unrolled.x), np.asarray(loops.x), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(
+        np.asarray(unrolled.x), np.asarray(loops.x), rtol=0, atol=SAME_SOLVE_TOL
+    )
 
 
 def test_box_active_set_iter_solves_exactly_without_admm(box_set):
