@@ -13,12 +13,14 @@ import numpy as np
 import pytest
 from test_qp import (
     BUCKETS,
+    SAME_SOLVE_TOL,
     _bucket_problems,
     _directions,
     _fd,
     _infeasible_batch,
     _smooth_instances,
     assert_matches_reference,
+    assert_same_solve,
 )
 
 from cam_push import qp
@@ -85,13 +87,15 @@ def test_batch_tail_is_solve_qp(mixed):
     itself, in several trips of TAIL problems: their iteration counts and infeasibility
     certificates are solve_qp's, while the first pass's problems took at most FIRST steps."""
     _, ref, sol = mixed
-    it, it_ref = np.asarray(sol.iterations), np.asarray(ref.iterations)
+    it = np.asarray(sol.iterations)
     first = it <= FIRST
     assert first[:120].sum() >= 10, "the first pass should solve some problems"
     tail = ~first
     assert tail.sum() > 2 * TAIL
-    np.testing.assert_array_equal(it[tail], it_ref[tail])
-    np.testing.assert_allclose(np.asarray(sol.x)[tail], np.asarray(ref.x)[tail], atol=1e-12)
+    # solve_qp in trips of TAIL against the whole batch's vmap: two compiled programs, whose
+    # exits may be one check apart (test_qp.assert_same_solve)
+    pick = lambda v: np.asarray(v)[tail]  # noqa: E731
+    assert_same_solve(jax.tree.map(pick, sol), jax.tree.map(pick, ref), QPSettings().check_interval)
     assert np.all(np.asarray(sol.status)[first] == SOLVED)
 
 
@@ -104,12 +108,9 @@ def test_batch_correction_stage_is_the_first_pass_corrections(mixed):
     unsplit = jax.jit(
         lambda *a: solve_qp_batch(*a, first_iter=FIRST, tail_size=TAIL, correction_size=0, **IPM)
     )(*batch)
-    for name in ("status", "iterations"):
-        np.testing.assert_array_equal(getattr(sol, name), getattr(unsplit, name), err_msg=name)
-    # the same operations per problem, in other programs: equal up to rounding at most
-    for name in ("x", "y", "z", "primal_residual", "dual_residual"):
-        a, b = np.asarray(getattr(sol, name)), np.asarray(getattr(unsplit, name))
-        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12, err_msg=name)
+    # the same operations per problem, in other programs: equal up to what two compilations
+    # of one solve promise (test_qp.assert_same_solve), exits one check apart at most
+    assert_same_solve(sol, unsplit, QPSettings().check_interval)
     # the problems the first pass sent to the correction stage: its polish, verified, without
     # corrections
     s1 = _batch_first_settings(QPSettings(**IPM), FIRST, 0)
@@ -119,9 +120,12 @@ def test_batch_correction_stage_is_the_first_pass_corrections(mixed):
     it, st = np.asarray(sol.iterations), np.asarray(sol.status)
     corrected = sent & (st == SOLVED) & (it == np.asarray(first.iterations))
     assert corrected.sum() >= 3, corrected.sum()
-    # and where the first pass verified a polish, that is the result
+    # and where the first pass verified a polish, that is the result (computed by another
+    # compiled program here: to the polish's round-off)
     kept = ~sent
-    np.testing.assert_allclose(np.asarray(sol.x)[kept], np.asarray(first.x)[kept], atol=1e-12)
+    np.testing.assert_allclose(
+        np.asarray(sol.x)[kept], np.asarray(first.x)[kept], rtol=0, atol=SAME_SOLVE_TOL
+    )
 
 
 def test_batch_jvp_matches_finite_differences():

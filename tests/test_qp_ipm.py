@@ -19,8 +19,10 @@ from test_qp import (
     _directions,
     _fd,
     _infeasible_batch,
+    _row,
     _smooth_instances,
     assert_matches_reference,
+    assert_same_solve,
 )
 
 from cam_push import qp
@@ -81,12 +83,12 @@ def test_ipm_needs_few_iterations_and_no_admm(ipm_sets):
 
 
 def test_ipm_single_and_batched_agree(ipm_sets):
+    """Two compiled programs (test_qp.assert_same_solve): exits one interior-point iteration
+    apart at most, the polished solutions to round-off."""
     probs, sol = ipm_sets[0]
     for i in (0, 7, 31):
         s = _single(*(a[i] for a in probs))
-        np.testing.assert_allclose(np.asarray(s.x), np.asarray(sol.x[i]), rtol=0, atol=1e-9)
-        assert int(s.status) == int(sol.status[i])
-        assert int(s.iterations) == int(sol.iterations[i])
+        assert_same_solve(s, _row(sol, i), 1)
 
 
 def test_ipm_float32_with_active_set_polish():
@@ -120,9 +122,10 @@ def test_ipm_infeasible_and_unbounded_are_flagged():
             assert np.all(np.isfinite(np.asarray(leaf)))
         # the IPM ran its full budget before handing over to the ADMM
         assert np.all(np.asarray(s.iterations) > QPSettings().ipm_max_iter // 2)
+    # single and batched (two compiled programs): the ADMM fallback's exit one check apart at
+    # most, its last iterate's x where both stopped at the same iteration
     s = _single(*(a[0] for a in prim))
-    assert int(s.status) == int(sp.status[0])
-    np.testing.assert_allclose(np.asarray(s.x), np.asarray(sp.x[0]), rtol=1e-9, atol=1e-9)
+    assert_same_solve(s, _row(sp, 0), QPSettings().check_interval)
 
 
 def test_ipm_jvp_matches_finite_differences():
@@ -259,9 +262,7 @@ def test_ipm_polish_after_phases_agree(ipm_sets):
             single = jax.jit(lambda *a, kw=kw: solve_qp(*a, **kw))
             for i in (int(np.argmax(it > after)), int(np.argmax(it <= after))):
                 s = single(*(a[i] for a in probs))
-                np.testing.assert_allclose(np.asarray(s.x), np.asarray(sol.x[i]), atol=1e-9)
-                assert int(s.iterations) == int(sol.iterations[i])
-                assert int(s.status) == int(sol.status[i])
+                assert_same_solve(s, _row(sol, i), 1)  # two compiled programs
 
 
 def test_ipm_polish_after_is_validated():
@@ -281,9 +282,9 @@ def test_ipm_mixed_batch_keeps_the_solved_problems(ipm_sets):
     s = _batched(*mixed)
     st = np.asarray(s.status)
     assert np.all(st[k:] == PRIMAL_INFEASIBLE), st
-    np.testing.assert_array_equal(st[:k], np.asarray(sol.status[:k]))
-    np.testing.assert_allclose(np.asarray(s.x[:k]), np.asarray(sol.x[:k]), rtol=0, atol=1e-9)
-    np.testing.assert_array_equal(np.asarray(s.iterations[:k]), np.asarray(sol.iterations[:k]))
+    # another batch shape, so another compiled program (test_qp.assert_same_solve)
+    first_k = lambda v: np.asarray(v)[:k]  # noqa: E731
+    assert_same_solve(jax.tree.map(first_k, s), jax.tree.map(first_k, sol), 1)
 
 
 def test_ipm_primal_form_step_is_the_dual_step():
