@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from tolerances import FALL_TIME_ATOL, UPRIGHT_ATOL, UPRIGHT_RTOL, VERDICT_MARGIN
 
 from cam_push import cli, sweep
 from cam_push.config import ConfigError
@@ -35,17 +36,31 @@ SMALL = {
 
 
 def assert_same_table(a: pd.DataFrame, b: pd.DataFrame) -> None:
-    """Identical parameters, verdicts, statuses and chunks; floats to round-off.
+    """Two runs of one sweep by two compiled programs (other device counts, another process):
+    identical parameters, verdicts, statuses and chunks; the simulated floats as
+    tests/tolerances.py bounds them.
 
     Bitwise equality across device counts is not what XLA promises: how a CPU or GPU kernel
     splits its work depends on the batch per device and the thread count, which changes the
-    rounding (measured: margins differ by ~1e-14 between 1 and 2 host devices).
+    rounding (measured: margins differ by ~1e-14 between 1 and 2 host devices). The rows the
+    robot stays up in (no fall time; here also the unsettled 60 N s ones, every fall slack
+    >= 0.7) compare their floats to the UPRIGHT bounds; a fallen row's floats have no bound
+    but its fall time, to a tick. The verdicts are compared where the margins are far from 0.
     """
     assert list(a.columns) == list(b.columns) and len(a) == len(b)
-    floats = [c for c in a.columns if a[c].dtype.kind == "f"]
+    floats = [c for c in a.columns if a[c].dtype.kind == "f" and c not in sweep.PARAM_COLUMNS]
     exact = [c for c in a.columns if c not in floats]
-    pd.testing.assert_frame_equal(a[exact], b[exact])
-    pd.testing.assert_frame_equal(a[floats], b[floats], check_exact=False, rtol=1e-9, atol=1e-12)
+    pd.testing.assert_frame_equal(a[exact], b[exact], check_exact=True)
+    assert (a.margin.abs() > VERDICT_MARGIN).all(), a.margin.tolist()
+    up = ~np.isfinite(a.fall_time_s.to_numpy())
+    pd.testing.assert_frame_equal(
+        a.loc[up, floats],
+        b.loc[up, floats],
+        check_exact=False,
+        rtol=UPRIGHT_RTOL,
+        atol=UPRIGHT_ATOL,
+    )
+    np.testing.assert_allclose(b.fall_time_s[~up], a.fall_time_s[~up], rtol=0, atol=FALL_TIME_ATOL)
 
 
 def _cfg(**over) -> sweep.SweepConfig:
