@@ -243,16 +243,22 @@ def test_vmap_over_params_equals_individual_runs():
     batch = cr.CamRefParams(alpha=jnp.asarray(alpha), beta=jnp.asarray(beta))
     st_b, out_b = _run_batch(batch, jnp.asarray(tau), TAU_MIN, TAU_MAX, DT)
     assert len(set(map(tuple, np.asarray(out_b.phase).sum(axis=1).tolist()))) == 3  # distinct
+    # Two compiled programs (the vmap over params, one run each): no solver, but l_ref is a
+    # running sum over the N ticks and phase 2's cubic and duration are computed from it, so
+    # the two programs' rounding (fused or not, contracted or not) may drift apart by up to
+    # an ulp per tick: N 4 eps |v|_max per field (4 operations a tick). The phases are compared
+    # exactly: their switches compare the same input torques with alpha tau_max (one product,
+    # rounded alike), and a phase 2 would end a tick earlier or later only if T / dt lay
+    # within that drift (~1e-12 relative) of an integer.
+    eps = np.finfo(np.float64).eps
     for b in range(3):
         st, out = _run_np(cr.CamRefParams(jnp.asarray(alpha[b]), jnp.asarray(beta[b])), tau)
-        for f in out._fields:
-            np.testing.assert_allclose(
-                np.asarray(getattr(out_b, f)[b]), getattr(out, f), rtol=1e-13, atol=1e-13
-            )
-        for f in st._fields:
-            np.testing.assert_allclose(
-                np.asarray(getattr(st_b, f)[b]), np.asarray(getattr(st, f)), rtol=1e-13, atol=0
-            )
+        for got, want in [(out_b, out), (st_b, st)]:
+            for f in want._fields:
+                g, w = np.asarray(getattr(got, f)[b]), np.asarray(getattr(want, f))
+                np.testing.assert_allclose(
+                    g, w, rtol=0, atol=N * 4 * eps * np.abs(w).max(), err_msg=f
+                )
 
 
 def _out_of(alpha, beta, tau):
