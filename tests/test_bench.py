@@ -408,4 +408,6 @@ def test_second_process_start_compiles_nothing(tmp_path):
     assert first["cache_requests"] > 0
     assert second["compiled"] == 0 and second["cache_writes"] == 0, second
     assert second["cache_hits"] == second["cache_requests"] > 0
+    # exact, legitimately: the second process runs the executables the first wrote (it
+    # compiled none), the same compiled functions on the same inputs
     np.testing.assert_equal(runs[0]["boundary"], runs[1]["boundary"])

@@ -410,6 +410,8 @@ def test_smoothing_zero_is_the_exact_logic_and_small_smoothing_converges():
     p = _params(0.8, 0.4)
     _, exact = _run_np(p, tau)
     _, zero = _run_smooth(p, jnp.asarray(tau), TAU_MIN, TAU_MAX, DT, None, smoothing=0.0)
+    # bits, legitimately: smoothing=0.0 traces the same program as the default (the same
+    # computation compiled from the same HLO), not another one
     np.testing.assert_array_equal(np.asarray(zero.l_ref), exact.l_ref)
     errs = []
     for k in (1.0, 0.1, 0.01):

@@ -59,6 +59,8 @@ def case():
 
 
 def test_the_primal_is_mjx_solve_bit_for_bit(case):
+    # Bits, legitimately: one compiled program computes both, and the custom_jvp's primal is
+    # mjx.solve itself on the same inputs (the same computation, not another compilation).
     implicit, unrolled = case["primal"]
     for a, b in zip(implicit, unrolled, strict=True):
         assert np.array_equal(np.asarray(a), np.asarray(b))
