@@ -509,7 +509,8 @@ def _settle_depth(xml: str, qpos: np.ndarray) -> float:
     """Static sole penetration (m) of the soft contact model under the robot's weight.
 
     Measured rather than guessed: the robot is welded at ``qpos`` except for vertical sliding
-    (joint PD holds the pose), and we read the equilibrium depth after 1 s.
+    (a stiff joint PD holds the pose), and we read the deepest sole-floor contact after 1.5 s
+    (not the base's drop: the joints' own static sag under the PD is not in the keyframe).
     """
     import mujoco
 
@@ -524,7 +525,8 @@ def _settle_depth(xml: str, qpos: np.ndarray) -> float:
         d.qpos[:2], d.qpos[3:7] = qpos[:2], qpos[3:7]
         d.qvel[:2], d.qvel[3:6] = 0.0, 0.0
         mujoco.mj_step(m, d)
-    return float(qpos[2] - d.qpos[2])
+    mujoco.mj_forward(m, d)
+    return float(max(-d.contact.dist[: d.ncon])) if d.ncon else 0.0
 
 
 def keyframes_xml(xml: str) -> str:

@@ -280,18 +280,28 @@ class MotionOptParams(NamedTuple):
 
 
 def default_params(lay: Layout, dtype=jnp.float64) -> MotionOptParams:
-    """Hand-tuned defaults. Q_l >> Q_p: the CAM task dominates while l_ref != 0; K_p sets the
-    posture recovery of phase 3 (time constant 1/K_p). The swing sole's Q_p is the joints'
-    scaled to m/s (``Layout.swing_rad_per_m``)."""
+    """The default weights and gains (docs/cam.md, "Weights").
+
+    ``Q_p``: 0.02 per (rad/s)^2 for the joints, 0.5 for the hip (it carries the trunk and the
+    head: the arms do more of the work), the swing sole's the joints' scaled to m/s
+    (``Layout.swing_rad_per_m``). ``K_a`` = 10 /s (eq. 17; with it the bounds of (17) ask for no
+    more than the acceleration limits near a limit). ``Q_l`` and ``K_p`` set the trade-off the
+    paper describes between the CAM task and the posture task: with ``S = A_a Q_p^-1 A_a'`` the
+    commanded CAM follows the reference with the gain ``Q_l S / (1 + Q_l S)`` and the posture
+    returns, in phase 3, at the rate ``K_p / (1 + Q_l S)`` along the CAM it would make. The
+    defaults, ``Q_l = 0.01 / (N m s)^2`` and ``K_p = 10 /s``, are the grid point of
+    ``Q_l`` in {1, 0.3, 0.1, 0.03, 0.01, 0.005, 0.003} x ``K_p`` in {4, 5, 6, 10, 14, 20} with the
+    largest smallest CAM-on over CAM-off recoverable impulse of the four sagittal pushes (double
+    and single support, from behind and from the front; docs/cam.md has the grid)."""
     k = len(lay.task)
     qp_w = np.full(k, 0.02)
     qp_w[: lay.n_hip] = 0.5  # keep the trunk from doing all the work (it carries the head)
     if lay.n_swing:
         qp_w[k - lay.n_swing :] = 0.02 * np.square(lay.swing_rad_per_m)
     return MotionOptParams(
-        ql=jnp.asarray([1.0, 1.0, 1.0], dtype),
+        ql=jnp.asarray([0.01, 0.01, 0.01], dtype),
         qp=jnp.asarray(qp_w, dtype),
-        kp=jnp.asarray(np.full(k, 2.0), dtype),
+        kp=jnp.asarray(np.full(k, 10.0), dtype),
         ka=jnp.asarray(np.full(k, 10.0), dtype),
         ka_leg=jnp.asarray(np.full(len(lay.leg_dofs), 10.0), dtype),
     )
