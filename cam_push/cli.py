@@ -62,20 +62,37 @@ def _prepare(args: argparse.Namespace, loader=None):
     """
     from pathlib import Path
 
-    from cam_push import config
     from cam_push._cache import enable_compilation_cache
 
     cfg = None
     if loader is not None:
-        try:
-            cfg = loader(args.config)
-        except config.ConfigError as e:
-            raise UsageError(str(e)) from None
+        cfg = _load(loader, args.config)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out: {out} exists and is not a directory")
     enable_compilation_cache()
     return cfg, out
+
+
+def _load(loader, source):
+    """``loader(source)``: a ``ConfigError`` becomes a ``UsageError``; each ``ConfigWarning``
+    (a setting without effect) is printed as one line, ``cam-push: warning: ...``."""
+    import warnings
+
+    from cam_push import config
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", config.ConfigWarning)
+        try:
+            cfg = loader(source)
+        except config.ConfigError as e:
+            raise UsageError(str(e)) from None
+    for w in caught:
+        if issubclass(w.category, config.ConfigWarning):
+            _log(f"warning: {w.message}")
+        else:
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+    return cfg
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
@@ -149,8 +166,8 @@ def _cmd_video(args: argparse.Namespace) -> int:
                 raise UsageError(f"RUN: {e}") from None
         elif p.suffix.lower() in (".yaml", ".yml"):
             try:
-                sources.append((config.load_config(p), label))
-            except config.ConfigError as e:
+                sources.append((_load(config.load_config, p), label))
+            except UsageError as e:
                 raise UsageError(f"{p}: {e}") from None
         else:
             raise UsageError(

@@ -28,7 +28,13 @@ Schema (YAML; every key optional, defaults are those of the dataclasses below)::
     seed: 0                  # integer >= 0
 
 Bad input raises ``ConfigError``, whose message is one line naming the dotted field, the bad value
-and what is allowed, e.g. ``push.impulse_Ns: must be a number >= 0, got -3``.
+and what is allowed, e.g. ``push.impulse_Ns: must be a number >= 0, got -3``. A push that ends
+after ``horizon_s`` is such an error (``push.start_s``), and so is a key given twice anywhere
+in the file (YAML would keep the last silently). Numbers may be written in exponent form,
+``1e-3`` or ``5E2`` (YAML 1.2; PyYAML alone follows YAML 1.1 and reads them as text). A valid
+setting that has no effect is a ``ConfigWarning``: ``alpha``, ``beta``, ``l_max``, ``kp``,
+``ql``, ``qp``, ``ka`` away from their defaults while ``controller.cam_enabled`` is false (they
+act through the CAM hip strategy only).
 
 The validation is declarative: each dataclass field carries a ``Spec`` (``Number``,
 ``Integer``, ``Boolean``, ``Choice``, ``Text``, ``PerAxis``, ``Section``) in its metadata, and
@@ -42,6 +48,8 @@ import abc
 import dataclasses
 import math
 import os
+import re
+import warnings
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
@@ -52,6 +60,7 @@ __all__ = [
     "Boolean",
     "Choice",
     "ConfigError",
+    "ConfigWarning",
     "ControllerConfig",
     "Integer",
     "ModelConfig",
@@ -65,11 +74,13 @@ __all__ = [
     "check_push_ends",
     "joint_share",
     "load_config",
+    "load_yaml",
     "option",
     "parse_section",
     "read_mapping",
     "section",
     "to_dict",
+    "warn_cam_only",
 ]
 
 AXES = ("x", "y", "z")
@@ -182,8 +193,8 @@ class Number(Spec):
             if isinstance(value, str):
                 try:
                     float(value)
-                    # PyYAML (YAML 1.1) reads 1e3 as a string; say how to write the number.
-                    hint += "; YAML reads exponents without a dot as text, write e.g. 1.0e3"
+                    # A number in quotes (or given as a string through the Python API).
+                    hint += "; write the number without quotes"
                 except ValueError:
                     pass
             raise self.fail(path, value, hint)
@@ -437,13 +448,62 @@ def _read_yaml(path: str | os.PathLike) -> Any:
         raise ConfigError("", f"config file not found: {os.fspath(path)}") from None
     except (IsADirectoryError, PermissionError, UnicodeDecodeError) as e:
         raise ConfigError("", f"cannot read config file {os.fspath(path)}: {e}") from None
+    return load_yaml(text, os.fspath(path))
+
+
+class _ConfigLoader(yaml.SafeLoader):
+    """PyYAML's safe loader with YAML 1.2's floats: ``1e-3``, ``5E2`` and ``2e+3`` are numbers
+    (YAML 1.1, which PyYAML follows, reads an exponent without a dot and a sign as text)."""
+
+
+_ConfigLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."),
+)
+
+
+def _check_duplicates(node: yaml.Node, path: str = "") -> None:
+    """Raise ``ConfigError`` at the first mapping that repeats a key (PyYAML keeps the last
+    silently: two ``push:`` blocks would drop the first without a word)."""
+    if isinstance(node, yaml.MappingNode):
+        seen: dict[Any, int] = {}
+        for k, v in node.value:
+            if isinstance(k, yaml.ScalarNode) and k.tag != "tag:yaml.org,2002:merge":
+                name = k.value
+                sub = _join(path, name)
+                if name in seen:
+                    raise ConfigError(
+                        sub,
+                        f"duplicate key (first at line {seen[name]}, again at line "
+                        f"{k.start_mark.line + 1}; give each key once)",
+                    )
+                seen[name] = k.start_mark.line + 1
+                _check_duplicates(v, sub)
+            else:
+                _check_duplicates(v, path)
+    elif isinstance(node, yaml.SequenceNode):
+        for i, v in enumerate(node.value):
+            _check_duplicates(v, f"{path}[{i}]")
+
+
+def load_yaml(text: str, where: str = "<config>") -> Any:
+    """YAML ``text`` as data, read as a config is: YAML 1.2 floats (``1e-3``), and a repeated
+    key anywhere is an error. Raises ``ConfigError`` (one line; ``where`` names the file)."""
+    loader = _ConfigLoader(text)
     try:
-        return yaml.safe_load(text)
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        _check_duplicates(node)
+        return loader.construct_document(node)
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         problem = getattr(e, "problem", None) or str(e)
-        raise ConfigError("", f"{os.fspath(path)}: YAML syntax error{where}: {problem}") from None
+        raise ConfigError("", f"{where}: YAML syntax error{at}: {problem}") from None
+    finally:
+        loader.dispose()
 
 
 def read_mapping(source: str | os.PathLike | Mapping) -> Mapping:
@@ -481,7 +541,49 @@ def load_config(source: str | os.PathLike | Mapping) -> SimConfig:
         ConfigError: one line naming the field, the bad value and what is allowed (or the file
             problem: missing, unreadable, YAML syntax, top level not a mapping).
     """
-    return parse_section(SimConfig, read_mapping(source))
+    data = read_mapping(source)
+    cfg = parse_section(SimConfig, data)
+    check_push_ends(cfg.push.start_s, cfg.push.duration_s, cfg.horizon_s, "push.start_s")
+    warn_cam_only(data.get("controller"), cfg.controller, [cfg.controller.cam_enabled])
+    return cfg
+
+
+class ConfigWarning(UserWarning):
+    """A valid setting that has no effect (the command line prints it as one line)."""
+
+
+# Controller keys that act through the CAM hip strategy only: with it off the reference
+# generator still runs (its phases are recorded) but nothing it computes reaches the robot.
+CAM_ONLY_KEYS = ("alpha", "beta", "l_max", "kp", "ql", "qp", "ka")
+
+
+def _default(cls: type, name: str) -> Any:
+    f = {f.name: f for f in dataclasses.fields(cls)}[name]
+    return f.default if f.default is not dataclasses.MISSING else f.default_factory()
+
+
+def warn_cam_only(raw: Any, parsed: Any, cam_values, path: str = "controller", same=None):
+    """Warn (``ConfigWarning``) for each CAM-only key that the raw ``controller`` mapping
+    ``raw`` sets away from its default when no value of ``cam_values`` (the resolved
+    ``cam_enabled`` setting or grid) is true. ``parsed`` is the parsed section (a dataclass);
+    ``same(value, default)`` compares a parsed value with the field's default (default ==).
+    A value equal to the default changes nothing either way (a resolved config written back
+    by ``to_dict`` holds every key), so it is not warned about.
+
+    Returns the warnings' messages.
+    """
+    if any(cam_values) or not isinstance(raw, Mapping):
+        return []
+    same = same or (lambda a, b: a == b)
+    msgs = [
+        f"{_join(path, k)}: has no effect with {_join(path, 'cam_enabled')} false (it acts "
+        "through the CAM hip strategy)"
+        for k in CAM_ONLY_KEYS
+        if k in raw and not same(getattr(parsed, k), _default(type(parsed), k))
+    ]
+    for m in msgs:
+        warnings.warn(m, ConfigWarning, stacklevel=3)
+    return msgs
 
 
 def to_dict(cfg: Any) -> dict:

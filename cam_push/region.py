@@ -231,7 +231,11 @@ class RegionConfig:
 
 def load_region_config(source) -> RegionConfig:
     """Validated region config from a YAML path or a mapping (raises ``ConfigError``)."""
-    return parse_section(RegionConfig, cfgmod.read_mapping(source))
+    data = cfgmod.read_mapping(source)
+    cfg = parse_section(RegionConfig, data)
+    c = cfg.controller
+    cfgmod.warn_cam_only(data.get("controller"), c, c.cam_enabled)
+    return cfg
 
 
 def _params_batch(sim: rollout.Simulator, cfg: RegionConfig, cases, impulses):

@@ -433,7 +433,21 @@ def expand(cfg: SweepConfig) -> pd.DataFrame:
 
 def load_sweep_config(source) -> SweepConfig:
     """Validated sweep config from a YAML path or a mapping (raises ``ConfigError``)."""
-    return parse_section(SweepConfig, cfgmod.read_mapping(source))
+    data = cfgmod.read_mapping(source)
+    cfg = parse_section(SweepConfig, data)
+    c = cfg.controller
+    cfgmod.warn_cam_only(data.get("controller"), c, _values(c.cam_enabled), same=_same_leaf)
+    return cfg
+
+
+def _same_leaf(a, b) -> bool:
+    """Whether two parsed leaves take the same values (a joint per-axis leaf ``{"all": ..}``
+    equals the per-axis mapping that repeats it)."""
+
+    def axes(v):
+        return {x: v["all"] for x in AXES} if isinstance(v, dict) and "all" in v else v
+
+    return axes(a) == axes(b)
 
 
 def _plain(leaf):

@@ -590,6 +590,8 @@ def load_grad_config(source) -> GradConfig:
     sim = parse_section(cfgmod.SimConfig, data)
     opts = parse_section(GradOptions, g, "grad")
     cfgmod.check_push_ends(sim.push.start_s, sim.push.duration_s, sim.horizon_s, "push.start_s")
+    c = sim.controller
+    cfgmod.warn_cam_only(data.get("controller"), c, [c.cam_enabled])
     return GradConfig(sim=sim, grad=opts)
 
 

@@ -69,6 +69,7 @@ def test_yaml_file_and_round_trip(tmp_path):
         cfg.seed = 4
 
 
+@pytest.mark.filterwarnings("ignore::cam_push.config.ConfigWarning")  # CAM off: no effect
 def test_per_axis_gains():
     c = load_config({"controller": {"alpha": 0.7, "beta": {"x": 0.3, "y": 0.5, "z": 1.0}}})
     assert c.controller.alpha == (0.7, 0.7, 0.7)
@@ -154,11 +155,87 @@ def test_type_errors(data, field, got):
     assert got in msg
 
 
-def test_yaml_exponent_hint():
-    # PyYAML reads 1e3 (no dot) as a string; the message says how to write the number.
-    msg = _error(yaml.safe_load("push: {impulse_Ns: 1e3}"))
-    assert msg.startswith("push.impulse_Ns: must be a number >= 0, got '1e3' (a string;")
-    assert "1.0e3" in msg
+def test_exponent_floats_are_numbers(tmp_path):
+    """YAML 1.2 floats: 1e-3 and 5E2 (no dot, no sign) read as numbers, as scientists write
+    them; PyYAML alone (YAML 1.1) reads them as text."""
+    path = tmp_path / "exp.yaml"
+    path.write_text("horizon_s: 5E0\npush: {impulse_Ns: 1e1, duration_s: 1e-1, start_s: 2.5e-1}\n")
+    cfg = load_config(path)
+    assert (cfg.horizon_s, cfg.push.impulse_Ns) == (5.0, 10.0)
+    assert (cfg.push.duration_s, cfg.push.start_s) == (0.1, 0.25)
+    assert config.load_yaml("a: [1e3, -2E-2, +3e+1, .5e1, 1.0e3, 7, 12e, 1e3x]") == {
+        "a": [1000.0, -0.02, 30.0, 5.0, 1000.0, 7, "12e", "1e3x"]
+    }
+    assert yaml.safe_load("a: 1e3") == {"a": "1e3"}  # PyYAML's own loader is unchanged
+    # A number in quotes is still text, and the message says how to write it.
+    msg = _error({"push": {"impulse_Ns": "1e3"}})
+    assert msg == (
+        "push.impulse_Ns: must be a number >= 0, got '1e3' (a string; write the number "
+        "without quotes)"
+    )
+
+
+@pytest.mark.parametrize(
+    ("text", "field"),
+    [
+        ("push:\n  impulse_Ns: 5\npush:\n  impulse_Ns: 9\n", "push"),
+        ("push:\n  impulse_Ns: 5\n  impulse_Ns: 9\n", "push.impulse_Ns"),
+        ("controller: {alpha: {x: 0.5, x: 0.6}}\n", "controller.alpha.x"),
+        ("name: a\nname: b\n", "name"),
+    ],
+)
+def test_duplicate_keys_are_errors(tmp_path, text, field):
+    from cam_push import region, sweep
+
+    path = tmp_path / "dup.yaml"
+    path.write_text(text)
+    for loader in (load_config, region.load_region_config, sweep.load_sweep_config):
+        with pytest.raises(ConfigError) as info:
+            loader(path)
+        assert info.value.field == field and "duplicate key" in str(info.value)
+        assert "\n" not in str(info.value)
+
+
+def test_push_must_end_within_the_horizon_in_every_command():
+    """start 2.9 s + 0.435 s in a 3 s run: refused by simulate (and grad, video) as by region,
+    sweep and tune, naming the push's start."""
+    from cam_push import region, sweep, tune
+
+    late = {"horizon_s": 3.0, "push": {"start_s": 2.9, "duration_s": 0.435}}
+    for loader in (load_config, tune.load_grad_config, region.load_region_config):
+        with pytest.raises(ConfigError, match=r"^push\.start_s: the push must end within"):
+            loader(late)
+    with pytest.raises(ConfigError, match=r"^push\.start_s: "):
+        sweep.load_sweep_config(late)
+    with pytest.raises(ConfigError, match=r"^pushes\.start_s: "):
+        tune.load_tune_config({"horizon_s": 3.0, "pushes": {"start_s": 2.9, "duration_s": 0.435}})
+    assert load_config({"horizon_s": 3.0, "push": {"start_s": 2.5, "duration_s": 0.5}})
+
+
+def test_cam_only_values_warn_when_cam_is_off():
+    from cam_push import region, sweep
+
+    with pytest.warns(config.ConfigWarning) as rec:
+        load_config({"controller": {"alpha": 0.5, "beta": {"y": 0.3}, "mu": 0.7}})
+    msgs = [str(w.message) for w in rec]
+    assert msgs == [
+        "controller.alpha: has no effect with controller.cam_enabled false (it acts through "
+        "the CAM hip strategy)",
+        "controller.beta: has no effect with controller.cam_enabled false (it acts through "
+        "the CAM hip strategy)",
+    ]  # mu acts on the balancer's wrench QP: no warning
+    with pytest.warns(config.ConfigWarning, match="controller.ql"):
+        sweep.load_sweep_config({"controller": {"cam_enabled": [False], "ql": [1, 2]}})
+    with pytest.warns(config.ConfigWarning, match="controller.l_max"):
+        region.load_region_config({"controller": {"l_max": 8.0}})
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        load_config({"controller": {"cam_enabled": True, "alpha": 0.5}})
+        sweep.load_sweep_config({"controller": {"cam_enabled": [False, True], "alpha": 0.5}})
+        region.load_region_config({"controller": {"cam_enabled": [True], "beta": 0.5}})
+        load_config({"controller": {"mu": 0.7}})
 
 
 @pytest.mark.parametrize(
