@@ -34,13 +34,13 @@ def _task(
 
     # The driver's precision (workers are fresh processes with JAX's default float32).
     jax.config.update("jax_enable_x64", x64)
-    from cam_push import sweep
+    from cam_push import chunks
     from cam_push._cache import enable_compilation_cache
 
     enable_compilation_cache()
     # One device per task: Ray assigns the GPU (CUDA_VISIBLE_DEVICES) or a CPU. The worker
     # process keeps the runner for its later tasks.
-    runner = sweep.runner_for(horizon_s, batch_size, pv, jax.local_devices()[:1], joint_share)
+    runner = chunks.runner_for(horizon_s, batch_size, pv, jax.local_devices()[:1], joint_share)
     return runner.run(rows, chunk)
 
 
