@@ -24,12 +24,12 @@ def _task(
     rows: pd.DataFrame,
     chunk,
     horizon_s: float,
-    batch_size: int,
     pv: bool,
     x64: bool,
     joint_share=None,
 ):
-    """Run one chunk in a Ray worker; returns its outcome table."""
+    """Run one chunk in a Ray worker; returns its outcome table and the worker's device
+    (``provenance``'s ``device`` entry)."""
     import jax
 
     # The driver's precision (workers are fresh processes with JAX's default float32).
@@ -40,12 +40,15 @@ def _task(
     enable_compilation_cache()
     # One device per task: Ray assigns the GPU (CUDA_VISIBLE_DEVICES) or a CPU. The worker
     # process keeps the runner for its later tasks.
-    runner = chunks.runner_for(horizon_s, batch_size, pv, jax.local_devices()[:1], joint_share)
-    return runner.run(rows, chunk)
+    runner = chunks.runner_for(horizon_s, pv, jax.local_devices()[:1], joint_share)
+    from cam_push import provenance
+
+    return runner.run(rows, chunk), provenance.device()
 
 
 def run_chunks(df: pd.DataFrame, todo, cfg, plant_variation: bool, address: str | None) -> Iterator:
-    """Yield ``(chunk, outcome table)`` for every chunk of ``todo``, in completion order."""
+    """Yield ``(chunk, outcome table, device)`` for every chunk of ``todo``, in completion
+    order (``device``: the worker's, as ``provenance.record()["device"]``)."""
     try:
         import ray
     except ImportError:
@@ -86,7 +89,6 @@ def run_chunks(df: pd.DataFrame, todo, cfg, plant_variation: bool, address: str 
                 rows,
                 c,
                 cfg.horizon_s,
-                cfg.batch_size,
                 plant_variation,
                 x64,
                 cfgmod.joint_share(cfg),  # motion_opt.JointLimitShare (a NamedTuple)
@@ -95,7 +97,7 @@ def run_chunks(df: pd.DataFrame, todo, cfg, plant_variation: bool, address: str 
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
             for ref in ready:
-                yield pending.pop(ref), ray.get(ref)
+                yield pending.pop(ref), *ray.get(ref)
     finally:
         if started:
             ray.shutdown()

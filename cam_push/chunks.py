@@ -9,7 +9,6 @@ table. ``runner_for`` keeps one runner per static setting in the process.
 
 from __future__ import annotations
 
-import math
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
@@ -20,7 +19,15 @@ from cam_push.config import AXES
 if TYPE_CHECKING:  # annotations only: the module imports jax lazily
     from cam_push import motion_opt
 
-__all__ = ["Chunk", "ChunkRunner", "outcome_frame", "plan_chunks", "runner_for"]
+__all__ = [
+    "Chunk",
+    "ChunkRunner",
+    "outcome_frame",
+    "plan_chunks",
+    "plant_variation",
+    "runner_for",
+    "simulated_rollouts",
+]
 
 
 def _dtype_name() -> str:
@@ -36,16 +43,43 @@ class Chunk(NamedTuple):
     support: str
     cam_enabled: bool
     cases: np.ndarray  # (<= batch_size,) int64, rows of the expansion
+    batch: int = 0  # rows of its compiled call: len(cases) + padding (0: len(cases))
 
 
-def plan_chunks(df: pd.DataFrame, batch_size: int) -> list[Chunk]:
-    """Group by the static settings (in order of first appearance), then cut into chunks."""
+def plan_chunks(df: pd.DataFrame, batch_size: int, multiple: int = 1) -> list[Chunk]:
+    """Group by the static settings (in order of first appearance), then cut each group of
+    ``n`` rollouts into ``k = ceil(n / batch_size)`` chunks of nearly equal size (they differ
+    by at most one rollout).
+
+    A group compiles one shape: its largest chunk, rounded up to a ``multiple`` (the device
+    count, so the batch shards evenly); that is each of its chunks' ``batch``, and the rows
+    beyond a chunk's cases are padding (repeats of its last row, discarded). So 2 rollouts with
+    ``batch_size: 96`` run a batch of 2, and 100 run two chunks of 50, not 96 and 4 padded to
+    96. Which cases a chunk holds depends on ``n`` and ``batch_size`` only, not on
+    ``multiple``: a run resumed on another device count finds the same chunks.
+    """
     chunks: list[Chunk] = []
     for (support, cam), g in df.groupby(["support", "cam_enabled"], sort=False):
         cases = g["case"].to_numpy()
-        for s in range(0, len(cases), batch_size):
-            chunks.append(Chunk(len(chunks), str(support), bool(cam), cases[s : s + batch_size]))
+        parts = np.array_split(cases, -(-len(cases) // batch_size))
+        shape = -(-max(len(p) for p in parts) // multiple) * multiple
+        for part in parts:
+            chunks.append(Chunk(len(chunks), str(support), bool(cam), part, shape))
     return chunks
+
+
+def simulated_rollouts(batch: int, devices: int = 1, cpu: bool = False) -> int:
+    """Rollouts that a compiled call of ``batch`` rows simulates: on the CPU each device runs
+    its share in blocks of ``rollout.CPU_BLOCK`` (the last block padded,
+    ``rollout.vmap_blocks``), elsewhere the batch as it is."""
+    if not cpu:
+        return batch
+    from cam_push.rollout import CPU_BLOCK
+
+    per = -(-batch // devices)
+    if per > CPU_BLOCK:
+        per = -(-per // CPU_BLOCK) * CPU_BLOCK
+    return per * devices
 
 
 def plant_variation(df: pd.DataFrame) -> bool:
@@ -60,7 +94,6 @@ class ChunkRunner:
     def __init__(
         self,
         horizon_s: float,
-        batch_size: int,
         plant_variation: bool,
         devices=None,
         joint_share: motion_opt.JointLimitShare | None = None,
@@ -71,10 +104,15 @@ class ChunkRunner:
         self.joint_share = joint_share  # None: the model's full limits (motion_opt.FULL_LIMITS)
         self.plant_variation = plant_variation
         self.devices = list(devices) if devices is not None else jax.local_devices()
-        n_dev = len(self.devices)
-        # The padded batch: a multiple of the device count, so it shards evenly.
-        self.batch = max(n_dev, math.ceil(batch_size / n_dev) * n_dev)
+        # (support, cam) -> (simulator, jitted chunk function, sharding); the function compiles
+        # once per chunk shape, and plan_chunks gives a group one shape
         self._compiled: dict[tuple[str, bool], tuple] = {}
+
+    def shape(self, chunk: Chunk) -> int:
+        """Rows of ``chunk``'s compiled call: its planned batch, rounded up to a multiple of
+        this runner's device count (so it shards evenly)."""
+        n_dev = len(self.devices)
+        return -(-max(chunk.batch, len(chunk.cases)) // n_dev) * n_dev
 
     def _get(self, support: str, cam: bool):
         import jax
@@ -127,7 +165,7 @@ class ChunkRunner:
         sim, fn, sharding = self._get(chunk.support, chunk.cam_enabled)
         rows = df.set_index("case").loc[chunk.cases]
         n = len(rows)
-        pad = np.concatenate([np.arange(n), np.full(self.batch - n, n - 1)])
+        pad = np.concatenate([np.arange(n), np.full(self.shape(chunk) - n, n - 1)])
         dt = sim.total_mass.dtype
 
         def col(name):
@@ -165,6 +203,7 @@ def outcome_frame(m, s, n: int, cases: np.ndarray, chunk: int) -> pd.DataFrame:
     """The outcome columns of the first ``n`` rollouts of a batch (metrics ``m``, summary ``s``)."""
     status = m.status[:n].astype(np.int64)
     margin = m.margin[:n].astype(np.float64)
+    fall = m.fall_time_s[:n].astype(np.float64)
     # Never count a non-finite rollout as recovered (metrics marks it diverged already; this
     # guards the table against any NaN that slipped past).
     bad = ~np.isfinite(margin)
@@ -175,7 +214,8 @@ def outcome_frame(m, s, n: int, cases: np.ndarray, chunk: int) -> pd.DataFrame:
         "recovered": recovered,
         "margin": margin,
         "status": pd.Categorical([_STATUS[int(k)] for k in status], categories=_STATUS.values()),
-        "fall_time_s": m.fall_time_s[:n].astype(np.float64),
+        # NaN (null in the parquet file) where the robot never fell, as null in summary.json
+        "fall_time_s": np.where(np.isfinite(fall), fall, np.nan),
     }
     for k, a in enumerate(AXES):
         out[f"cam_peak_{a}_Nms"] = s.cam_peak[:n, k].astype(np.float64)
@@ -188,25 +228,24 @@ def outcome_frame(m, s, n: int, cases: np.ndarray, chunk: int) -> pd.DataFrame:
     return pd.DataFrame(out)
 
 
-# Chunk runners of this process, by (horizon, batch size, plant variation, devices, precision):
-# tracing and lowering the closed loop takes seconds even when the persistent cache then has
-# the executable, so repeated sweeps in one process (notebooks, tests) reuse them.
+# Chunk runners of this process, by (horizon, plant variation, devices, precision, joint
+# limits): tracing and lowering the closed loop takes seconds even when the persistent cache
+# then has the executable, so repeated sweeps in one process (notebooks, tests) reuse them.
 _RUNNERS: dict[tuple, ChunkRunner] = {}
 
 
 def runner_for(
     horizon_s: float,
-    batch_size: int,
     plant_variation: bool,
     devices=None,
     joint_share: motion_opt.JointLimitShare | None = None,
-):
+) -> ChunkRunner:
     """The (cached) ``ChunkRunner`` of these static settings; ``joint_share``: the shares of
     the joint limits eq. (17) uses (None: the full limits)."""
     import jax
 
     devs = tuple(devices) if devices is not None else tuple(jax.local_devices())
-    key = (horizon_s, batch_size, plant_variation, devs, _dtype_name(), joint_share)
+    key = (horizon_s, plant_variation, devs, _dtype_name(), joint_share)
     if key not in _RUNNERS:
-        _RUNNERS[key] = ChunkRunner(horizon_s, batch_size, plant_variation, devs, joint_share)
+        _RUNNERS[key] = ChunkRunner(horizon_s, plant_variation, devs, joint_share)
     return _RUNNERS[key]

@@ -9,8 +9,11 @@ line and exits with status 2, after writing the results that need no rendering.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
+
+from cam_push import outdir
 
 
 class UsageError(Exception):
@@ -54,11 +57,15 @@ def _cmd_model(args: argparse.Namespace) -> int:
     return 0
 
 
-def _prepare(args: argparse.Namespace, loader=None):
-    """Shared preamble of the commands that write results: validate the config (if ``loader``)
-    and ``--out`` before anything is computed or written, then enable the compile cache.
+def _prepare(args: argparse.Namespace, loader=None, resumable: bool = False):
+    """Shared preamble of the commands that write results: validate the config (if ``loader``),
+    then create ``--out`` and check that it can be written, before anything is computed; lock
+    it for this run (``outdir.OutputLock``: released when the command ends); enable the
+    compile cache. ``resumable``: an interrupted run is resumed by the same command (sweep,
+    tune), which the interrupt's message says.
 
-    Returns ``(config or None, output directory)``; bad input raises ``UsageError``.
+    Returns ``(config or None, output directory)``; bad input, an unusable ``--out`` or a
+    folder locked by another run raise ``UsageError``.
     """
     from pathlib import Path
 
@@ -68,10 +75,26 @@ def _prepare(args: argparse.Namespace, loader=None):
     if loader is not None:
         cfg = _load(loader, args.config)
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out: {out} exists and is not a directory")
+    _claim(args, out)
+    args.on_interrupt = (
+        "rerun the same command to resume" if resumable else "rerun the command to start again"
+    )
     enable_compilation_cache()
     return cfg, out
+
+
+def _claim(args: argparse.Namespace, out, lock: bool = True) -> None:
+    """Create ``out`` and check that it can be written (``outdir.prepare``), then lock it for
+    the rest of the command; a folder this created is removed again at the end if the command
+    left nothing in it (an error or an interrupt before any result)."""
+    top = outdir.first_missing(out)
+    try:
+        outdir.prepare(out)
+        args.stack.callback(outdir.remove_created, out, top)
+        if lock:
+            args.stack.enter_context(outdir.OutputLock(out, args.command, log=_log))
+    except outdir.OutDirError as e:
+        raise UsageError(str(e)) from None
 
 
 def _load(loader, source):
@@ -151,6 +174,7 @@ def _cmd_video(args: argparse.Namespace) -> int:
         raise UsageError(f"--out: must be a file name ending in .mp4, got {args.out!r}")
     if out.is_dir():
         raise UsageError(f"--out: {out} is a directory")
+    _claim(args, out.parent, lock=False)  # the MP4's folder: writable, before simulating
     labels = args.label or [None] * len(args.runs)
     if len(labels) != len(args.runs):
         raise UsageError(
@@ -196,7 +220,7 @@ def _cmd_region(args: argparse.Namespace) -> int:
     """Validate first (no files on bad input), then search and write the boundary table."""
     import time
 
-    from cam_push import config, region
+    from cam_push import config, provenance, region
     from cam_push._device import device_label
 
     cfg, out = _prepare(args, region.load_region_config)
@@ -205,8 +229,10 @@ def _cmd_region(args: argparse.Namespace) -> int:
     meta = {
         "config": config.to_dict(cfg),
         "device": device_label(),
+        "provenance": provenance.record(),
         "start": start,
         "end": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "status": "complete",
     }
     region.write_region(out, cfg, df, meta)
     _log(f"wrote {out}/boundary.parquet ({len(df)} rows), region.png, meta.json")
@@ -253,7 +279,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     """Validate first (no files on bad input), then run the chunks not yet on disk."""
     from cam_push import sweep
 
-    cfg, out = _prepare(args, sweep.load_sweep_config)
+    cfg, out = _prepare(args, sweep.load_sweep_config, resumable=True)
     try:
         return int(sweep.main(cfg, out, args, log=_log))
     except sweep.SweepError as e:
@@ -270,7 +296,7 @@ def _cmd_grad(args: argparse.Namespace) -> int:
 def _cmd_tune(args: argparse.Namespace) -> int:
     from cam_push import tune
 
-    cfg, out = _prepare(args, tune.load_tune_config)
+    cfg, out = _prepare(args, tune.load_tune_config, resumable=True)
     try:
         return int(tune.tune_main(cfg, out, args, log=_log))
     except tune.TuneError as e:
@@ -432,15 +458,33 @@ def _configure_precision() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit status: 0, 2 on bad input, 128 + the signal
+    number (130, 143) when SIGINT or SIGTERM stopped the run (one line, no traceback)."""
     parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        _configure_precision()
-        _prepare_rendering(args)
-        return int(args.func(args))
-    except UsageError as e:
-        print(f"cam-push: error: {e}", file=sys.stderr)
-        return 2
+    args = argparse.Namespace()
+    with outdir.signals_raise():
+        try:
+            args = parser.parse_args(argv)
+            with contextlib.ExitStack() as stack:
+                args.stack = stack
+                _configure_precision()
+                _prepare_rendering(args)
+                rc = int(args.func(args))
+                outdir.check_interrupted()  # a signal whose exception was lost on the way
+                return rc
+        except UsageError as e:
+            print(f"cam-push: error: {e}", file=sys.stderr)
+            return 2
+        except BaseException as e:
+            stop = outdir.interruption(e)
+            if stop is None or isinstance(e, SystemExit):
+                raise
+            hint = getattr(args, "on_interrupt", None)
+            print(
+                f"cam-push: interrupted ({stop.name})" + (f"; {hint}" if hint else ""),
+                file=sys.stderr,
+            )
+            return stop.exit_code
 
 
 if __name__ == "__main__":

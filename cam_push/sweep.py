@@ -76,7 +76,6 @@ import itertools
 import json
 import math
 import shutil
-import subprocess
 import sys
 import time
 from collections.abc import Callable, Mapping
@@ -87,7 +86,7 @@ import numpy as np
 import pandas as pd
 
 from cam_push import config as cfgmod
-from cam_push._device import device_label
+from cam_push import outdir
 from cam_push.chunks import (
     Chunk,
     ChunkRunner,
@@ -95,6 +94,7 @@ from cam_push.chunks import (
     plan_chunks,
     plant_variation,
     runner_for,
+    simulated_rollouts,
 )
 from cam_push.config import (
     AXES,
@@ -128,6 +128,7 @@ __all__ = [
     "plan_chunks",
     "run_sweep",
     "runner_for",
+    "simulated_rollouts",
 ]
 
 
@@ -507,85 +508,103 @@ def _chunk_path(out: Path, index: int) -> Path:
     return out / "chunks" / f"chunk_{index:05d}.parquet"
 
 
-def _write_parquet(path: Path, df: pd.DataFrame) -> None:
-    from cam_push.simulate import _atomic_write
-
-    _atomic_write(path, lambda p: df.to_parquet(p, index=False))
-
-
 def _write_json(path: Path, data: dict) -> None:
-    from cam_push.simulate import _atomic_write
+    from cam_push import _files
 
-    _atomic_write(path, lambda p: Path(p).write_text(json.dumps(data, indent=2) + "\n"))
+    _files.write_json(path, data)
 
 
-def _git_commit() -> str | None:
+def _read_meta(out: Path) -> dict | None:
     try:
-        root = Path(__file__).resolve().parent.parent
-        r = subprocess.run(
-            ["git", "-C", str(root), "rev-parse", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=10,
-        )
-        return r.stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
+        meta = json.loads((out / "meta.json").read_text())
+    except (OSError, json.JSONDecodeError):
         return None
+    return meta if isinstance(meta, dict) else None
 
 
-def _versions() -> dict[str, str]:
-    from importlib import metadata
+def _chunk_files(out: Path) -> list[Path]:
+    return sorted((out / "chunks").glob("chunk_*.parquet"))
 
-    out = {}
-    for p in ("cam-push", "jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy", "pandas"):
+
+def _check_chunk_code(out: Path, prov: dict, log: Callable[[str], None]) -> None:
+    """Refuse chunk files that other code computed (``provenance.difference``); note chunks
+    of another device kind (agreeing to round-off, so they are kept)."""
+    from cam_push import _files, provenance
+
+    files = _chunk_files(out)
+    foreign, devices = [], set()
+    for f in files:
         try:
-            out[p] = metadata.version(p)
-        except metadata.PackageNotFoundError:
-            pass
-    return out
+            old = _files.read_provenance(f)
+        except (OSError, ValueError) as e:  # pyarrow's errors are ValueError / OSError
+            msg = f"--out: {f} is not a readable chunk ({e}); rerun with --fresh"
+            raise SweepError(msg) from None
+        diff = provenance.difference(old, prov)
+        if diff is not None:
+            foreign.append(diff)
+        elif old.get("device", {}).get("kind") != prov["device"]["kind"]:
+            devices.add(old.get("device", {}).get("label", "?"))
+    if foreign:
+        raise SweepError(
+            f"--out: {out} holds {len(foreign)} of {len(files)} chunks computed by other code "
+            f"({foreign[0]}); rerun with --fresh to recompute them with this code, or use "
+            "another --out"
+        )
+    if devices:
+        log(
+            f"{out}: chunks done on {', '.join(sorted(devices))} are kept beside this run's on "
+            f"{prov['device']['label']} (same code; floats agree to round-off)"
+        )
 
 
-def prepare_dir(out: Path, cfg: SweepConfig, fresh: bool) -> dict:
-    """Create or reopen ``out`` for ``cfg``: refuse another config's results unless ``fresh``.
-
-    Returns the meta data to write (start time kept from the first attempt).
+def prepare_dir(
+    out: Path,
+    cfg: SweepConfig,
+    fresh: bool,
+    log: Callable[[str], None] = print,
+    prov: dict | None = None,
+) -> dict:
+    """Create or reopen ``out`` for ``cfg`` and return the meta data to write (the start time
+    kept from the first attempt). ``fresh`` discards every result in ``out``; without it,
+    results of another config, or chunks that other code computed (``prov``: this run's
+    ``provenance.record()``), are refused with a ``SweepError`` that says how to proceed.
     """
+    from cam_push import provenance
+
+    prov = prov if prov is not None else provenance.record()
     h = config_hash(cfg)
-    meta_path = out / "meta.json"
-    old = None
-    if meta_path.exists():
-        try:
-            old = json.loads(meta_path.read_text())
-        except (OSError, json.JSONDecodeError):
-            old = None
-    has_results = (out / "chunks").exists() or (out / "results.parquet").exists()
-    if has_results and (old is None or old.get("config_hash") != h):
-        if not fresh:
-            what = "a different config" if old is not None else "results of unknown origin"
-            raise SweepError(
-                f"--out: {out} holds {what} (hash {old.get('config_hash') if old else '?'}, "
-                f"this config {h}); use another --out or --fresh to discard them"
-            )
+    old = _read_meta(out)
+    has_results = bool(_chunk_files(out)) or (out / "results.parquet").exists()
+    if has_results and fresh:
         shutil.rmtree(out / "chunks", ignore_errors=True)
         (out / "results.parquet").unlink(missing_ok=True)
         old = None
-    import jax
-
+    elif has_results and (old is None or old.get("config_hash") != h):
+        what = "a different config" if old is not None else "results of unknown origin"
+        raise SweepError(
+            f"--out: {out} holds {what} (hash {old.get('config_hash') if old else '?'}, "
+            f"this config {h}); use another --out or --fresh to discard them"
+        )
+    elif has_results:
+        _check_chunk_code(out, prov, log)
+    if old is not None and old.get("status") == "running":
+        log(f"{out}: its last run ended without a word (killed?); resuming from its chunks")
     meta = {
         "config": resolved(cfg),
         "config_hash": h,
         "n_rollouts": cfg.n_rollouts,
-        "precision": _precision(),
-        "git_commit": _git_commit(),
-        "versions": _versions(),
-        "device": device_label(),
-        "devices": len(jax.local_devices()),
+        "precision": prov["precision"]["dtype"],
+        "git_commit": prov["code"]["commit"],
+        "versions": prov["versions"],
+        "device": prov["device"]["label"],
+        "devices": prov["device"]["count"],
+        "provenance": prov,
         "start": (old or {}).get("start") or time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "end": None,
         "status": "running",
     }
     (out / "chunks").mkdir(parents=True, exist_ok=True)
-    _write_json(meta_path, meta)
+    _write_json(out / "meta.json", meta)
     return meta
 
 
@@ -616,22 +635,51 @@ class Progress:
             self.log(text)
 
 
-def _run_local(df, todo, cfg, out, progress, plant_variation, devices):
-    runner = runner_for(
-        cfg.horizon_s, cfg.batch_size, plant_variation, devices, cfgmod.joint_share(cfg)
-    )
+def _write_chunk(out: Path, chunk: Chunk, res: pd.DataFrame, prov: dict) -> None:
+    from cam_push import _files
+
+    _files.write_parquet(_chunk_path(out, chunk.index), res, provenance=prov)
+
+
+def _run_local(df, todo, cfg, out, progress, pv, devices, prov):
+    runner = runner_for(cfg.horizon_s, pv, devices, cfgmod.joint_share(cfg))
     for chunk in todo:
+        outdir.check_interrupted()
         res = runner.run(df, chunk)
-        _write_parquet(_chunk_path(out, chunk.index), res)
+        _write_chunk(out, chunk, res, prov)
         progress.update(len(chunk.cases))
 
 
-def _run_ray(df, todo, cfg, out, progress, plant_variation, address):
+def _run_ray(df, todo, cfg, out, progress, pv, address, prov):
     from cam_push import _ray_backend
 
-    for chunk, res in _ray_backend.run_chunks(df, todo, cfg, plant_variation, address):
-        _write_parquet(_chunk_path(out, chunk.index), res)
+    for chunk, res, device in _ray_backend.run_chunks(df, todo, cfg, pv, address):
+        outdir.check_interrupted()
+        # the device of the worker that ran it, not the driver's
+        _write_chunk(out, chunk, res, prov | {"device": device})
         progress.update(len(chunk.cases))
+
+
+def _padding_note(chunks: list[Chunk], devices: int, cpu: bool) -> str:
+    """``; N padding rollouts ...`` when the compiled calls of ``chunks`` simulate more
+    rollouts than they hold (``plan_chunks``, ``chunks.simulated_rollouts``), else ``""``."""
+    n = sum(len(c.cases) for c in chunks)
+    sim = sum(simulated_rollouts(c.batch, devices, cpu) for c in chunks)
+    if sim == n:
+        return ""
+    shapes = sorted({c.batch for c in chunks})
+    return (
+        f"; they simulate {sim} for {n} ({sim - n} padding rollouts, repeats of a row, "
+        f"discarded: compiled batch {', '.join(map(str, shapes))}"
+        + (f", CPU blocks of {_cpu_block()}" if cpu else "")
+        + ")"
+    )
+
+
+def _cpu_block() -> int:
+    from cam_push.rollout import CPU_BLOCK
+
+    return CPU_BLOCK
 
 
 def run_sweep(
@@ -646,37 +694,70 @@ def run_sweep(
 ) -> pd.DataFrame:
     """Run (or resume) the sweep into ``out``; returns the consolidated table.
 
+    The folder is locked for the run (``outdir.OutputLock``: a second run into it fails at
+    once). An interrupted run (Ctrl-C, SIGTERM under ``outdir.signals_raise``) records
+    ``status: interrupted`` in ``meta.json`` and re-raises; one that fails records ``failed``.
+    Either way the chunks written so far stay, and the same call resumes.
+
     Args:
         devices: local JAX devices to shard each chunk over (default: all of the default
             backend's).
         stream: where the progress bar goes on a terminal (default stderr).
     """
+    import jax
+
+    from cam_push import provenance
+
     out = Path(out)
     df = expand(cfg)
-    chunks = plan_chunks(df, cfg.batch_size)
-    meta = prepare_dir(out, cfg, fresh)
-    todo = [c for c in chunks if not _chunk_path(out, c.index).exists()]
-    done = sum(len(c.cases) for c in chunks if c not in todo)
-    log(
-        f"{cfg.name}: {len(df)} rollouts in {len(chunks)} chunks of <= {cfg.batch_size}; "
-        f"{len(chunks) - len(todo)} chunks already done, {len(todo)} to run ({backend})"
-    )
-    progress = Progress(len(df), done, log, stream)
-    pv = plant_variation(df)
-    if todo:
-        if backend == "ray":
-            _run_ray(df, todo, cfg, out, progress, pv, ray_address)
-        else:
-            _run_local(df, todo, cfg, out, progress, pv, devices)
-    table = consolidate(out, df, chunks, cfg.seed)
-    meta |= {"end": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "status": "complete"}
-    _write_json(out / "meta.json", meta)
-    write_figure(out, table, cfg.name)
+    n_dev = 1 if backend == "ray" else len(devices or jax.local_devices())
+    chunks = plan_chunks(df, cfg.batch_size, n_dev)
+    out.mkdir(parents=True, exist_ok=True)
+    with outdir.OutputLock(out, "sweep", log=log):
+        prov = provenance.record()
+        meta = prepare_dir(out, cfg, fresh, log, prov)
+        try:
+            todo = [c for c in chunks if not _chunk_path(out, c.index).exists()]
+            done = sum(len(c.cases) for c in chunks if c not in todo)
+            cpu = backend != "ray" and jax.default_backend() == "cpu"
+            log(
+                f"{cfg.name}: {len(df)} rollouts in {len(chunks)} chunks of <= "
+                f"{max(len(c.cases) for c in chunks)} (batch_size {cfg.batch_size}); "
+                f"{len(chunks) - len(todo)} chunks already done, {len(todo)} to run ({backend})"
+                + _padding_note(todo, n_dev, cpu)
+            )
+            progress = Progress(len(df), done, log, stream)
+            pv = plant_variation(df)
+            if todo:
+                if backend == "ray":
+                    _run_ray(df, todo, cfg, out, progress, pv, ray_address, prov)
+                else:
+                    _run_local(df, todo, cfg, out, progress, pv, devices, prov)
+            outdir.check_interrupted()
+            table = consolidate(out, df, chunks, cfg.seed, prov)
+        except BaseException as e:
+            if outdir.interruption(e) is not None:
+                _end(out, meta, "interrupted")
+            else:
+                _end(out, meta, "failed", error=" ".join(f"{type(e).__name__}: {e}".split()))
+            raise
+        _end(out, meta, "complete")
+        write_figure(out, table, cfg.name)
     return table
 
 
-def consolidate(out: Path, df: pd.DataFrame, chunks: list[Chunk], seed: int) -> pd.DataFrame:
-    """Join the chunk files with the expansion into ``out/results.parquet`` (ordered by case)."""
+def _end(out: Path, meta: dict, status: str, **extra) -> None:
+    meta |= {"end": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "status": status, **extra}
+    _write_json(out / "meta.json", meta)
+
+
+def consolidate(
+    out: Path, df: pd.DataFrame, chunks: list[Chunk], seed: int, prov: dict | None = None
+) -> pd.DataFrame:
+    """Join the chunk files with the expansion into ``out/results.parquet`` (ordered by case;
+    ``prov``: the provenance its file metadata records)."""
+    from cam_push import _files
+
     parts = [pd.read_parquet(_chunk_path(out, c.index)) for c in chunks]
     res = pd.concat(parts, ignore_index=True)
     if len(res) != len(df) or res["case"].duplicated().any():
@@ -684,7 +765,7 @@ def consolidate(out: Path, df: pd.DataFrame, chunks: list[Chunk], seed: int) -> 
     table = df.merge(res, on="case", validate="one_to_one").sort_values("case")
     table["seed"] = np.int64(seed)
     table = table.reset_index(drop=True)
-    _write_parquet(out / "results.parquet", table)
+    _files.write_parquet(out / "results.parquet", table, provenance=prov)
     return table
 
 
@@ -721,7 +802,7 @@ def write_figure(out: Path, table: pd.DataFrame, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from cam_push.simulate import _atomic_write
+    from cam_push._files import atomic_write as _atomic_write
 
     groups = list(table.groupby(["support", "cam_enabled"], sort=True))
     polar = table["direction_deg"].nunique() > 1

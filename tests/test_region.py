@@ -443,7 +443,7 @@ def test_joint_limit_shares_reach_every_rollout_config():
     runner = region.make_runner("double", 0.3, True, cfgmod.joint_share(rc))
     assert runner.sim.cfg.motion.joint_share == share
     sc = sweep.load_sweep_config(keys)
-    chunk_runner = sweep.runner_for(0.3, 2, False, None, cfgmod.joint_share(sc))
+    chunk_runner = sweep.runner_for(0.3, False, None, cfgmod.joint_share(sc))
     sim, _, _ = chunk_runner._get("double", True)
     assert sim.cfg.motion.joint_share == share
 

@@ -9,9 +9,11 @@ from __future__ import annotations
 import io
 import json
 import os
+import signal
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
@@ -85,6 +87,7 @@ def test_grid_is_the_cartesian_product_in_order():
     assert df.case.tolist() == list(range(len(df)))
 
 
+@pytest.mark.filterwarnings("ignore::cam_push.config.ConfigWarning")  # CAM off: no effect
 def test_joint_per_axis_leaf_sets_all_axes():
     df = sweep.expand(sweep.load_sweep_config({"controller": {"beta": [0.2, 0.6]}}))
     assert len(df) == 2
@@ -238,11 +241,12 @@ def test_resume_after_a_crash_and_identical_results(tmp_path, reference, monkeyp
         sweep.run_sweep(_cfg(), out, log=lambda m: None)
     assert sorted(p.name for p in (out / "chunks").iterdir()) == ["chunk_00000.parquet"]
     assert not (out / "results.parquet").exists()
-    assert json.loads((out / "meta.json").read_text())["status"] == "running"
+    assert json.loads((out / "meta.json").read_text())["status"] == "interrupted"
+    assert not (out / ".cam-push.lock").exists()
     monkeypatch.setattr(sweep.ChunkRunner, "run", real)
     logs = []
     table = sweep.run_sweep(_cfg(), out, log=logs.append)
-    assert "1 chunks already done, 1 to run" in logs[0]
+    assert "1 chunks already done, 1 to run" in logs[0] and "padding" not in logs[0]
     pd.testing.assert_frame_equal(table, reference)
     pd.testing.assert_frame_equal(pd.read_parquet(out / "results.parquet"), reference)
     meta = json.loads((out / "meta.json").read_text())
@@ -322,3 +326,196 @@ def test_shipped_sweep_configs_validate(name):
     df = sweep.expand(cfg)
     assert len(df) == cfg.n_rollouts >= 24
     assert not df.duplicated([c for c in df.columns if c != "case"]).any()
+
+
+# --------------------------------------------------------------------------------------------
+# Provenance, chunk sizes, locks and interrupts (the SMALL shape: cached compiles)
+
+
+def _write_cfg(tmp_path, **over) -> Path:
+    import yaml
+
+    data = json.loads(json.dumps(SMALL))
+    data.update(over)
+    path = tmp_path / "small.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def _other_code(monkeypatch, commit="f" * 40):
+    """Make this process look like another code version (a new commit)."""
+    from cam_push import provenance
+
+    real = provenance.code_version
+    monkeypatch.setattr(provenance, "code_version", lambda: real() | {"commit": commit})
+
+
+def _count_chunk_runs(monkeypatch) -> list:
+    calls = []
+    real = sweep.ChunkRunner.run
+
+    def run(self, df, chunk):
+        calls.append(chunk.index)
+        return real(self, df, chunk)
+
+    monkeypatch.setattr(sweep.ChunkRunner, "run", run)
+    return calls
+
+
+def test_chunks_record_provenance_and_other_code_is_refused(tmp_path, monkeypatch, capsys):
+    """A rerun after a code change (here: another commit) never labels old rows as new: it is
+    refused with one line that says how to proceed; --fresh recomputes every chunk."""
+    from cam_push import _files, provenance
+
+    cfg, out = _write_cfg(tmp_path), tmp_path / "run"
+    assert cli.main(["sweep", str(cfg), "--out", str(out)]) == 0
+    here = provenance.record()
+    for f in [*sorted((out / "chunks").iterdir()), out / "results.parquet"]:
+        rec = _files.read_provenance(f)
+        assert provenance.difference(rec, here) is None
+        assert rec["code"]["source_digest"] == here["code"]["source_digest"]
+        assert rec["device"]["kind"] and rec["precision"]["dtype"] == "float64"
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["provenance"]["code"] == here["code"] and meta["status"] == "complete"
+    before = pd.read_parquet(out / "results.parquet")
+    capsys.readouterr()
+
+    _other_code(monkeypatch)
+    calls = _count_chunk_runs(monkeypatch)
+    assert cli.main(["sweep", str(cfg), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "2 of 2 chunks computed by other code" in err[0], err
+    assert "commit" in err[0] and "--fresh" in err[0] and not calls
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "results.parquet"), before)
+    assert cli.main(["sweep", str(cfg), "--out", str(out), "--fresh"]) == 0
+    assert sorted(calls) == [0, 1]
+    rec = _files.read_provenance(out / "chunks" / "chunk_00000.parquet")
+    assert rec["code"]["commit"] == "f" * 40
+    # --fresh recomputes even when nothing changed
+    calls.clear()
+    assert cli.main(["sweep", str(cfg), "--out", str(out), "--fresh"]) == 0
+    assert sorted(calls) == [0, 1]
+    # chunks without any provenance (written by older code) are refused too
+    chunk = out / "chunks" / "chunk_00001.parquet"
+    pd.read_parquet(chunk).to_parquet(chunk, index=False)
+    capsys.readouterr()
+    assert cli.main(["sweep", str(cfg), "--out", str(out)]) == 2
+    assert "1 of 2 chunks computed by other code (unknown code" in capsys.readouterr().err
+
+
+def test_chunks_are_sized_to_the_work():
+    def plan(n, batch_size, multiple=1):
+        df = pd.DataFrame({"case": np.arange(n), "support": "double", "cam_enabled": False})
+        return sweep.plan_chunks(df, batch_size, multiple)
+
+    (c,) = plan(2, 96)
+    assert len(c.cases) == 2 and c.batch == 2  # not padded to 96
+    assert [(len(c.cases), c.batch) for c in plan(100, 96)] == [(50, 50), (50, 50)]
+    assert [(len(c.cases), c.batch) for c in plan(101, 96)] == [(51, 51), (50, 51)]
+    four = plan(101, 96, multiple=4)  # sharded over 4 devices: a multiple of 4
+    assert [c.batch for c in four] == [52, 52]
+    assert [c.cases.tolist() for c in four] == [c.cases.tolist() for c in plan(101, 96)]
+    assert sweep.simulated_rollouts(50, 1, cpu=True) == 64  # CPU blocks of 16
+    assert sweep.simulated_rollouts(30, 2, cpu=True) == 30 and sweep.simulated_rollouts(50) == 50
+
+
+def test_the_log_states_the_padding(tmp_path):
+    logs = []
+    two = _cfg(batch_size=96, push={"direction_deg": 0.0})  # 2 rollouts
+    sweep.run_sweep(two, tmp_path / "two", log=logs.append)
+    assert "2 rollouts in 1 chunks of <= 2 (batch_size 96)" in logs[0]
+    assert "padding" not in logs[0]
+    logs.clear()
+    three = _cfg(push={"direction_deg": 0.0, "impulse_Ns": [4.0, 30.0, 60.0]})  # batch_size 2
+    t = sweep.run_sweep(three, tmp_path / "three", log=logs.append)
+    assert "3 rollouts in 2 chunks of <= 2" in logs[0]
+    assert "they simulate 4 for 3 (1 padding rollouts" in logs[0], logs[0]
+    assert len(t) == 3 and t.case.tolist() == [0, 1, 2]
+
+
+def test_a_missing_fall_time_is_nan(reference):
+    fell = reference.status == "fell"
+    assert reference.loc[~fell, "fall_time_s"].isna().all()
+    assert np.isfinite(reference.loc[fell, "fall_time_s"]).all()
+    assert not np.isinf(reference.fall_time_s).any()
+
+
+def test_a_second_run_into_a_locked_folder_exits_at_once(tmp_path, capsys, monkeypatch):
+    """Another live run holds the folder: exit 2, one line, nothing computed; --fresh does not
+    discard what that run is writing."""
+    cfg, out = _write_cfg(tmp_path), tmp_path / "run"
+    assert cli.main(["sweep", str(cfg), "--out", str(out)]) == 0
+    before = sorted(p.name for p in (out / "chunks").iterdir())
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        lock = out / ".cam-push.lock"
+        lock.write_text(json.dumps({"pid": other.pid, "host": os.uname().nodename}))
+        calls = _count_chunk_runs(monkeypatch)
+        capsys.readouterr()
+        for extra in ([], ["--fresh"]):
+            assert cli.main(["sweep", str(cfg), "--out", str(out), *extra]) == 2
+            err = capsys.readouterr().err.strip().splitlines()
+            assert len(err) == 1 and f"in use by cam-push (pid {other.pid}" in err[0], err
+        assert not calls and sorted(p.name for p in (out / "chunks").iterdir()) == before
+        assert lock.exists()  # still the other run's
+    finally:
+        other.kill()
+        other.wait()
+    # That run is gone (kill -9 leaves its lock): the next run takes the folder over.
+    assert cli.main(["sweep", str(cfg), "--out", str(out)]) == 0
+    assert "is gone; taking over" in capsys.readouterr().err
+    assert not (out / ".cam-push.lock").exists()
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_an_interrupted_sweep_exits_cleanly_and_resumes(tmp_path, capsys, monkeypatch, signum):
+    """SIGINT / SIGTERM between chunks: one line, exit 130 / 143, meta status interrupted, the
+    lock released; the same command resumes."""
+    cfg, out = _write_cfg(tmp_path), tmp_path / "run"
+    real = sweep.ChunkRunner.run
+
+    def signal_on_second(self, df, chunk):
+        if chunk.index == 1:
+            os.kill(os.getpid(), signum)  # the CLI's handler raises here
+        return real(self, df, chunk)
+
+    monkeypatch.setattr(sweep.ChunkRunner, "run", signal_on_second)
+    handlers = [signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)]
+    assert cli.main(["sweep", str(cfg), "--out", str(out)]) == 128 + signum
+    err = capsys.readouterr().err.strip().splitlines()
+    name = signal.Signals(signum).name
+    assert err[-1] == f"cam-push: interrupted ({name}); rerun the same command to resume", err
+    assert "Traceback" not in "\n".join(err)
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["status"] == "interrupted" and meta["end"]
+    assert [p.name for p in (out / "chunks").iterdir()] == ["chunk_00000.parquet"]
+    assert not (out / ".cam-push.lock").exists()
+    assert [signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)] == handlers
+    monkeypatch.setattr(sweep.ChunkRunner, "run", real)
+    assert cli.main(["sweep", str(cfg), "--out", str(out)]) == 0
+    assert "1 chunks already done, 1 to run" in capsys.readouterr().err
+
+
+def test_ctrl_c_in_a_real_process_leaves_no_traceback(tmp_path):
+    """A real SIGINT to ``cam-push sweep`` (while it compiles): exit 130, one line, no
+    traceback, meta status interrupted, resumable."""
+    cfg, out = _write_cfg(tmp_path), tmp_path / "run"
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    p = subprocess.Popen(
+        [sys.executable, "-m", "cam_push.cli", "sweep", str(cfg), "--out", str(out)],
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    deadline = time.monotonic() + 120
+    while not (out / "meta.json").exists() and time.monotonic() < deadline and p.poll() is None:
+        time.sleep(0.05)
+    time.sleep(1.0)  # into the tracing and compiling of the first chunk
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=300)
+    assert p.returncode == 130, err
+    assert "Traceback" not in err and err.strip().splitlines()[-1].startswith(
+        "cam-push: interrupted (SIGINT)"
+    )
+    assert json.loads((out / "meta.json").read_text())["status"] == "interrupted"
+    assert not (out / ".cam-push.lock").exists()
