@@ -1,15 +1,24 @@
 """One closed-loop run from a validated config: ``cam-push simulate CONFIG.yaml --out DIR``.
 
-Writes ``DIR/summary.json`` (verdict, margin, resolved config), ``DIR/trajectory.parquet`` (a row
-per 1 ms step) and ``DIR/run.png``. Files are written to temporary names and renamed, so an
-interrupted run leaves no half-written result.
+Writes ``DIR/summary.json`` (verdict, margin, resolved config, provenance),
+``DIR/trajectory.parquet`` (a row per 1 ms step) and ``DIR/run.png``. Files are written to
+temporary names and renamed, so an interrupted run leaves no half-written result.
+
+``summary.json`` is strict JSON: a quantity that is not finite (the margin of a diverged run)
+is ``null``, and ``status`` says why; ``fall_time_s`` is ``null`` when the robot did not fall.
+``provenance`` is ``cam_push.provenance.record()``: the code version (git commit and dirty
+flag, package version, source digest), the library versions, the precision and the device.
+
+``trajectory.parquet`` holds the unit of every column as its parquet field metadata
+(``unit``, read with ``pyarrow.parquet.read_schema(path).field(name).metadata``; the table is
+``TRAJECTORY_UNITS``) and the provenance as the file's ``cam_push.provenance`` metadata. With
+CAM off the CAM reference columns (``phase_*``, ``l_ref_*``, ``l_cmd_*``) are zero: the
+reference generator runs in the loop, but nothing it computes acts then.
 """
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
+import fnmatch
 from pathlib import Path
 
 import jax
@@ -17,11 +26,20 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
+from cam_push import _files, metrics, motion_opt, provenance, push, rollout, toro
 from cam_push import config as config_mod
-from cam_push import metrics, motion_opt, push, rollout, toro
 from cam_push._device import device_label
 
-__all__ = ["STATUS_NAMES", "run", "support_polygon", "trajectory_frame", "write_outputs"]
+__all__ = [
+    "CAM_REFERENCE_COLUMNS",
+    "STATUS_NAMES",
+    "TRAJECTORY_UNITS",
+    "column_unit",
+    "run",
+    "support_polygon",
+    "trajectory_frame",
+    "write_outputs",
+]
 
 STATUS_NAMES = {
     metrics.STATUS_RECOVERED: "recovered",
@@ -92,10 +110,51 @@ def support_polygon(sim: rollout.Simulator) -> dict[str, float]:
     }
 
 
-def trajectory_frame(rec: rollout.Record) -> pd.DataFrame:
-    """The recorded time series as a table (a row per step; SI units as in ``rollout.Record``).
+# Units of the trajectory's columns, by name pattern (``fnmatch``; the longest matching
+# pattern wins); ``qpos_k``: ``column_unit``. "1": dimensionless; "code": an integer code
+# (phase: 0 idle, 1 CAM generation, 2 CAM reduction, 3 posture recovery; qp_status:
+# cam_push.qp's codes); "count": iterations.
+TRAJECTORY_UNITS = {
+    "t": "s",
+    "com_*": "m",
+    "com_vel_*": "m/s",
+    "l_meas_*": "N m s",
+    "cop_*": "m",
+    "contact_fz": "N",
+    "tau_*": "N m",
+    "phase_*": "code",
+    "l_ref_*": "N m s",
+    "l_cmd_*": "N m s",
+    "f_vz": "N",
+    "pelvis_height": "m",
+    "push_f*": "N",
+    "qp_status": "code",
+    "qp_iterations": "count",
+    "motion_qp_iterations": "count",
+}
+# The CAM reference's columns, zero with CAM off.
+CAM_REFERENCE_COLUMNS = ("phase_", "l_ref_", "l_cmd_")
+
+
+def column_unit(name: str) -> str:
+    """The unit of trajectory column ``name`` (``TRAJECTORY_UNITS``; MuJoCo's ``qpos``: m for
+    the free joint's position, 1 for its quaternion, rad for the hinges)."""
+    if name.startswith("qpos_"):
+        k = int(name[5:])
+        return "m" if k < 3 else ("1" if k < 7 else "rad")
+    matches = [p for p in TRAJECTORY_UNITS if fnmatch.fnmatchcase(name, p)]
+    if not matches:
+        raise KeyError(f"trajectory column {name!r} has no unit in TRAJECTORY_UNITS")
+    return TRAJECTORY_UNITS[max(matches, key=len)]
+
+
+def trajectory_frame(rec: rollout.Record, cam_enabled: bool = True) -> pd.DataFrame:
+    """The recorded time series as a table (a row per step; SI units as in ``rollout.Record``,
+    each column's in ``column_unit``).
 
     ``t`` is the start of the step; ``qpos_0 .. qpos_{nq-1}`` are MuJoCo's ``qpos`` at its end.
+    With ``cam_enabled`` false the CAM reference columns (``CAM_REFERENCE_COLUMNS``) are zero:
+    the generator ran, but nothing it computed acted.
     """
     r = jax.tree.map(np.asarray, rec)
     cols: dict[str, np.ndarray] = {"t": r.t}
@@ -128,6 +187,9 @@ def trajectory_frame(rec: rollout.Record) -> pd.DataFrame:
     # a finished run can be rendered (cam_push.video) without simulating again.
     for k in range(r.qpos.shape[1]):
         cols[f"qpos_{k}"] = r.qpos[:, k]
+    if not cam_enabled:
+        for name in [c for c in cols if c.startswith(CAM_REFERENCE_COLUMNS)]:
+            cols[name] = np.zeros_like(cols[name])
     return pd.DataFrame(cols)
 
 
@@ -144,11 +206,12 @@ def run(cfg: config_mod.SimConfig) -> tuple[dict, pd.DataFrame, dict[str, float]
         "margin": float(m.margin),
         "status": STATUS_NAMES[status],
         "status_code": status,
-        "fall_time_s": fall if np.isfinite(fall) else None,
+        "fall_time_s": fall if np.isfinite(fall) else None,  # null: did not fall
         "slacks": dict(zip(metrics.SLACK_NAMES, (float(s) for s in m.slacks), strict=True)),
         "peak_force_N": float(np.pi * cfg.push.impulse_Ns / (2 * cfg.push.duration_s)),
         "device": device_label(),
         "config": config_mod.to_dict(cfg),
+        "provenance": provenance.record(),
     }
     peaks = jax.tree.map(np.asarray, res.summary)
     summary |= {
@@ -159,19 +222,11 @@ def run(cfg: config_mod.SimConfig) -> tuple[dict, pd.DataFrame, dict[str, float]
         "opt_joint_usage_max": float(peaks.opt_joint_usage_max),
         "opt_speed_usage_max": float(peaks.opt_speed_usage_max),
     }
-    return summary, trajectory_frame(res.record), support_polygon(sim)
+    traj = trajectory_frame(res.record, cfg.controller.cam_enabled)
+    return summary, traj, support_polygon(sim)
 
 
-def _atomic_write(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; results are for sharing
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+_atomic_write = _files.atomic_write  # the name the other modules import
 
 
 def plot_run(df: pd.DataFrame, poly: dict[str, float], summary: dict, path: str) -> None:
@@ -215,13 +270,13 @@ def plot_run(df: pd.DataFrame, poly: dict[str, float], summary: dict, path: str)
 
 
 def write_outputs(out: Path, summary: dict, df: pd.DataFrame, poly: dict[str, float]) -> None:
-    """Write summary.json, trajectory.parquet and run.png into ``out`` (atomically each)."""
+    """Write summary.json (strict JSON), trajectory.parquet (units and provenance in its
+    metadata) and run.png into ``out`` (atomically each)."""
     out.mkdir(parents=True, exist_ok=True)
     summary = {**summary, "support_polygon_m": poly}
-    _atomic_write(
-        out / "trajectory.parquet", lambda p: df.to_parquet(p, index=False, engine="pyarrow")
+    units = {c: column_unit(c) for c in df.columns}
+    _files.write_parquet(
+        out / "trajectory.parquet", df, provenance=summary.get("provenance"), units=units
     )
     _atomic_write(out / "run.png", lambda p: plot_run(df, poly, summary, p))
-    _atomic_write(
-        out / "summary.json", lambda p: Path(p).write_text(json.dumps(summary, indent=2) + "\n")
-    )
+    _files.write_json(out / "summary.json", summary)

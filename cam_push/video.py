@@ -193,9 +193,9 @@ class Clip:
         direction_deg: deg, the push direction (0 = +x, from behind); places the camera.
         status: the verdict's word (``recovered``, ``fell``, ``diverged``, ``not_settled``).
         verdict: the verdict as the overlay writes it (``verdict_text``).
-        cam_enabled: whether the CAM hip strategy acted (``None``: not known). With it off the
-            reference generator still runs and its phases are recorded, but nothing acts on
-            them; the overlay says so.
+        cam_enabled: whether the CAM hip strategy acted (``None``: not known). With it off
+            nothing acts on the reference (``cam-push simulate`` records its phases as 0,
+            idle); the overlay says so.
     """
 
     label: str
@@ -261,7 +261,7 @@ def clip_from_outputs(summary: dict, df, label: str | None = None) -> Clip:
         status=str(summary.get("status", "")),
         verdict=verdict_text(
             str(summary.get("status", "")),
-            float(summary.get("margin", math.nan)),
+            math.nan if summary.get("margin") is None else float(summary["margin"]),
             summary.get("fall_time_s"),
         ),
         cam_enabled=None if cam is None else bool(cam),

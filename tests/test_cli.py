@@ -32,6 +32,8 @@ def _cli(*args, cwd=None):
         ("horizon_s: fast\n", "horizon_s"),
         ("support: triple\n", "support"),
         ("controller:\n  cam_enabled: 1\n", "controller.cam_enabled"),
+        ("horizon_s: 3\npush: {start_s: 2.9, duration_s: 0.435}\n", "push.start_s"),
+        ("push:\n  impulse_Ns: 3\npush:\n  impulse_Ns: 4\n", "push"),
     ],
 )
 def test_bad_config_one_line_exit_2_no_files(tmp_path, text, field):
@@ -52,13 +54,22 @@ def test_missing_config_file(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
-def test_simulate_writes_summary_trajectory_figure(tmp_path):
-    cfg = tmp_path / "run.yaml"
-    cfg.write_text(
-        "name: t\nhorizon_s: 1.5\npush: {start_s: 0.3, impulse_Ns: 5.0, duration_s: 0.1}\n"
-    )
-    out = tmp_path / "out"
+RUN = "name: t\nhorizon_s: 1.5\npush: {start_s: 0.3, impulse_Ns: 5.0, duration_s: 0.1}\n"
+
+
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory):
+    """One ``cam-push simulate`` run (CAM off, 1.5 s): its output folder."""
+    tmp = tmp_path_factory.mktemp("simulate")
+    cfg = tmp / "run.yaml"
+    cfg.write_text(RUN)
+    out = tmp / "out"
     assert cli.main(["simulate", str(cfg), "--out", str(out)]) == 0
+    return out
+
+
+def test_simulate_writes_summary_trajectory_figure(simulated):
+    out = simulated
     summary = json.loads((out / "summary.json").read_text())
     assert summary["recovered"] is True and summary["status"] == "recovered"
     assert summary["margin"] > 0 and summary["fall_time_s"] is None
@@ -70,3 +81,154 @@ def test_simulate_writes_summary_trajectory_figure(tmp_path):
     for part in ("tau_ankle", "tau_hip", "tau_v"):
         assert {f"{part}_{a}" for a in "xyz"} <= set(df.columns)
     assert (out / "run.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def _strict_json(path):
+    """The file's JSON, read as strict readers do (no NaN / Infinity)."""
+
+    def refuse(name):
+        raise ValueError(f"{path}: non-standard JSON constant {name}")
+
+    return json.loads(path.read_text(), parse_constant=refuse)
+
+
+def test_simulate_records_provenance(simulated):
+    from cam_push import _files, provenance
+
+    summary = _strict_json(simulated / "summary.json")
+    rec = summary["provenance"]
+    assert provenance.difference(rec, provenance.record()) is None
+    code = rec["code"]
+    assert code["package_version"] and len(code["source_digest"]) == 16
+    assert code["commit"] is None or (len(code["commit"]) == 40 and code["dirty"] in (True, False))
+    assert rec["versions"]["jax"] and rec["versions"]["mujoco"]
+    assert rec["precision"] == {"dtype": "float64", "matmul": "highest"}
+    assert rec["device"]["kind"] and rec["device"]["count"] >= 1
+    assert _files.read_provenance(simulated / "trajectory.parquet") == rec
+
+
+def test_non_finite_numbers_are_null_in_strict_json(simulated, tmp_path):
+    """A diverged run's NaN margin is written as null, with the status that says why."""
+    from cam_push import simulate
+
+    summary = json.loads((simulated / "summary.json").read_text())
+    df = pd.read_parquet(simulated / "trajectory.parquet")
+    bad = summary | {"margin": float("nan"), "status": "diverged", "cam_peak_x_Nms": float("inf")}
+    simulate.write_outputs(tmp_path, bad, df, summary["support_polygon_m"])
+    text = (tmp_path / "summary.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    back = _strict_json(tmp_path / "summary.json")
+    assert back["margin"] is None and back["cam_peak_x_Nms"] is None
+    assert back["status"] == "diverged" and back["fall_time_s"] is None
+
+
+def test_trajectory_columns_carry_units(simulated):
+    import pyarrow.parquet as pq
+
+    from cam_push import simulate
+
+    schema = pq.read_schema(simulated / "trajectory.parquet")
+    units = {f.name: (f.metadata or {}).get(b"unit", b"").decode() for f in schema}
+    assert all(units.values()), [k for k, v in units.items() if not v]
+    expected = {
+        "t": "s",
+        "com_x": "m",
+        "com_vel_y": "m/s",
+        "l_meas_z": "N m s",
+        "tau_ankle_x": "N m",
+        "push_fx": "N",
+        "phase_y": "code",
+        "qp_iterations": "count",
+        "qpos_2": "m",
+        "qpos_3": "1",
+        "qpos_7": "rad",
+    }
+    assert {k: units[k] for k in expected} == expected
+    assert simulate.column_unit("com_vel_x") == "m/s"
+
+
+def test_cam_reference_columns_are_zero_with_cam_off(simulated):
+    import numpy as np
+
+    from cam_push import rollout, simulate
+
+    t = 5
+    shapes = {"cop": 2, "qpos": 9, "w_des": 6, "wrench": 12, "tau": 4, "qvel": 8}
+    flat = {"t", "pelvis_height", "contact_fz", "f_vz", "qp_status", "qp_iterations"}
+    flat |= {"motion_qp_iterations"}
+    rec = rollout.Record(
+        **{
+            f: np.ones(t) if f in flat else np.ones((t, shapes.get(f, 3)))
+            for f in rollout.Record._fields
+        }
+    )
+    cam = [f"{c}{a}" for c in simulate.CAM_REFERENCE_COLUMNS for a in "xyz"]
+    on, off = simulate.trajectory_frame(rec, True), simulate.trajectory_frame(rec, False)
+    assert (on[cam] == 1).all().all() and (off[cam] == 0).all().all()
+    rest = [c for c in on.columns if c not in cam]
+    pd.testing.assert_frame_equal(on[rest], off[rest])
+    df = pd.read_parquet(simulated / "trajectory.parquet")  # the CLI's run, CAM off
+    assert (df[cam] == 0).all().all()
+
+
+@pytest.mark.parametrize("command", ["simulate", "sweep", "region", "tune", "grad"])
+def test_an_unusable_out_is_refused_before_any_computation(tmp_path, capsys, command):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("horizon_s: 1.5\n" if command != "tune" else "iterations: 1\n")
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    for out, why in (("/proc/x", "cannot create /proc/x"), (blocker / "sub", "cannot create")):
+        assert cli.main([command, str(cfg), "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(f"cam-push: error: --out: {why}"), err
+    assert not (tmp_path / "file" / "sub").exists()
+
+
+def test_an_existing_but_unwritable_out_is_refused(tmp_path, capsys):
+    """/sys/kernel: a folder that even root cannot write into."""
+    import os
+    import tempfile
+
+    try:
+        fd, probe = tempfile.mkstemp(dir="/sys/kernel")
+    except OSError:
+        pass
+    else:  # writable (or absent and created?): no test here
+        os.close(fd)
+        os.unlink(probe)
+        pytest.skip("/sys/kernel is writable here")
+    if not os.path.isdir("/sys/kernel"):
+        pytest.skip("no /sys/kernel here")
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("horizon_s: 1.5\n")
+    assert cli.main(["simulate", str(cfg), "--out", "/sys/kernel"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["cam-push: error: --out: cannot write into /sys/kernel (Permission denied)"]
+
+
+def test_a_warning_is_one_line_beside_the_error(tmp_path, capsys):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("horizon_s: 1.5\ncontroller: {alpha: 0.5}\n")
+    assert cli.main(["simulate", str(cfg), "--out", "/proc/x"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        "cam-push: warning: controller.alpha: has no effect with controller.cam_enabled false "
+        "(it acts through the CAM hip strategy)",
+        "cam-push: error: --out: cannot create /proc/x (No such file or directory)",
+    ]
+
+
+def test_a_locked_out_is_refused_at_once(tmp_path, capsys, monkeypatch):
+    import os
+
+    from cam_push import simulate
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / ".cam-push.lock").write_text(json.dumps({"pid": os.getppid(), "host": os.uname()[1]}))
+    monkeypatch.setattr(simulate, "run", lambda cfg: pytest.fail("simulated despite the lock"))
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("horizon_s: 1.5\n")
+    assert cli.main(["simulate", str(cfg), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"is in use by cam-push (pid {os.getppid()}" in err[0], err
