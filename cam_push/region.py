@@ -60,7 +60,6 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import json
 import math
 import sys
 import time
@@ -74,7 +73,7 @@ import numpy as np
 import pandas as pd
 
 from cam_push import config as cfgmod
-from cam_push import motion_opt, rollout, wbc
+from cam_push import motion_opt, outdir, rollout, wbc
 from cam_push._controller_qp import NO_CHANGE, ControllerQP
 from cam_push._search import first_failure_bracket, interior_points
 from cam_push.config import (
@@ -558,6 +557,7 @@ def search_cases(
 
     def progress(r: int) -> None:
         round_ends.append(time.perf_counter() - t0)
+        outdir.check_interrupted()  # a signal whose exception a callback lost: stop here
         rate = counts["rollouts"] / round_ends[-1]
         log(f"  round {r}/{plan.rounds}: {counts['rollouts']} rollouts, {rate:.1f} rollouts/s")
 
@@ -736,12 +736,14 @@ def plot_region(df: pd.DataFrame, path: str, title: str) -> None:
 
 
 def write_region(out: Path, cfg: RegionConfig, df: pd.DataFrame, meta: dict) -> None:
-    from cam_push.simulate import _atomic_write
+    """``boundary.parquet`` (``meta["provenance"]`` in its file metadata), ``region.png`` and
+    ``meta.json`` (strict JSON) into ``out``, atomically each."""
+    from cam_push import _files
 
     out.mkdir(parents=True, exist_ok=True)
-    _atomic_write(out / "boundary.parquet", lambda p: df.to_parquet(p, index=False))
-    _atomic_write(out / "region.png", lambda p: plot_region(df, p, cfg.name))
-    _atomic_write(out / "meta.json", lambda p: Path(p).write_text(json.dumps(meta, indent=2)))
+    _files.write_parquet(out / "boundary.parquet", df, provenance=meta.get("provenance"))
+    _files.atomic_write(out / "region.png", lambda p: plot_region(df, p, cfg.name))
+    _files.write_json(out / "meta.json", meta)
 
 
 def log_stderr(msg: str) -> None:

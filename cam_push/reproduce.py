@@ -23,7 +23,6 @@ be tested without a rollout.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import textwrap
 import time
@@ -515,7 +514,10 @@ def _caption(exp: Experiment, s: dict) -> str:
 
 
 def _write_json(path: Path, obj) -> None:
-    simulate._atomic_write(path, lambda p: Path(p).write_text(json.dumps(obj, indent=2) + "\n"))
+    """``obj`` as strict JSON (``_files``), with the provenance of the code that made it."""
+    from cam_push import _files, provenance
+
+    _files.write_json(path, {**obj, "provenance": provenance.record()})
 
 
 def run(

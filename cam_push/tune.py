@@ -56,9 +56,9 @@ import numpy as np
 import pandas as pd
 import yaml
 
+from cam_push import _files, outdir, provenance, rollout, simulate
 from cam_push import config as cfgmod
 from cam_push import push as push_mod
-from cam_push import rollout, simulate
 from cam_push._contact_solve import CONTACT_TANGENTS
 from cam_push._device import device_label
 from cam_push._search import first_failure_bracket, interior_points
@@ -654,9 +654,7 @@ def grad_main(cfg: GradConfig, out: Path, args, log=print) -> int:
     """``cam-push grad CONFIG --out DIR [--fd]``: writes ``DIR/gradient.json``."""
     rep = gradient_report(cfg, bool(getattr(args, "fd", False)), log)
     out.mkdir(parents=True, exist_ok=True)
-    simulate._atomic_write(
-        out / "gradient.json", lambda p: Path(p).write_text(json.dumps(rep, indent=2) + "\n")
-    )
+    _files.write_json(out / "gradient.json", rep | {"provenance": provenance.record()})
     log(f"wrote {out}/gradient.json")
     return 0
 
@@ -941,6 +939,7 @@ class TuneCheckpoint(NamedTuple):
     seconds: float  # wall time spent so far (the history's `seconds` continues from it)
     last_istar: np.ndarray | None  # softmin_istar's warm bracket centres
     history: pd.DataFrame  # rows 0 .. iteration
+    provenance: dict | None = None  # provenance.record() of the code that ran the iterations
 
 
 def tune_config_hash(cfg: TuneConfig) -> str:
@@ -964,6 +963,7 @@ def save_checkpoint(path: Path, ck: TuneCheckpoint) -> None:
         "tangents": ck.tangents,
         "seconds": ck.seconds,
         "history_columns": list(ck.history.columns),
+        "provenance": ck.provenance,
     }
     arrays = {"u": ck.u, "m": ck.adam.m, "v": ck.adam.v, "t": ck.adam.t}
     for k, c in enumerate(ck.history.columns):
@@ -976,7 +976,7 @@ def save_checkpoint(path: Path, ck: TuneCheckpoint) -> None:
 
     def write(p):
         with open(p, "wb") as f:  # a file object: np.savez would append ".npz" to a name
-            np.savez(f, meta=np.asarray(json.dumps(meta)), **arrays)
+            np.savez(f, meta=np.asarray(_files.dumps(meta, indent=None)), **arrays)
 
     simulate._atomic_write(path, write)
 
@@ -1004,6 +1004,7 @@ def load_checkpoint(path: Path) -> TuneCheckpoint:
         seconds=float(meta["seconds"]),
         last_istar=arr.get("last_istar"),
         history=hist,
+        provenance=meta.get("provenance"),
     )
 
 
@@ -1209,6 +1210,7 @@ def tune_main(cfg: TuneConfig, out: Path, args, log=print) -> int:
     """
     resume = None
     ck_path = out / CHECKPOINT
+    prov = provenance.record()
     if getattr(args, "fresh", False):
         ck_path.unlink(missing_ok=True)  # start over: the old run's state must not come back
     elif ck_path.exists():
@@ -1222,38 +1224,62 @@ def tune_main(cfg: TuneConfig, out: Path, args, log=print) -> int:
                 f"--out: {out} holds a tuning run of a different config or precision "
                 "(use another DIR, or --fresh to start over)"
             )
+        diff = provenance.difference(resume.provenance, prov)
+        if diff is not None:
+            raise TuneError(
+                f"--out: {out} holds {resume.iteration + 1} iterations computed by other code "
+                f"({diff}); rerun with --fresh to start over with this code, or use another --out"
+            )
     out.mkdir(parents=True, exist_ok=True)
     w = simulate._atomic_write
     start = time.strftime("%Y-%m-%dT%H:%M:%S")
+    meta = {
+        "config": cfgmod.to_dict(cfg),
+        "device": device_label(),
+        "dtype": str(jnp.asarray(0.0).dtype),
+        "provenance": prov,
+        "start": start,
+        "end": None,
+        "status": "running",
+    }
+    _files.write_json(out / "meta.json", meta)
 
     def write(hist, u, ck):
-        w(out / "history.parquet", lambda p: hist.to_parquet(p, index=False))
+        _files.write_parquet(out / "history.parquet", hist, provenance=prov)
         th = final_theta(cfg, u)
         w(out / "tuned.yaml", lambda p: Path(p).write_text(tuned_yaml(cfg, th)))
-        save_checkpoint(ck_path, ck)  # last: a crash before it repeats this iteration
+        save_checkpoint(ck_path, ck._replace(provenance=prov))  # last: a crash before it
+        # repeats this iteration
+        outdir.check_interrupted()  # a signal whose exception a callback lost: stop here
 
     log(
         f"tuning {cfg.name}: {cfg.method}, objective {cfg.objective}, {len(cfg.params)} "
         f"parameters, {cfg.iterations} iterations at most"
         + (f"; resuming after iteration {resume.iteration}" if resume is not None else "")
     )
-    hist, u = tune(cfg, log=log, on_iteration=write, resume=resume)
+    try:
+        hist, u = tune(cfg, log=log, on_iteration=write, resume=resume)
+    except BaseException as e:
+        end = {"end": time.strftime("%Y-%m-%dT%H:%M:%S")}
+        if outdir.interruption(e) is not None:
+            _files.write_json(out / "meta.json", meta | end | {"status": "interrupted"})
+        else:
+            err = " ".join(f"{type(e).__name__}: {e}".split())
+            _files.write_json(out / "meta.json", meta | end | {"status": "failed", "error": err})
+        raise
     th = final_theta(cfg, u)
     note = (
         f"final objective on its last batch {hist['objective'].iloc[-1]:.4f} "
         f"(first {hist['objective'].iloc[0]:.4f}); cost {hist['cost'].iloc[-1]:.0f} rollouts"
     )
-    w(out / "history.parquet", lambda p: hist.to_parquet(p, index=False))
+    _files.write_parquet(out / "history.parquet", hist, provenance=prov)
     w(out / "tuned.yaml", lambda p: Path(p).write_text(tuned_yaml(cfg, th, note)))
     w(out / "convergence.png", lambda p: plot_convergence(hist, p, f"{cfg.name}: {cfg.method}"))
-    meta = {
-        "config": cfgmod.to_dict(cfg),
-        "device": device_label(),
-        "dtype": str(jnp.asarray(0.0).dtype),
-        "start": start,
+    meta |= {
         "end": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "status": "complete",
         "tuned": dict(zip(NAMES, map(float, th), strict=True)),
     }
-    w(out / "meta.json", lambda p: Path(p).write_text(json.dumps(meta, indent=2) + "\n"))
+    _files.write_json(out / "meta.json", meta)
     log(f"wrote {out}/history.parquet, tuned.yaml, convergence.png, meta.json")
     return 0

@@ -712,3 +712,28 @@ def test_device_label_names_the_device_kind():
     label = device_label()
     assert label.startswith(str(d))
     assert d.device_kind in label
+
+
+def test_region_meta_records_provenance_as_strict_json(tmp_path, monkeypatch):
+    """meta.json and boundary.parquet record the provenance, as a sweep's files do; a NaN
+    (a case below the range) is null in the JSON (the search itself is stubbed)."""
+    import json
+
+    import pandas as pd
+
+    from cam_push import _files, provenance
+
+    df = pd.DataFrame(
+        {"support": ["double"] * 2, "cam_enabled": [False] * 2, "direction_deg": [0.0, 180.0]}
+        | {"max_impulse_Ns": [float("nan"), 20.0], "status": ["below_range", "ok"]}
+        | {"alpha_y": [0.9] * 2, "beta_y": [0.4] * 2, "upper_bracket_Ns": [4.0, 24.0]}
+    )
+    monkeypatch.setattr(region, "run_region", lambda cfg, log: df)
+    p = tmp_path / "r.yaml"
+    p.write_text("push: {direction_deg: [0, 180]}\n")
+    out = tmp_path / "out"
+    assert cli.main(["region", str(p), "--out", str(out)]) == 0
+    meta = json.loads((out / "meta.json").read_text(), parse_constant=pytest.fail)
+    assert meta["status"] == "complete"
+    assert provenance.difference(meta["provenance"], provenance.record()) is None
+    assert _files.read_provenance(out / "boundary.parquet") == meta["provenance"]

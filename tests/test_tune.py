@@ -528,3 +528,58 @@ def test_tuner_primal_chunk_is_one_iteration(monkeypatch, method, objective, per
     n = n_dirs if objective == "softmin_istar" else n_dirs * len(cfg.pushes.impulse_Ns)
     assert tuner.batch == n
     assert seen["chunk"] == n * per_push_batch
+
+
+def _checkpoint(cfg, provenance=None) -> tune.TuneCheckpoint:
+    return tune.TuneCheckpoint(
+        config_hash=tune.tune_config_hash(cfg),
+        iteration=0,
+        u=np.zeros(tune.N_THETA),
+        adam=tune.AdamState(m=np.zeros(1), v=np.zeros(1), t=np.zeros((), np.int32)),
+        rng_state=np.random.default_rng(0).bit_generator.state,
+        rollouts=1.0,
+        tangents=0.0,
+        seconds=1.0,
+        last_istar=None,
+        history=pd.DataFrame({"iteration": [0], "objective": [0.5]}),
+        provenance=provenance,
+    )
+
+
+@pytest.mark.parametrize("recorded", ["none", "other commit"])
+def test_tune_refuses_to_resume_iterations_of_other_code(tmp_path, capsys, recorded):
+    """The same config's checkpoint, written by other code (or by code that recorded no
+    provenance): one line that says how to proceed, exit 2, nothing run."""
+    from cam_push import provenance
+
+    p = tmp_path / "t.yaml"
+    p.write_text("iterations: 1\n")
+    cfg = tune.load_tune_config(p)
+    rec = provenance.record()
+    rec = None if recorded == "none" else rec | {"code": rec["code"] | {"commit": "e" * 40}}
+    out = tmp_path / "out"
+    out.mkdir()
+    tune.save_checkpoint(out / tune.CHECKPOINT, _checkpoint(cfg, rec))
+    assert tune.load_checkpoint(out / tune.CHECKPOINT).provenance == rec
+    assert cli.main(["tune", str(p), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "1 iterations computed by other code" in err[0], err
+    assert "--fresh" in err[0]
+    assert sorted(x.name for x in out.iterdir()) == [tune.CHECKPOINT]
+
+
+def test_an_interrupted_tuning_run_records_it(tmp_path, capsys, monkeypatch):
+    p = tmp_path / "t.yaml"
+    p.write_text("iterations: 1\n")
+
+    def stopped(cfg, log, on_iteration, resume):
+        raise KeyboardInterrupt  # Ctrl-C during the first iteration
+
+    monkeypatch.setattr(tune, "tune", stopped)
+    out = tmp_path / "out"
+    assert cli.main(["tune", str(p), "--out", str(out)]) == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == "cam-push: interrupted (SIGINT); rerun the same command to resume"
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["status"] == "interrupted" and meta["provenance"]["code"]["source_digest"]
+    assert not (out / ".cam-push.lock").exists()
