@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import time
 
@@ -44,6 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.linalg import lu_factor, lu_solve
 
+from cam_push import _files
 from cam_push import qp as Q
 from cam_push._bench_qp import _tile, random_qp_batch
 
@@ -63,11 +63,11 @@ class Probe:
         return float(np.median(ts))
 
     def row(self, **row):
-        print(json.dumps(row), flush=True)
+        print(_files.dumps(row, indent=None), flush=True)
         self.rows.append(row)
         if self.path:  # after every row: a run cut short keeps what it measured
             with open(self.path, "w") as f:
-                json.dump(self.rows, f, indent=1)
+                f.write(_files.dumps(self.rows, indent=1))
 
     def run(self, name, f, args, check=None):
         """Time ``jit(f)(*args)``; ``check(out)`` (a dict) adds fields to the row."""

@@ -25,7 +25,6 @@ the first mode's.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -35,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cam_push import _controller_qp as controller_qp
+from cam_push import _files
 from cam_push._contact_solve import CONTACT_TANGENTS
 
 # The design scalars the tangents span, in this order: alpha_x, alpha_y, alpha_z, beta_x,
@@ -249,8 +249,8 @@ def main(argv: list[str] | None = None) -> int:
         )
     out["process_compiles"] = stats.as_dict()
     if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=2))
-    print(json.dumps(out), flush=True)
+        Path(args.json).write_text(_files.dumps(out, indent=2))
+    print(_files.dumps(out, indent=None), flush=True)
     return 0
 
 

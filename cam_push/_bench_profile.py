@@ -33,7 +33,6 @@ change the QPs' other static settings (``cam_push._controller_qp``).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -45,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cam_push import _controller_qp as controller_qp
+from cam_push import _files
 
 STAGES = (
     "null",
@@ -288,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
     out.update(bench(args.batch, args.reps, args.prefix, jnp.dtype(dtype), stages, changes))
-    text = json.dumps(out, indent=2)
+    text = _files.dumps(out, indent=2)
     if args.json:
         Path(args.json).write_text(text)
     print(text)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import os
 import platform
 import sys
@@ -19,6 +18,8 @@ import warnings
 from collections.abc import Callable, Sequence
 
 import numpy as np
+
+from cam_push import _files
 
 DEFAULT_BATCHES = (1, 256, 4096, 16384)
 DEFAULT_SIZES = ((12, 24), (15, 30))
@@ -512,7 +513,7 @@ def main(argv: list[str] | None = None) -> int:
         results["runs"].append(row)
         if args.json:  # incremental, so a run cut short keeps what it measured
             with open(args.json, "w") as fh:
-                json.dump(results, fh, indent=1)
+                fh.write(_files.dumps(results, indent=1))
         acc = row.get("accuracy", {})
         print(
             f"{row['n']:3d}x{row['m']:<3d} {row.get('solver', ''):50s} {row.get('dtype', ''):8s} "
@@ -578,6 +579,6 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump(results, fh, indent=1)
+            fh.write(_files.dumps(results, indent=1))
         print(f"wrote {args.json}")
     return 0

@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import platform
 import sys
@@ -53,6 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cam_push import _controller_qp as controller_qp
+from cam_push import _files
 
 # Issue 9's target: 72 directions at 0.5 N s with 3 s rollouts in <= 30 s on one GPU.
 TARGET_MAP_SECONDS = 30.0
@@ -358,8 +358,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     out = device_info() | row | {"process_compiles": stats.as_dict()}
     if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=2))
-    print(json.dumps({k: v for k, v in out.items() if k != "boundary"}), flush=True)
+        Path(args.json).write_text(_files.dumps(out, indent=2))
+    print(_files.dumps({k: v for k, v in out.items() if k != "boundary"}, indent=None), flush=True)
     return 0
 
 

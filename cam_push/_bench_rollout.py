@@ -26,7 +26,6 @@ steps/s counts environment steps (batch x steps / wall time).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -37,6 +36,7 @@ import jax
 import jax.numpy as jnp
 
 from cam_push import _controller_qp as controller_qp
+from cam_push import _files
 
 
 def _peak_memory() -> int | None:
@@ -172,14 +172,14 @@ def main(argv: list[str] | None = None) -> int:
         rows = bench(b, args.steps, args.cam, jnp.dtype(dtype), changes)
         for r in rows:
             out["runs"].append(r)
-            print(json.dumps(r), flush=True)
+            print(_files.dumps(r, indent=None), flush=True)
         if args.json:
-            Path(args.json).write_text(json.dumps(out, indent=2))
+            Path(args.json).write_text(_files.dumps(out, indent=2))
     # top-level keys of the last run, for a single-batch call
     out.update({k: out["runs"][-1][k] for k in ("bare_steps_per_s", "closed_loop_steps_per_s")})
     if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=2))
-    print(json.dumps({k: v for k, v in out.items() if k != "runs"}), file=sys.stderr)
+        Path(args.json).write_text(_files.dumps(out, indent=2))
+    print(_files.dumps({k: v for k, v in out.items() if k != "runs"}, indent=None), file=sys.stderr)
     return 0
 
 

@@ -27,6 +27,8 @@ from pathlib import Path
 
 import pandas as pd
 
+from cam_push import _files
+
 KEYS = ("support", "cam_enabled", "direction_deg")
 
 
@@ -134,7 +136,7 @@ def main(argv=None) -> int:
         print(f"{label}: {items or 'none'}")
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps(res, indent=1) + "\n")
+        Path(a.json).write_text(_files.dumps(res, indent=1) + "\n")
         print(f"wrote {a.json}")
     return 0
 

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from cam_push import sweep
+from cam_push import _files, sweep
 
 
 def swept(table: pd.DataFrame) -> list[str]:
@@ -61,7 +61,7 @@ def curate(src: Path, out: Path) -> dict:
         "end": meta.get("end"),
         "config": meta["config"],
     }
-    (out / "meta.json").write_text(json.dumps(small, indent=2) + "\n")
+    (out / "meta.json").write_text(_files.dumps(small, indent=2) + "\n")
     return small
 
 

@@ -31,6 +31,8 @@ from pathlib import Path
 
 import pandas as pd
 
+from cam_push import _files
+
 RUN_FILES = ("history.parquet", "tuned.yaml", "convergence.png", "meta.json")
 # what a run stopped before its end has (cam_push.tune.tune_main rewrites them every iteration)
 UNFINISHED_FILES = ("history.parquet", "tuned.yaml")
@@ -72,7 +74,7 @@ def _name_device(meta: dict, device: str | None) -> dict:
 def _copy_meta(src: Path, dst: Path, named: dict[Path, dict]) -> None:
     # a meta given the card's name (read and checked before writing) or the file as it is
     if src in named:
-        dst.write_text(json.dumps(named[src], indent=2) + "\n")
+        dst.write_text(_files.dumps(named[src], indent=2) + "\n")
     else:
         shutil.copy2(src, dst)
 
@@ -161,7 +163,7 @@ def curate(
         meta = _unfinished_meta(run, hist, device)
         title = f"{run.name}: {meta['method']} (stopped after iteration {meta['last_iteration']})"
         tune.plot_convergence(hist, str(out / "convergence.png"), title)
-        (out / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
+        (out / "meta.json").write_text(_files.dumps(meta, indent=2) + "\n")
         written += [out / "convergence.png", out / "meta.json"]
     else:
         for f in RUN_FILES:
@@ -183,7 +185,7 @@ def curate(
                     shutil.copy2(d / f, dst / f)
                 written.append(dst / f)
     if cmp is not None:
-        (out / "region_check.json").write_text(json.dumps(cmp, indent=1) + "\n")
+        (out / "region_check.json").write_text(_files.dumps(cmp, indent=1) + "\n")
         written.append(out / "region_check.json")
     return written
 

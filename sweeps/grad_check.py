@@ -25,13 +25,14 @@ Writes ``OUT/grad_check.csv`` (one row per push, the AD and FD vectors included)
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from cam_push import _files
 
 
 def _floats(text: str) -> list[float]:
@@ -145,7 +146,7 @@ def main(argv=None) -> int:
         "dtype": str(dt),
         "cam_smoothing_Nm": cfg.grad.cam_smoothing,
     }
-    (out / "grad_check.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (out / "grad_check.json").write_text(_files.dumps(summary, indent=2) + "\n")
     with pd.option_context("display.width", 160):
         cols = ["direction_deg", "impulse_Ns", "margin", "smooth", "cosine", "rel_err", "pass"]
         print(df[cols].to_string(index=False))
