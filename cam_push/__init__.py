@@ -15,3 +15,7 @@ Modules follow the paper (Schuller et al., RA-L 2021):
 """
 
 __version__ = "0.1.0"
+
+from cam_push import _quiet
+
+_quiet.install()  # MJX's "Failed to import warp" notice on every start (Warp is not used)

@@ -1,4 +1,4 @@
-"""The ``cam-push`` command line.
+"""The ``cam-push`` command line (``cam-push --help``).
 
 Bad input never produces a traceback: it prints one line naming the field and what is allowed,
 and exits with status 2 (see ``cam_push.config.ConfigError``); no result file is written then.
@@ -20,6 +20,12 @@ class UsageError(Exception):
     """A user error: printed as one line, exit status 2."""
 
 
+# model --check: a keyframe's pelvis must end its 2 s joint-PD hold at least this share of its
+# start height (measured: 1.00 in double support, 0.96 on the right foot; a fallen robot's
+# pelvis is near the floor).
+MODEL_CHECK_SHARE = 0.9
+
+
 def _cmd_model(args: argparse.Namespace) -> int:
     """Print the TORO model's facts; with --check, also simulate a 2 s joint-PD hold."""
     import mujoco
@@ -29,6 +35,7 @@ def _cmd_model(args: argparse.Namespace) -> int:
 
     m = toro.load_model()
     d = mujoco.MjData(m)
+    failed: list[str] = []
     facts = {
         "mass_kg": float(m.body_subtreemass[0]),
         "nq": int(m.nq),
@@ -46,14 +53,30 @@ def _cmd_model(args: argparse.Namespace) -> int:
             "sole_contacts": int(d.ncon),
         }
         if args.check:
+            z0 = float(d.qpos[2])
             q0 = d.qpos[7:].copy()
             lo, hi = m.actuator_ctrlrange.T
             for _ in range(int(2.0 / m.opt.timestep)):
                 d.ctrl[:] = np.clip(-800.0 * (d.qpos[7:] - q0) - 20.0 * d.qvel[6:], lo, hi)
                 mujoco.mj_step(m, d)
-            kf["pd_hold_2s_pelvis_height_m"] = round(float(d.qpos[2]), 4)
+            z = float(d.qpos[2])
+            kf["pd_hold_2s_pelvis_height_m"] = round(z, 4)
+            if not (np.isfinite(d.qpos).all() and z >= MODEL_CHECK_SHARE * z0):
+                failed.append(
+                    f"{name}: pelvis at {z:.3f} m after the 2 s hold, below {MODEL_CHECK_SHARE:g} "
+                    f"x its start height {z0:.3f} m"
+                )
         facts["keyframes"][name] = kf
+    if args.check:
+        facts["check"] = {
+            "criterion": f"every keyframe's pelvis ends the 2 s joint-PD hold at >= "
+            f"{MODEL_CHECK_SHARE:g} x its start height",
+            "passed": not failed,
+        }
     print(json.dumps(facts, indent=2))
+    if failed:
+        _log(f"model check failed: {'; '.join(failed)}")
+        return 1
     return 0
 
 
@@ -307,13 +330,80 @@ def _log(msg: str) -> None:
     print(f"cam-push: {msg}", file=sys.stderr, flush=True)
 
 
+DESCRIPTION = """\
+Differentiable batch simulation of humanoid push recovery (the TORO humanoid, the CAM-based
+hip strategy of Schuller et al., RA-L 2021) in JAX + MuJoCo MJX.
+
+Each command reads a YAML config, checks it and --out before computing anything (bad input:
+one line naming the field, exit status 2, no files) and writes its results into --out with
+the provenance of the code that computed them. Ctrl-C or SIGTERM stops a run with one line
+(exit 130 / 143); sweep and tune resume with the same command."""
+
+# One example per command (the top-level --help lists them; each command's --help shows its).
+EXAMPLES = {
+    "model": "cam-push model --check",
+    "simulate": "cam-push simulate configs/simulate.yaml --out runs/exp1",
+    "region": "cam-push region configs/region.yaml --out runs/region",
+    "reproduce": "cam-push reproduce fig3 --out runs/reproduction",
+    "video": "cam-push video runs/exp1_off runs/exp1_on --label 'CAM off' --label 'CAM on' "
+    "--out runs/off_vs_on.mp4",
+    "sweep": "cam-push sweep configs/quickstart.yaml --out runs/quickstart",
+    "grad": "cam-push grad configs/grad.yaml --out runs/grad --fd",
+    "tune": "cam-push tune configs/tune_quick.yaml --out runs/tune",
+    "bench": "cam-push bench qp --batch 1024",
+}
+
+
+class _Version(argparse.Action):
+    """``--version``: the package version and, from a git checkout, the commit (computed only
+    when asked: it runs git)."""
+
+    def __init__(self, option_strings, dest, **kwargs):
+        super().__init__(option_strings, dest, nargs=0, help="print the version and exit")
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from cam_push import provenance
+
+        rec = {"code": provenance.code_version()}
+        version = rec["code"]["package_version"]
+        where = provenance.short(rec)
+        print(f"cam-push {version}" + (f" ({where})" if where.startswith("commit") else ""))
+        parser.exit()
+
+
+def _add_command(sub, name: str, help: str, description: str = "") -> argparse.ArgumentParser:
+    text = (description or help[0].upper() + help[1:] + ".") + f"\n\nexample:\n  {EXAMPLES[name]}"
+    return sub.add_parser(
+        name, help=help, description=text, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="cam-push", description=__doc__.splitlines()[0])
-    sub = p.add_subparsers(dest="command", required=True)
-    pm = sub.add_parser("model", help="print the TORO model's facts")
-    pm.add_argument("--check", action="store_true", help="also run a 2 s joint-PD hold")
+    examples = "\n".join(f"  {e}" for e in EXAMPLES.values())
+    p = argparse.ArgumentParser(
+        prog="cam-push",
+        description=DESCRIPTION,
+        epilog=f"examples:\n{examples}\n\n'cam-push COMMAND --help' describes a command.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--version", action=_Version)
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    pm = _add_command(
+        sub,
+        "model",
+        "print the TORO model's facts",
+        "Print the TORO model's facts (mass, DoF, keyframes, CoM) as JSON. --check also holds "
+        "every keyframe for 2 s with a joint PD and exits with status 1 if the pelvis sinks "
+        f"below {MODEL_CHECK_SHARE:g} of its start height (the model does not stand).",
+    )
+    pm.add_argument(
+        "--check",
+        action="store_true",
+        help=f"also run a 2 s joint-PD hold per keyframe; exit 1 if the pelvis ends below "
+        f"{MODEL_CHECK_SHARE:g} of its start height",
+    )
     pm.set_defaults(func=_cmd_model)
-    ps = sub.add_parser("simulate", help="one closed-loop push-recovery run")
+    ps = _add_command(sub, "simulate", "one closed-loop push-recovery run")
     ps.add_argument("config", help="YAML config (see configs/simulate.yaml)")
     ps.add_argument("--out", required=True, help="output directory")
     ps.add_argument(
@@ -324,11 +414,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _video_options(ps)
     ps.set_defaults(func=_cmd_simulate)
-    pr = sub.add_parser("region", help="max recoverable impulse per push direction (bisection)")
+    pr = _add_command(sub, "region", "max recoverable impulse per push direction (bisection)")
     pr.add_argument("config", help="YAML config (see configs/region.yaml)")
     pr.add_argument("--out", required=True, help="output directory")
     pr.set_defaults(func=_cmd_region)
-    pp = sub.add_parser("reproduce", help="the paper's Fig. 3 and experiments #1, #2")
+    pp = _add_command(sub, "reproduce", "the paper's Fig. 3 and experiments #1, #2")
     pp.add_argument("target", choices=("fig3", "exp1", "exp2"), help="which figure")
     pp.add_argument("--out", required=True, help="output directory")
     pp.add_argument(
@@ -339,11 +429,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _video_options(pp)
     pp.set_defaults(func=_cmd_reproduce)
-    pv = sub.add_parser(
+    pv = _add_command(
+        sub,
         "video",
-        help="render finished runs side by side into one MP4 (e.g. CAM off vs on)",
-        description="Render runs side by side, on one clock, into one H.264 MP4, e.g. "
-        "cam-push video runs/cam_off runs/cam_on --out runs/off_vs_on.mp4",
+        "render finished runs side by side into one MP4 (e.g. CAM off vs on)",
+        "Render runs side by side, on one clock, into one H.264 MP4.",
     )
     pv.add_argument(
         "runs",
@@ -361,21 +451,23 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _video_options(pv, with_video=False)
     pv.set_defaults(func=_cmd_video)
-    pw = sub.add_parser("sweep", help="batched parameter sweep -> DIR/results.parquet (resumable)")
+    pw = _add_command(sub, "sweep", "batched parameter sweep -> DIR/results.parquet (resumable)")
     pw.add_argument("config", help="YAML config (see configs/quickstart.yaml)")
     pw.add_argument("--out", required=True, help="output directory")
     pw.add_argument(
-        "--fresh", action="store_true", help="discard DIR's results of a different config"
+        "--fresh",
+        action="store_true",
+        help="discard DIR's results (of this or another config or code) and compute all again",
     )
     pw.add_argument("--backend", choices=("local", "ray"), default="local", help="where chunks run")
     pw.add_argument("--ray-address", default=None, help="Ray cluster address (default: local)")
     pw.set_defaults(func=_cmd_sweep)
-    pg = sub.add_parser("grad", help="forward-mode gradient of the recovery margin")
+    pg = _add_command(sub, "grad", "forward-mode gradient of the recovery margin")
     pg.add_argument("config", help="YAML config (see configs/grad.yaml)")
     pg.add_argument("--out", required=True, help="output directory")
     pg.add_argument("--fd", action="store_true", help="also central finite differences")
     pg.set_defaults(func=_cmd_grad)
-    pt = sub.add_parser("tune", help="gradient-based tuning of the design parameters")
+    pt = _add_command(sub, "tune", "gradient-based tuning of the design parameters")
     pt.add_argument("config", help="YAML config (see configs/tune_paper_ds.yaml)")
     pt.add_argument(
         "--out", required=True, help="output directory (resumes a run of the same config)"
@@ -384,7 +476,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--fresh", action="store_true", help="start over in a DIR that holds another run"
     )
     pt.set_defaults(func=_cmd_tune)
-    pb = sub.add_parser("bench", help="benchmarks (" + ", ".join(BENCHMARKS) + ")")
+    pb = _add_command(sub, "bench", "benchmarks (" + ", ".join(BENCHMARKS) + ")")
     pb.add_argument("what", help="which benchmark: " + " | ".join(BENCHMARKS))
     pb.add_argument("rest", nargs=argparse.REMAINDER, help="arguments of the benchmark")
     pb.set_defaults(func=_cmd_bench)

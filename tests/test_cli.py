@@ -232,3 +232,56 @@ def test_a_locked_out_is_refused_at_once(tmp_path, capsys, monkeypatch):
     assert cli.main(["simulate", str(cfg), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"is in use by cam-push (pid {os.getppid()}" in err[0], err
+
+
+def test_help_describes_every_command_with_an_example(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    assert "The ``cam-push``" not in text and "provenance" in text
+    for name, example in cli.EXAMPLES.items():
+        assert f"  {example}" in text
+        with pytest.raises(SystemExit):
+            cli.main([name, "--help"])
+        sub = capsys.readouterr().out
+        assert f"example:\n  {example}" in sub, name
+
+
+def test_version(capsys):
+    from cam_push import __version__
+
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--version"])
+    assert e.value.code == 0
+    assert capsys.readouterr().out.startswith(f"cam-push {__version__}")
+
+
+def test_model_check_exits_non_zero_when_it_fails(capsys, monkeypatch):
+    assert cli.main(["model", "--check"]) == 0
+    facts = json.loads(capsys.readouterr().out)
+    assert (
+        facts["check"]["passed"] is True
+        and "0.9 x its start height" in (facts["check"]["criterion"])
+    )
+    monkeypatch.setattr(cli, "MODEL_CHECK_SHARE", 1.5)  # no pelvis rises 50 %: it must fail
+    assert cli.main(["model", "--check"]) == 1
+    out = capsys.readouterr()
+    assert json.loads(out.out)["check"]["passed"] is False
+    err = out.err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("cam-push: model check failed: stand: pelvis")
+
+
+def test_the_warp_notice_is_silenced_and_nothing_else():
+    from cam_push import _quiet
+
+    p = subprocess.run(
+        [sys.executable, "-c", "import cam_push.rollout; print('imported')"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert p.returncode == 0 and p.stdout == "imported\n", p.stdout + p.stderr
+    assert "warp" not in p.stderr.lower()
+    text = "Failed to import warp: No module named 'warp'\nFailed to import mujoco_warp: boom\n"
+    assert _quiet.filter_notice(text) == "Failed to import mujoco_warp: boom\n"
