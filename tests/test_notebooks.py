@@ -113,3 +113,51 @@ def test_run_headless_without_ipython(tmp_path):
     assert "shown" in out.stdout
     assert "stopped before cell 3" in out.stdout
     assert (tmp_path / "fig.png").stat().st_size > 0
+
+
+def test_the_documented_commands_are_installed_by_the_dev_extra():
+    """notebooks/README.md's `jupyter lab` and `jupyter execute` come with `pip install
+    .[dev]` (pyproject's dev extra, pinned in constraints.txt) and run."""
+    import re
+    import subprocess
+    import sys
+    import tomllib
+
+    readme = (NB_DIR / "README.md").read_text()
+    assert ".venv/bin/jupyter lab notebooks/" in readme
+    assert "CAM_PUSH_QUICK=1 .venv/bin/jupyter execute notebooks/" in readme
+    assert "nbconvert" not in readme
+    root = NB_DIR.parent
+    dev = tomllib.loads((root / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    names = {re.split(r"[<>=\[ ]", d)[0].lower() for d in dev["dev"]}
+    assert {"jupyterlab", "nbclient", "ipykernel"} <= names
+    pins = {line.split("==")[0].lower() for line in (root / "constraints.txt").read_text().split()}
+    assert {"jupyterlab", "nbclient", "ipykernel"} <= pins
+    jupyter = Path(sys.executable).with_name("jupyter")
+    for args in (["lab", "--version"], ["execute", "--help"]):
+        p = subprocess.run([str(jupyter), *args], capture_output=True, text=True, timeout=120)
+        assert p.returncode == 0, (args, p.stderr[-2000:])
+
+
+def _title_calls(source: str):
+    """The text of every title a cell sets (``set_title``, ``suptitle``, ``title``)."""
+    import ast
+
+    for node in ast.walk(ast.parse(source)):
+        if (
+            isinstance(node, ast.Call)
+            and isinstance(node.func, ast.Attribute)
+            and node.func.attr in ("set_title", "suptitle", "title")
+            and node.args
+        ):
+            yield ast.unparse(node.args[0])
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_figure_titles_name_no_internal_paths_or_runs(path):
+    """A title says what a figure shows; the data's folder or run name is printed instead."""
+    nb = nbformat.read(path, as_version=4)
+    titles = [t for c in nb.cells if c.cell_type == "code" for t in _title_calls(c.source)]
+    assert titles
+    for t in titles:
+        assert not any(bad in t for bad in ("_src", "results/", "_run", "RESULTS")), t
