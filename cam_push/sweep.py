@@ -45,17 +45,22 @@ The ``model`` keys change the simulated robot only (the controller keeps the nom
 coefficient (nominal 1), ``push_height_offset_m`` adds to ``push.height_offset_m``.
 
 Execution. Rows are grouped by the static settings (``support``, ``cam_enabled``), and each
-group is cut into chunks of ``batch_size`` rollouts; a chunk is one call of a jitted ``vmap``
-(one compile per group: the last chunk is padded by repeating its last row). With several local
-devices the chunk's batch axis is sharded over them (``jax.sharding``). ``--backend ray`` runs
-chunks as Ray tasks instead (one GPU each where there are GPUs).
+group of n rollouts is cut into ceil(n / ``batch_size``) chunks of nearly equal size
+(``chunks.plan_chunks``); a chunk is one call of a jitted ``vmap`` (one compile per group, at
+its largest chunk: a smaller one is padded by repeating its last row, and the log says so).
+With several local devices the chunk's batch axis is sharded over them (``jax.sharding``).
+``--backend ray`` runs chunks as Ray tasks instead (one GPU each where there are GPUs).
 
-Results. Each finished chunk is written atomically to ``DIR/chunks/chunk_NNNNN.parquet``; at the
+Results. Each finished chunk is written atomically to ``DIR/chunks/chunk_NNNNN.parquet`` with
+the provenance of the code that computed it (``cam_push.provenance``) as file metadata; at the
 end they are consolidated into ``DIR/results.parquet``. ``DIR/meta.json`` holds the resolved
-config, its hash, the git commit, package versions, device and start/end times. Running the same
-command again skips the chunks already on disk (resume after a crash or ``kill -9``: nothing
-lost, nothing duplicated). A different config against an existing DIR is refused unless
-``--fresh``. Same config and seed, same table.
+config, its hash, the provenance (git commit and dirty flag, versions, precision, device),
+start/end times and the status (running, complete, interrupted, failed). Running the same
+command again skips the chunks already on disk (resume after a crash, ``kill -9`` or Ctrl-C:
+nothing lost, nothing duplicated). A different config against an existing DIR is refused, and
+so are chunks that other code computed, unless ``--fresh``, which always computes everything
+again. The run locks DIR (``outdir.OutputLock``): a second run into it stops at once. Same
+config, seed and code, same table.
 
 Columns: the parameters (``impulse_Ns``, ``direction_deg``, ``duration_s``, ``start_s``,
 ``height_offset_m``, ``support``, ``cam_enabled``, ``alpha_x`` .. ``beta_z``, ``kp``, ``ql``,
@@ -63,7 +68,8 @@ Columns: the parameters (``impulse_Ns``, ``direction_deg``, ``duration_s``, ``st
 ``push_height_offset_m``); the outcomes (``recovered``, ``margin``, ``status`` (recovered |
 fell | diverged | not_settled), ``fall_time_s``, ``cam_peak_{x,y,z}_Nms``,
 ``hip_torque_peak_Nm``, ``cop_margin_min_m``, ``joint_limit_usage_max``,
-``opt_joint_usage_max``, ``opt_speed_usage_max``); and ``case`` (row of the expansion),
+``opt_joint_usage_max``, ``opt_speed_usage_max``; ``fall_time_s`` is NaN where the robot did not
+fall); and ``case`` (row of the expansion),
 ``chunk``, ``seed``. A rollout that diverged or produced NaN has status ``diverged`` and is
 never ``recovered``.
 """
