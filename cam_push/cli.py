@@ -1,4 +1,4 @@
-"""The ``cam-push`` command line.
+"""The ``cam-push`` command line (``cam-push --help``).
 
 Bad input never produces a traceback: it prints one line naming the field and what is allowed,
 and exits with status 2 (see ``cam_push.config.ConfigError``); no result file is written then.
@@ -9,12 +9,21 @@ line and exits with status 2, after writing the results that need no rendering.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
+
+from cam_push import outdir
 
 
 class UsageError(Exception):
     """A user error: printed as one line, exit status 2."""
+
+
+# model --check: a keyframe's pelvis must end its 2 s joint-PD hold at least this share of its
+# start height (measured: 1.00 in double support, 0.96 on the right foot; a fallen robot's
+# pelvis is near the floor).
+MODEL_CHECK_SHARE = 0.9
 
 
 def _cmd_model(args: argparse.Namespace) -> int:
@@ -26,6 +35,7 @@ def _cmd_model(args: argparse.Namespace) -> int:
 
     m = toro.load_model()
     d = mujoco.MjData(m)
+    failed: list[str] = []
     facts = {
         "mass_kg": float(m.body_subtreemass[0]),
         "nq": int(m.nq),
@@ -43,39 +53,92 @@ def _cmd_model(args: argparse.Namespace) -> int:
             "sole_contacts": int(d.ncon),
         }
         if args.check:
+            z0 = float(d.qpos[2])
             q0 = d.qpos[7:].copy()
             lo, hi = m.actuator_ctrlrange.T
             for _ in range(int(2.0 / m.opt.timestep)):
                 d.ctrl[:] = np.clip(-800.0 * (d.qpos[7:] - q0) - 20.0 * d.qvel[6:], lo, hi)
                 mujoco.mj_step(m, d)
-            kf["pd_hold_2s_pelvis_height_m"] = round(float(d.qpos[2]), 4)
+            z = float(d.qpos[2])
+            kf["pd_hold_2s_pelvis_height_m"] = round(z, 4)
+            if not (np.isfinite(d.qpos).all() and z >= MODEL_CHECK_SHARE * z0):
+                failed.append(
+                    f"{name}: pelvis at {z:.3f} m after the 2 s hold, below {MODEL_CHECK_SHARE:g} "
+                    f"x its start height {z0:.3f} m"
+                )
         facts["keyframes"][name] = kf
+    if args.check:
+        facts["check"] = {
+            "criterion": f"every keyframe's pelvis ends the 2 s joint-PD hold at >= "
+            f"{MODEL_CHECK_SHARE:g} x its start height",
+            "passed": not failed,
+        }
     print(json.dumps(facts, indent=2))
+    if failed:
+        _log(f"model check failed: {'; '.join(failed)}")
+        return 1
     return 0
 
 
-def _prepare(args: argparse.Namespace, loader=None):
-    """Shared preamble of the commands that write results: validate the config (if ``loader``)
-    and ``--out`` before anything is computed or written, then enable the compile cache.
+def _prepare(args: argparse.Namespace, loader=None, resumable: bool = False):
+    """Shared preamble of the commands that write results: validate the config (if ``loader``),
+    then create ``--out`` and check that it can be written, before anything is computed; lock
+    it for this run (``outdir.OutputLock``: released when the command ends); enable the
+    compile cache. ``resumable``: an interrupted run is resumed by the same command (sweep,
+    tune), which the interrupt's message says.
 
-    Returns ``(config or None, output directory)``; bad input raises ``UsageError``.
+    Returns ``(config or None, output directory)``; bad input, an unusable ``--out`` or a
+    folder locked by another run raise ``UsageError``.
     """
     from pathlib import Path
 
-    from cam_push import config
     from cam_push._cache import enable_compilation_cache
 
     cfg = None
     if loader is not None:
-        try:
-            cfg = loader(args.config)
-        except config.ConfigError as e:
-            raise UsageError(str(e)) from None
+        cfg = _load(loader, args.config)
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out: {out} exists and is not a directory")
+    _claim(args, out)
+    args.on_interrupt = (
+        "rerun the same command to resume" if resumable else "rerun the command to start again"
+    )
     enable_compilation_cache()
     return cfg, out
+
+
+def _claim(args: argparse.Namespace, out, lock: bool = True) -> None:
+    """Create ``out`` and check that it can be written (``outdir.prepare``), then lock it for
+    the rest of the command; a folder this created is removed again at the end if the command
+    left nothing in it (an error or an interrupt before any result)."""
+    top = outdir.first_missing(out)
+    try:
+        outdir.prepare(out)
+        args.stack.callback(outdir.remove_created, out, top)
+        if lock:
+            args.stack.enter_context(outdir.OutputLock(out, args.command, log=_log))
+    except outdir.OutDirError as e:
+        raise UsageError(str(e)) from None
+
+
+def _load(loader, source):
+    """``loader(source)``: a ``ConfigError`` becomes a ``UsageError``; each ``ConfigWarning``
+    (a setting without effect) is printed as one line, ``cam-push: warning: ...``."""
+    import warnings
+
+    from cam_push import config
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", config.ConfigWarning)
+        try:
+            cfg = loader(source)
+        except config.ConfigError as e:
+            raise UsageError(str(e)) from None
+    for w in caught:
+        if issubclass(w.category, config.ConfigWarning):
+            _log(f"warning: {w.message}")
+        else:
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+    return cfg
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
@@ -134,6 +197,7 @@ def _cmd_video(args: argparse.Namespace) -> int:
         raise UsageError(f"--out: must be a file name ending in .mp4, got {args.out!r}")
     if out.is_dir():
         raise UsageError(f"--out: {out} is a directory")
+    _claim(args, out.parent, lock=False)  # the MP4's folder: writable, before simulating
     labels = args.label or [None] * len(args.runs)
     if len(labels) != len(args.runs):
         raise UsageError(
@@ -149,8 +213,8 @@ def _cmd_video(args: argparse.Namespace) -> int:
                 raise UsageError(f"RUN: {e}") from None
         elif p.suffix.lower() in (".yaml", ".yml"):
             try:
-                sources.append((config.load_config(p), label))
-            except config.ConfigError as e:
+                sources.append((_load(config.load_config, p), label))
+            except UsageError as e:
                 raise UsageError(f"{p}: {e}") from None
         else:
             raise UsageError(
@@ -179,7 +243,7 @@ def _cmd_region(args: argparse.Namespace) -> int:
     """Validate first (no files on bad input), then search and write the boundary table."""
     import time
 
-    from cam_push import config, region
+    from cam_push import config, provenance, region
     from cam_push._device import device_label
 
     cfg, out = _prepare(args, region.load_region_config)
@@ -188,8 +252,10 @@ def _cmd_region(args: argparse.Namespace) -> int:
     meta = {
         "config": config.to_dict(cfg),
         "device": device_label(),
+        "provenance": provenance.record(),
         "start": start,
         "end": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "status": "complete",
     }
     region.write_region(out, cfg, df, meta)
     _log(f"wrote {out}/boundary.parquet ({len(df)} rows), region.png, meta.json")
@@ -236,7 +302,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     """Validate first (no files on bad input), then run the chunks not yet on disk."""
     from cam_push import sweep
 
-    cfg, out = _prepare(args, sweep.load_sweep_config)
+    cfg, out = _prepare(args, sweep.load_sweep_config, resumable=True)
     try:
         return int(sweep.main(cfg, out, args, log=_log))
     except sweep.SweepError as e:
@@ -253,7 +319,7 @@ def _cmd_grad(args: argparse.Namespace) -> int:
 def _cmd_tune(args: argparse.Namespace) -> int:
     from cam_push import tune
 
-    cfg, out = _prepare(args, tune.load_tune_config)
+    cfg, out = _prepare(args, tune.load_tune_config, resumable=True)
     try:
         return int(tune.tune_main(cfg, out, args, log=_log))
     except tune.TuneError as e:
@@ -264,13 +330,80 @@ def _log(msg: str) -> None:
     print(f"cam-push: {msg}", file=sys.stderr, flush=True)
 
 
+DESCRIPTION = """\
+Differentiable batch simulation of humanoid push recovery (the TORO humanoid, the CAM-based
+hip strategy of Schuller et al., RA-L 2021) in JAX + MuJoCo MJX.
+
+Each command reads a YAML config, checks it and --out before computing anything (bad input:
+one line naming the field, exit status 2, no files) and writes its results into --out with
+the provenance of the code that computed them. Ctrl-C or SIGTERM stops a run with one line
+(exit 130 / 143); sweep and tune resume with the same command."""
+
+# One example per command (the top-level --help lists them; each command's --help shows its).
+EXAMPLES = {
+    "model": "cam-push model --check",
+    "simulate": "cam-push simulate configs/simulate.yaml --out runs/exp1",
+    "region": "cam-push region configs/region.yaml --out runs/region",
+    "reproduce": "cam-push reproduce fig3 --out runs/reproduction",
+    "video": "cam-push video runs/exp1_off runs/exp1_on --label 'CAM off' --label 'CAM on' "
+    "--out runs/off_vs_on.mp4",
+    "sweep": "cam-push sweep configs/quickstart.yaml --out runs/quickstart",
+    "grad": "cam-push grad configs/grad.yaml --out runs/grad --fd",
+    "tune": "cam-push tune configs/tune_quick.yaml --out runs/tune",
+    "bench": "cam-push bench qp --batch 1024",
+}
+
+
+class _Version(argparse.Action):
+    """``--version``: the package version and, from a git checkout, the commit (computed only
+    when asked: it runs git)."""
+
+    def __init__(self, option_strings, dest, **kwargs):
+        super().__init__(option_strings, dest, nargs=0, help="print the version and exit")
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from cam_push import provenance
+
+        rec = {"code": provenance.code_version()}
+        version = rec["code"]["package_version"]
+        where = provenance.short(rec)
+        print(f"cam-push {version}" + (f" ({where})" if where.startswith("commit") else ""))
+        parser.exit()
+
+
+def _add_command(sub, name: str, help: str, description: str = "") -> argparse.ArgumentParser:
+    text = (description or help[0].upper() + help[1:] + ".") + f"\n\nexample:\n  {EXAMPLES[name]}"
+    return sub.add_parser(
+        name, help=help, description=text, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="cam-push", description=__doc__.splitlines()[0])
-    sub = p.add_subparsers(dest="command", required=True)
-    pm = sub.add_parser("model", help="print the TORO model's facts")
-    pm.add_argument("--check", action="store_true", help="also run a 2 s joint-PD hold")
+    examples = "\n".join(f"  {e}" for e in EXAMPLES.values())
+    p = argparse.ArgumentParser(
+        prog="cam-push",
+        description=DESCRIPTION,
+        epilog=f"examples:\n{examples}\n\n'cam-push COMMAND --help' describes a command.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--version", action=_Version)
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    pm = _add_command(
+        sub,
+        "model",
+        "print the TORO model's facts",
+        "Print the TORO model's facts (mass, DoF, keyframes, CoM) as JSON. --check also holds "
+        "every keyframe for 2 s with a joint PD and exits with status 1 if the pelvis sinks "
+        f"below {MODEL_CHECK_SHARE:g} of its start height (the model does not stand).",
+    )
+    pm.add_argument(
+        "--check",
+        action="store_true",
+        help=f"also run a 2 s joint-PD hold per keyframe; exit 1 if the pelvis ends below "
+        f"{MODEL_CHECK_SHARE:g} of its start height",
+    )
     pm.set_defaults(func=_cmd_model)
-    ps = sub.add_parser("simulate", help="one closed-loop push-recovery run")
+    ps = _add_command(sub, "simulate", "one closed-loop push-recovery run")
     ps.add_argument("config", help="YAML config (see configs/simulate.yaml)")
     ps.add_argument("--out", required=True, help="output directory")
     ps.add_argument(
@@ -281,11 +414,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _video_options(ps)
     ps.set_defaults(func=_cmd_simulate)
-    pr = sub.add_parser("region", help="max recoverable impulse per push direction (bisection)")
+    pr = _add_command(sub, "region", "max recoverable impulse per push direction (bisection)")
     pr.add_argument("config", help="YAML config (see configs/region.yaml)")
     pr.add_argument("--out", required=True, help="output directory")
     pr.set_defaults(func=_cmd_region)
-    pp = sub.add_parser("reproduce", help="the paper's Fig. 3 and experiments #1, #2")
+    pp = _add_command(sub, "reproduce", "the paper's Fig. 3 and experiments #1, #2")
     pp.add_argument("target", choices=("fig3", "exp1", "exp2"), help="which figure")
     pp.add_argument("--out", required=True, help="output directory")
     pp.add_argument(
@@ -296,11 +429,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _video_options(pp)
     pp.set_defaults(func=_cmd_reproduce)
-    pv = sub.add_parser(
+    pv = _add_command(
+        sub,
         "video",
-        help="render finished runs side by side into one MP4 (e.g. CAM off vs on)",
-        description="Render runs side by side, on one clock, into one H.264 MP4, e.g. "
-        "cam-push video runs/cam_off runs/cam_on --out runs/off_vs_on.mp4",
+        "render finished runs side by side into one MP4 (e.g. CAM off vs on)",
+        "Render runs side by side, on one clock, into one H.264 MP4.",
     )
     pv.add_argument(
         "runs",
@@ -318,21 +451,23 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _video_options(pv, with_video=False)
     pv.set_defaults(func=_cmd_video)
-    pw = sub.add_parser("sweep", help="batched parameter sweep -> DIR/results.parquet (resumable)")
+    pw = _add_command(sub, "sweep", "batched parameter sweep -> DIR/results.parquet (resumable)")
     pw.add_argument("config", help="YAML config (see configs/quickstart.yaml)")
     pw.add_argument("--out", required=True, help="output directory")
     pw.add_argument(
-        "--fresh", action="store_true", help="discard DIR's results of a different config"
+        "--fresh",
+        action="store_true",
+        help="discard DIR's results (of this or another config or code) and compute all again",
     )
     pw.add_argument("--backend", choices=("local", "ray"), default="local", help="where chunks run")
     pw.add_argument("--ray-address", default=None, help="Ray cluster address (default: local)")
     pw.set_defaults(func=_cmd_sweep)
-    pg = sub.add_parser("grad", help="forward-mode gradient of the recovery margin")
+    pg = _add_command(sub, "grad", "forward-mode gradient of the recovery margin")
     pg.add_argument("config", help="YAML config (see configs/grad.yaml)")
     pg.add_argument("--out", required=True, help="output directory")
     pg.add_argument("--fd", action="store_true", help="also central finite differences")
     pg.set_defaults(func=_cmd_grad)
-    pt = sub.add_parser("tune", help="gradient-based tuning of the design parameters")
+    pt = _add_command(sub, "tune", "gradient-based tuning of the design parameters")
     pt.add_argument("config", help="YAML config (see configs/tune_paper_ds.yaml)")
     pt.add_argument(
         "--out", required=True, help="output directory (resumes a run of the same config)"
@@ -341,7 +476,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--fresh", action="store_true", help="start over in a DIR that holds another run"
     )
     pt.set_defaults(func=_cmd_tune)
-    pb = sub.add_parser("bench", help="benchmarks (" + ", ".join(BENCHMARKS) + ")")
+    pb = _add_command(sub, "bench", "benchmarks (" + ", ".join(BENCHMARKS) + ")")
     pb.add_argument("what", help="which benchmark: " + " | ".join(BENCHMARKS))
     pb.add_argument("rest", nargs=argparse.REMAINDER, help="arguments of the benchmark")
     pb.set_defaults(func=_cmd_bench)
@@ -415,15 +550,33 @@ def _configure_precision() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit status: 0, 2 on bad input, 128 + the signal
+    number (130, 143) when SIGINT or SIGTERM stopped the run (one line, no traceback)."""
     parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        _configure_precision()
-        _prepare_rendering(args)
-        return int(args.func(args))
-    except UsageError as e:
-        print(f"cam-push: error: {e}", file=sys.stderr)
-        return 2
+    args = argparse.Namespace()
+    with outdir.signals_raise():
+        try:
+            args = parser.parse_args(argv)
+            with contextlib.ExitStack() as stack:
+                args.stack = stack
+                _configure_precision()
+                _prepare_rendering(args)
+                rc = int(args.func(args))
+                outdir.check_interrupted()  # a signal whose exception was lost on the way
+                return rc
+        except UsageError as e:
+            print(f"cam-push: error: {e}", file=sys.stderr)
+            return 2
+        except BaseException as e:
+            stop = outdir.interruption(e)
+            if stop is None or isinstance(e, SystemExit):
+                raise
+            hint = getattr(args, "on_interrupt", None)
+            print(
+                f"cam-push: interrupted ({stop.name})" + (f"; {hint}" if hint else ""),
+                file=sys.stderr,
+            )
+            return stop.exit_code
 
 
 if __name__ == "__main__":

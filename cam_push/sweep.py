@@ -45,17 +45,22 @@ The ``model`` keys change the simulated robot only (the controller keeps the nom
 coefficient (nominal 1), ``push_height_offset_m`` adds to ``push.height_offset_m``.
 
 Execution. Rows are grouped by the static settings (``support``, ``cam_enabled``), and each
-group is cut into chunks of ``batch_size`` rollouts; a chunk is one call of a jitted ``vmap``
-(one compile per group: the last chunk is padded by repeating its last row). With several local
-devices the chunk's batch axis is sharded over them (``jax.sharding``). ``--backend ray`` runs
-chunks as Ray tasks instead (one GPU each where there are GPUs).
+group of n rollouts is cut into ceil(n / ``batch_size``) chunks of nearly equal size
+(``chunks.plan_chunks``); a chunk is one call of a jitted ``vmap`` (one compile per group, at
+its largest chunk: a smaller one is padded by repeating its last row, and the log says so).
+With several local devices the chunk's batch axis is sharded over them (``jax.sharding``).
+``--backend ray`` runs chunks as Ray tasks instead (one GPU each where there are GPUs).
 
-Results. Each finished chunk is written atomically to ``DIR/chunks/chunk_NNNNN.parquet``; at the
+Results. Each finished chunk is written atomically to ``DIR/chunks/chunk_NNNNN.parquet`` with
+the provenance of the code that computed it (``cam_push.provenance``) as file metadata; at the
 end they are consolidated into ``DIR/results.parquet``. ``DIR/meta.json`` holds the resolved
-config, its hash, the git commit, package versions, device and start/end times. Running the same
-command again skips the chunks already on disk (resume after a crash or ``kill -9``: nothing
-lost, nothing duplicated). A different config against an existing DIR is refused unless
-``--fresh``. Same config and seed, same table.
+config, its hash, the provenance (git commit and dirty flag, versions, precision, device),
+start/end times and the status (running, complete, interrupted, failed). Running the same
+command again skips the chunks already on disk (resume after a crash, ``kill -9`` or Ctrl-C:
+nothing lost, nothing duplicated). A different config against an existing DIR is refused, and
+so are chunks that other code computed, unless ``--fresh``, which always computes everything
+again. The run locks DIR (``outdir.OutputLock``): a second run into it stops at once. Same
+config, seed and code, same table.
 
 Columns: the parameters (``impulse_Ns``, ``direction_deg``, ``duration_s``, ``start_s``,
 ``height_offset_m``, ``support``, ``cam_enabled``, ``alpha_x`` .. ``beta_z``, ``kp``, ``ql``,
@@ -63,8 +68,8 @@ Columns: the parameters (``impulse_Ns``, ``direction_deg``, ``duration_s``, ``st
 ``push_height_offset_m``); the outcomes (``recovered``, ``margin``, ``status`` (recovered |
 fell | diverged | not_settled), ``fall_time_s``, ``cam_peak_{x,y,z}_Nms``,
 ``hip_torque_peak_Nm``, ``cop_margin_min_m``, ``joint_limit_usage_max``,
-``joint_speed_usage_max``, ``opt_joint_usage_max``, ``opt_speed_usage_max``); and ``case`` (row
-of the expansion),
+``joint_speed_usage_max``, ``opt_joint_usage_max``, ``opt_speed_usage_max``; ``fall_time_s`` is
+NaN where the robot did not fall); and ``case`` (row of the expansion),
 ``chunk``, ``seed``. A rollout that diverged or produced NaN has status ``diverged`` and is
 never ``recovered``.
 """
@@ -77,21 +82,26 @@ import itertools
 import json
 import math
 import shutil
-import subprocess
 import sys
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import pandas as pd
 
 from cam_push import config as cfgmod
-from cam_push._device import device_label
-
-if TYPE_CHECKING:  # annotations only: the module imports jax lazily
-    from cam_push import motion_opt
+from cam_push import outdir
+from cam_push.chunks import (
+    Chunk,
+    ChunkRunner,
+    outcome_frame,
+    plan_chunks,
+    plant_variation,
+    runner_for,
+    simulated_rollouts,
+)
 from cam_push.config import (
     AXES,
     GAIN_SCALE,
@@ -109,6 +119,8 @@ from cam_push.config import (
 
 __all__ = [
     "PARAM_COLUMNS",
+    "Chunk",
+    "ChunkRunner",
     "Fixed",
     "Grid",
     "RandomLeaf",
@@ -118,7 +130,11 @@ __all__ = [
     "expand",
     "load_sweep_config",
     "main",
+    "outcome_frame",
+    "plan_chunks",
     "run_sweep",
+    "runner_for",
+    "simulated_rollouts",
 ]
 
 
@@ -434,7 +450,21 @@ def expand(cfg: SweepConfig) -> pd.DataFrame:
 
 def load_sweep_config(source) -> SweepConfig:
     """Validated sweep config from a YAML path or a mapping (raises ``ConfigError``)."""
-    return parse_section(SweepConfig, cfgmod.read_mapping(source))
+    data = cfgmod.read_mapping(source)
+    cfg = parse_section(SweepConfig, data)
+    c = cfg.controller
+    cfgmod.warn_cam_only(data.get("controller"), c, _values(c.cam_enabled), same=_same_leaf)
+    return cfg
+
+
+def _same_leaf(a, b) -> bool:
+    """Whether two parsed leaves take the same values (a joint per-axis leaf ``{"all": ..}``
+    equals the per-axis mapping that repeats it)."""
+
+    def axes(v):
+        return {x: v["all"] for x in AXES} if isinstance(v, dict) and "all" in v else v
+
+    return axes(a) == axes(b)
 
 
 def _plain(leaf):
@@ -477,168 +507,6 @@ def _precision() -> str:
 
 
 # --------------------------------------------------------------------------------------------
-# Chunks
-
-
-class Chunk(NamedTuple):
-    """A batch of rollouts with the same static settings."""
-
-    index: int
-    support: str
-    cam_enabled: bool
-    cases: np.ndarray  # (<= batch_size,) int64, rows of the expansion
-
-
-def plan_chunks(df: pd.DataFrame, batch_size: int) -> list[Chunk]:
-    """Group by the static settings (in order of first appearance), then cut into chunks."""
-    chunks: list[Chunk] = []
-    for (support, cam), g in df.groupby(["support", "cam_enabled"], sort=False):
-        cases = g["case"].to_numpy()
-        for s in range(0, len(cases), batch_size):
-            chunks.append(Chunk(len(chunks), str(support), bool(cam), cases[s : s + batch_size]))
-    return chunks
-
-
-def _plant_variation(df: pd.DataFrame) -> bool:
-    return bool(((df["mass_scale"] != 1.0) | (df["friction"] != 1.0)).any())
-
-
-class ChunkRunner:
-    """Builds (once per static group) and runs the jitted, vmapped rollout of a chunk."""
-
-    def __init__(
-        self,
-        horizon_s: float,
-        batch_size: int,
-        plant_variation: bool,
-        devices=None,
-        joint_share: motion_opt.JointLimitShare | None = None,
-    ):
-        import jax
-
-        self.horizon_s = horizon_s
-        self.joint_share = joint_share  # None: the model's full limits (motion_opt.FULL_LIMITS)
-        self.plant_variation = plant_variation
-        self.devices = list(devices) if devices is not None else jax.local_devices()
-        n_dev = len(self.devices)
-        # The padded batch: a multiple of the device count, so it shards evenly.
-        self.batch = max(n_dev, math.ceil(batch_size / n_dev) * n_dev)
-        self._compiled: dict[tuple[str, bool], tuple] = {}
-
-    def _get(self, support: str, cam: bool):
-        import jax
-        import jax.numpy as jnp
-
-        from cam_push import motion_opt, rollout
-
-        key = (support, cam)
-        if key not in self._compiled:
-            share = motion_opt.FULL_LIMITS if self.joint_share is None else self.joint_share
-            rcfg = rollout.RolloutConfig(
-                support=support,
-                horizon_s=self.horizon_s,
-                cam_enabled=cam,
-                motion=motion_opt.MotionOptConfig(support=support, joint_share=share),
-                plant_variation=self.plant_variation,
-            )
-            x64 = jax.config.jax_enable_x64
-            sim = rollout.make_simulator(rcfg, dtype=jnp.float64 if x64 else jnp.float32)
-            base = rollout.default_params(sim)
-
-            def one(theta, push_p, plant, l_max):
-                p = rollout.with_storage_bound(base._replace(push=push_p, plant=plant), l_max)
-                res = sim.rollout(rollout.apply_design(sim, p, theta))
-                return res.metrics, res.summary
-
-            fn = rollout.vmap_blocks(one)  # blocks of rows on the CPU (see CPU_BLOCK)
-            sharding = None
-            if len(self.devices) > 1:
-                from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-                mesh = Mesh(np.array(self.devices), ("batch",))
-                spec = PartitionSpec("batch")
-                sharding = NamedSharding(mesh, spec)
-                # shard_map, not the automatic partitioner: each device runs the single-device
-                # program on its block of rollouts, with no collectives and nothing
-                # re-partitioned. (A row's result still changes at round-off level, ~1e-14,
-                # with the batch per device: kernels split their work by size.)
-                fn = jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
-            self._compiled[key] = (sim, jax.jit(fn), sharding)
-        return self._compiled[key]
-
-    def run(self, df: pd.DataFrame, chunk: Chunk) -> pd.DataFrame:
-        """Outcome columns for the rows ``chunk.cases`` of the expansion ``df``."""
-        import jax
-        import jax.numpy as jnp
-
-        from cam_push import push, rollout
-
-        sim, fn, sharding = self._get(chunk.support, chunk.cam_enabled)
-        rows = df.set_index("case").loc[chunk.cases]
-        n = len(rows)
-        pad = np.concatenate([np.arange(n), np.full(self.batch - n, n - 1)])
-        dt = sim.total_mass.dtype
-
-        def col(name):
-            return jnp.asarray(rows[name].to_numpy(np.float64)[pad], dt)
-
-        theta = rollout.Design(
-            alpha=jnp.stack([col(f"alpha_{a}") for a in AXES], axis=-1),
-            beta=jnp.stack([col(f"beta_{a}") for a in AXES], axis=-1),
-            kp=col("kp"),
-            ql=col("ql"),
-            qp=col("qp"),
-            ka=col("ka"),
-            mu=col("mu"),
-        )
-        push_p = push.PushParams(
-            impulse_Ns=col("impulse_Ns"),
-            direction_deg=col("direction_deg"),
-            duration_s=col("duration_s"),
-            start_s=col("start_s"),
-            height_offset_m=col("height_offset_m") + col("push_height_offset_m"),
-        )
-        plant = rollout.PlantParams(mass_scale=col("mass_scale"), friction=col("friction"))
-        l_max = jnp.stack([col(f"l_max_{a}") for a in AXES], axis=-1)  # 0: no bound
-        args = (theta, push_p, plant, l_max)
-        if sharding is not None:
-            args = jax.device_put(args, sharding)
-        m, s = jax.tree.map(np.asarray, fn(*args))
-        return outcome_frame(m, s, n, chunk.cases, chunk.index)
-
-
-_STATUS = {0: "recovered", 1: "fell", 2: "diverged", 3: "not_settled"}
-
-
-def outcome_frame(m, s, n: int, cases: np.ndarray, chunk: int) -> pd.DataFrame:
-    """The outcome columns of the first ``n`` rollouts of a batch (metrics ``m``, summary ``s``)."""
-    status = m.status[:n].astype(np.int64)
-    margin = m.margin[:n].astype(np.float64)
-    # Never count a non-finite rollout as recovered (metrics marks it diverged already; this
-    # guards the table against any NaN that slipped past).
-    bad = ~np.isfinite(margin)
-    status = np.where(bad, 2, status)
-    recovered = m.recovered[:n].astype(bool) & ~bad & (status == 0)
-    out = {
-        "case": cases,
-        "recovered": recovered,
-        "margin": margin,
-        "status": pd.Categorical([_STATUS[int(k)] for k in status], categories=_STATUS.values()),
-        "fall_time_s": m.fall_time_s[:n].astype(np.float64),
-    }
-    for k, a in enumerate(AXES):
-        out[f"cam_peak_{a}_Nms"] = s.cam_peak[:n, k].astype(np.float64)
-    out["hip_torque_peak_Nm"] = s.hip_torque_peak[:n].astype(np.float64)
-    out["cop_margin_min_m"] = s.cop_margin_min[:n].astype(np.float64)
-    out["joint_limit_usage_max"] = s.joint_limit_usage_max[:n].astype(np.float64)
-    out["joint_speed_usage_max"] = s.joint_speed_usage_max[:n].astype(np.float64)
-    out["opt_joint_usage_max"] = s.opt_joint_usage_max[:n].astype(np.float64)
-    out["opt_speed_usage_max"] = s.opt_speed_usage_max[:n].astype(np.float64)
-    out["chunk"] = np.full(n, chunk, np.int64)
-    return pd.DataFrame(out)
-
-
-# --------------------------------------------------------------------------------------------
 # The run
 
 
@@ -646,85 +514,103 @@ def _chunk_path(out: Path, index: int) -> Path:
     return out / "chunks" / f"chunk_{index:05d}.parquet"
 
 
-def _write_parquet(path: Path, df: pd.DataFrame) -> None:
-    from cam_push.simulate import _atomic_write
-
-    _atomic_write(path, lambda p: df.to_parquet(p, index=False))
-
-
 def _write_json(path: Path, data: dict) -> None:
-    from cam_push.simulate import _atomic_write
+    from cam_push import _files
 
-    _atomic_write(path, lambda p: Path(p).write_text(json.dumps(data, indent=2) + "\n"))
+    _files.write_json(path, data)
 
 
-def _git_commit() -> str | None:
+def _read_meta(out: Path) -> dict | None:
     try:
-        root = Path(__file__).resolve().parent.parent
-        r = subprocess.run(
-            ["git", "-C", str(root), "rev-parse", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=10,
-        )
-        return r.stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
+        meta = json.loads((out / "meta.json").read_text())
+    except (OSError, json.JSONDecodeError):
         return None
+    return meta if isinstance(meta, dict) else None
 
 
-def _versions() -> dict[str, str]:
-    from importlib import metadata
+def _chunk_files(out: Path) -> list[Path]:
+    return sorted((out / "chunks").glob("chunk_*.parquet"))
 
-    out = {}
-    for p in ("cam-push", "jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy", "pandas"):
+
+def _check_chunk_code(out: Path, prov: dict, log: Callable[[str], None]) -> None:
+    """Refuse chunk files that other code computed (``provenance.difference``); note chunks
+    of another device kind (agreeing to round-off, so they are kept)."""
+    from cam_push import _files, provenance
+
+    files = _chunk_files(out)
+    foreign, devices = [], set()
+    for f in files:
         try:
-            out[p] = metadata.version(p)
-        except metadata.PackageNotFoundError:
-            pass
-    return out
+            old = _files.read_provenance(f)
+        except (OSError, ValueError) as e:  # pyarrow's errors are ValueError / OSError
+            msg = f"--out: {f} is not a readable chunk ({e}); rerun with --fresh"
+            raise SweepError(msg) from None
+        diff = provenance.difference(old, prov)
+        if diff is not None:
+            foreign.append(diff)
+        elif old.get("device", {}).get("kind") != prov["device"]["kind"]:
+            devices.add(old.get("device", {}).get("label", "?"))
+    if foreign:
+        raise SweepError(
+            f"--out: {out} holds {len(foreign)} of {len(files)} chunks computed by other code "
+            f"({foreign[0]}); rerun with --fresh to recompute them with this code, or use "
+            "another --out"
+        )
+    if devices:
+        log(
+            f"{out}: chunks done on {', '.join(sorted(devices))} are kept beside this run's on "
+            f"{prov['device']['label']} (same code; floats agree to round-off)"
+        )
 
 
-def prepare_dir(out: Path, cfg: SweepConfig, fresh: bool) -> dict:
-    """Create or reopen ``out`` for ``cfg``: refuse another config's results unless ``fresh``.
-
-    Returns the meta data to write (start time kept from the first attempt).
+def prepare_dir(
+    out: Path,
+    cfg: SweepConfig,
+    fresh: bool,
+    log: Callable[[str], None] = print,
+    prov: dict | None = None,
+) -> dict:
+    """Create or reopen ``out`` for ``cfg`` and return the meta data to write (the start time
+    kept from the first attempt). ``fresh`` discards every result in ``out``; without it,
+    results of another config, or chunks that other code computed (``prov``: this run's
+    ``provenance.record()``), are refused with a ``SweepError`` that says how to proceed.
     """
+    from cam_push import provenance
+
+    prov = prov if prov is not None else provenance.record()
     h = config_hash(cfg)
-    meta_path = out / "meta.json"
-    old = None
-    if meta_path.exists():
-        try:
-            old = json.loads(meta_path.read_text())
-        except (OSError, json.JSONDecodeError):
-            old = None
-    has_results = (out / "chunks").exists() or (out / "results.parquet").exists()
-    if has_results and (old is None or old.get("config_hash") != h):
-        if not fresh:
-            what = "a different config" if old is not None else "results of unknown origin"
-            raise SweepError(
-                f"--out: {out} holds {what} (hash {old.get('config_hash') if old else '?'}, "
-                f"this config {h}); use another --out or --fresh to discard them"
-            )
+    old = _read_meta(out)
+    has_results = bool(_chunk_files(out)) or (out / "results.parquet").exists()
+    if has_results and fresh:
         shutil.rmtree(out / "chunks", ignore_errors=True)
         (out / "results.parquet").unlink(missing_ok=True)
         old = None
-    import jax
-
+    elif has_results and (old is None or old.get("config_hash") != h):
+        what = "a different config" if old is not None else "results of unknown origin"
+        raise SweepError(
+            f"--out: {out} holds {what} (hash {old.get('config_hash') if old else '?'}, "
+            f"this config {h}); use another --out or --fresh to discard them"
+        )
+    elif has_results:
+        _check_chunk_code(out, prov, log)
+    if old is not None and old.get("status") == "running":
+        log(f"{out}: its last run ended without a word (killed?); resuming from its chunks")
     meta = {
         "config": resolved(cfg),
         "config_hash": h,
         "n_rollouts": cfg.n_rollouts,
-        "precision": _precision(),
-        "git_commit": _git_commit(),
-        "versions": _versions(),
-        "device": device_label(),
-        "devices": len(jax.local_devices()),
+        "precision": prov["precision"]["dtype"],
+        "git_commit": prov["code"]["commit"],
+        "versions": prov["versions"],
+        "device": prov["device"]["label"],
+        "devices": prov["device"]["count"],
+        "provenance": prov,
         "start": (old or {}).get("start") or time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "end": None,
         "status": "running",
     }
     (out / "chunks").mkdir(parents=True, exist_ok=True)
-    _write_json(meta_path, meta)
+    _write_json(out / "meta.json", meta)
     return meta
 
 
@@ -755,46 +641,51 @@ class Progress:
             self.log(text)
 
 
-# Chunk runners of this process, by (horizon, batch size, plant variation, devices, precision):
-# tracing and lowering the closed loop takes seconds even when the persistent cache then has
-# the executable, so repeated sweeps in one process (notebooks, tests) reuse them.
-_RUNNERS: dict[tuple, ChunkRunner] = {}
+def _write_chunk(out: Path, chunk: Chunk, res: pd.DataFrame, prov: dict) -> None:
+    from cam_push import _files
+
+    _files.write_parquet(_chunk_path(out, chunk.index), res, provenance=prov)
 
 
-def runner_for(
-    horizon_s: float,
-    batch_size: int,
-    plant_variation: bool,
-    devices=None,
-    joint_share: motion_opt.JointLimitShare | None = None,
-):
-    """The (cached) ``ChunkRunner`` of these static settings; ``joint_share``: the shares of
-    the joint limits eq. (17) uses (None: the full limits)."""
-    import jax
-
-    devs = tuple(devices) if devices is not None else tuple(jax.local_devices())
-    key = (horizon_s, batch_size, plant_variation, devs, _precision(), joint_share)
-    if key not in _RUNNERS:
-        _RUNNERS[key] = ChunkRunner(horizon_s, batch_size, plant_variation, devs, joint_share)
-    return _RUNNERS[key]
-
-
-def _run_local(df, todo, cfg, out, progress, plant_variation, devices):
-    runner = runner_for(
-        cfg.horizon_s, cfg.batch_size, plant_variation, devices, cfgmod.joint_share(cfg)
-    )
+def _run_local(df, todo, cfg, out, progress, pv, devices, prov):
+    runner = runner_for(cfg.horizon_s, pv, devices, cfgmod.joint_share(cfg))
     for chunk in todo:
+        outdir.check_interrupted()
         res = runner.run(df, chunk)
-        _write_parquet(_chunk_path(out, chunk.index), res)
+        _write_chunk(out, chunk, res, prov)
         progress.update(len(chunk.cases))
 
 
-def _run_ray(df, todo, cfg, out, progress, plant_variation, address):
+def _run_ray(df, todo, cfg, out, progress, pv, address, prov):
     from cam_push import _ray_backend
 
-    for chunk, res in _ray_backend.run_chunks(df, todo, cfg, plant_variation, address):
-        _write_parquet(_chunk_path(out, chunk.index), res)
+    for chunk, res, device in _ray_backend.run_chunks(df, todo, cfg, pv, address):
+        outdir.check_interrupted()
+        # the device of the worker that ran it, not the driver's
+        _write_chunk(out, chunk, res, prov | {"device": device})
         progress.update(len(chunk.cases))
+
+
+def _padding_note(chunks: list[Chunk], devices: int, cpu: bool) -> str:
+    """``; N padding rollouts ...`` when the compiled calls of ``chunks`` simulate more
+    rollouts than they hold (``plan_chunks``, ``chunks.simulated_rollouts``), else ``""``."""
+    n = sum(len(c.cases) for c in chunks)
+    sim = sum(simulated_rollouts(c.batch, devices, cpu) for c in chunks)
+    if sim == n:
+        return ""
+    shapes = sorted({c.batch for c in chunks})
+    return (
+        f"; they simulate {sim} for {n} ({sim - n} padding rollouts, repeats of a row, "
+        f"discarded: compiled batch {', '.join(map(str, shapes))}"
+        + (f", CPU blocks of {_cpu_block()}" if cpu else "")
+        + ")"
+    )
+
+
+def _cpu_block() -> int:
+    from cam_push.rollout import CPU_BLOCK
+
+    return CPU_BLOCK
 
 
 def run_sweep(
@@ -809,37 +700,70 @@ def run_sweep(
 ) -> pd.DataFrame:
     """Run (or resume) the sweep into ``out``; returns the consolidated table.
 
+    The folder is locked for the run (``outdir.OutputLock``: a second run into it fails at
+    once). An interrupted run (Ctrl-C, SIGTERM under ``outdir.signals_raise``) records
+    ``status: interrupted`` in ``meta.json`` and re-raises; one that fails records ``failed``.
+    Either way the chunks written so far stay, and the same call resumes.
+
     Args:
         devices: local JAX devices to shard each chunk over (default: all of the default
             backend's).
         stream: where the progress bar goes on a terminal (default stderr).
     """
+    import jax
+
+    from cam_push import provenance
+
     out = Path(out)
     df = expand(cfg)
-    chunks = plan_chunks(df, cfg.batch_size)
-    meta = prepare_dir(out, cfg, fresh)
-    todo = [c for c in chunks if not _chunk_path(out, c.index).exists()]
-    done = sum(len(c.cases) for c in chunks if c not in todo)
-    log(
-        f"{cfg.name}: {len(df)} rollouts in {len(chunks)} chunks of <= {cfg.batch_size}; "
-        f"{len(chunks) - len(todo)} chunks already done, {len(todo)} to run ({backend})"
-    )
-    progress = Progress(len(df), done, log, stream)
-    pv = _plant_variation(df)
-    if todo:
-        if backend == "ray":
-            _run_ray(df, todo, cfg, out, progress, pv, ray_address)
-        else:
-            _run_local(df, todo, cfg, out, progress, pv, devices)
-    table = consolidate(out, df, chunks, cfg.seed)
-    meta |= {"end": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "status": "complete"}
-    _write_json(out / "meta.json", meta)
-    write_figure(out, table, cfg.name)
+    n_dev = 1 if backend == "ray" else len(devices or jax.local_devices())
+    chunks = plan_chunks(df, cfg.batch_size, n_dev)
+    out.mkdir(parents=True, exist_ok=True)
+    with outdir.OutputLock(out, "sweep", log=log):
+        prov = provenance.record()
+        meta = prepare_dir(out, cfg, fresh, log, prov)
+        try:
+            todo = [c for c in chunks if not _chunk_path(out, c.index).exists()]
+            done = sum(len(c.cases) for c in chunks if c not in todo)
+            cpu = backend != "ray" and jax.default_backend() == "cpu"
+            log(
+                f"{cfg.name}: {len(df)} rollouts in {len(chunks)} chunks of <= "
+                f"{max(len(c.cases) for c in chunks)} (batch_size {cfg.batch_size}); "
+                f"{len(chunks) - len(todo)} chunks already done, {len(todo)} to run ({backend})"
+                + _padding_note(todo, n_dev, cpu)
+            )
+            progress = Progress(len(df), done, log, stream)
+            pv = plant_variation(df)
+            if todo:
+                if backend == "ray":
+                    _run_ray(df, todo, cfg, out, progress, pv, ray_address, prov)
+                else:
+                    _run_local(df, todo, cfg, out, progress, pv, devices, prov)
+            outdir.check_interrupted()
+            table = consolidate(out, df, chunks, cfg.seed, prov)
+        except BaseException as e:
+            if outdir.interruption(e) is not None:
+                _end(out, meta, "interrupted")
+            else:
+                _end(out, meta, "failed", error=" ".join(f"{type(e).__name__}: {e}".split()))
+            raise
+        _end(out, meta, "complete")
+        write_figure(out, table, cfg.name)
     return table
 
 
-def consolidate(out: Path, df: pd.DataFrame, chunks: list[Chunk], seed: int) -> pd.DataFrame:
-    """Join the chunk files with the expansion into ``out/results.parquet`` (ordered by case)."""
+def _end(out: Path, meta: dict, status: str, **extra) -> None:
+    meta |= {"end": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "status": status, **extra}
+    _write_json(out / "meta.json", meta)
+
+
+def consolidate(
+    out: Path, df: pd.DataFrame, chunks: list[Chunk], seed: int, prov: dict | None = None
+) -> pd.DataFrame:
+    """Join the chunk files with the expansion into ``out/results.parquet`` (ordered by case;
+    ``prov``: the provenance its file metadata records)."""
+    from cam_push import _files
+
     parts = [pd.read_parquet(_chunk_path(out, c.index)) for c in chunks]
     res = pd.concat(parts, ignore_index=True)
     if len(res) != len(df) or res["case"].duplicated().any():
@@ -847,7 +771,7 @@ def consolidate(out: Path, df: pd.DataFrame, chunks: list[Chunk], seed: int) -> 
     table = df.merge(res, on="case", validate="one_to_one").sort_values("case")
     table["seed"] = np.int64(seed)
     table = table.reset_index(drop=True)
-    _write_parquet(out / "results.parquet", table)
+    _files.write_parquet(out / "results.parquet", table, provenance=prov)
     return table
 
 
@@ -884,7 +808,7 @@ def write_figure(out: Path, table: pd.DataFrame, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from cam_push.simulate import _atomic_write
+    from cam_push._files import atomic_write as _atomic_write
 
     groups = list(table.groupby(["support", "cam_enabled"], sort=True))
     polar = table["direction_deg"].nunique() > 1

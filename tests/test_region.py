@@ -464,7 +464,7 @@ def test_joint_limit_shares_reach_every_rollout_config():
     runner = region.make_runner("double", 0.3, True, cfgmod.joint_share(rc))
     assert runner.sim.cfg.motion.joint_share == share
     sc = sweep.load_sweep_config(keys)
-    chunk_runner = sweep.runner_for(0.3, 2, False, None, cfgmod.joint_share(sc))
+    chunk_runner = sweep.runner_for(0.3, False, None, cfgmod.joint_share(sc))
     sim, _, _ = chunk_runner._get("double", True)
     assert sim.cfg.motion.joint_share == share
 
@@ -733,3 +733,28 @@ def test_device_label_names_the_device_kind():
     label = device_label()
     assert label.startswith(str(d))
     assert d.device_kind in label
+
+
+def test_region_meta_records_provenance_as_strict_json(tmp_path, monkeypatch):
+    """meta.json and boundary.parquet record the provenance, as a sweep's files do; a NaN
+    (a case below the range) is null in the JSON (the search itself is stubbed)."""
+    import json
+
+    import pandas as pd
+
+    from cam_push import _files, provenance
+
+    df = pd.DataFrame(
+        {"support": ["double"] * 2, "cam_enabled": [False] * 2, "direction_deg": [0.0, 180.0]}
+        | {"max_impulse_Ns": [float("nan"), 20.0], "status": ["below_range", "ok"]}
+        | {"alpha_y": [0.9] * 2, "beta_y": [0.4] * 2, "upper_bracket_Ns": [4.0, 24.0]}
+    )
+    monkeypatch.setattr(region, "run_region", lambda cfg, log: df)
+    p = tmp_path / "r.yaml"
+    p.write_text("push: {direction_deg: [0, 180]}\n")
+    out = tmp_path / "out"
+    assert cli.main(["region", str(p), "--out", str(out)]) == 0
+    meta = json.loads((out / "meta.json").read_text(), parse_constant=pytest.fail)
+    assert meta["status"] == "complete"
+    assert provenance.difference(meta["provenance"], provenance.record()) is None
+    assert _files.read_provenance(out / "boundary.parquet") == meta["provenance"]
