@@ -52,7 +52,9 @@ def _cmd_model(args: argparse.Namespace) -> int:
             "head_height_m": round(float(d.site(toro.HEAD_SITE).xpos[2]), 4),
             "sole_contacts": int(d.ncon),
         }
-        if args.check:
+        # The joint-PD hold: on both soles the keyframe stands without the balancer; on one sole
+        # (stand_right) it does not, as an inverted pendulum on one foot cannot.
+        if args.check and name == "stand":
             z0 = float(d.qpos[2])
             q0 = d.qpos[7:].copy()
             lo, hi = m.actuator_ctrlrange.T
@@ -69,7 +71,7 @@ def _cmd_model(args: argparse.Namespace) -> int:
         facts["keyframes"][name] = kf
     if args.check:
         facts["check"] = {
-            "criterion": f"every keyframe's pelvis ends the 2 s joint-PD hold at >= "
+            "criterion": f"the double-support keyframe's pelvis ends the 2 s joint-PD hold at >= "
             f"{MODEL_CHECK_SHARE:g} x its start height",
             "passed": not failed,
         }
@@ -393,13 +395,14 @@ def build_parser() -> argparse.ArgumentParser:
         "model",
         "print the TORO model's facts",
         "Print the TORO model's facts (mass, DoF, keyframes, CoM) as JSON. --check also holds "
-        "every keyframe for 2 s with a joint PD and exits with status 1 if the pelvis sinks "
-        f"below {MODEL_CHECK_SHARE:g} of its start height (the model does not stand).",
+        "the double-support keyframe (stand) for 2 s with a joint PD and exits with status 1 if "
+        f"the pelvis sinks below {MODEL_CHECK_SHARE:g} of its start height (the model does not "
+        "stand); on one sole the model needs the balancer, which a joint PD is not.",
     )
     pm.add_argument(
         "--check",
         action="store_true",
-        help=f"also run a 2 s joint-PD hold per keyframe; exit 1 if the pelvis ends below "
+        help=f"also run a 2 s joint-PD hold of stand; exit 1 if the pelvis ends below "
         f"{MODEL_CHECK_SHARE:g} of its start height",
     )
     pm.set_defaults(func=_cmd_model)

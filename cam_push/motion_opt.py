@@ -289,10 +289,9 @@ def default_params(lay: Layout, dtype=jnp.float64) -> MotionOptParams:
     paper describes between the CAM task and the posture task: with ``S = A_a Q_p^-1 A_a'`` the
     commanded CAM follows the reference with the gain ``Q_l S / (1 + Q_l S)`` and the posture
     returns, in phase 3, at the rate ``K_p / (1 + Q_l S)`` along the CAM it would make. The
-    defaults, ``Q_l = 0.01 / (N m s)^2`` and ``K_p = 10 /s``, are the grid point of
-    ``Q_l`` in {1, 0.3, 0.1, 0.03, 0.01, 0.005, 0.003} x ``K_p`` in {4, 5, 6, 10, 14, 20} with the
-    largest smallest CAM-on over CAM-off recoverable impulse of the four sagittal pushes (double
-    and single support, from behind and from the front; docs/cam.md has the grid)."""
+    defaults, ``Q_l = 0.01 / (N m s)^2`` and ``K_p = 10 /s``, are the setting of docs/cam.md's
+    "Weights" table with the largest smallest CAM-on over CAM-off recoverable impulse of the
+    four sagittal pushes (double and single support, from behind and from the front)."""
     k = len(lay.task)
     qp_w = np.full(k, 0.02)
     qp_w[: lay.n_hip] = 0.5  # keep the trunk from doing all the work (it carries the head)

@@ -93,12 +93,14 @@ EXP2 = Experiment("exp2", "single_right", 22.5, 180.0, push_duration(22.5, 75.0)
 TARGETS = {"fig3": FIG3, "exp1": EXP1, "exp2": EXP2}
 
 FIG3_ALPHAS = (0.7, 0.8, 0.9)  # Fig. 3b, beta_y = 0.4
-FIG3_BETAS = (0.3, 0.4, 0.5)  # Fig. 3c, alpha_y = 0.9
+FIG3_BETAS = (0.3, 0.4, 0.5)  # Fig. 3c, alpha_y = FIG3_ALPHA
 FIG3_QL_SCALES = (3.0, 1.0, 0.3)  # Fig. 3d: Q_l,1 > Q_l,2 > Q_l,3 (factor on the default Q_l)
 BASE_ALPHA, BASE_BETA = 0.9, 0.4  # the paper's experimental values (Sec. IV-A)
-# alpha_y of Fig. 3a, c, d. In our model the 12 N s push peaks at 68 N m of ankle torque, 0.87 of
-# the 78 N m limit, for any duration from 0.02 s to 0.1 s, so alpha_y = 0.9 never starts phase 1;
-# panels (a), (c), (d) use alpha_y = 0.7, the lower end of the paper's range [0.7, 0.9].
+# alpha_y of Fig. 3a, c, d. In our model the 12 N s push peaks at 65 N m of ankle torque, 0.89
+# of the 73 N m limit of eq. (22) (the CoP box the wrench QP enforces), for any duration from
+# 0.02 s to 0.1 s, so alpha_y = 0.9 does not start phase 1 (docs/cam.md, "Where the simulator
+# departs from the paper"); panels (a), (c), (d) use alpha_y = 0.7, the lower end of the paper's
+# range [0.7, 0.9].
 FIG3_ALPHA = 0.7
 
 

@@ -3,13 +3,14 @@
 # speed, the same value on every axis), from behind and from the front, double support, CAM on:
 # the grid of notebooks/02_stability_regions.ipynb in full mode, which reads the curated
 # boundary from results/alpha_beta/ (copy boundary.csv, region.png, meta.json there).
-# CPU, float64: ~15 min (40 cases). configs/alpha_beta_grid.yaml is the GPU-scale sweep.
+# 40 cases; on one GPU (float64, batch 4096, multisection) about 2 min, on this CPU set
+# batch_size: 64 and search: bisection (about 15 min).
 name: alpha_beta
 support: double
 horizon_s: 3.0
 resolution_Ns: 0.5
-batch_size: 64
-search: bisection
+batch_size: 4096
+search: multisection
 push:
   start_s: 1.0
   impulse_Ns: {min: 0.0, max: 64.0}

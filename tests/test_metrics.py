@@ -108,7 +108,9 @@ def test_metric_ids_exclude_exactly_the_feet(model):
 def test_stand_keyframe_is_recovered(model, stand):
     _m, mx = model
     d, dx, state = stand
-    assert float(state.pelvis_min_m) == pytest.approx(1.1335, abs=1e-3)
+    # the keyframe's pelvis height (the settled stance, 1.09 m)
+    assert float(state.pelvis_min_m) == pytest.approx(float(d.qpos[2]), abs=1e-3)
+    assert 1.0 < float(state.pelvis_min_m) < 1.15
     assert float(state.tilt_max_rad) == pytest.approx(0.0, abs=1e-9)
     assert 0.45 < float(state.clearance_min_m) < 0.55  # the knees
     state = _update(CRIT, state, mx, dx, 0.0)

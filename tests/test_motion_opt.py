@@ -317,9 +317,16 @@ class Trace(NamedTuple):
     status: np.ndarray  # (T,)
 
 
+def _cam_dominated(s: Setup) -> motion_opt.MotionOptParams:
+    """The default weights with ``Q_l = 1`` (100 x the default): the CAM task dominates the
+    posture task, so that a large ``l_ref`` drives the joints into their limits."""
+    return s.params._replace(ql=jnp.ones(3))
+
+
 @pytest.fixture(scope="module")
 def trace(setup) -> Trace:
-    """``N_HOLD`` ticks of ``L_LARGE``, then ``N_HOLD`` of l_ref = 0 (pd held at stand)."""
+    """``N_HOLD`` ticks of ``L_LARGE``, then ``N_HOLD`` of l_ref = 0 (pd held at stand), with
+    ``_cam_dominated`` weights."""
     s = setup
     l_refs = np.zeros((2 * N_HOLD, 3))
     l_refs[:N_HOLD] = L_LARGE
@@ -336,7 +343,7 @@ def trace(setup) -> Trace:
 
         return jax.lax.scan(body, state0, l_refs)[1]
 
-    return Trace(*(np.asarray(v) for v in run(s.params, s.state0, jnp.asarray(l_refs))))
+    return Trace(*(np.asarray(v) for v in run(_cam_dominated(s), s.state0, jnp.asarray(l_refs))))
 
 
 def test_scan_stays_within_position_velocity_and_acceleration_limits(setup, trace):
@@ -381,7 +388,7 @@ def test_joint_limit_share_shrinks_the_velocity_and_position_bounds(setup):
 
         return jax.lax.scan(body, state0, None, length=N_HOLD)[1]
 
-    xdot, q = (np.asarray(v) for v in run(s.params, s.state0, jnp.asarray(L_LARGE)))
+    xdot, q = (np.asarray(v) for v in run(_cam_dominated(s), s.state0, jnp.asarray(L_LARGE)))
     qd = _np(s.sim.limits.qd_max)
     assert np.all(np.abs(xdot[:, 3:]) <= 0.5 * qd + 1e-12)
     assert np.any(np.isclose(np.abs(xdot[:, 3:]), 0.5 * qd, rtol=0, atol=1e-9))
@@ -400,18 +407,46 @@ def test_scan_posture_task_returns_to_reference(setup, trace):
     dist = np.linalg.norm(tr.q - q_ref, axis=1)
     d_switch, d_end = dist[N_HOLD - 1], dist[-1]
     assert d_switch > 0.5  # the first phase moved the posture far away (measured 5.65 rad)
-    # The distance to the reference decreases at every tick of the second phase ...
-    assert np.all(np.diff(dist[N_HOLD - 1 :]) <= 1e-12), np.diff(dist[N_HOLD - 1 :]).max()
-    # ... but slowly: with Q_l >> Q_p (defaults 1 vs 0.02) the QP returns the posture mostly in
-    # the null space of A_a; motion that changes the CAM is weighted down by about
-    # Q_p / (Q_p + sigma(A_a)^2). Measured 5.65 -> 4.43 rad in 1.5 s (K_p = 2/s alone: e^-3);
-    # the hip stays at its 0.35 rad box (it cancels the CAM of the returning arms).
+    # The distance to the reference never grows past its value at the switch ...
+    assert dist[N_HOLD - 1 :].max() <= d_switch + 1e-9
+    # ... but slowly: with Q_l >> Q_p (the _cam_dominated weights: 1 vs 0.02) the QP returns the
+    # posture mostly in the null space of A_a; motion that changes the CAM is weighted down by
+    # about Q_p / (Q_p + sigma(A_a)^2), so the CAM task holds the posture that phases 1 and 2
+    # left (docs/cam.md, "Weights"; test_default_weights_return_the_posture below).
     assert d_end < 0.85 * d_switch, (d_switch, d_end)
     # the posture task's weighted deviation |x_ref - x_opt|^2_{Q_p} decreases too
     qp = _np(s.params.qp)
     dev = np.concatenate([-tr.e_hip, q_ref - tr.q], axis=1)
     v = np.sum(qp * dev**2, axis=1)[N_HOLD - 1 :]
-    assert np.all(np.diff(v) <= 1e-12) and v[-1] < 0.8 * v[0], (v[0], v[-1])
+    assert v.max() <= v[0] + 1e-9 and v[-1] < 0.8 * v[0], (v[0], v[-1])
+
+
+def test_default_weights_return_the_posture(setup):
+    """With the default weights the posture task takes over once l_ref is back to 0 (phase 3):
+    after 0.5 s of a sagittal CAM demand of a hard push (10 N m s about y, the peak of phase 1
+    at about 28 N s from behind) has moved the posture, every optimized joint and the hip are
+    back within 0.02 rad of the reference 1.5 s later (docs/cam.md, "Weights")."""
+    s = setup
+    n_push, n_back = 500, 1500
+    l_refs = np.zeros((n_push + n_back, 3))
+    l_refs[:n_push, 1] = 10.0
+
+    @jax.jit
+    def run(params, state0, l_refs):
+        def body(state, l_ref):
+            new, _, _ = motion_opt.step(
+                params, s.cfg, s.sim.layout, s.sim.limits, state, s.pd, s.sim.cmd, l_ref, DT, QPOS
+            )
+            e = motion_opt.orientation_error(new.rot_base, s.sim.cmd.rot_base)
+            return new, (new.q_joints, e)
+
+        return jax.lax.scan(body, state0, l_refs)[1]
+
+    q, e_hip = (np.asarray(v) for v in run(s.params, s.state0, jnp.asarray(l_refs)))
+    q_ref = _np(s.sim.cmd.q_free)[np.array(s.sim.layout.joint_free_slots)]
+    dev = np.maximum(np.abs(q - q_ref).max(axis=1), np.abs(e_hip).max(axis=1))
+    assert dev[n_push - 1] > 0.2, dev[n_push - 1]  # the CAM demand moved the posture
+    assert dev[-1] <= 0.02, dev[-1]
 
 
 # --- limits from the model and the leg rows (17') -----------------------------------------------

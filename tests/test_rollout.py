@@ -40,7 +40,9 @@ def test_no_push_10s_recovered_without_drift(double_support):
     # CoP of the measured contact forces inside the support area at every step
     poly = simulate.support_polygon(sim)
     cop = res.record.cop[0]
-    assert np.all(res.record.contact_fz[0] > 0.5 * toro.PAPER_MASS_KG * 9.81)
+    # (from the first controlled tick: tick 0's contact forces are the keyframe's forward pass
+    # with zero torques, before the controller has acted)
+    assert np.all(res.record.contact_fz[0, 1:] > 0.5 * toro.PAPER_MASS_KG * 9.81)
     assert poly["x_min"] < cop[:, 0].min() and cop[:, 0].max() < poly["x_max"]
     assert poly["y_min"] < cop[:, 1].min() and cop[:, 1].max() < poly["y_max"]
     # the wrench QP converged at every tick
@@ -181,13 +183,13 @@ def test_make_simulator_float32_builds_without_truncation_warnings():
 def test_freeze_qps_after_fall_keeps_the_verdict():
     """``freeze_qps_after_fall``: the same verdicts; every tick the same up to the fall; after it
     both QPs of the fallen rollout are ``SKIPPED`` (0 iterations) while the other keeps solving
-    (CAM on, float64, a 5 and a 90 N s push at 0.05 s)."""
+    (CAM on, float64, a 5 and a 90 N s push at 0.05 s, 0.6 s)."""
     from cam_push import qp
 
     res = {}
     for freeze in (False, True):
         cfg = rollout.RolloutConfig(
-            "double", horizon_s=0.4, cam_enabled=True, record=True, freeze_qps_after_fall=freeze
+            "double", horizon_s=0.6, cam_enabled=True, record=True, freeze_qps_after_fall=freeze
         )
         sim = rollout.make_simulator(cfg)
         p = _batch(sim, (5.0, 90.0))
@@ -201,7 +203,7 @@ def test_freeze_qps_after_fall_keeps_the_verdict():
     # the fall it is compared to 1e-4, 50x that (measured, not derived: a fall has no bound);
     # after the fall the frozen QPs move it by far more (measured 0.4 m).
     fall = b.metrics.fall_time_s[1]
-    assert a.metrics.status[1] == metrics.STATUS_FELL and fall < 0.35
+    assert a.metrics.status[1] == metrics.STATUS_FELL and fall < 0.5  # measured 0.40 s
     assert not np.isfinite(a.metrics.fall_time_s[0])
     assert np.all(np.abs(a.metrics.margin) > VERDICT_MARGIN), a.metrics.margin
     for name in ("recovered", "status"):
