@@ -568,8 +568,9 @@ def run(
             "device": device_label(),
         }
         r9 = recs[Variant(BASE_ALPHA, BASE_BETA, 1.0)]
-        peak = float(-r9.tau_ankle[:, exp.axis].min())
-        lim = float(-r9.tau_min[int(exp.start_s / (t[1] - t[0])), exp.axis])
+        k_peak = int(np.argmin(r9.tau_ankle[:, exp.axis]))  # the push is from behind: tau < 0
+        peak = float(-r9.tau_ankle[k_peak, exp.axis])
+        lim = float(-r9.tau_min[k_peak, exp.axis])  # the limit of eq. (22) at that tick
         rec_all = sum(r["recovered"] for r in runs)
         title = (
             f"Fig. 3 reproduction: double support, 12 N s from behind (+x) at t = 1 s, half-sine "
@@ -577,7 +578,7 @@ def run(
             f"{', '.join(f'{s:g}' for s in FIG3_QL_SCALES)} x default.\n"
             f"{rec_all}/{len(runs)} variants recovered. Differs from the paper: the ankle torque "
             f"peaks at {peak:.0f} N m, {peak / lim:.2f} of its limit, so "
-            f"alpha_y = 0.9 never starts phase 1 (flat in b); (a, c, d) use alpha_y = "
+            f"alpha_y = 0.9 does not start phase 1 (flat in b); (a, c, d) use alpha_y = "
             f"{FIG3_ALPHA:g} (phases y: {base['phase_sequence']['y']}). Dashed lines: starts of "
             "phases 1, 2, 3; grey: push."
         )
