@@ -143,7 +143,7 @@ def _stage_functions(sim, first_tick: int):
 
     def motion_qp(p, st, pd, l_ref):
         """The motion QP of this tick, solved as motion_opt.step solves it."""
-        b = motion_opt.box_problem(
+        b = motion_opt.motion_problem(
             p.motion,
             cfg.motion,
             sim.layout,

@@ -67,7 +67,6 @@ from cam_push.wbc import Command, orientation_error
 __all__ = [
     "ADJUSTED_ARM_JOINTS",
     "FULL_LIMITS",
-    "BoxProblem",
     "JointLimitShare",
     "Layout",
     "MotionLimits",
@@ -75,11 +74,12 @@ __all__ = [
     "MotionOptOutput",
     "MotionOptParams",
     "MotionOptState",
-    "box_problem",
+    "MotionProblem",
     "default_params",
     "init_state",
     "layout",
     "motion_limits",
+    "motion_problem",
     "solve_problem",
     "step",
 ]
@@ -234,12 +234,12 @@ def motion_limits(
     )
     sw_lo, sw_hi, sw_rate = np.zeros(3), np.zeros(3), np.ones(3)
     if lay.n_swing:
-        left = np.arange(6, 12)  # the left leg's rows: the swing sole moves only them
+        swing_leg = np.arange(6, 12)  # the left leg's rows: the swing sole moves only them
         sw_lo, sw_hi, sw_rate = _directional_limits(
-            rows[left][:, 12:15],
-            (leg_hi - q_leg)[left],
-            (q_leg - leg_lo)[left],
-            leg_rate[left],
+            rows[swing_leg][:, 12:15],
+            (leg_hi - q_leg)[swing_leg],
+            (q_leg - leg_lo)[swing_leg],
+            leg_rate[swing_leg],
         )
         d = mujoco.MjData(m)
         d.qpos[:] = q
@@ -369,7 +369,7 @@ def _rotate(rot: jax.Array, w: jax.Array, dt: float) -> jax.Array:
     return (jnp.eye(3, dtype=rot.dtype) + s * k + c * (k @ k)) @ rot
 
 
-class BoxProblem(NamedTuple):
+class MotionProblem(NamedTuple):
     """The QP (13)-(17') of one tick: ``min 1/2 x'Px + q'x``, ``lo <= x <= hi``,
     ``leg_lo <= G x <= leg_hi``, x = xdot_a."""
 
@@ -384,7 +384,7 @@ class BoxProblem(NamedTuple):
     leg_hi: jax.Array  # (12,)
 
 
-def box_problem(
+def motion_problem(
     params: MotionOptParams,
     cfg: MotionOptConfig,
     lay: Layout,
@@ -395,7 +395,7 @@ def box_problem(
     l_ref: jax.Array,
     dt: float,
     qpos: jax.Array,
-) -> BoxProblem:
+) -> MotionProblem:
     """The QP that ``step`` solves this tick (arguments as for ``step``)."""
     task = np.array(lay.task)
     unchanged = np.array(lay.unchanged)
@@ -477,13 +477,13 @@ def box_problem(
     target = l_ref - a_u @ xdot_u_ref
     P = a_a.T @ (params.ql[:, None] * a_a) + jnp.diag(params.qp)
     q = -a_a.T @ (params.ql * target) - params.qp * xdot_d
-    return BoxProblem(
+    return MotionProblem(
         P=P, q=q, lo=lo, hi=hi, a_a=a_a, l_u=a_u @ xdot_u_ref, G=G, leg_lo=leg_lo, leg_hi=leg_hi
     )
 
 
 def solve_problem(
-    prob: BoxProblem,
+    prob: MotionProblem,
     cfg: MotionOptConfig,
     init: qp.QPSolution,
     active: jax.Array | None = None,
@@ -534,7 +534,7 @@ def step(
       qp_active: () bool or None; False skips the QP (``qp.solve_qp``'s ``active``: the last
         tick's velocities are reused).
     """
-    prob = box_problem(params, cfg, lay, lim, state, pd, ref, l_ref, dt, qpos)
+    prob = motion_problem(params, cfg, lay, lim, state, pd, ref, l_ref, dt, qpos)
     lo, hi, q = prob.lo, prob.hi, prob.q
     nh, ns = lay.n_hip, lay.n_swing
     nj = len(lay.joint_slots)

@@ -525,7 +525,7 @@ def test_leg_rows_bound_the_leg_joint_rates(setup):
     qpos[knees] = m.jnt_range[m.joint("j_rl_knee").id, 0] + 0.03
     knee_rows = [list(toro.LEG_JOINTS).index(n) for n in ("j_rl_knee", "j_ll_knee")]
     state = motion_opt.init_state(s.sim.cmd, lay, cfg)
-    prob = motion_opt.box_problem(
+    prob = motion_opt.motion_problem(
         s.params, cfg, lay, lim, state, s.pd, s.sim.cmd, jnp.zeros(3), DT, jnp.asarray(qpos)
     )
     g_knee = _np(prob.G)[knee_rows[0]]
@@ -537,7 +537,7 @@ def test_leg_rows_bound_the_leg_joint_rates(setup):
     l_ref = a_a @ direction
     l_ref = jnp.asarray(30.0 * l_ref / np.linalg.norm(l_ref))
     args = (s.params, cfg, lay, lim, state, s.pd, s.sim.cmd, l_ref, DT, jnp.asarray(qpos))
-    prob = motion_opt.box_problem(*args)
+    prob = motion_opt.motion_problem(*args)
     _, _, out = motion_opt.step(*args)
     G, leg_lo, leg_hi = (_np(v) for v in (prob.G, prob.leg_lo, prob.leg_hi))
     x = _np(out.xdot_opt)
