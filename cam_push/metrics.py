@@ -40,21 +40,51 @@ The margin. Each criterion gives a dimensionless slack, positive iff it holds
     s_clear  = (min_t clearance - body_min_clearance_m) / clearance_scale_m
     s_com    = (final_com_tol_m - |c_xy(T) - c_ref|) / final_com_tol_m
 
-``recovered`` is the hard criterion: not diverged and every s_i > 0. ``margin`` is a smooth,
-sign-exact soft-min of the slacks: with temperature tau = ``softmin_temperature``,
+These slacks are a cliff, not a distance: a sole's tilt, the pelvis height and the clearance
+barely move until the robot is already failing. What measures how close a rollout came to
+falling is its capturability (Pratt et al. 2006, "Capture point: a step toward humanoid push
+recovery"; Koolen et al. 2012, "Capturability-based analysis and control of legged
+locomotion", part 1): a linear inverted pendulum with CoM height z_0 comes to rest over a CoP
+inside the support area without a step iff its instantaneous capture point
+
+    xi = c_xy + c-dot_xy / omega,   omega = sqrt(g / z_0)
+
+lies in that area (0-step capturability). The rollout's capture coordinate is
+
+    u(t) = max_a |xi_a(t) - o_a| / h_a      (a = x, y; ``CaptureArea``: centre o, half-sizes h)
+
+0 at the support centre, 1 on its edge, where h is the CoP rectangle the wrench QP enforces
+(the area of eq. 22, ``rollout.Simulator.virtual_foot_box``). The capture slack
+
+    s_cap = 1 - max_t u(t)
+
+falls in proportion to the push's impulse (a short push moves xi by I / (m omega)) from its
+value standing to 0 where the capture point reaches the edge, which is where the plain
+balancer's recovery ends. The hip strategy recovers beyond it, the centroidal moment moving the
+CMP outside the CoP area (the paper's Sec. III), so s_cap < 0 does not mean a fall; the margin
+takes it through the soft floor
+
+    c = kappa softplus(s_cap / kappa),      kappa = ``capture_softness``
+
+(c ~ s_cap above kappa, positive and decreasing towards 0 below), so that it keeps falling, at a
+smaller scale, up to the hip strategy's own boundary while the sign still comes from the hard
+criteria alone. ``margin`` is a smooth, sign-exact soft-min of the five slacks and c
+(``margin = "capture"``, the default) or of the five slacks alone (``margin = "criteria"``):
+with temperature tau = ``softmin_temperature``,
 
     all s_i > 0:  margin = exp(-tau log sum_i exp(-log(s_i)/tau)) = (sum_i s_i^(-1/tau))^(-tau),
     otherwise:    margin = -(sum_{i: s_i < 0} |s_i|^(1/tau))^tau,
 
 i.e. a log-sum-exp soft-min of log-slacks (positive case) and a soft-max of log-violations
-(negative case). It is exactly 0 on the boundary (both branches tend to the single slack that
-crosses zero, with matching derivatives), so ``margin > 0 <=> recovered`` holds exactly.
-Bias: it never exceeds the hard min_i s_i, and is no less than n^(-tau) min_i s_i when
-positive and n^tau min_i s_i when negative (n = 5 slacks: 0.85 and 1.17 for tau = 0.1); it
-equals the hard min far from ties. It is smooth except where two or more slacks vanish at
-once, and its forward-mode derivative w.r.t. push or controller parameters flows through the
-time extremes (the hard min/max over time are differentiable almost everywhere). A diverged
-rollout gets ``diverged_margin`` = -10 (finite, so sweeps can still average and plot it).
+(negative case). c > 0 never enters the negative branch: ``margin > 0 <=> recovered`` holds
+exactly for both kinds. The margin is exactly 0 on the boundary of the hard criteria (both
+branches tend to the single slack that crosses zero, with matching derivatives). Bias: it never
+exceeds the hard min of its terms, and is no less than n^(-tau) times it when positive and n^tau
+times it when negative (n terms: 0.84 and 1.20 for n = 6, tau = 0.1); it equals the hard min far
+from ties. Its forward-mode derivative w.r.t. push or controller parameters flows through the
+time extremes (the hard min/max over time are differentiable almost everywhere: the derivative
+of the extreme is that at its time). A diverged rollout gets ``diverged_margin`` = -10 (finite,
+so sweeps can still average and plot it).
 """
 
 from __future__ import annotations
@@ -78,11 +108,14 @@ __all__ = [
     "STATUS_NOT_SETTLED",
     "STATUS_RECOVERED",
     "SUPPORTS",
+    "MARGINS",
+    "CaptureArea",
     "MetricIds",
     "MetricsState",
     "RecoveryCriteria",
     "RolloutMetrics",
     "finalize",
+    "capture_coordinate",
     "init",
     "metric_ids",
     "slacks",
@@ -93,6 +126,8 @@ __all__ = [
 
 SUPPORTS = ("double", "single_right")
 SLACK_NAMES = ("pelvis_height", "sole_tilt", "sole_slide", "body_clearance", "final_com")
+# What ``RolloutMetrics.margin`` is the soft-min of (module docstring).
+MARGINS = ("capture", "criteria")
 
 STATUS_RECOVERED = 0
 STATUS_FELL = 1
@@ -114,6 +149,11 @@ class RecoveryCriteria:
         final_com_tol_m: m, final horizontal CoM distance from the reference must be below this.
         softmin_temperature: tau of the margin's soft-min of log-slacks (> 0; smaller = closer
             to the hard min, less smooth near ties).
+        margin: static, ``"capture"`` (the five slacks and the capture term: a distance to
+            falling) or ``"criteria"`` (the five slacks alone: flat until a criterion nears its
+            threshold).
+        capture_softness: kappa of the capture term's soft floor (> 0; the scale, in units of
+            the capture slack, below which the term is exponentially small).
         max_abs_qvel: |qvel| (rad/s, m/s) at or beyond which the rollout counts as diverged.
         max_abs_pos_m: m, |xpos| at or beyond which the rollout counts as diverged.
         diverged_margin: margin reported for a diverged rollout (finite, negative).
@@ -127,6 +167,8 @@ class RecoveryCriteria:
     clearance_scale_m: float = 0.2
     final_com_tol_m: float = 0.05
     softmin_temperature: float = 0.1
+    margin: str = "capture"
+    capture_softness: float = 0.1
     max_abs_qvel: float = 500.0
     max_abs_pos_m: float = 100.0
     diverged_margin: float = -10.0
@@ -139,6 +181,7 @@ class RecoveryCriteria:
             "clearance_scale_m",
             "final_com_tol_m",
             "softmin_temperature",
+            "capture_softness",
             "max_abs_qvel",
             "max_abs_pos_m",
         )
@@ -146,11 +189,28 @@ class RecoveryCriteria:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"RecoveryCriteria.{name}: must be a finite number > 0, got {v}")
+        if self.margin not in MARGINS:
+            raise ValueError(f"RecoveryCriteria.margin: must be one of {MARGINS}, got {self.margin!r}")
         if not (math.isfinite(self.diverged_margin) and self.diverged_margin < 0):
             raise ValueError(
                 f"RecoveryCriteria.diverged_margin: must be finite and < 0, "
                 f"got {self.diverged_margin}"
             )
+
+
+class CaptureArea(NamedTuple):
+    """The support area and pendulum of the capture coordinate (module docstring); traced.
+
+    Attributes:
+        center: (2,) m, world xy of the support area's centre o (the virtual stance foot).
+        half: (2,) m, half-sizes h of the CoP rectangle about it (world x, y).
+        omega: () 1/s, the linear inverted pendulum's natural frequency sqrt(g / z_0), z_0 the
+            CoM height above the soles at the start.
+    """
+
+    center: jnp.ndarray
+    half: jnp.ndarray
+    omega: jnp.ndarray
 
 
 class MetricIds(NamedTuple):
@@ -184,6 +244,8 @@ class MetricsState(NamedTuple):
         diverged: () bool, any non-finite or absurd value seen.
         fall_time_s: () s, first ``t`` passed to ``update`` at which one of the pelvis, tilt,
             slide or clearance criteria was violated (+inf if never).
+        area: the ``CaptureArea`` of the capture coordinate.
+        capture_max: () max over time of the capture coordinate u (0 centre, 1 edge).
     """
 
     stance: jnp.ndarray
@@ -195,6 +257,8 @@ class MetricsState(NamedTuple):
     clearance_min_m: jnp.ndarray
     diverged: jnp.ndarray
     fall_time_s: jnp.ndarray
+    area: CaptureArea
+    capture_max: jnp.ndarray
 
 
 class RolloutMetrics(NamedTuple):
@@ -207,6 +271,8 @@ class RolloutMetrics(NamedTuple):
         fall_time_s: () s, first violation time (+inf if none).
         slacks: (5,) the normalized slacks in ``SLACK_NAMES`` order (NaN-free only if not
             diverged), for diagnostics.
+        capture: () the capture slack s_cap = 1 - max_t u (negative: the capture point left
+            the CoP area, which only the hip strategy recovers from).
     """
 
     recovered: jnp.ndarray
@@ -214,6 +280,7 @@ class RolloutMetrics(NamedTuple):
     status: jnp.ndarray
     fall_time_s: jnp.ndarray
     slacks: jnp.ndarray
+    capture: jnp.ndarray
 
 
 # --------------------------------------------------------------------------------------------
@@ -296,6 +363,23 @@ def sole_tilt(dx, site_id: int) -> jnp.ndarray:
     return jnp.arctan2(_safe_norm(n[..., :2]), n[..., 2])
 
 
+def capture_coordinate(area: CaptureArea, com_xy, com_vel_xy) -> jnp.ndarray:
+    """The capture coordinate u of a state: () dimensionless, 0 at the support centre, 1 on the
+    CoP rectangle's edge.
+
+    Args:
+        area: the support area and pendulum (``CaptureArea``).
+        com_xy: (2,) m, world xy of the whole-body CoM.
+        com_vel_xy: (2,) m/s, its velocity.
+
+    u = max_a |xi_a - o_a| / h_a with the instantaneous capture point xi = c + c-dot / omega
+    (Pratt et al. 2006; module docstring). The max over two axes is differentiable almost
+    everywhere (its derivative is that of the larger term).
+    """
+    xi = com_xy + com_vel_xy / area.omega
+    return jnp.max(jnp.abs(xi - area.center) / area.half)
+
+
 def _measures(ids: MetricIds, state_stance, sole_ref_xy, dx):
     """Instantaneous (pelvis z, stance tilt, stance slide, clearance) of ``dx``: four () arrays."""
     pelvis = dx.xpos[ids.base_body, 2]
@@ -335,13 +419,15 @@ def _violated(criteria: RecoveryCriteria, state: MetricsState) -> jnp.ndarray:
 # Accumulator
 
 
-def init(mx, dx, support: str) -> MetricsState:
+def init(mx, dx, support: str, area: CaptureArea, com_vel_xy) -> MetricsState:
     """Start the accumulator from the current data (its kinematics must be current).
 
     Args:
         mx: ``mjx.Model`` (or ``MjModel``) of TORO.
         dx: ``mjx.Data`` at the rollout's start (after forward kinematics).
         support: static, ``"double"`` or ``"single_right"``: which soles are stance.
+        area: the support area and pendulum of the capture coordinate.
+        com_vel_xy: (2,) m/s, the whole-body CoM's velocity in ``dx`` (world xy).
 
     The initial configuration counts as the first sample: the extremes start at its values, so
     a rollout that starts fallen is reported as fallen (``fall_time_s`` = the time of the first
@@ -364,11 +450,16 @@ def init(mx, dx, support: str) -> MetricsState:
         clearance_min_m=clearance,
         diverged=~finite,
         fall_time_s=jnp.asarray(jnp.inf, dtype=pelvis.dtype),
+        area=area,
+        capture_max=capture_coordinate(area, dx.subtree_com[0, :2], com_vel_xy),
     )
 
 
-def update(criteria: RecoveryCriteria, state: MetricsState, mx, dx, t) -> MetricsState:
-    """Fold one sample ``dx`` (time ``t``, s) into the running extremes.
+def update(
+    criteria: RecoveryCriteria, state: MetricsState, mx, dx, t, com_vel_xy
+) -> MetricsState:
+    """Fold one sample ``dx`` (time ``t``, s; ``com_vel_xy`` (2,) m/s, its whole-body CoM
+    velocity, world xy) into the running extremes.
 
     Pure jnp, no control flow on traced values: use it in a ``lax.scan`` carry and under
     ``vmap``. ``criteria`` is static (hashable). NaNs propagate into the extremes on purpose;
@@ -382,6 +473,9 @@ def update(criteria: RecoveryCriteria, state: MetricsState, mx, dx, t) -> Metric
         slide_max_m=jnp.maximum(state.slide_max_m, slide),
         clearance_min_m=jnp.minimum(state.clearance_min_m, clearance),
         diverged=state.diverged | _diverged_now(criteria, dx),
+        capture_max=jnp.maximum(
+            state.capture_max, capture_coordinate(state.area, dx.subtree_com[0, :2], com_vel_xy)
+        ),
     )
     t = jnp.asarray(t, dtype=state.fall_time_s.dtype)
     first = jnp.isinf(state.fall_time_s) & _violated(criteria, new)
@@ -453,12 +547,23 @@ def finalize(criteria: RecoveryCriteria, state: MetricsState, dx, com_ref_xy) ->
         jnp.where(~posture_ok, STATUS_FELL, jnp.where(~settled, STATUS_NOT_SETTLED, 0)),
     ).astype(jnp.int32)
     s_safe = jnp.where(jnp.isfinite(s), s, -1.0)  # never selected when diverged (see below)
+    capture = 1.0 - state.capture_max
+    terms = s_safe
+    if criteria.margin == "capture":
+        kappa = criteria.capture_softness
+        c = kappa * jax.nn.softplus(jnp.where(jnp.isfinite(capture), capture, 0.0) / kappa)
+        terms = jnp.concatenate([s_safe, c[None]])
     margin = jnp.where(
-        diverged, criteria.diverged_margin, soft_margin(s_safe, criteria.softmin_temperature)
+        diverged, criteria.diverged_margin, soft_margin(terms, criteria.softmin_temperature)
     )
     # A violation already present at init was never timed by update: it happened at the start.
     fell_untimed = (status == STATUS_FELL) & jnp.isinf(state.fall_time_s)
     fall_time = jnp.where(fell_untimed, state.start_s, state.fall_time_s)
     return RolloutMetrics(
-        recovered=recovered, margin=margin, status=status, fall_time_s=fall_time, slacks=s
+        recovered=recovered,
+        margin=margin,
+        status=status,
+        fall_time_s=fall_time,
+        slacks=s,
+        capture=capture,
     )

@@ -291,6 +291,19 @@ class Simulator(NamedTuple):
             [jnp.stack([-hx, -hy - self.half_gap]), jnp.stack([hx, hy + self.half_gap])]
         )
 
+    def capture_area(self, cop_margin: jax.Array) -> metrics.CaptureArea:
+        """The recovery margin's capture area (``metrics.CaptureArea``): the CoP rectangle of
+        ``virtual_foot_box(cop_margin)`` about the virtual foot's start, and the pendulum's
+        omega = sqrt(g / z_0), z_0 the CoM's height above the stance soles at the keyframe."""
+        soles = self.dx0.site_xpos[np.array(self.idx.sole_sites), 2]
+        stance = soles if self.cfg.support == "double" else soles[:1]
+        z0 = self.cmd.com[2] - jnp.mean(stance)
+        return metrics.CaptureArea(
+            center=self.support_center,
+            half=self.virtual_foot_box(cop_margin)[1],
+            omega=jnp.sqrt(-self.gravity[2] / z0),
+        )
+
     def rollout(self, params: RolloutParams) -> RolloutResult:
         """Run one closed-loop rollout (pure; jit/vmap/jvp it).
 
@@ -314,7 +327,7 @@ class Simulator(NamedTuple):
         if self.cfg.record:
             raise ValueError("prefix: a recording rollout keeps its whole time series")
         with jax.default_matmul_precision("highest"):
-            state, _ = _advance(self, params, initial_state(self), 0, n_steps)
+            state, _ = _advance(self, params, initial_state(self, params), 0, n_steps)
             return state
 
     def rollout_from(
@@ -504,18 +517,20 @@ def _physics_after_control(
 
 
 def _rollout(sim: Simulator, params: RolloutParams) -> RolloutResult:
-    state, rec = _advance(sim, params, initial_state(sim), 0, sim.n_steps)
+    state, rec = _advance(sim, params, initial_state(sim, params), 0, sim.n_steps)
     return _finish(sim, params, state, rec)
 
 
-def initial_state(sim: Simulator) -> RolloutState:
-    """The state before the first tick: the keyframe, controller states at rest."""
+def initial_state(sim: Simulator, params: RolloutParams) -> RolloutState:
+    """The state before the first tick: the keyframe, controller states at rest (the margin's
+    capture area depends on ``params.balancer.cop_margin``)."""
     cfg, mx = sim.cfg, sim.mx
     dtype = sim.total_mass.dtype
+    area = sim.capture_area(params.balancer.cop_margin)
     return RolloutState(
         dx=sim.dx0,
         wbc=wbc.init_state(cfg.wbc, dtype),
-        metrics=metrics.init(mx, sim.dx0, cfg.support),
+        metrics=metrics.init(mx, sim.dx0, cfg.support, area, jnp.zeros(2, dtype)),
         cam=cam_reference.init_state(dtype),
         motion=motion_opt.init_state(sim.cmd, sim.layout, cfg.motion),
         tau_ankle=jnp.zeros(3, dtype),
@@ -668,7 +683,7 @@ def _post_stage(
     # A diverged state must not poison the controller's warm start of the next tick.
     dx = dx.replace(ctrl=jnp.where(jnp.isfinite(out.tau), out.tau, 0.0))
     dx = push.apply_push(mp, dx, params.push, sim.push_ids.body, sim.push_ids.site)
-    mstate = metrics.update(sim.cfg.criteria, carry.metrics, mp, dx, t)
+    mstate = metrics.update(sim.cfg.criteria, carry.metrics, mp, dx, t, frame.com_vel[:2])
     cop, fz = measured_cop(mp, dx)
     summary = _update_summary(sim, carry.summary, frame.cam, out.tau_hip, cop, fz, dx.qpos, dx.qvel)
     return _Post(dx, mstate, cop, fz, summary)

@@ -15,6 +15,12 @@ from mujoco import mjx
 from cam_push import metrics, toro
 
 CRIT = metrics.RecoveryCriteria()
+Z2 = np.zeros(2)  # a CoM at rest (m/s)
+# A capture area about the ``stand`` keyframe's CoM (tests/test_metrics.py's own numbers: the
+# area a rollout uses comes from rollout.Simulator.capture_area, tested in tests/test_rollout.py).
+AREA = metrics.CaptureArea(
+    center=jnp.array([0.0, 0.0]), half=jnp.array([0.1, 0.2]), omega=jnp.asarray(3.2)
+)
 # The fields of mjx.Data that metrics.update reads; snapshots of a C MuJoCo run fill only these.
 _FIELDS = ("qpos", "qvel", "xpos", "site_xpos", "site_xmat", "subtree_com", "time")
 
@@ -41,6 +47,7 @@ def _snapshot(m, d) -> dict:
         "site_xmat": d.site_xmat.reshape(m.nsite, 3, 3).copy(),
         "subtree_com": d.subtree_com.copy(),
         "time": np.asarray(d.time),
+        "com_vel": d.subtree_linvel[0, :2].copy(),  # after mj_subtreeVel
     }
 
 
@@ -51,8 +58,8 @@ def _scan_fn(criteria):
     @jax.jit
     def run(mx, template, state, xs):
         def body(st, x):
-            dx = template.replace(**x)
-            return metrics.update(criteria, st, mx, dx, dx.time), None
+            dx = template.replace(**{k: v for k, v in x.items() if k != "com_vel"})
+            return metrics.update(criteria, st, mx, dx, dx.time, x["com_vel"]), None
 
         return jax.lax.scan(body, state, xs)[0]
 
@@ -68,7 +75,7 @@ def stand(model):
     m, mx = model
     d = _keyframe(m, "stand")
     dx = mjx.put_data(m, d)
-    return d, dx, metrics.init(mx, dx, "double")
+    return d, dx, metrics.init(mx, dx, "double", AREA, Z2)
 
 
 @pytest.fixture(scope="module")
@@ -77,7 +84,7 @@ def passive_fall(model):
     m, mx = model
     d = _keyframe(m, "stand")
     template = mjx.put_data(m, d)
-    state0 = metrics.init(mx, template, "double")
+    state0 = metrics.init(mx, template, "double", AREA, Z2)
     com_ref = d.subtree_com[0, :2].copy()
     every = 5
     snaps = []
@@ -86,10 +93,11 @@ def passive_fall(model):
         mujoco.mj_step(m, d)
         if (i + 1) % every == 0:
             mujoco.mj_forward(m, d)  # kinematics of the current qpos (mj_step's lag one step)
+            mujoco.mj_subtreeVel(m, d)
             snaps.append(_snapshot(m, d))
-    xs = {k: np.stack([s[k] for s in snaps]) for k in _FIELDS}
+    xs = {k: np.stack([s[k] for s in snaps]) for k in (*_FIELDS, "com_vel")}
     state = _scan_fn(CRIT)(mx, template, state0, xs)
-    final = template.replace(**{k: v[-1] for k, v in xs.items()})
+    final = template.replace(**{k: v[-1] for k, v in xs.items() if k != "com_vel"})
     return xs, state, _finalize(CRIT, state, final, com_ref)
 
 
@@ -113,7 +121,7 @@ def test_stand_keyframe_is_recovered(model, stand):
     assert 1.0 < float(state.pelvis_min_m) < 1.15
     assert float(state.tilt_max_rad) == pytest.approx(0.0, abs=1e-9)
     assert 0.45 < float(state.clearance_min_m) < 0.55  # the knees
-    state = _update(CRIT, state, mx, dx, 0.0)
+    state = _update(CRIT, state, mx, dx, 0.0, Z2)
     out = _finalize(CRIT, state, dx, d.subtree_com[0, :2])
     assert bool(out.recovered)
     assert int(out.status) == metrics.STATUS_RECOVERED
@@ -172,8 +180,8 @@ def test_nan_data_is_diverged(model, stand, poison):
     _m, mx = model
     d, dx, state = stand
     bad = poison(dx)
-    st = _update(CRIT, state, mx, bad, 0.5)
-    st = _update(CRIT, st, mx, dx, 0.6)  # a later clean sample does not heal it
+    st = _update(CRIT, state, mx, bad, 0.5, Z2)
+    st = _update(CRIT, st, mx, dx, 0.6, Z2)  # a later clean sample does not heal it
     out = _finalize(CRIT, st, dx, d.subtree_com[0, :2])
     assert int(out.status) == metrics.STATUS_DIVERGED
     assert not bool(out.recovered)
@@ -210,7 +218,7 @@ def test_margin_differentiable_through_update(model, stand):
     @jax.jit
     def margin_of(dz):
         low = dx.replace(xpos=dx.xpos.at[1, 2].add(dz))
-        st = metrics.update(CRIT, state, mx, low, 0.1)
+        st = metrics.update(CRIT, state, mx, low, 0.1, Z2)
         return metrics.finalize(CRIT, st, dx, com_ref).margin
 
     for dz in (-0.3, -0.5):  # recovered (pelvis 0.83 m) and fallen (0.63 m)
@@ -261,14 +269,14 @@ def test_single_support_ignores_swing_foot(model):
     com_ref = d.subtree_com[0, :2]
     verdicts = {}
     for support in metrics.SUPPORTS:
-        st = metrics.init(mx, dx, support)
-        st = _update(CRIT, st, mx, tilted, 0.2)
+        st = metrics.init(mx, dx, support, AREA, Z2)
+        st = _update(CRIT, st, mx, tilted, 0.2, Z2)
         verdicts[support] = _finalize(CRIT, st, dx, com_ref)
     assert int(verdicts["single_right"].status) == metrics.STATUS_RECOVERED
     assert int(verdicts["double"].status) == metrics.STATUS_FELL
     assert float(verdicts["double"].fall_time_s) == pytest.approx(0.2)
     with pytest.raises(ValueError, match="support"):
-        metrics.init(mx, dx, "single_left")
+        metrics.init(mx, dx, "single_left", AREA, Z2)
 
 
 def test_vmap_over_a_batch_of_rollouts(model, stand):
@@ -281,7 +289,7 @@ def test_vmap_over_a_batch_of_rollouts(model, stand):
     @jax.jit
     def run(states, dz):
         def one(s, z):
-            s = metrics.update(CRIT, s, mx, dx.replace(xpos=dx.xpos.at[1, 2].add(z)), 0.3)
+            s = metrics.update(CRIT, s, mx, dx.replace(xpos=dx.xpos.at[1, 2].add(z)), 0.3, Z2)
             return metrics.finalize(CRIT, s, dx, d.subtree_com[0, :2])
 
         return jax.vmap(one)(states, dz)
@@ -307,3 +315,61 @@ def test_criteria_validated_and_hashable():
         metrics.RecoveryCriteria(softmin_temperature=0.0)
     with pytest.raises(ValueError, match="diverged_margin"):
         metrics.RecoveryCriteria(diverged_margin=1.0)
+    with pytest.raises(ValueError, match="margin"):
+        metrics.RecoveryCriteria(margin="distance")
+    with pytest.raises(ValueError, match="capture_softness"):
+        metrics.RecoveryCriteria(capture_softness=0.0)
+
+
+def test_capture_coordinate_is_the_capture_points_box_distance():
+    """u = max_a |c_a + v_a / omega - o_a| / h_a (Pratt et al. 2006), by hand."""
+    com, vel = jnp.array([0.03, -0.05]), jnp.array([0.32, 0.16])
+    xi = np.array([0.03 + 0.32 / 3.2, -0.05 + 0.16 / 3.2])  # (0.13, 0.0)
+    u = float(metrics.capture_coordinate(AREA, com, vel))
+    assert u == pytest.approx(max(abs(xi[0]) / 0.1, abs(xi[1]) / 0.2), rel=1e-12)
+    assert u == pytest.approx(1.3, rel=1e-12)  # beyond the edge in x
+
+
+def test_capture_term_lowers_the_margin_and_keeps_its_sign(model, stand):
+    """The capture term: margin falls strictly as the CoM's velocity moves the capture point
+    out, below the slacks-only margin, and crosses no sign; ``margin="criteria"`` ignores it."""
+    _m, mx = model
+    d, dx, state = stand
+    com_ref = d.subtree_com[0, :2]
+    only = metrics.RecoveryCriteria(margin="criteria")
+
+    @jax.jit
+    def verdicts(v):
+        st = metrics.update(CRIT, state, mx, dx, 0.1, jnp.array([v, 0.0]))
+        return metrics.finalize(CRIT, st, dx, com_ref), metrics.finalize(only, st, dx, com_ref)
+
+    speeds = np.array([0.0, 0.1, 0.2, 0.3, 0.4, 0.6])  # m/s; xi beyond the edge from ~0.3
+    cap, crit = jax.vmap(verdicts)(jnp.asarray(speeds))
+    margin = np.asarray(cap.margin)
+    assert np.all(np.diff(margin) < 0), margin
+    assert np.all(np.asarray(cap.recovered)) and np.all(margin > 0)
+    np.testing.assert_allclose(np.asarray(crit.margin), float(crit.margin[0]), rtol=1e-14)
+    assert np.all(margin <= np.asarray(crit.margin))
+    # The capture slack itself, and the term the soft-min takes (its soft floor).
+    c0 = float(metrics.capture_coordinate(AREA, dx.subtree_com[0, :2], Z2))
+    u = np.maximum(c0, np.abs(np.asarray(d.subtree_com[0, 0]) + speeds / 3.2) / 0.1)
+    np.testing.assert_allclose(np.asarray(cap.capture), 1.0 - u, rtol=1e-12)
+    k = CRIT.capture_softness
+    term = k * np.logaddexp(0.0, (1.0 - u) / k)
+    expect = [
+        float(metrics.soft_margin(jnp.append(s, t), CRIT.softmin_temperature))
+        for s, t in zip(np.asarray(cap.slacks), term, strict=True)
+    ]
+    np.testing.assert_allclose(margin, expect, rtol=1e-12)
+
+
+def test_capture_term_does_not_rescue_a_fall(model, stand):
+    """A fallen rollout's margin is the violated slacks' (the capture term is > 0)."""
+    _m, mx = model
+    d, dx, state = stand
+    low = dx.replace(xpos=dx.xpos.at[1, 2].add(-0.5))  # pelvis at 0.63 m
+    st = _update(CRIT, state, mx, low, 0.1, Z2)
+    out = _finalize(CRIT, st, dx, d.subtree_com[0, :2])
+    only = _finalize(metrics.RecoveryCriteria(margin="criteria"), st, dx, d.subtree_com[0, :2])
+    assert int(out.status) == metrics.STATUS_FELL
+    assert float(out.margin) == float(only.margin) < 0
