@@ -364,6 +364,15 @@ def joint_share(cfg):
     return JointLimitShare(rate=cfg.joint_rate_fraction, range=cfg.joint_range_fraction)
 
 
+# ``metrics.MARGINS`` (not imported: reading a config must not load JAX; tests/test_config.py
+# checks that the two agree).
+MARGINS = ("capture", "criteria")
+MARGIN_DOC = (
+    "recovery margin: capture (the capture point's distance to the CoP area's edge and the "
+    "fall criteria) | criteria (the fall criteria alone); metrics' docstring"
+)
+
+
 @dataclasses.dataclass(frozen=True)
 class PushConfig:
     """The push (``cam_push.push``; the field names are those of ``PushParams``)."""
@@ -437,6 +446,7 @@ class SimConfig:
     model: ModelConfig = dataclasses.field(
         default_factory=ModelConfig, metadata=section(ModelConfig, "model uncertainty")
     )
+    margin: str = option("capture", Choice(MARGINS), MARGIN_DOC)
     seed: int = option(0, Integer(lo=0), "random seed")
 
 

@@ -102,20 +102,20 @@ from mujoco import mjx
 from cam_push import toro
 
 __all__ = [
+    "MARGINS",
     "SLACK_NAMES",
     "STATUS_DIVERGED",
     "STATUS_FELL",
     "STATUS_NOT_SETTLED",
     "STATUS_RECOVERED",
     "SUPPORTS",
-    "MARGINS",
     "CaptureArea",
     "MetricIds",
     "MetricsState",
     "RecoveryCriteria",
     "RolloutMetrics",
-    "finalize",
     "capture_coordinate",
+    "finalize",
     "init",
     "metric_ids",
     "slacks",
@@ -190,7 +190,9 @@ class RecoveryCriteria:
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"RecoveryCriteria.{name}: must be a finite number > 0, got {v}")
         if self.margin not in MARGINS:
-            raise ValueError(f"RecoveryCriteria.margin: must be one of {MARGINS}, got {self.margin!r}")
+            raise ValueError(
+                f"RecoveryCriteria.margin: must be one of {MARGINS}, got {self.margin!r}"
+            )
         if not (math.isfinite(self.diverged_margin) and self.diverged_margin < 0):
             raise ValueError(
                 f"RecoveryCriteria.diverged_margin: must be finite and < 0, "
@@ -455,9 +457,7 @@ def init(mx, dx, support: str, area: CaptureArea, com_vel_xy) -> MetricsState:
     )
 
 
-def update(
-    criteria: RecoveryCriteria, state: MetricsState, mx, dx, t, com_vel_xy
-) -> MetricsState:
+def update(criteria: RecoveryCriteria, state: MetricsState, mx, dx, t, com_vel_xy) -> MetricsState:
     """Fold one sample ``dx`` (time ``t``, s; ``com_vel_xy`` (2,) m/s, its whole-body CoM
     velocity, world xy) into the running extremes.
 

@@ -69,6 +69,7 @@ def rollout_config(cfg: config_mod.SimConfig, record: bool = True) -> rollout.Ro
         cam_enabled=cfg.controller.cam_enabled,
         record=record,
         plant_variation=not cfg.model.nominal,
+        criteria=metrics.RecoveryCriteria(margin=cfg.margin),
         motion=motion_opt.MotionOptConfig(
             support=cfg.support, joint_share=config_mod.joint_share(cfg)
         ),
@@ -208,6 +209,7 @@ def run(cfg: config_mod.SimConfig) -> tuple[dict, pd.DataFrame, dict[str, float]
         "status_code": status,
         "fall_time_s": fall if np.isfinite(fall) else None,  # null: did not fall
         "slacks": dict(zip(metrics.SLACK_NAMES, (float(s) for s in m.slacks), strict=True)),
+        "capture_slack": float(m.capture),
         "peak_force_N": float(np.pi * cfg.push.impulse_Ns / (2 * cfg.push.duration_s)),
         "device": device_label(),
         "config": config_mod.to_dict(cfg),

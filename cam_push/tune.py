@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -56,7 +57,7 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from cam_push import _files, outdir, provenance, rollout, simulate
+from cam_push import _files, metrics, outdir, provenance, rollout, simulate
 from cam_push import config as cfgmod
 from cam_push import push as push_mod
 from cam_push._contact_solve import CONTACT_TANGENTS
@@ -242,17 +243,46 @@ def _map_pushes_default() -> bool:
     return jax.default_backend() == "cpu"
 
 
+@dataclasses.dataclass(frozen=True)
+class GradSmoothing:
+    """Randomized smoothing of the margin's forward-mode gradient (static, hashable).
+
+    With ``pairs = P > 0`` the gradient is the mean of the forward-mode gradients at 2 P designs
+    ``theta +- sigma * eps_j`` (antithetic pairs, eps_j ~ N(0, I) over the differentiated names,
+    drawn once from ``seed``: the same for every push and call), with
+    ``sigma_i = rel_sigma * max(|theta_i|, 0.1)``, the scale of ``fd_steps``. That is the
+    gradient of the Gaussian-smoothed margin E[m(theta + sigma eps)], which a step of a few sigma
+    changes as its secant does, where the exact local derivative misses what discrete events
+    (phase switches, the time of the extreme, the limiting term) do inside the step. The
+    reported margin and verdict stay those at theta itself (one more jvp). ``pairs = 0``: the
+    exact local derivative. Cost: (2 P + 1) jvps per push instead of one.
+    """
+
+    pairs: int = 0
+    rel_sigma: float = 0.01
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.pairs < 0:
+            raise ValueError(f"GradSmoothing.pairs: must be >= 0, got {self.pairs}")
+        if not (math.isfinite(self.rel_sigma) and self.rel_sigma > 0):
+            raise ValueError(f"GradSmoothing.rel_sigma: must be > 0, got {self.rel_sigma}")
+
+
 def make_margin_grad(
     sim: rollout.Simulator,
     base: rollout.RolloutParams,
     names,
     wrt_impulse=False,
     map_pushes: bool | None = None,
+    smoothing: GradSmoothing | None = None,
 ):
     """Jitted ``(theta (11,), pushes (B,)) -> MarginGrad`` by forward mode.
 
     One ``jax.jvp`` per basis vector of the differentiated ``names`` (and of the impulse when
     ``wrt_impulse``), ``vmap``-ed over the basis (the primal is not batched) and over the pushes.
+    ``smoothing`` (``GradSmoothing``; default none): the mean of those jvps over jittered
+    designs instead of the exact local derivative.
 
     ``map_pushes`` (default: on the CPU backend) runs the pushes one after the other
     (``lax.map``) instead of ``vmap``: with jaxlib 0.10.2 on CPU, batched LAPACK calls
@@ -268,6 +298,11 @@ def make_margin_grad(
     k = len(names)
     n_tan = k + (1 if wrt_impulse else 0)
 
+    smoothing = GradSmoothing() if smoothing is None else smoothing
+    n_samples = 1 + 2 * smoothing.pairs
+    eps = np.random.default_rng(smoothing.seed).standard_normal((smoothing.pairs, k))
+    jitter = np.concatenate([np.zeros((1, k)), eps, -eps])  # (n_samples, k): antithetic pairs
+
     def one(theta, push):
         dt = theta.dtype
         eye = np.eye(n_tan)
@@ -279,13 +314,30 @@ def make_margin_grad(
             m = f(th, push._replace(impulse_Ns=imp))
             return m.margin, m.recovered
 
-        def jvp1(et, ei):
-            m, dm, rec = jax.jvp(g, (theta, push.impulse_Ns), (et, ei), has_aux=True)
-            return m, rec, dm
+        def jvps(th):  # one jvp per tangent at the design th: (n_tan,) x 3
+            def jvp1(et, ei):
+                m, dm, rec = jax.jvp(g, (th, push.impulse_Ns), (et, ei), has_aux=True)
+                return m, rec, dm
 
-        m, rec, dm = jax.vmap(jvp1)(jnp.asarray(e_theta, dt), jnp.asarray(e_imp, dt))
-        dimp = dm[k] if wrt_impulse else jnp.zeros((), dt)
-        return MarginGrad(margin=m[0], dtheta=dm[:k], dimpulse=dimp, recovered=rec[0])
+            return jax.vmap(jvp1)(jnp.asarray(e_theta, dt), jnp.asarray(e_imp, dt))
+
+        if n_samples == 1:
+            m, rec, dm = jvps(theta)
+            dimp = dm[k] if wrt_impulse else jnp.zeros((), dt)
+            return MarginGrad(margin=m[0], dtheta=dm[:k], dimpulse=dimp, recovered=rec[0])
+
+        # Sample 0 is theta itself (the reported margin and verdict); 1.. the jittered designs.
+        scale = smoothing.rel_sigma * jnp.maximum(jnp.abs(theta[idx]), 0.1)
+        thetas = (
+            jnp.broadcast_to(theta, (n_samples, N_THETA))
+            .at[:, idx]
+            .add(jnp.asarray(jitter, dt) * scale)
+        )
+
+        m, rec, dm = jax.vmap(jvps)(thetas)  # (S, n_tan) each
+        mean = jnp.mean(dm[1:], axis=0)
+        dimp = mean[k] if wrt_impulse else jnp.zeros((), dt)
+        return MarginGrad(margin=m[0, 0], dtheta=mean[:k], dimpulse=dimp, recovered=rec[0, 0])
 
     mapped = _map_pushes_default() if map_pushes is None else map_pushes
     if not mapped:
@@ -302,6 +354,14 @@ def fd_steps(theta, names, rel_step: float) -> np.ndarray:
     """Central-difference steps ``h_i = rel_step * max(|theta_i|, 0.1)`` for ``names``, (k,)."""
     th = np.asarray(theta)
     return np.array([rel_step * max(abs(float(th[_IDX[n]])), 0.1) for n in names])
+
+
+def ad_agrees(ad, fd, rel_tol: float, abs_tol: float):
+    """Whether a derivative ``ad`` predicts the central difference ``fd`` (arrays broadcast):
+    ``|ad - fd| <= max(rel_tol |fd|, abs_tol)``."""
+    ad, fd = np.asarray(ad), np.asarray(fd)
+    ok = np.abs(ad - fd) <= np.maximum(rel_tol * np.abs(fd), abs_tol)
+    return bool(ok) if ok.ndim == 0 else ok
 
 
 def fd_gradient(margin_batch, theta, pushes, names, rel_step: float) -> np.ndarray:
@@ -573,8 +633,12 @@ class GradOptions:
     cam_smoothing: float = option(0.0, Number(lo=0.0), "N m, temperature of the CAM phase logic")
     contact_tangents: str = option("implicit", Choice(CONTACT_TANGENTS), CONTACT_TANGENTS_DOC)
     fd_rel_step: float = option(
-        1e-4, Number(lo=0.0, hi=0.1, lo_open=True), "central-difference step / max(|theta|, 0.1)"
+        0.01, Number(lo=0.0, hi=0.1, lo_open=True), "central-difference step / max(|theta|, 0.1)"
     )
+    fd_rel_tol: float = option(
+        0.25, Number(lo=0.0, lo_open=True), "--fd: AD agrees if |AD - FD| <= this |FD| ..."
+    )
+    fd_abs_tol: float = option(0.02, Number(lo=0.0), "... or <= this (margin per unit theta)")
 
 
 class GradConfig(NamedTuple):
@@ -638,12 +702,25 @@ def gradient_report(cfg: GradConfig, fd: bool, log=print) -> dict:
         d = fd_gradient(mb, theta, pushes, names, cfg.grad.fd_rel_step)
         meta["fd_seconds"] = time.perf_counter() - t0
         h = fd_steps(theta, names, cfg.grad.fd_rel_step)
+        log(f"central differences: {2 * len(names)} rollouts in {meta['fd_seconds']:.1f} s")
         for j, n in enumerate(names):
-            out[n]["fd"] = float(d[0, j])
-            out[n]["fd_step"] = float(h[j])
+            ad, fdj = out[n]["ad"], float(d[0, j])
+            ok = ad_agrees(ad, fdj, cfg.grad.fd_rel_tol, cfg.grad.fd_abs_tol)
+            out[n] |= {"fd": fdj, "fd_step": float(h[j]), "agree": ok}
+            log(
+                f"  {n:8s} AD {ad:+.4g}  FD {fdj:+.4g} (h = {h[j]:.3g})"
+                + ("" if ok else "  WARNING: AD and FD disagree")
+            )
+        bad = [n for n in names if not out[n]["agree"]]
+        if bad:
+            log(
+                f"warning: the forward-mode derivative does not predict the margin's change at "
+                f"this step for {', '.join(bad)}: a discrete event (phase switch, contact change, "
+                "the limiting term) moves inside the step; docs/tuning.md"
+            )
         meta["fd_rule"] = "central, h = fd_rel_step * max(|theta|, 0.1)"
         meta["fd_rel_step"] = cfg.grad.fd_rel_step
-        log(f"central differences: {2 * len(names)} rollouts in {meta['fd_seconds']:.1f} s")
+        meta["agree_rule"] = "|AD - FD| <= max(fd_rel_tol |FD|, fd_abs_tol)"
     out["meta"] = meta
     out["config"] = cfgmod.to_dict(cfg.sim) | {"grad": dataclasses.asdict(cfg.grad)}
     out["config"]["grad"]["params"] = list(names)
@@ -728,6 +805,7 @@ class TuneConfig:
     tangent_cost: float = option(1.5, Number(lo=0.0), "cost of one tangent in rollouts")
     cam_smoothing: float = option(0.0, Number(lo=0.0), "N m, temperature of the CAM phase logic")
     contact_tangents: str = option("implicit", Choice(CONTACT_TANGENTS), CONTACT_TANGENTS_DOC)
+    margin: str = option("capture", Choice(cfgmod.MARGINS), cfgmod.MARGIN_DOC)
     pushes: TunePushes = dataclasses.field(
         default_factory=TunePushes, metadata=section(TunePushes, "the push distribution")
     )
@@ -788,6 +866,7 @@ class Tuner:
             cam_enabled=True,
             cam_smoothing=cfg.cam_smoothing,
             contact_tangents=cfg.contact_tangents,
+            criteria=metrics.RecoveryCriteria(margin=cfg.margin),
         )
         self.sim = rollout.make_simulator(rc)
         self.dtype = self.sim.total_mass.dtype
