@@ -98,7 +98,7 @@ def _prepare(args: argparse.Namespace, loader=None, resumable: bool = False):
 
     cfg = None
     if loader is not None:
-        cfg = _load(loader, args.config)
+        cfg = _load(loader, args.config, args.overrides)
     out = Path(args.out)
     _claim(args, out)
     args.on_interrupt = (
@@ -122,9 +122,11 @@ def _claim(args: argparse.Namespace, out, lock: bool = True) -> None:
         raise UsageError(str(e)) from None
 
 
-def _load(loader, source):
-    """``loader(source)``: a ``ConfigError`` becomes a ``UsageError``; each ``ConfigWarning``
-    (a setting without effect) is printed as one line, ``cam-push: warning: ...``."""
+def _load(loader, source, overrides=()):
+    """``loader(source)`` with the ``--set`` ``overrides`` applied (``config.apply_overrides``):
+    a ``ConfigError`` becomes a ``UsageError`` (naming the ``--set`` that gave the bad setting,
+    if one did); each ``ConfigWarning`` (a setting without effect) is printed as one line,
+    ``cam-push: warning: ...``."""
     import warnings
 
     from cam_push import config
@@ -132,9 +134,12 @@ def _load(loader, source):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", config.ConfigWarning)
         try:
+            if overrides:
+                source = config.apply_overrides(source, overrides)
             cfg = loader(source)
         except config.ConfigError as e:
-            raise UsageError(str(e)) from None
+            given = config.override_source(e.field, overrides)
+            raise UsageError(str(e) + (f" (from --set {given})" if given else "")) from None
     for w in caught:
         if issubclass(w.category, config.ConfigWarning):
             _log(f"warning: {w.message}")
@@ -336,10 +341,11 @@ DESCRIPTION = """\
 Differentiable batch simulation of humanoid push recovery (the TORO humanoid, the CAM-based
 hip strategy of Schuller et al., RA-L 2021) in JAX + MuJoCo MJX.
 
-Each command reads a YAML config, checks it and --out before computing anything (bad input:
-one line naming the field, exit status 2, no files) and writes its results into --out with
-the provenance of the code that computed them. Ctrl-C or SIGTERM stops a run with one line
-(exit 130 / 143); sweep and tune resume with the same command."""
+Each command reads a YAML config (with --set KEY=VALUE changing a setting of it), checks it
+and --out before computing anything (bad input: one line naming the field, exit status 2, no
+files) and writes its results into --out with the provenance of the code that computed them.
+Ctrl-C or SIGTERM stops a run with one line (exit 130 / 143); sweep and tune resume with the
+same command."""
 
 # One example per command (the top-level --help lists them; each command's --help shows its).
 EXAMPLES = {
@@ -408,6 +414,7 @@ def build_parser() -> argparse.ArgumentParser:
     pm.set_defaults(func=_cmd_model)
     ps = _add_command(sub, "simulate", "one closed-loop push-recovery run")
     ps.add_argument("config", help="YAML config (see configs/simulate.yaml)")
+    _set_option(ps)
     ps.add_argument("--out", required=True, help="output directory")
     ps.add_argument(
         "--video",
@@ -419,6 +426,7 @@ def build_parser() -> argparse.ArgumentParser:
     ps.set_defaults(func=_cmd_simulate)
     pr = _add_command(sub, "region", "max recoverable impulse per push direction (bisection)")
     pr.add_argument("config", help="YAML config (see configs/region.yaml)")
+    _set_option(pr)
     pr.add_argument("--out", required=True, help="output directory")
     pr.set_defaults(func=_cmd_region)
     pp = _add_command(sub, "reproduce", "the paper's Fig. 3 and experiments #1, #2")
@@ -456,6 +464,7 @@ def build_parser() -> argparse.ArgumentParser:
     pv.set_defaults(func=_cmd_video)
     pw = _add_command(sub, "sweep", "batched parameter sweep -> DIR/results.parquet (resumable)")
     pw.add_argument("config", help="YAML config (see configs/quickstart.yaml)")
+    _set_option(pw)
     pw.add_argument("--out", required=True, help="output directory")
     pw.add_argument(
         "--fresh",
@@ -467,11 +476,13 @@ def build_parser() -> argparse.ArgumentParser:
     pw.set_defaults(func=_cmd_sweep)
     pg = _add_command(sub, "grad", "forward-mode gradient of the recovery margin")
     pg.add_argument("config", help="YAML config (see configs/grad.yaml)")
+    _set_option(pg)
     pg.add_argument("--out", required=True, help="output directory")
     pg.add_argument("--fd", action="store_true", help="also central finite differences")
     pg.set_defaults(func=_cmd_grad)
     pt = _add_command(sub, "tune", "gradient-based tuning of the design parameters")
     pt.add_argument("config", help="YAML config (see configs/tune_paper_ds.yaml)")
+    _set_option(pt)
     pt.add_argument(
         "--out", required=True, help="output directory (resumes a run of the same config)"
     )
@@ -484,6 +495,20 @@ def build_parser() -> argparse.ArgumentParser:
     pb.add_argument("rest", nargs=argparse.REMAINDER, help="arguments of the benchmark")
     pb.set_defaults(func=_cmd_bench)
     return p
+
+
+def _set_option(p: argparse.ArgumentParser) -> None:
+    """--set KEY=VALUE (repeatable): a config setting changed for this run."""
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        dest="overrides",
+        metavar="KEY=VALUE",
+        help="change one setting of the config for this run: a dotted key and a YAML value, "
+        "checked as the file is (repeatable; a key given twice takes the last value), e.g. "
+        "--set push.impulse_Ns=20 --set controller.cam_enabled=true",
+    )
 
 
 def _video_options(p: argparse.ArgumentParser, with_video: bool = True) -> None:

@@ -36,6 +36,12 @@ setting that has no effect is a ``ConfigWarning``: ``alpha``, ``beta``, ``l_max`
 ``ql``, ``qp``, ``ka`` away from their defaults while ``controller.cam_enabled`` is false (they
 act through the CAM hip strategy only).
 
+Every command that reads a config takes ``--set KEY=VALUE`` overrides (repeatable):
+``cam-push region configs/region.yaml --set controller.l_max=8 --set name=region_bounded``
+runs the config with those settings changed. ``KEY`` is dotted (``push.impulse_Ns.min``),
+``VALUE`` is read as YAML (``apply_overrides``), and the result is checked as a file is, so a
+bad key or value is the same one-line error, which then names the ``--set`` it came from.
+
 The validation is declarative: each dataclass field carries a ``Spec`` (``Number``,
 ``Integer``, ``Boolean``, ``Choice``, ``Text``, ``PerAxis``, ``Section``) in its metadata, and
 ``parse_section`` walks a mapping against a dataclass. Later configurations (sweeps, regions,
@@ -71,11 +77,14 @@ __all__ = [
     "SimConfig",
     "Spec",
     "Text",
+    "apply_overrides",
     "check_push_ends",
     "joint_share",
     "load_config",
     "load_yaml",
     "option",
+    "override_source",
+    "parse_override",
     "parse_section",
     "read_mapping",
     "section",
@@ -522,6 +531,77 @@ def read_mapping(source: str | os.PathLike | Mapping) -> Mapping:
         got = "an empty file" if data is None else _kind(data)
         raise ConfigError("", f"{os.fspath(source)}: top level must be a mapping, got {got}")
     return data
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """One ``--set`` override, ``KEY=VALUE``: the dotted ``KEY`` (``push.impulse_Ns``) and
+    ``VALUE`` read as YAML, as a config file reads it (``load_yaml``: ``20`` is a number,
+    ``true`` a boolean, ``[0, 180]`` a list, ``{min: 0, max: 64}`` a mapping).
+
+    Raises:
+        ConfigError: no ``=``, an empty key or key part, or a YAML syntax error in ``VALUE``
+            (one line).
+    """
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key or any(not part.strip() for part in key.split(".")):
+        raise ConfigError(
+            "--set",
+            f"must be KEY=VALUE with a dotted KEY, e.g. push.impulse_Ns=20, got {_show(text)}",
+        )
+    key = ".".join(part.strip() for part in key.split("."))
+    return key, load_yaml(raw, f"--set {key}")
+
+
+def apply_overrides(source: str | os.PathLike | Mapping, overrides) -> dict:
+    """The config ``source`` (a YAML file path or a mapping) with ``overrides`` set.
+
+    ``overrides`` are ``KEY=VALUE`` strings (``parse_override``) or ``(KEY, value)`` pairs, in
+    order (a key given twice takes the last value). A dotted key sets an entry of a nested
+    mapping, creating the mappings it names where the config has none (``push.start_s=0.5``
+    without a ``push:`` section); the loader then checks the result as it checks a file, so a
+    misspelt key or a value out of range is the same one-line ``ConfigError``. ``source`` is
+    not changed.
+
+    Raises:
+        ConfigError: a malformed override, or a key below a setting that is not a mapping
+            (``push.impulse_Ns.min`` where ``impulse_Ns`` is a list), or the file problems of
+            ``read_mapping``.
+    """
+    out = dict(read_mapping(source))
+    for item in overrides:
+        key, value = parse_override(item) if isinstance(item, str) else item
+        parts = key.split(".")
+        node = out
+        for i, part in enumerate(parts[:-1]):
+            sub = node.get(part)
+            if sub is None:
+                sub = {}
+            elif not isinstance(sub, Mapping):
+                here = ".".join(parts[: i + 1])
+                raise ConfigError(
+                    here,
+                    f"is {_show(sub)} in the config, not a mapping, so {key} cannot be set; "
+                    f"set {here} itself (--set {here}=VALUE)",
+                )
+            node[part] = sub = dict(sub)  # a copy: source's mappings stay as they were
+            node = sub
+        node[parts[-1]] = value
+    return out
+
+
+def override_source(field: str, overrides) -> str | None:
+    """The override among ``overrides`` (``KEY=VALUE`` strings) that set ``field`` (a dotted
+    path, e.g. of a ``ConfigError``), an entry below it or a mapping above it; ``None`` if none
+    did. With several, the last one."""
+    found = None
+    for text in overrides:
+        key = ".".join(part.strip() for part in text.partition("=")[0].split("."))
+        if field and (
+            key == field or field.startswith((key + ".", key + "[")) or key.startswith(field + ".")
+        ):
+            found = text
+    return found
 
 
 def check_push_ends(start_s: float, duration_s: float, horizon_s: float, field: str) -> None:
