@@ -3,8 +3,9 @@
     python sweeps/grad_check.py configs/grad.yaml --directions 0,15,30 --impulses 14,16,18 \
         --out results/tuning/grad_check
 
-The base config is a ``cam-push grad`` config (design, support, horizon, push timing); its push
-direction and impulse are replaced by the grid ``--directions`` x ``--impulses``. Per push it
+The base config is a ``cam-push grad`` config (design, support, horizon, push timing), with
+``--set KEY=VALUE`` overrides as ``cam-push grad`` takes them; its push direction and impulse
+are replaced by the grid ``--directions`` x ``--impulses``. Per push it
 compares the forward-mode gradient ``d margin / d theta`` (``tune.make_margin_grad``, every
 ``grad.params`` name) with central differences at two steps, ``h`` and ``2 h``
 (``h = fd_rel_step * max(|theta|, 0.1)``, ``tune.fd_gradient``):
@@ -42,6 +43,14 @@ def _floats(text: str) -> list[float]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("config", help="a cam-push grad config (configs/grad.yaml)")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        dest="overrides",
+        metavar="KEY=VALUE",
+        help="change one setting of the config, as cam-push grad --set does (repeatable)",
+    )
     ap.add_argument("--directions", default="0,180", help="deg, comma separated")
     ap.add_argument("--impulses", default="16", help="N s, comma separated")
     ap.add_argument("--out", required=True, help="output directory")
@@ -59,10 +68,14 @@ def main(argv=None) -> int:
 
     _cache.enable_compilation_cache()
     try:
-        cfg = tune.load_grad_config(args.config)
+        cfg = tune.load_grad_config(config.apply_overrides(args.config, args.overrides))
         dirs, imps = _floats(args.directions), _floats(args.impulses)
     except (config.ConfigError, ValueError) as e:
-        print(f"grad_check: error: {e}", file=sys.stderr)
+        given = config.override_source(getattr(e, "field", ""), args.overrides)
+        print(
+            f"grad_check: error: {e}" + (f" (from --set {given})" if given else ""),
+            file=sys.stderr,
+        )
         return 2
     if not dirs or not imps:
         print("grad_check: error: --directions and --impulses need a value each", file=sys.stderr)
@@ -129,6 +142,7 @@ def main(argv=None) -> int:
     sm = df[df.smooth]
     summary = {
         "config": args.config,
+        "set": list(args.overrides),
         "pushes": b,
         "smooth": int(df.smooth.sum()),
         "smooth_pass": int(sm["pass"].sum()),

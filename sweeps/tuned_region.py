@@ -5,7 +5,9 @@ replaced by the one of ``cam-push tune``'s ``tuned.yaml``.
         configs/region_tune_check.yaml --out runs/tune_check_tuned.yaml
     cam-push region runs/tune_check_tuned.yaml --out runs/tune_check_tuned
 
-The result is validated with ``region.load_region_config`` before it is written.
+``--set KEY=VALUE`` changes a setting of the template first, as ``cam-push region --set`` does
+(``--set batch_size=36``: the CPU-sized check). The result is validated with
+``region.load_region_config`` before it is written.
 """
 
 from __future__ import annotations
@@ -37,17 +39,31 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("tuned", help="tuned.yaml written by cam-push tune")
     ap.add_argument("template", help="a region config (configs/region_tune_check.yaml)")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        dest="overrides",
+        metavar="KEY=VALUE",
+        help="change one setting of the template, as cam-push region --set does (repeatable)",
+    )
     ap.add_argument("--out", required=True, help="the region config to write")
     a = ap.parse_args(argv)
     try:
         doc = tuned_region(
-            config.read_mapping(Path(a.tuned)), config.read_mapping(Path(a.template))
+            config.read_mapping(Path(a.tuned)),
+            config.apply_overrides(Path(a.template), a.overrides),
         )
     except config.ConfigError as e:
-        print(f"tuned_region: error: {e}", file=sys.stderr)
+        given = config.override_source(e.field, a.overrides)
+        print(
+            f"tuned_region: error: {e}" + (f" (from --set {given})" if given else ""),
+            file=sys.stderr,
+        )
         return 2
+    sets = "".join(f" --set {o}" for o in a.overrides)
     Path(a.out).write_text(
-        f"# from {a.tuned} and {a.template} (sweeps/tuned_region.py)\n"
+        f"# from {a.tuned} and {a.template}{sets} (sweeps/tuned_region.py)\n"
         + yaml.safe_dump(doc, sort_keys=False)
     )
     print(f"wrote {a.out}")

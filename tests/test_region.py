@@ -396,6 +396,16 @@ def test_tuned_region_config_carries_the_tuned_design(tmp_path):
     )
     assert r.controller.cam_enabled == (True,)
     assert r.push == paper.push and r.horizon_s == paper.horizon_s and r.name.endswith("_tuned")
+    # --set changes the template first (the CPU-sized check), and the header records it
+    sets = ["--set", "batch_size=36", "--set", "name=tune_check_paper_cpu"]
+    assert mod.main([str(tmp_path / "tuned.yaml"), template, *sets, "--out", str(out)]) == 0
+    cpu = region.load_region_config(str(out))
+    assert (cpu.batch_size, cpu.name) == (36, "tune_check_paper_cpu_tuned")
+    assert cpu.controller == r.controller and cpu.push == r.push
+    assert "--set batch_size=36 --set name=tune_check_paper_cpu" in out.read_text().splitlines()[0]
+    bad_set = ["--set", "batch_size=0", "--out", str(tmp_path / "c.yaml")]
+    assert mod.main([str(tmp_path / "tuned.yaml"), template, *bad_set]) == 2
+    assert not (tmp_path / "c.yaml").exists()
     # a tuned.yaml without a controller: one line naming it, exit 2, nothing written
     (tmp_path / "bad.yaml").write_text("name: x\n")
     assert (
