@@ -10,7 +10,8 @@
 #                 or stops them (SIGTERM) TUNE_DEADLINE_S seconds after this script started:
 #                 each writes its checkpoint every iteration, so the same step on the same
 #                 OUTDIR resumes them in a later call; `tune_adam`, `tune_random` start one;
-#                 TUNE_CFG=tune_paper_ds_mu picks configs/tune_paper_ds_mu{,_random}.yaml
+#                 TUNE_CFG=tune_paper_ds_mu runs their mu variants instead (configs/README.md:
+#                 the same two configs with mu among the tuned parameters)
 #   sweeps        configs/alpha_beta_grid.yaml, configs/robustness.yaml
 #   grad_check    sweeps/grad_check.py on 42 sagittal pushes, float64
 #   paper_ds      configs/paper_ds.yaml killed (-9) after its first chunk, then resumed
@@ -119,15 +120,38 @@ step_tune() {
   step_tune_adam
   step_tune_random
 }
+# The tuning configs of TUNE_CFG: tune_paper_ds (the files) or tune_paper_ds_mu (the same
+# files with mu among the tuned parameters: configs/README.md, "tune").
+PARAMS_MU="params=[alpha_x, alpha_y, alpha_z, beta_x, beta_y, beta_z, kp, ql, qp, ka, mu]"
+tune_args() { # tune_args adam|random
+  local file="configs/tune_paper_ds.yaml"
+  [ "$1" = random ] && file="configs/tune_paper_ds_random.yaml"
+  case "${TUNE_CFG:-tune_paper_ds}" in
+  tune_paper_ds) TUNE_ARGS=("$file") ;;
+  tune_paper_ds_mu)
+    if [ "$1" = random ]; then
+      TUNE_ARGS=("$file" --set name=paper_ds_mu_random --set "$PARAMS_MU"
+        --set budget_rollouts=10944)
+    else
+      TUNE_ARGS=("$file" --set name=paper_ds_mu --set "$PARAMS_MU")
+    fi
+    ;;
+  *)
+    echo "gpu_run.sh: TUNE_CFG must be tune_paper_ds or tune_paper_ds_mu, got $TUNE_CFG" >&2
+    return 2
+    ;;
+  esac
+}
 step_tune_adam() {
   note "tune_adam: start (background)"
-  (timed tune_adam $CP tune "configs/${TUNE_CFG:-tune_paper_ds}.yaml" --out "$R/tune_adam") &
+  tune_args adam || return 2
+  (timed tune_adam $CP tune "${TUNE_ARGS[@]}" --out "$R/tune_adam") &
   TUNE_PIDS="${TUNE_PIDS:-} $!"
 }
 step_tune_random() {
   note "tune_random: start (background)"
-  (timed tune_random $CP tune "configs/${TUNE_CFG:-tune_paper_ds}_random.yaml" \
-    --out "$R/tune_random") &
+  tune_args random || return 2
+  (timed tune_random $CP tune "${TUNE_ARGS[@]}" --out "$R/tune_random") &
   TUNE_PIDS="${TUNE_PIDS:-} $!"
 }
 step_wait_tune() {

@@ -1,6 +1,7 @@
 # cam-push grad configs/grad.yaml --out runs/grad [--fd]
 # Forward-mode gradient of the recovery margin of one rollout w.r.t. the design parameters
 # (docs/tuning.md). The schema is simulate's (configs/simulate.yaml) plus the `grad:` section.
+# Variants of this study (--set): configs/README.md, "grad".
 name: grad_ds_cam
 support: double
 horizon_s: 3.0

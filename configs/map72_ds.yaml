@@ -1,6 +1,7 @@
 # cam-push region configs/map72_ds.yaml --out runs/map72_ds
 # The 72-direction stability map, double support, CAM off and on, the paper's alpha and beta:
 # 3 456 rollouts in 2 rounds of multisection; on one NVIDIA H200 (float64) 3 min.
+# Variants of this study (--set): configs/README.md, "region".
 name: map72_ds
 support: double
 horizon_s: 3.0

@@ -2,6 +2,7 @@
 # a direction x impulse grid, plain balancer vs CAM hip strategy. GPU scale: 5,040 rollouts of
 # 3 s, about 2 minutes on one H100 with CAM_PUSH_PRECISION=float32 (see docs/sweeps.md).
 #   CAM_PUSH_PRECISION=float32 cam-push sweep configs/paper_ds.yaml --out runs/paper_ds
+# Variants of this study (--set): configs/README.md, "sweep".
 name: paper_ds
 support: double
 horizon_s: 3.0

@@ -1,6 +1,7 @@
 # cam-push region configs/region.yaml --out runs/region
 # Max recoverable impulse (0.1 s half-sine at hip height) every 45 deg, double support,
 # plain balancer vs CAM hip strategy. CPU: ~10 min; a GPU runs 72 directions in about a minute.
+# Variants of this study (--set): configs/README.md, "region".
 name: region_ds
 support: double            # or a list: [double, single_right]
 horizon_s: 3.0

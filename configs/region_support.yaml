@@ -1,6 +1,7 @@
 # cam-push region configs/region_support.yaml --out runs/region_support
 # Sagittal pushes (from behind, from the front), double vs single support, CAM off vs on:
 # the paper reports that single support withstands larger sagittal pushes (Sec. IV-B).
+# Variants of this study (--set): configs/README.md, "region".
 name: region_support
 support: [double, single_right]
 horizon_s: 3.0

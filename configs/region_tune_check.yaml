@@ -5,6 +5,7 @@
 # (alpha 0.9, beta 0.4, unit gain scalings). The tuned design's config comes from this one:
 #   python sweeps/tuned_region.py results/tuning/paper_ds/tuned.yaml configs/region_tune_check.yaml \
 #       --out runs/tune_check_tuned.yaml
+# Variants of this study (--set): configs/README.md, "region".
 name: tune_check_paper
 support: double
 horizon_s: 2.5             # s; push at 0.5 s, as in the tuning run

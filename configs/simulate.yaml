@@ -1,6 +1,7 @@
 # cam-push simulate configs/simulate.yaml --out runs/simulate
 # The paper's experiment #1 push (double support, from behind at hip height, 18 N s, 65 N peak:
 # duration = pi I / (2 F_peak) = 0.435 s), with the plain balancer (ankle strategy only).
+# Variants of this study (--set): configs/README.md, "simulate".
 name: exp1_plain_balancer
 support: double            # double | single_right
 horizon_s: 3.0             # s

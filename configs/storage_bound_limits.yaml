@@ -2,6 +2,7 @@
 # The optimized joints' measured position and velocity peaks (opt_joint_usage_max,
 # opt_speed_usage_max: 1 = at a limit) over CAM pushes every 45 deg up to the boundary, with
 # the paper's generator (l_max 0) and the storage bound (8 N m s). CPU: ~2 min.
+# Variants of this study (--set): configs/README.md, "sweep".
 name: storage_bound_limits
 support: double
 horizon_s: 3.0

@@ -17,6 +17,7 @@
 # hence 12 iterations at lr 0.1 (a 20 x 0.05 run did not fit one device call).
 # history.parquet, tuned.yaml and checkpoint.npz are rewritten after every iteration: a run
 # cut short leaves valid results, and the same command on the same DIR resumes it.
+# Variants of this study (--set): configs/README.md, "tune".
 name: paper_ds
 support: double
 horizon_s: 2.5             # s; push at 0.5 s, so 2 s after the push as in configs/region.yaml

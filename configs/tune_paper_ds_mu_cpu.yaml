@@ -1,5 +1,5 @@
 # CAM_PUSH_PRECISION=float32 cam-push tune configs/tune_paper_ds_mu_cpu.yaml --out runs/tune_mu_cpu   (then sweeps/curate_tuning.py, docs/tuning.md)
-# A CPU-sized version of configs/tune_paper_ds_mu.yaml (the GPU run of #7), for when no GPU is
+# A CPU-sized version of paper_ds_mu (configs/README.md; the GPU run of #7), for when no GPU is
 # at hand: same support, horizon, push timing, objective, optimizer and start, with fewer
 # pushes and parameters, and a larger step, so that it fits a session on 2 CPU cores.
 # - params: mu (the friction coefficient the wrench QP assumes) reaches the weakest directions
@@ -11,10 +11,11 @@
 #   at 20 N s (+-1.5), 8 rollouts per iteration.
 # - lr 0.2 (0.1 on the GPU): mu = exp(u) needs a step of ln 2 in u to reach 0.25 from 0.5.
 # Cost per iteration: 8 rollouts x 4 tangents (3 parameters + the impulse) = 8 x (1 + 1.5 x
-# 4) = 56 rollout equivalents; 8 iterations 448 (configs/tune_paper_ds_mu_cpu_random.yaml:
+# 4) = 56 rollout equivalents; 8 iterations 448 (paper_ds_mu_cpu_random, configs/README.md:
 # the random search at that budget). Measured on this 2-core CPU: see docs/tuning.md. A
 # first try with 16 pushes and 5 parameters took 1 053 s for its first iteration (compile
 # included) and more than 12 min for the next one.
+# Variants of this study (--set): configs/README.md, "tune".
 name: paper_ds_mu_cpu
 support: double
 horizon_s: 2.5             # s; push at 0.5 s, so 2 s after the push as in configs/region.yaml

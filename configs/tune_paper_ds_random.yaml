@@ -21,6 +21,7 @@
 # one. A random-search iteration here is one call of 33 x 48 primal rollouts (not yet measured).
 # history.parquet and tuned.yaml are rewritten after every iteration, so a run cut short still
 # leaves valid results.
+# Variants of this study (--set): configs/README.md, "tune".
 name: paper_ds_random
 support: double
 horizon_s: 2.5             # s; push at 0.5 s, so 2 s after the push as in configs/region.yaml
