@@ -175,3 +175,26 @@ def test_every_command_that_reads_a_config_takes_set(capsys):
         with pytest.raises(SystemExit):
             cli.main([command, "--help"])
         assert "--set KEY=VALUE" in capsys.readouterr().out, command
+
+
+def test_a_run_with_overrides_records_the_resolved_config(tmp_path):
+    """``simulate --set``: the run is the overridden config's, and summary.json records it."""
+    import json
+
+    cfg = tmp_path / "run.yaml"
+    cfg.write_text(
+        "name: t\nhorizon_s: 1.5\npush: {start_s: 0.3, impulse_Ns: 5.0, duration_s: 0.1}\n"
+    )
+    out = tmp_path / "out"
+    sets = ["--set", "name=t_set", "--set", "push.impulse_Ns=6.0", "--set", "seed=3"]
+    assert cli.main(["simulate", str(cfg), "--out", str(out), *sets]) == 0
+    recorded = json.loads((out / "summary.json").read_text())["config"]
+    expected = config.load_config(
+        {
+            "name": "t_set",
+            "horizon_s": 1.5,
+            "push": {"start_s": 0.3, "impulse_Ns": 6.0, "duration_s": 0.1},
+            "seed": 3,
+        }
+    )
+    assert recorded == config.to_dict(expected)
