@@ -1,6 +1,6 @@
 """The wrench QP's linear solves (``QPSettings.linear_solver``) compared in the closed loop:
 the same CAM pushes with each solver, against the first one (or a saved reference run).
-Measures and prints (docs/performance.md, "A pushed batch"); CPU, a few minutes per solver.
+Measures and prints (docs/balancer.md, "Wrench distribution"); CPU, a few minutes per solver.
 
     python benchmarks/wrench_solver_compare.py [--dtype float64] [--solvers inverse,inverse_refined]
         [--impulses 8,13.3,18.7,24] [--directions 0,90,180,270] [--start 0.3] [--horizon 1.2]

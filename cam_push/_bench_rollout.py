@@ -15,7 +15,7 @@ and reported separately):
 each against the same bare run) and ``--motion-active-set-iter K`` time the closed loop with
 the wrench QP's ADMM on Cholesky solves or the refined inverse instead of the explicit
 inverse (in float32 the inverse stalls the ADMM at its 200-iteration budget, the others
-converge in ~25; docs/performance.md) and the motion QP's box solver with K active-set steps
+converge in ~25; docs/balancer.md) and the motion QP's box solver with K active-set steps
 first (``QPSettings.box_active_set_iter``). ``--wrench-check-interval N`` and
 ``--motion-check-interval N`` set the ADMM iterations between two termination checks of each
 QP (``QPSettings.check_interval``; ``cam_push._controller_qp``).

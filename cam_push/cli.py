@@ -417,7 +417,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _video_options(ps)
     ps.set_defaults(func=_cmd_simulate)
-    pr = _add_command(sub, "region", "max recoverable impulse per push direction (bisection)")
+    pr = _add_command(sub, "region", "max recoverable impulse per push direction (batched search)")
     pr.add_argument("config", help="YAML config (see configs/region.yaml)")
     pr.add_argument("--out", required=True, help="output directory")
     pr.set_defaults(func=_cmd_region)
@@ -537,8 +537,8 @@ def _prepare_rendering(args: argparse.Namespace) -> None:
 
 
 def _configure_precision() -> None:
-    """float64 unless CAM_PUSH_PRECISION=float32 (the GPU speed setting, accuracy measured in
-    docs/performance.md)."""
+    """float64 unless CAM_PUSH_PRECISION=float32 (the GPU speed setting; its accuracy:
+    docs/performance.md, "Precision")."""
     import os
 
     import jax

@@ -43,7 +43,7 @@ per design in its first round (``rollout.Simulator.prefix``, a batch of one row 
 (``Simulator.rollout_from``): each round then costs ``horizon - start`` instead of the whole
 horizon. Only when the push starts at least ``MIN_PREFIX_STEPS`` ticks in: it compiles two
 programs instead of one. The continued rollouts agree with whole ones to round-off
-(docs/performance.md).
+(tests/test_region.py::test_shared_prefix_continues_the_same_rollout).
 
 Fallen rollouts' QPs stop (``freeze_qps_after_fall: true``, default). Once a rollout has
 fallen, nothing after can make it recovered, and the search reads only ``recovered``; but under

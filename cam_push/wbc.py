@@ -72,9 +72,8 @@ _N_ROWS_PER_FOOT = 11
 # The wrench QP's ADMM linear solves (``QPSettings.linear_solver``): the explicit inverse plus
 # one refinement step. In float32 the plain inverse's residual error (~cond(K) eps ~ 0.1 here)
 # stalls the ADMM, which then runs its whole 200-iteration budget on every tick; the refined
-# inverse converges like the Cholesky solves (25 iterations per tick) with matvecs only.
-# Measured on an NVIDIA H200, float32, CAM on, a pushed batch of 4096: closed loop 0.55x bare
-# MJX against 0.42x with "inverse" and 0.46x with "cholesky" (docs/performance.md).
+# inverse converges like the Cholesky solves (25 iterations per tick) with matvecs only, the
+# fastest of the three on a GPU (docs/balancer.md, "Wrench distribution").
 WRENCH_LINEAR_SOLVER = "inverse_refined"
 
 
@@ -121,8 +120,8 @@ class BalancerParams(NamedTuple):
     w_force: jax.Array  # () QP weight of the CoM force residual, 1/N^2 (scaled units)
     w_torque: jax.Array  # () QP weight of the CoM torque residual, 1/(N m)^2
     reg: jax.Array  # () QP regularization of the sole wrenches (scaled units). It alone fixes
-    # the internal (null-space) wrench between the feet in double support: 1e-4 left it to
-    # float32 round-off (hip-roll torque spikes at rest); 1e-3 biases the CoM wrench by ~0.1 %.
+    # the internal (null-space) wrench between the feet in double support: at 1e-4 float32
+    # round-off sets it (hip-roll torque spikes at rest); 1e-3 biases the CoM wrench by ~0.1 %.
 
 
 def default_balancer_params(idx: ModelIndex, dtype=jnp.float64) -> BalancerParams:
