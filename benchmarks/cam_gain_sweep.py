@@ -1,7 +1,8 @@
 """Grid over balancer and CAM gains: largest recoverable forward impulse with CAM on and off.
 
-A GPU-sized search (thousands of 3 s rollouts) used to choose the default gains; it measures and
-prints, and writes a CSV. ``python benchmarks/cam_gain_sweep.py --out sweep.csv [--quick]``.
+A GPU-sized search (thousands of 3 s rollouts) over the balancer's and the CAM strategy's gains;
+it measures and prints, and writes a CSV.
+``python benchmarks/cam_gain_sweep.py --out sweep.csv [--quick]``.
 """
 
 from __future__ import annotations

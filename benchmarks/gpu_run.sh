@@ -24,9 +24,9 @@
 #                 ADMM and interior-point rows, both with 4 active-set corrections of the polish)
 #   bench_profile the time of each stage of a CAM-on tick (cam-push bench profile), batch 4096
 #   bench_region_refined  the CAM-on map with the wrench QP's inverse plus one refinement step
-#                 (QPSettings.linear_solver="inverse_refined", the controller's default since
-#                 2026-12-20, so bench_region's CAM-on map is the same program)
-#   bench_region_inverse  the CAM-on map with the wrench QP's former default, the plain inverse
+#                 (QPSettings.linear_solver="inverse_refined", the controller's default, so
+#                 bench_region's CAM-on map is the same program)
+#   bench_region_inverse  the CAM-on map with the wrench QP's plain inverse
 #   bench_grad_1 bench_grad_8   bench_grad's one- and eight-tangent programs as two processes
 #                 (the primal is timed in both; GRAD_STEPS, default 1000)
 #   bench_region_1round   the map as one round of 72 x 129 rollouts (--rounds 1 --batch auto)
@@ -35,7 +35,7 @@
 #                 (inverse, inverse_refined, cholesky) against one bare run
 #   bench_region_cam  bench_region's CAM-on map alone
 #   bench_region_nofreeze  the CAM-on map with --no-freeze-qps-after-fall (fallen rollouts'
-#                 QPs keep solving, as before 2026-12-20's thirtieth session)
+#                 QPs keep solving, as they do outside maps)
 #   bench_region_ci bench_rollout_ci   the CAM-on map, and the CAM-on closed loop at 4096 (also
 #                 with the controller's settings, one process each), with the QPs' ADMM
 #                 termination checks every 5 iterations instead of 25 ($CI_ARGS)
@@ -43,7 +43,7 @@
 #                 and on (the fixed-count inner loops as straight-line code), no jaxopt
 #   bench_rollout_unroll bench_region_unroll bench_region_loops   the CAM-on closed loop at 4096
 #                 with the QPs' inner loops as loops (--no-qp-unroll) and unrolled (--qp-unroll,
-#                 the default on a GPU since 2026-12-21), one process each; the CAM-on map
+#                 the default on a GPU), one process each; the CAM-on map
 #                 unrolled, and with loops
 #   bench_region_cmdbuf bench_rollout_cmdbuf bench_profile_cmdbuf   the CAM-on map, the CAM-on
 #                 closed loop at 4096 and the stage profile with XLA's command buffers (CUDA
@@ -52,7 +52,7 @@
 #                 trip per iteration
 #   bench_grad_1_contact bench_grad_8_contact   bench_grad's one- and eight-tangent programs
 #                 with the constraint solve's implicit tangents (RolloutConfig.contact_tangents=
-#                 "implicit", the default since 2026-12-21's thirty-second session), then with
+#                 "implicit", the default), then with
 #                 MJX's unrolled ones, one process each
 #   bench_rollout_pushed  the CAM-on closed loop at 1024, 4096, 8192, 16384 (a pushed batch),
 #                 one process
@@ -60,26 +60,25 @@
 #   bench_qp_ipm_cap  float32 IPM rows at B = 4096, 16384 with QPSettings.ipm_max_iter 40 (the
 #                 default), 20 and 14, beside jaxopt's BoxOSQP (lu) in the same process
 #   bench_qp_polish_after  float32 IPM rows at B = 4096, 16384, 65536 with
-#                 QPSettings.ipm_polish_after 10 (the default since 2026-12-21's thirty-third
-#                 session: polish after 10 steps, the rest resume), 8 and none (one phase to
-#                 convergence, as before), beside jaxopt's BoxOSQP (lu) in the same process
+#                 QPSettings.ipm_polish_after 10 (the default: polish after 10 steps, the rest
+#                 resume), 8 and none (one phase to convergence), beside jaxopt's BoxOSQP (lu)
+#                 in the same process
 #   bench_qp_batch  float32 IPM rows at B = 4096, 16384, 65536 (QP_BATCHES): jit(vmap(solve_qp))
 #                 beside jit(solve_qp_batch) with its defaults (QP_ENTRIES, qp_bench.py
-#                 --our-entry; before 2026-12-23 also first passes of 6 / 5 / 7 steps and
-#                 2 corrections and of 6 / 7 steps and 1), and jaxopt's BoxOSQP (lu), one process
-#   probe_qp_split  solve_qp_batch with and without its correction stage (2026-12-22,
-#                 thirty-seventh session), first passes of 6-8 steps, correction / tail trips of
+#                 --our-entry), and jaxopt's BoxOSQP (lu), one process
+#   probe_qp_split  solve_qp_batch with and without its correction stage, first passes of 6-8
+#                 steps, correction / tail trips of
 #                 B/8 - B/64, and the first pass alone with how many problems it leaves
 #                 (benchmarks/qp_probe.py --parts split, B = 65536, float32), one process
-#   probe_qp_first  the first pass's steps in the primal (default since 2026-12-23) or dual
+#   probe_qp_first  the first pass's steps in the primal (the default) or dual
 #                 form, its first polish solve (LU, the IPM's m x m Schur complement or its
 #                 n x n gathered rows), its steps' predictor / corrector refinements and the
 #                 stage's and tail's trips: the first pass alone and solve_qp_batch, the
 #                 defaults against other first passes (qp_probe.py FIRSTS / FIRST_BATCHES:
-#                 now trips of B/8 and B/128, 8 steps, the thirty-ninth session's defaults;
-#                 --parts first, B = 65536, float32), one process; both sizes about 5 min on
-#                 an H100 (18 compiles of 20-28 s; 22 took 440 s): QP_SIZES=12x24 (or 15x30)
-#                 runs one, into OUTDIR/qp_first_<sizes>.json
+#                 correction trips of B/8, a tail of B/128, 8 steps, the m x m Schur polish
+#                 with refined steps; --parts first, B = 65536, float32), one process; both
+#                 sizes about 5 min on an H100 (a compile of 20-28 s per row): QP_SIZES=12x24
+#                 (or 15x30) runs one, into OUTDIR/qp_first_<sizes>.json
 #
 # Every step's outputs except sweep chunk files are also packed into $OUT/all.tgz (when $OUT is
 # set, as on the lent device) after each step and every 60 s, so a run cut short still returns.
@@ -211,7 +210,7 @@ step_bench_region_refined() { # the CAM-on map with the wrench QP's refined inve
     --horizon 3.0 --batch 4096 --cam --wrench-linear-solver inverse_refined \
     --json "$R/bench_region_cam_inverse_refined.json"
 }
-step_bench_region_inverse() { # the CAM-on map with the wrench QP's former default, the inverse
+step_bench_region_inverse() { # the CAM-on map with the wrench QP's plain inverse
   timed bench_region_cam_inverse $CP bench region --directions 72 --resolution 0.5 \
     --horizon 3.0 --batch 4096 --cam --wrench-linear-solver inverse \
     --json "$R/bench_region_cam_inverse.json"

@@ -24,8 +24,7 @@ Parts (``--parts``, comma-separated):
 
 Times are medians of ``--reps`` calls divided by the batch (us per QP or per matrix). The
 problems are the benchmark's (``random_qp_batch(1000 + n, 512, n, m)``) tiled to the batch;
-``--refs`` is the quadprog reference file of ``qp_bench.py --refs``. Used for
-docs/performance.md's thirty-sixth session section, e.g.::
+``--refs`` is the quadprog reference file of ``qp_bench.py --refs``. E.g.::
 
     python benchmarks/qp_probe.py --parts stages --batch 16384,65536 --json OUT/probe.json
     python benchmarks/qp_probe.py --parts blocks,refine --batch 65536 --refs .whl/qp_refs.npz
@@ -133,8 +132,8 @@ def stages(pr: Probe, B, dt):
                 return Q._polish_checked(ist.x, zi, ist.y, sc, sa, ea, er)
 
             pr.run(f"{t} polish, {c} corrections", jax.vmap(polish), (st6, sc))
-        # the step's m x m inverse against the n x n one of the primal-space form (not kept:
-        # docs/performance.md), on the same scaled problems
+        # the step's m x m inverse (dual form) against the n x n one of the primal form, on
+        # the same scaled problems
         sig = jnp.abs(jax.random.normal(jax.random.PRNGKey(2), (B, m), dt)) + 0.1
         pr.run(
             f"{t} m x m inverse (G + D)",
@@ -317,14 +316,7 @@ FIRSTS = (
     (8, "primal", "schur-n", 0, 0),
 )
 # solve_qp_batch: (steps, form, first solve, predictor, corrector refinements,
-# B / correction_size, B / tail_size); the first row is the defaults (fortieth session).
-# Earlier runs had other rows: results/bench/h100_2026-12-22_s38/first*.json (code f7472aa:
-# no form, all dual), results/bench/h200_2026-12-23_s39/qp_first_12x24_uncapped.json (code
-# 274e49b: the primal form uncapped, qp._ipm_primal_cap), results/bench/h100_2026-12-23_s39/
-# qp_first.json (code 56b6070: the dual-form defaults against primal first passes with 1 / 2
-# and 1 / 1), results/bench/h100_2026-12-23_s40/qp_first.json (code ee582f1: the gathered
-# Schur polish, trips of B/6 and B/64, matrix products as dot or as sum: sum, since removed,
-# was slower at 15 x 30).
+# B / correction_size, B / tail_size); the first row is solve_qp_batch's defaults.
 FIRST_BATCHES = (
     (7, "primal", "schur-n", 0, 0, 6, 64),
     (7, "primal", "schur-n", 0, 0, 8, 64),
