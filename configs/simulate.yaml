@@ -11,7 +11,7 @@ push:
   duration_s: 0.435        # s, half-sine
   height_offset_m: 0.0     # m, from hip height
 controller:
-  cam_enabled: false       # the CAM hip strategy is not available yet
+  cam_enabled: false       # true: the CAM hip strategy (configs/simulate_cam.yaml)
   alpha: 0.9               # eq. (23); scalar or {x: .., y: .., z: ..}
   beta: 0.4                # eq. (27)
   mu: 0.5                  # friction coefficient of the wrench distribution QP

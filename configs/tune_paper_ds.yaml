@@ -3,18 +3,15 @@
 # paper's alpha = 0.9, beta = 0.4, unit gain scalings. Objective: the soft-min, over push
 # directions every 22.5 deg (jittered) and three impulses just below the paper design's worst
 # boundary (~22.5 N s at 0-45 deg), of the recovery margin; Adam on its forward-mode gradient.
-# Why not `softmin_istar` (also available): on the CPU the margin near the 0-deg boundary was
-# measured erratic in the impulse (recovers at 23.008 N s between falls at 23.0 and 23.0096 N s;
+# Why not `softmin_istar` (also available): near the 0-deg boundary the margin is erratic in
+# the impulse (on the CPU it recovers at 23.008 N s between falls at 23.0 and 23.0096 N s;
 # docs/tuning.md), where the implicit-function gradient of I* is not valid.
 #
-# Cost per iteration: one device call, a forward-mode batch of 16 x 3 = 48 rollouts x 11 tangents
+# Cost per iteration: one compiled call, a forward-mode batch of 16 x 3 = 48 rollouts x 11 tangents
 # (10 parameters + the impulse), 48 x (1 + 1.5 x 11) = 840 primal-rollout equivalents of 2500
 # steps (2.1e6 steps): 5.4 s at the batch-4096 rate (CAM on, float32, ~390k steps/s; a tangent
 # ~1.5 primal, one jvp ~2.5x), up to ~15 s if this small batch runs latency-bound (~6 ms per
-# step). Measured on one H100 (2026-12-15, alone): 21 s per iteration after a 135 s iteration 0,
-# 12 iterations in 365 s (results/tuning/paper_ds). 2026-12-13: ~45 s per iteration with the
-# random-search baseline sharing the card, 170 s to the end of iteration 0 (compile included);
-# hence 12 iterations at lr 0.1 (a 20 x 0.05 run did not fit one device call).
+# step); docs/tuning.md has the measured times.
 # history.parquet, tuned.yaml and checkpoint.npz are rewritten after every iteration: a run
 # cut short leaves valid results, and the same command on the same DIR resumes it.
 name: paper_ds
@@ -24,7 +21,7 @@ method: adam               # adam | random (same budget: set budget_rollouts, se
 objective: softmin_margin  # mean_margin | softmin_margin | softmin_istar
 params: [alpha_x, alpha_y, alpha_z, beta_x, beta_y, beta_z, kp, ql, qp, ka]
 softmin_temperature: 0.05  # margin units: weights the pushes within ~0.05 of the worst
-iterations: 12              # with lr 0.1: fits one 10-minute device call with the region checks
+iterations: 12              # with lr 0.1: each parameter moves up to ~1.2 in u over the run
 budget_rollouts: 0         # 0: no limit (random search: set it to the Adam run's final cost)
 tangent_cost: 1.5          # one tangent ~ 1.5 rollouts (jvp ~ 2.5x the primal)
 cam_smoothing: 0.0         # N m; exact phase logic (docs/tuning.md: measured bias)

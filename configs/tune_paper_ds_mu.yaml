@@ -1,15 +1,14 @@
 # CAM_PUSH_PRECISION=float32 cam-push tune configs/tune_paper_ds_mu.yaml --out results/tuning/paper_ds_mu
 # configs/tune_paper_ds.yaml plus the friction coefficient the wrench QP assumes (mu, paper
-# design 0.5) among the tuned parameters: the GPU run of #7 (results/tuning/paper_ds_mu, NVIDIA
-# H200, 2026-12-19: +32 % on the worst direction of the independent check; docs/tuning.md).
-# Why: the run of tune_paper_ds.yaml (results/tuning/paper_ds, H100, 2026-12-15) left the
-# worst direction where it was (18.0 -> 17.8 N s at 65 deg in the independent region check).
-# The weakest directions (55-75 and 285-305 deg) fail by a sole sliding 3 cm about 0.3 s after
+# design 0.5) among the tuned parameters: the GPU run of issue #7 (results/tuning/paper_ds_mu,
+# docs/tuning.md). Why mu: tuning the CAM parameters alone (tune_paper_ds.yaml,
+# results/tuning/paper_ds) leaves the worst direction where it is (18.0 -> 17.8 N s at 65 deg
+# in the independent region check). The weakest directions (55-75 and 285-305 deg) fail by a sole sliding 3 cm about 0.3 s after
 # the push, before the CAM reference ever triggers, identically with CAM on and off
 # (results/sweeps/paper_ds), so no CAM parameter reaches them. mu does: on the CPU (float32,
 # this config's push timing; docs/tuning.md) mu = 0.25 recovers 28-30 N s at 55-75 and 295 deg,
 # where 0.5 falls at 18 N s or below, and leaves 0 deg (22 N s) and 180 deg (>= 30 N s) as
-# they were; near 0.5 the margin at 65 deg, 20 N s falls with mu (-0.30, -0.53, -0.70 at 0.4,
+# they are; near 0.5 the margin at 65 deg, 20 N s falls with mu (-0.30, -0.53, -0.70 at 0.4,
 # 0.5, 0.7).
 # Cost per iteration: 48 rollouts x 12 tangents (11 parameters + the impulse) = 48 x (1 + 1.5 x
 # 12) = 912 rollout equivalents; 12 iterations 10 944 (the random baseline's budget).
@@ -20,7 +19,7 @@ method: adam               # adam | random (same budget: set budget_rollouts, se
 objective: softmin_margin  # mean_margin | softmin_margin | softmin_istar
 params: [alpha_x, alpha_y, alpha_z, beta_x, beta_y, beta_z, kp, ql, qp, ka, mu]
 softmin_temperature: 0.05  # margin units: weights the pushes within ~0.05 of the worst
-iterations: 12              # with lr 0.1: fits one 10-minute device call with the region checks
+iterations: 12              # with lr 0.1: each parameter moves up to ~1.2 in u over the run
 budget_rollouts: 0         # 0: no limit (random search: set it to the Adam run's final cost)
 tangent_cost: 1.5          # one tangent ~ 1.5 rollouts (jvp ~ 2.5x the primal)
 cam_smoothing: 0.0         # N m; exact phase logic (docs/tuning.md: measured bias)

@@ -1,20 +1,18 @@
 # CAM_PUSH_PRECISION=float32 cam-push tune configs/tune_paper_ds_mu_cpu.yaml --out runs/tune_mu_cpu   (then sweeps/curate_tuning.py, docs/tuning.md)
 # A CPU-sized version of configs/tune_paper_ds_mu.yaml (the GPU run of #7), for when no GPU is
 # at hand: same support, horizon, push timing, objective, optimizer and start, with fewer
-# pushes and parameters, and a larger step, so that it fits a session on 2 CPU cores.
+# pushes and parameters, and a larger step, sized for 2 CPU cores (under an hour).
 # - params: mu (the friction coefficient the wrench QP assumes) reaches the weakest directions
 #   (55-75 and 285-305 deg), which fail by a sliding sole before the CAM reference triggers
-#   (docs/tuning.md); alpha_y and beta_y, the hip strategy's sagittal parameters, moved most
+#   (docs/tuning.md); alpha_y and beta_y, the hip strategy's sagittal parameters, move most
 #   in the GPU run of configs/tune_paper_ds.yaml. The others are left out to save tangents
-#   (the z-axis phase never triggered there, so their gradient was 0).
+#   (the z-axis phase does not trigger on these pushes, so their gradient is 0).
 # - pushes: 8 nominal directions jittered by up to +-22.5 deg (so every direction can be drawn)
 #   at 20 N s (+-1.5), 8 rollouts per iteration.
 # - lr 0.2 (0.1 on the GPU): mu = exp(u) needs a step of ln 2 in u to reach 0.25 from 0.5.
 # Cost per iteration: 8 rollouts x 4 tangents (3 parameters + the impulse) = 8 x (1 + 1.5 x
 # 4) = 56 rollout equivalents; 8 iterations 448 (configs/tune_paper_ds_mu_cpu_random.yaml:
-# the random search at that budget). Measured on this 2-core CPU: see docs/tuning.md. A
-# first try with 16 pushes and 5 parameters took 1 053 s for its first iteration (compile
-# included) and more than 12 min for the next one.
+# the random search at that budget). Its measured times: docs/tuning.md.
 name: paper_ds_mu_cpu
 support: double
 horizon_s: 2.5             # s; push at 0.5 s, so 2 s after the push as in configs/region.yaml

@@ -9,16 +9,15 @@
 # paper's alpha = 0.9, beta = 0.4, unit gain scalings. Objective: the soft-min, over push
 # directions every 22.5 deg (jittered) and three impulses just below the paper design's worst
 # boundary (~22.5 N s at 0-45 deg), of the recovery margin; Adam on its forward-mode gradient.
-# Why not `softmin_istar` (also available): on the CPU the margin near the 0-deg boundary was
-# measured erratic in the impulse (recovers at 23.008 N s between falls at 23.0 and 23.0096 N s;
+# Why not `softmin_istar` (also available): near the 0-deg boundary the margin is erratic in
+# the impulse (on the CPU it recovers at 23.008 N s between falls at 23.0 and 23.0096 N s;
 # docs/tuning.md), where the implicit-function gradient of I* is not valid.
 #
-# Cost per iteration: one device call, a forward-mode batch of 16 x 3 = 48 rollouts x 11 tangents
+# Cost per iteration: one compiled call, a forward-mode batch of 16 x 3 = 48 rollouts x 11 tangents
 # (10 parameters + the impulse), 48 x (1 + 1.5 x 11) = 840 primal-rollout equivalents of 2500
 # steps (2.1e6 steps): 5.4 s at the batch-4096 rate (CAM on, float32, ~390k steps/s; a tangent
 # ~1.5 primal, one jvp ~2.5x), up to ~15 s if this small batch runs latency-bound (~6 ms per
-# step). Measured for the Adam run (H100, 2026-12-15): 21 s per iteration after a 135 s first
-# one. A random-search iteration here is one call of 33 x 48 primal rollouts (not yet measured).
+# step). A random-search iteration here is one call of 33 x 48 primal rollouts.
 # history.parquet and tuned.yaml are rewritten after every iteration, so a run cut short still
 # leaves valid results.
 name: paper_ds_random
