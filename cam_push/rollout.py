@@ -295,9 +295,10 @@ class Simulator(NamedTuple):
         """Run one closed-loop rollout (pure; jit/vmap/jvp it).
 
         Matrix products are traced at full float32 precision: on NVIDIA GPUs JAX's default
-        lets float32 matmuls run in TensorFloat-32 (10-bit mantissa), which made the closed loop
-        fall at pushes it recovers from on a CPU in float32 and float64 (measured on an H100:
-        a 16 N s push at 45 deg). It changes nothing in float64 or on a CPU.
+        lets float32 matmuls run in TensorFloat-32 (10-bit mantissa), with which the closed loop
+        falls at pushes it recovers from on a CPU in float32 and float64 (on an H100: a 16 N s
+        push at 45 deg; docs/performance.md, "Precision"). It changes nothing in float64 or on
+        a CPU.
         """
         with jax.default_matmul_precision("highest"):
             return _rollout(self, params)
