@@ -10,7 +10,8 @@
 #                 or stops them (SIGTERM) TUNE_DEADLINE_S seconds after this script started:
 #                 each writes its checkpoint every iteration, so the same step on the same
 #                 OUTDIR resumes them in a later call; `tune_adam`, `tune_random` start one;
-#                 TUNE_CFG=tune_paper_ds_mu picks configs/tune_paper_ds_mu{,_random}.yaml
+#                 TUNE_CFG=tune_paper_ds_mu runs their mu variants instead (configs/README.md:
+#                 the same two configs with mu among the tuned parameters)
 #   sweeps        configs/alpha_beta_grid.yaml, configs/robustness.yaml
 #   grad_check    sweeps/grad_check.py on 42 sagittal pushes, float64
 #   paper_ds      configs/paper_ds.yaml killed (-9) after its first chunk, then resumed
@@ -24,9 +25,9 @@
 #                 ADMM and interior-point rows, both with 4 active-set corrections of the polish)
 #   bench_profile the time of each stage of a CAM-on tick (cam-push bench profile), batch 4096
 #   bench_region_refined  the CAM-on map with the wrench QP's inverse plus one refinement step
-#                 (QPSettings.linear_solver="inverse_refined", the controller's default since
-#                 2026-12-20, so bench_region's CAM-on map is the same program)
-#   bench_region_inverse  the CAM-on map with the wrench QP's former default, the plain inverse
+#                 (QPSettings.linear_solver="inverse_refined", the controller's default, so
+#                 bench_region's CAM-on map is the same program)
+#   bench_region_inverse  the CAM-on map with the wrench QP's plain inverse
 #   bench_grad_1 bench_grad_8   bench_grad's one- and eight-tangent programs as two processes
 #                 (the primal is timed in both; GRAD_STEPS, default 1000)
 #   bench_region_1round   the map as one round of 72 x 129 rollouts (--rounds 1 --batch auto)
@@ -35,7 +36,7 @@
 #                 (inverse, inverse_refined, cholesky) against one bare run
 #   bench_region_cam  bench_region's CAM-on map alone
 #   bench_region_nofreeze  the CAM-on map with --no-freeze-qps-after-fall (fallen rollouts'
-#                 QPs keep solving, as before 2026-12-20's thirtieth session)
+#                 QPs keep solving, as they do outside maps)
 #   bench_region_ci bench_rollout_ci   the CAM-on map, and the CAM-on closed loop at 4096 (also
 #                 with the controller's settings, one process each), with the QPs' ADMM
 #                 termination checks every 5 iterations instead of 25 ($CI_ARGS)
@@ -43,7 +44,7 @@
 #                 and on (the fixed-count inner loops as straight-line code), no jaxopt
 #   bench_rollout_unroll bench_region_unroll bench_region_loops   the CAM-on closed loop at 4096
 #                 with the QPs' inner loops as loops (--no-qp-unroll) and unrolled (--qp-unroll,
-#                 the default on a GPU since 2026-12-21), one process each; the CAM-on map
+#                 the default on a GPU), one process each; the CAM-on map
 #                 unrolled, and with loops
 #   bench_region_cmdbuf bench_rollout_cmdbuf bench_profile_cmdbuf   the CAM-on map, the CAM-on
 #                 closed loop at 4096 and the stage profile with XLA's command buffers (CUDA
@@ -52,7 +53,7 @@
 #                 trip per iteration
 #   bench_grad_1_contact bench_grad_8_contact   bench_grad's one- and eight-tangent programs
 #                 with the constraint solve's implicit tangents (RolloutConfig.contact_tangents=
-#                 "implicit", the default since 2026-12-21's thirty-second session), then with
+#                 "implicit", the default), then with
 #                 MJX's unrolled ones, one process each
 #   bench_rollout_pushed  the CAM-on closed loop at 1024, 4096, 8192, 16384 (a pushed batch),
 #                 one process
@@ -60,26 +61,25 @@
 #   bench_qp_ipm_cap  float32 IPM rows at B = 4096, 16384 with QPSettings.ipm_max_iter 40 (the
 #                 default), 20 and 14, beside jaxopt's BoxOSQP (lu) in the same process
 #   bench_qp_polish_after  float32 IPM rows at B = 4096, 16384, 65536 with
-#                 QPSettings.ipm_polish_after 10 (the default since 2026-12-21's thirty-third
-#                 session: polish after 10 steps, the rest resume), 8 and none (one phase to
-#                 convergence, as before), beside jaxopt's BoxOSQP (lu) in the same process
+#                 QPSettings.ipm_polish_after 10 (the default: polish after 10 steps, the rest
+#                 resume), 8 and none (one phase to convergence), beside jaxopt's BoxOSQP (lu)
+#                 in the same process
 #   bench_qp_batch  float32 IPM rows at B = 4096, 16384, 65536 (QP_BATCHES): jit(vmap(solve_qp))
 #                 beside jit(solve_qp_batch) with its defaults (QP_ENTRIES, qp_bench.py
-#                 --our-entry; before 2026-12-23 also first passes of 6 / 5 / 7 steps and
-#                 2 corrections and of 6 / 7 steps and 1), and jaxopt's BoxOSQP (lu), one process
-#   probe_qp_split  solve_qp_batch with and without its correction stage (2026-12-22,
-#                 thirty-seventh session), first passes of 6-8 steps, correction / tail trips of
+#                 --our-entry), and jaxopt's BoxOSQP (lu), one process
+#   probe_qp_split  solve_qp_batch with and without its correction stage, first passes of 6-8
+#                 steps, correction / tail trips of
 #                 B/8 - B/64, and the first pass alone with how many problems it leaves
 #                 (benchmarks/qp_probe.py --parts split, B = 65536, float32), one process
-#   probe_qp_first  the first pass's steps in the primal (default since 2026-12-23) or dual
+#   probe_qp_first  the first pass's steps in the primal (the default) or dual
 #                 form, its first polish solve (LU, the IPM's m x m Schur complement or its
 #                 n x n gathered rows), its steps' predictor / corrector refinements and the
 #                 stage's and tail's trips: the first pass alone and solve_qp_batch, the
 #                 defaults against other first passes (qp_probe.py FIRSTS / FIRST_BATCHES:
-#                 now trips of B/8 and B/128, 8 steps, the thirty-ninth session's defaults;
-#                 --parts first, B = 65536, float32), one process; both sizes about 5 min on
-#                 an H100 (18 compiles of 20-28 s; 22 took 440 s): QP_SIZES=12x24 (or 15x30)
-#                 runs one, into OUTDIR/qp_first_<sizes>.json
+#                 correction trips of B/8, a tail of B/128, 8 steps, the m x m Schur polish
+#                 with refined steps; --parts first, B = 65536, float32), one process; both
+#                 sizes about 5 min on an H100 (a compile of 20-28 s per row): QP_SIZES=12x24
+#                 (or 15x30) runs one, into OUTDIR/qp_first_<sizes>.json
 #
 # Every step's outputs except sweep chunk files are also packed into $OUT/all.tgz (when $OUT is
 # set, as on the lent device) after each step and every 60 s, so a run cut short still returns.
@@ -119,15 +119,38 @@ step_tune() {
   step_tune_adam
   step_tune_random
 }
+# The tuning configs of TUNE_CFG: tune_paper_ds (the files) or tune_paper_ds_mu (the same
+# files with mu among the tuned parameters: configs/README.md, "tune").
+PARAMS_MU="params=[alpha_x, alpha_y, alpha_z, beta_x, beta_y, beta_z, kp, ql, qp, ka, mu]"
+tune_args() { # tune_args adam|random
+  local file="configs/tune_paper_ds.yaml"
+  [ "$1" = random ] && file="configs/tune_paper_ds_random.yaml"
+  case "${TUNE_CFG:-tune_paper_ds}" in
+  tune_paper_ds) TUNE_ARGS=("$file") ;;
+  tune_paper_ds_mu)
+    if [ "$1" = random ]; then
+      TUNE_ARGS=("$file" --set name=paper_ds_mu_random --set "$PARAMS_MU"
+        --set budget_rollouts=10944)
+    else
+      TUNE_ARGS=("$file" --set name=paper_ds_mu --set "$PARAMS_MU")
+    fi
+    ;;
+  *)
+    echo "gpu_run.sh: TUNE_CFG must be tune_paper_ds or tune_paper_ds_mu, got $TUNE_CFG" >&2
+    return 2
+    ;;
+  esac
+}
 step_tune_adam() {
   note "tune_adam: start (background)"
-  (timed tune_adam $CP tune "configs/${TUNE_CFG:-tune_paper_ds}.yaml" --out "$R/tune_adam") &
+  tune_args adam || return 2
+  (timed tune_adam $CP tune "${TUNE_ARGS[@]}" --out "$R/tune_adam") &
   TUNE_PIDS="${TUNE_PIDS:-} $!"
 }
 step_tune_random() {
   note "tune_random: start (background)"
-  (timed tune_random $CP tune "configs/${TUNE_CFG:-tune_paper_ds}_random.yaml" \
-    --out "$R/tune_random") &
+  tune_args random || return 2
+  (timed tune_random $CP tune "${TUNE_ARGS[@]}" --out "$R/tune_random") &
   TUNE_PIDS="${TUNE_PIDS:-} $!"
 }
 step_wait_tune() {
@@ -211,7 +234,7 @@ step_bench_region_refined() { # the CAM-on map with the wrench QP's refined inve
     --horizon 3.0 --batch 4096 --cam --wrench-linear-solver inverse_refined \
     --json "$R/bench_region_cam_inverse_refined.json"
 }
-step_bench_region_inverse() { # the CAM-on map with the wrench QP's former default, the inverse
+step_bench_region_inverse() { # the CAM-on map with the wrench QP's plain inverse
   timed bench_region_cam_inverse $CP bench region --directions 72 --resolution 0.5 \
     --horizon 3.0 --batch 4096 --cam --wrench-linear-solver inverse \
     --json "$R/bench_region_cam_inverse.json"
