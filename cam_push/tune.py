@@ -255,7 +255,8 @@ class GradSmoothing:
     changes as its secant does, where the exact local derivative misses what discrete events
     (phase switches, the time of the extreme, the limiting term) do inside the step. The
     reported margin and verdict stay those at theta itself (one more jvp). ``pairs = 0``: the
-    exact local derivative. Cost: (2 P + 1) jvps per push instead of one.
+    exact local derivative. Cost: 2 P + 1 calls of the exact gradient's compiled program (no
+    other compilation).
     """
 
     pairs: int = 0
@@ -267,6 +268,12 @@ class GradSmoothing:
             raise ValueError(f"GradSmoothing.pairs: must be >= 0, got {self.pairs}")
         if not (math.isfinite(self.rel_sigma) and self.rel_sigma > 0):
             raise ValueError(f"GradSmoothing.rel_sigma: must be > 0, got {self.rel_sigma}")
+
+    def jitter(self, k: int) -> np.ndarray:
+        """``(1 + 2 pairs, k)``: row 0 zeros (theta itself), then eps_1 .. eps_P ~ N(0, I) from
+        ``seed`` and their negatives (the antithetic pairs), in units of sigma."""
+        eps = np.random.default_rng(self.seed).standard_normal((self.pairs, k))
+        return np.concatenate([np.zeros((1, k)), eps, -eps])
 
 
 def make_margin_grad(
@@ -281,8 +288,9 @@ def make_margin_grad(
 
     One ``jax.jvp`` per basis vector of the differentiated ``names`` (and of the impulse when
     ``wrt_impulse``), ``vmap``-ed over the basis (the primal is not batched) and over the pushes.
-    ``smoothing`` (``GradSmoothing``; default none): the mean of those jvps over jittered
-    designs instead of the exact local derivative.
+    ``smoothing`` (``GradSmoothing``; default none): the mean of those gradients over
+    jittered designs instead of the exact local derivative (then a Python function that calls
+    the jitted one per design).
 
     ``map_pushes`` (default: on the CPU backend) runs the pushes one after the other
     (``lax.map``) instead of ``vmap``: with jaxlib 0.10.2 on CPU, batched LAPACK calls
@@ -299,9 +307,6 @@ def make_margin_grad(
     n_tan = k + (1 if wrt_impulse else 0)
 
     smoothing = GradSmoothing() if smoothing is None else smoothing
-    n_samples = 1 + 2 * smoothing.pairs
-    eps = np.random.default_rng(smoothing.seed).standard_normal((smoothing.pairs, k))
-    jitter = np.concatenate([np.zeros((1, k)), eps, -eps])  # (n_samples, k): antithetic pairs
 
     def one(theta, push):
         dt = theta.dtype
@@ -321,33 +326,42 @@ def make_margin_grad(
 
             return jax.vmap(jvp1)(jnp.asarray(e_theta, dt), jnp.asarray(e_imp, dt))
 
-        if n_samples == 1:
-            m, rec, dm = jvps(theta)
-            dimp = dm[k] if wrt_impulse else jnp.zeros((), dt)
-            return MarginGrad(margin=m[0], dtheta=dm[:k], dimpulse=dimp, recovered=rec[0])
-
-        # Sample 0 is theta itself (the reported margin and verdict); 1.. the jittered designs.
-        scale = smoothing.rel_sigma * jnp.maximum(jnp.abs(theta[idx]), 0.1)
-        thetas = (
-            jnp.broadcast_to(theta, (n_samples, N_THETA))
-            .at[:, idx]
-            .add(jnp.asarray(jitter, dt) * scale)
-        )
-
-        m, rec, dm = jax.vmap(jvps)(thetas)  # (S, n_tan) each
-        mean = jnp.mean(dm[1:], axis=0)
-        dimp = mean[k] if wrt_impulse else jnp.zeros((), dt)
-        return MarginGrad(margin=m[0, 0], dtheta=mean[:k], dimpulse=dimp, recovered=rec[0, 0])
+        m, rec, dm = jvps(theta)
+        dimp = dm[k] if wrt_impulse else jnp.zeros((), dt)
+        return MarginGrad(margin=m[0], dtheta=dm[:k], dimpulse=dimp, recovered=rec[0])
 
     mapped = _map_pushes_default() if map_pushes is None else map_pushes
     if not mapped:
-        return jax.jit(jax.vmap(one, in_axes=(None, 0)))
+        exact = jax.jit(jax.vmap(one, in_axes=(None, 0)))
+    else:
 
-    @jax.jit
-    def run(theta, pushes):
-        return jax.lax.map(lambda p: one(theta, p), pushes)
+        @jax.jit
+        def exact(theta, pushes):
+            return jax.lax.map(lambda p: one(theta, p), pushes)
 
-    return run
+    return exact if smoothing.pairs == 0 else smooth_gradient(exact, names, smoothing)
+
+
+def smooth_gradient(exact, names, smoothing: GradSmoothing):
+    """``(theta (11,), pushes) -> MarginGrad``: ``GradSmoothing``'s estimate from ``exact``, a
+    ``make_margin_grad`` function of the same ``names`` (exact local derivatives): its gradient
+    averaged over the jittered designs (``smoothing.jitter``), its margin and verdict at theta.
+    Each design is one call of ``exact`` (the same compiled program)."""
+    idx = np.array([_IDX[n] for n in names], int)
+    jitter = smoothing.jitter(len(idx))
+
+    def smoothed(theta, pushes):
+        theta = jnp.asarray(theta)
+        scale = smoothing.rel_sigma * jnp.maximum(jnp.abs(theta[idx]), 0.1)
+        at = [exact(theta.at[idx].add(jnp.asarray(j, theta.dtype) * scale), pushes) for j in jitter]
+        return MarginGrad(
+            margin=at[0].margin,
+            dtheta=jnp.mean(jnp.stack([g.dtheta for g in at[1:]]), axis=0),
+            dimpulse=jnp.mean(jnp.stack([g.dimpulse for g in at[1:]]), axis=0),
+            recovered=at[0].recovered,
+        )
+
+    return smoothed
 
 
 def fd_steps(theta, names, rel_step: float) -> np.ndarray:

@@ -34,7 +34,8 @@ FORMER_FILES = {
     "simulate_cam": "cam-push simulate configs/simulate.yaml --set name=exp1_cam "
     "--set controller.cam_enabled=true",
     "grad_check": "python sweeps/grad_check.py configs/grad.yaml --set name=grad_check "
-    "--set horizon_s=1.0 --set push.start_s=0.3 --set push.impulse_Ns=16.0",
+    "--set horizon_s=1.0 --set push.start_s=0.3 --set push.impulse_Ns=16.0 "
+    "--set grad.fd_rel_step=1.0e-4",
     "map72_ss": "cam-push region configs/map72_ds.yaml --set name=map72_ss "
     "--set support=single_right",
     "region_bounded": "cam-push region configs/region.yaml --set name=region_bounded "

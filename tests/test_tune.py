@@ -122,6 +122,14 @@ def test_fd_gradient_of_a_design_stack_equals_one_call_per_design():
         np.testing.assert_allclose(one, exact, rtol=1e-7, atol=1e-9)
 
 
+def test_ad_agrees_is_the_documented_rule():
+    """``|AD - FD| <= max(rel |FD|, abs)``, elementwise (``cam-push grad --fd``)."""
+    ad = np.array([1.0, 1.0, 0.0, 0.967])
+    fd = np.array([0.8, 0.7, 0.019, 0.311])  # 25 % of 0.8 = 0.2: agrees; 0.3 > 0.175: not
+    np.testing.assert_array_equal(tune.ad_agrees(ad, fd, 0.25, 0.02), [True, False, True, False])
+    assert tune.ad_agrees(0.0, 0.03, 0.25, 0.02) is False
+
+
 def test_adam_converges_on_a_quadratic():
     c = jnp.array([1.0, -2.0, 0.5, 3.0])
     scale = jnp.array([1.0, 10.0, 0.1, 3.0])  # ill-conditioned on purpose
@@ -281,6 +289,65 @@ def test_ad_matches_central_differences(ad_fd):
     assert np.all(np.linalg.norm(ad, axis=1) > 0)
     # a larger push lowers the margin
     assert np.all(g.dimpulse < 0)
+
+
+def test_margin_falls_with_the_impulse_from_standing_to_the_boundary(loop):
+    """The capture-point margin measures the distance to falling: it decreases strictly along
+    the impulse (sagittal and lateral) and has used about half its range at half the largest
+    impulse here (the 0-step capture point moves by I / (m omega))."""
+    impulses = np.array([0.0, 6.0, 12.0, 18.0, 24.0])
+    n = len(impulses)
+    pushes = _pushes(np.tile(impulses, 2), np.repeat([0.0, 90.0], n))
+    m, rec = loop["margin"](loop["theta"], pushes)
+    m = m.reshape(2, n)
+    assert np.all(rec) and np.all(m > 0)
+    assert np.all(np.diff(m, axis=1) < 0), m
+    assert m[0, 2] <= 0.75 * m[0, 0], m  # from behind: 12 of the 24 N s
+
+
+def test_smoothed_gradient_is_the_mean_over_jittered_designs():
+    """``GradSmoothing`` on an exact gradient with a kink: the mean of the exact gradients at
+    theta +- sigma eps_j (antithetic, the same draws on every call), the margin and verdict
+    those at theta; across a kink it tends to the secant the exact derivative misses."""
+    names = ("alpha_y", "kp")
+    idx = [tune.NAMES.index(n) for n in names]
+    c = np.array([0.9005, 1.0])  # the kink of |alpha_y - c0| lies inside the jitter
+
+    def exact(theta, pushes):  # margin 1 - |alpha_y - c0| - (kp - c1)^2, per push
+        th = jnp.asarray(theta)[jnp.array(idx)]
+        m = 1.0 - jnp.abs(th[0] - c[0]) - (th[1] - c[1]) ** 2
+        g = jnp.stack([-jnp.sign(th[0] - c[0]), -2.0 * (th[1] - c[1])])
+        b = pushes.shape[0]
+        return tune.MarginGrad(
+            margin=jnp.full(b, m),
+            dtheta=jnp.broadcast_to(g, (b, 2)),
+            dimpulse=jnp.full(b, -0.03),
+            recovered=jnp.full(b, m > 0),
+        )
+
+    theta = tune.design_to_vector(rollout.default_design())
+    sm = tune.GradSmoothing(pairs=64, rel_sigma=0.01, seed=3)
+    got = tune.smooth_gradient(exact, names, sm)(theta, jnp.zeros(2))
+    jit = sm.jitter(2)
+    assert jit.shape == (129, 2) and np.all(jit[0] == 0)
+    np.testing.assert_array_equal(jit[1:65], -jit[65:])
+    np.testing.assert_array_equal(
+        jit, tune.GradSmoothing(pairs=64, rel_sigma=0.01, seed=3).jitter(2)
+    )
+    sigma = 0.01 * np.maximum(np.abs(np.asarray(theta)[idx]), 0.1)
+    pts = np.asarray(theta)[idx] + jit[1:] * sigma
+    want = np.mean(np.stack([-np.sign(pts[:, 0] - c[0]), -2 * (pts[:, 1] - c[1])], 1), 0)
+    np.testing.assert_allclose(np.asarray(got.dtheta[0]), want, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(got.margin), 1 - abs(0.9 - c[0]), rtol=1e-12)
+    assert np.all(np.asarray(got.recovered))
+    np.testing.assert_allclose(np.asarray(got.dimpulse), -0.03)
+    # Exact: +1 (alpha_y below the kink). The central difference over +-0.009 sees the kink
+    # (secant 0.11); the smoothed gradient, a Gaussian-weighted secant, is between them.
+    h = 0.009
+    secant = (abs(0.9 - h - c[0]) - abs(0.9 + h - c[0])) / (2 * h)
+    assert float(got.dtheta[0, 0]) < 0.5 and abs(float(got.dtheta[0, 0]) - secant) < 0.3
+    with pytest.raises(ValueError, match="pairs"):
+        tune.GradSmoothing(pairs=-1)
 
 
 def test_grad_cli_writes_gradient_json(tmp_path):

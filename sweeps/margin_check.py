@@ -1,0 +1,251 @@
+"""The recovery margin as a distance to falling, and how well its gradients predict it.
+
+    python sweeps/margin_check.py monotone --out results/tuning/margin_check
+    python sweeps/margin_check.py gradients --out results/tuning/margin_check [--margin criteria]
+
+Double support, CAM on, the paper's design (alpha 0.9, beta 0.4, unit gain scalings, mu 0.5),
+3 s rollouts, half-sine pushes at hip height starting at 1 s; float64 unless
+``CAM_PUSH_PRECISION=float32`` (matmuls at full precision). docs/tuning.md cites the outputs.
+
+``monotone``: the margin along 8 directions (every 45 deg, 0.1 s pushes) at fractions 0, 0.05,
+..., 1.1 of each direction's largest recoverable impulse I* (``--istar``, N s, 8 values; default:
+the 72-direction map of results/map72, CAM on). Writes ``monotone.csv`` (direction, fraction,
+impulse, recovered, margin, capture slack) and ``monotone.json`` (per direction: the margin at
+half of I* over the margin without a push, and whether the margin falls strictly up to I*).
+
+``gradients``: 12 pushes k = 0 .. 11 at 30 k deg, 14 + 4 (k mod 4) N s over 0.1 + 0.1 (k mod 3)
+s (a grid fixed in advance, not selected for smoothness). For alpha_y, beta_y, kp and mu: the
+forward-mode derivative of the margin (``tune.make_margin_grad``; exact, and with
+``tune.GradSmoothing`` for each ``--pairs`` x ``--rel-sigma``), against central differences of
+the exact margin at each relative step of ``--steps`` (``tune.fd_gradient``:
+``h = step * max(|theta|, 0.1)``). Writes ``gradients_<margin>.csv`` (one row per push and
+parameter) and ``gradients_<margin>.json`` (the agreement counts of docs/tuning.md: pairs whose
+difference at step 0.01 exceeds 0.02 in magnitude, and how many of them each gradient predicts
+within 25 % or 0.02, ``tune.ad_agrees``; timings; device; provenance).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+NAMES = ("alpha_y", "beta_y", "kp", "mu")
+DIRECTIONS = tuple(45.0 * i for i in range(8))
+# I* (N s) of results/map72/boundary_ds.csv, CAM on, at DIRECTIONS.
+MAP72_ISTAR = (29.09, 34.46, 33.12, 38.94, 29.09, 38.49, 33.12, 36.70)
+FRACTIONS = tuple(np.round(np.arange(0.0, 1.1001, 0.05), 3))
+REL_TOL, ABS_TOL = 0.25, 0.02  # the agreement rule (docs/tuning.md)
+
+
+def _floats(text: str) -> list[float]:
+    return [float(v) for v in text.split(",") if v.strip()]
+
+
+def _ints(text: str) -> list[int]:
+    return [int(v) for v in text.split(",") if v.strip()]
+
+
+def _setup(margin: str):
+    import jax.numpy as jnp
+
+    from cam_push import metrics, push, rollout, tune
+
+    sim = rollout.make_simulator(
+        rollout.RolloutConfig(
+            support="double",
+            cam_enabled=True,
+            horizon_s=3.0,
+            criteria=metrics.RecoveryCriteria(margin=margin),
+        )
+    )
+    base = rollout.default_params(sim)
+    theta = tune.design_to_vector(rollout.default_design(sim.total_mass.dtype))
+    dt = sim.total_mass.dtype
+
+    def pushes(directions, impulses, durations):
+        n = len(directions)
+        return push.PushParams(
+            impulse_Ns=jnp.asarray(impulses, dt),
+            direction_deg=jnp.asarray(directions, dt),
+            duration_s=jnp.asarray(durations, dt),
+            start_s=jnp.full(n, 1.0, dt),
+            height_offset_m=jnp.zeros(n, dt),
+        )
+
+    return sim, base, theta, pushes
+
+
+def monotone(out: Path, istar: list[float], margin: str) -> dict:
+    import jax
+    import pandas as pd
+
+    from cam_push import rollout
+
+    sim, base, _, pushes = _setup(margin)
+    d = np.repeat(DIRECTIONS, len(FRACTIONS))
+    f = np.tile(FRACTIONS, len(DIRECTIONS))
+    i = np.repeat(istar, len(FRACTIONS)) * f
+    pp = pushes(d, i, np.full(len(d), 0.1))
+    params = jax.tree.map(lambda x: np.broadcast_to(x, (len(d), *np.shape(x))), base)
+    t0 = time.perf_counter()
+    res = rollout.to_numpy(rollout.batched(sim)(params._replace(push=pp)).metrics)
+    seconds = time.perf_counter() - t0
+    table = pd.DataFrame(
+        {
+            "direction_deg": d,
+            "fraction": f,
+            "impulse_Ns": i,
+            "recovered": res.recovered,
+            "margin": res.margin,
+            "capture_slack": res.capture,
+        }
+    )
+    table.to_csv(out / "monotone.csv", index=False)
+    per = {}
+    for deg, g in table.groupby("direction_deg"):
+        g = g.sort_values("fraction")
+        upto = g[g.fraction <= 1.0]
+        m0 = float(g.margin.iloc[0])
+        half = float(g.margin[np.isclose(g.fraction, 0.5)].iloc[0])
+        per[f"{deg:g}"] = {
+            "istar_Ns": float(istar[DIRECTIONS.index(deg)]),
+            "margin_0": m0,
+            "margin_half_over_0": half / m0,
+            "falls_strictly_to_istar": bool(np.all(np.diff(upto.margin) < 0)),
+            "recovered_to_istar": bool(upto.recovered.all()),
+        }
+    return {"monotone": per, "monotone_seconds": seconds}
+
+
+def gradients(out: Path, margin: str, steps, pairs, sigmas) -> dict:
+    import jax
+    import pandas as pd
+
+    from cam_push import tune
+
+    sim, base, theta, pushes = _setup(margin)
+    k = np.arange(12)
+    d, i, t = 30.0 * k, 14.0 + 4.0 * (k % 4), 0.1 + 0.1 * (k % 3)
+    pp = pushes(d, i, t)
+    grads, seconds = {}, {}
+    variants = [("exact", None)] + [
+        (f"smooth_p{p}_s{s:g}", tune.GradSmoothing(pairs=p, rel_sigma=s))
+        for p in pairs
+        for s in sigmas
+    ]
+    for label, sm in variants:
+        t0 = time.perf_counter()
+        fn = tune.make_margin_grad(sim, base, NAMES, wrt_impulse=True, smoothing=sm)
+        grads[label] = jax.tree.map(np.asarray, fn(theta, pp))
+        seconds[label] = time.perf_counter() - t0
+    mb = tune.make_margin_batch(sim, base)
+    fds = {}
+    for h in steps:
+        t0 = time.perf_counter()
+        fds[h] = tune.fd_gradient(mb, theta, pp, NAMES, h)
+        seconds[f"fd_{h:g}"] = time.perf_counter() - t0
+    rows = []
+    exact = grads["exact"]
+    for p in range(12):
+        for j, n in enumerate(NAMES):
+            row = {
+                "direction_deg": d[p],
+                "impulse_Ns": i[p],
+                "duration_s": t[p],
+                "margin": exact.margin[p],
+                "recovered": bool(exact.recovered[p]),
+                "dmargin_dimpulse": exact.dimpulse[p],
+                "name": n,
+            }
+            row |= {f"ad_{lab}": g.dtheta[p, j] for lab, g in grads.items()}
+            row |= {f"fd_{h:g}": fd[p, j] for h, fd in fds.items()}
+            rows.append(row)
+    table = pd.DataFrame(rows)
+    table.to_csv(out / f"gradients_{margin}.csv", index=False)
+    ref = table["fd_0.01"] if "fd_0.01" in table else table[f"fd_{steps[0]:g}"]
+    big = np.abs(ref) > ABS_TOL
+    agree = {}
+    for lab in grads:
+        ok = tune.ad_agrees(table[f"ad_{lab}"].to_numpy(), ref.to_numpy(), REL_TOL, ABS_TOL)
+        agree[lab] = {
+            "of_significant": int(np.sum(ok & big)),
+            "per_step": {
+                f"{h:g}": int(
+                    np.sum(
+                        tune.ad_agrees(
+                            table[f"ad_{lab}"].to_numpy(),
+                            table[f"fd_{h:g}"].to_numpy(),
+                            REL_TOL,
+                            ABS_TOL,
+                        )
+                        & (np.abs(table[f"fd_{h:g}"].to_numpy()) > ABS_TOL)
+                    )
+                )
+                for h in steps
+            },
+        }
+    return {
+        f"gradients_{margin}": {
+            "pairs": len(table),
+            "significant_at_0.01": int(big.sum()),
+            "significant_per_step": {
+                f"{h:g}": int(np.sum(np.abs(table[f"fd_{h:g}"]) > ABS_TOL)) for h in steps
+            },
+            "agree": agree,
+            "all_recovered": bool(table.recovered.all()),
+            "dmargin_dimpulse_max": float(table.dmargin_dimpulse.max()),
+            "seconds": seconds,
+        }
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("what", choices=("monotone", "gradients"))
+    ap.add_argument("--out", required=True, help="output directory")
+    ap.add_argument("--margin", default="capture", choices=("capture", "criteria"))
+    ap.add_argument("--istar", default=",".join(map(str, MAP72_ISTAR)), help="N s, 8 values")
+    ap.add_argument("--steps", default="0.005,0.01,0.02,0.05", help="relative FD steps")
+    ap.add_argument("--pairs", default="4", help="GradSmoothing pairs, comma separated")
+    ap.add_argument("--rel-sigma", default="0.01,0.02", help="GradSmoothing rel_sigma values")
+    args = ap.parse_args(argv)
+    istar = _floats(args.istar)
+    if len(istar) != len(DIRECTIONS):
+        print(f"margin_check: --istar: 8 values (N s), got {len(istar)}", file=sys.stderr)
+        return 2
+
+    import jax
+
+    jax.config.update("jax_enable_x64", os.environ.get("CAM_PUSH_PRECISION") != "float32")
+    jax.config.update("jax_default_matmul_precision", "highest")
+
+    from cam_push import _cache, _files, provenance
+    from cam_push._device import device_label
+
+    _cache.enable_compilation_cache()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.what == "monotone":
+        summary = monotone(out, istar, args.margin)
+    else:
+        steps = _floats(args.steps)
+        summary = gradients(out, args.margin, steps, _ints(args.pairs), _floats(args.rel_sigma))
+    summary |= {
+        "command": " ".join(["python", "sweeps/margin_check.py", *(argv or sys.argv[1:])]),
+        "device": device_label(),
+        "dtype": str(jax.numpy.zeros(()).dtype),
+        "provenance": provenance.record(),
+    }
+    name = "monotone.json" if args.what == "monotone" else f"gradients_{args.margin}.json"
+    _files.write_json(out / name, summary)
+    print(f"wrote {out / name}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
