@@ -249,7 +249,7 @@ def test_cam_only_values_warn_when_cam_is_off():
         (
             {"horizon": 3},
             "horizon: unknown key (allowed: name, support, horizon_s, joint_rate_fraction, "
-            "joint_range_fraction, push, controller, model, seed)",
+            "joint_range_fraction, push, controller, model, margin, seed)",
         ),
         (
             {"controller": {"alpha": {"w": 0.5}}},
@@ -266,6 +266,14 @@ def test_cam_only_values_warn_when_cam_is_off():
 )
 def test_unknown_keys_and_bad_sections(data, expected):
     assert _error(data) == expected
+
+
+def test_margin_kinds_are_the_metrics_ones():
+    """config.MARGINS spells metrics.MARGINS (config does not import JAX to read a file)."""
+    from cam_push import metrics
+
+    assert config.MARGINS == metrics.MARGINS
+    assert _error({"margin": "distance"}).startswith("margin: must be one of")
 
 
 def test_cam_enabled_true_and_false():
