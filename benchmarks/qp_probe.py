@@ -1,31 +1,31 @@
 """Where the QP solver's GPU time goes: stage timings of the interior-point path and A/B runs
-of its internal constants, each printed as one JSON line and written to ``--json``.
+of its settings, each printed as one JSON line and written to ``--json``.
 
 Parts (``--parts``, comma-separated):
   stages   ``vmap(solve_qp)``, ``solve_qp_batch``, its first pass alone and that pass's pieces
            (scaling, the fixed system, one and six interior-point steps, the polish with
            0 / 2 / 4 corrections, the step's m x m inverse beside an n x n one) and batched
            primitives (Gauss-Jordan inverse, LU factor + solves, matvecs), per size and batch;
-  blocks   the unrolled Gauss-Jordan inverse with 1-4 pivots per pass (``qp._GJ_BLOCK``),
+  blocks   the unrolled Gauss-Jordan inverse with 1-4 pivots per pass (``IPMSettings.gj_block``),
            alone and inside ``solve_qp_batch`` (unrolled), with its accuracy against ``--refs``;
   refine   ``solve_qp_batch`` with 3 and 1 refinements of the first pass's polish solves
-           (``qp._BATCH_FIRST_REFINE``), compiled once each and timed alternately twice;
+           (``BatchSettings.polish_refine_iter``), compiled once each and timed alternately
+           twice;
   split    ``solve_qp_batch`` with and without its correction stage (``correction_size`` 0),
            over first passes of 6-8 steps and correction / tail trips of B/8 - B/64
            problems, compiled once each and timed in turn twice, with the first pass alone
            (its polish verified, no corrections), how many problems it leaves, and one
            correction trip alone (B/8 of them, 0 and 2 corrections);
-  first    the first pass's steps in the dual or primal form, its first polish solve by LU or
-           through the IPM's Schur complement (m x m, or its n x n gathered active rows), the
-           refinements of its steps' predictor / corrector solves and the trips of its
-           correction stage and tail: the first pass alone and ``solve_qp_batch``
-           (``FIRSTS``, ``FIRST_BATCHES``; ``--sizes``, ``--first-batches``,
-           ``--no-first-alone``).
+  first    the first pass's steps in the dual or primal form (``BatchSettings.ipm_form``), its
+           first polish solve by LU or through the IPM's Schur complement (m x m, or its n x n
+           gathered active rows: ``schur_first_solve``, ``schur_rows``), the refinements of its
+           steps' predictor / corrector solves and the trips of its correction stage and tail:
+           the first pass alone and ``solve_qp_batch`` (``FIRSTS``, ``FIRST_BATCHES``;
+           ``--sizes``, ``--first-batches``, ``--no-first-alone``).
 
 Times are medians of ``--reps`` calls divided by the batch (us per QP or per matrix). The
 problems are the benchmark's (``random_qp_batch(1000 + n, 512, n, m)``) tiled to the batch;
-``--refs`` is the quadprog reference file of ``qp_bench.py --refs``. Used for
-docs/performance.md's thirty-sixth session section, e.g.::
+``--refs`` is the quadprog reference file of ``qp_bench.py --refs``. E.g.::
 
     python benchmarks/qp_probe.py --parts stages --batch 16384,65536 --json OUT/probe.json
     python benchmarks/qp_probe.py --parts blocks,refine --batch 65536 --refs .whl/qp_refs.npz
@@ -36,7 +36,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import sys
 import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import jax
 import jax.numpy as jnp
@@ -45,7 +48,19 @@ from jax.scipy.linalg import lu_factor, lu_solve
 
 from cam_push import _files
 from cam_push import qp as Q
-from cam_push._bench_qp import _tile, random_qp_batch
+from cam_push._bench_qp import _tile
+from cam_push.qp import (
+    BatchSettings,
+    IPMSettings,
+    PolishSettings,
+    QPSettings,
+    ipm,
+    linalg,
+    polish,
+    scaling,
+)
+from cam_push.qp import batch as qp_batch
+from cam_push.qp.problems import random_qp_batch
 
 SIZES = ((12, 24), (15, 30))
 
@@ -95,12 +110,22 @@ def spd_batch(B, k, dt, seed=0):
     return X @ jnp.swapaxes(X, 1, 2) + k * jnp.eye(k, dtype=dt)
 
 
+IPM4 = QPSettings(method="ipm", polish=PolishSettings(active_set_iter=4))
+
+
+def first_pass(s1: QPSettings, b: BatchSettings, verify: bool, *prob):
+    """solve_qp_batch's first pass on one problem (settings ``s1``, stages ``b``)."""
+    tol = s1.tolerances.cast(prob[0].dtype)
+    return qp_batch.first_pass(*prob, s1, tol, b, verify)
+
+
 def stages(pr: Probe, B, dt):
-    s = Q.QPSettings(method="ipm", polish_active_set_iter=4)
-    un = s.unrolled()
-    ea, er = s.eps_for(dt)
+    s = IPM4
+    un, block, near = s.unrolled(), s.ipm.gj_block, s.ipm.near_factor
+    tol = s.tolerances.cast(dt)
     # solve_qp_batch's default first pass (its settings as solve_qp_batch derives them)
-    s1 = Q._batch_first_settings(s, Q._BATCH_FIRST_IPM, 2)
+    fb = BatchSettings()
+    s1 = qp_batch.first_pass_settings(s, fb, fb.corrections)
     for n, m in SIZES:
         prob = problems(n, m, B, dt)
         t = f"{n}x{m}"
@@ -108,48 +133,54 @@ def stages(pr: Probe, B, dt):
         pr.run(f"{t} solve_qp_batch", lambda *a: Q.solve_qp_batch(*a, settings=s).x, prob)
         # solve_qp_batch's first pass alone, without a correction stage (correction_size=0)
         pr.run(
-            f"{t} first pass", jax.vmap(lambda *a: Q._batch_first_pass(*a, s1, False)[2].x), prob
+            f"{t} first pass",
+            jax.vmap(lambda *a: first_pass(s1, fb, False, *a).primal.solution.x),
+            prob,
         )
         sc = pr.run(
             f"{t} scale",
-            jax.vmap(lambda P, q, A, l, u: Q._scale_problem(0.5 * (P + P.T), q, A, l, u, s)),
+            jax.vmap(lambda P, q, A, l, u: scaling.scale_problem(0.5 * (P + P.T), q, A, l, u, s)),
             prob,
         )
-        ks = pr.run(f"{t} ipm_system", jax.vmap(lambda sc: Q._ipm_system(sc, un)), (sc,))
-        st = pr.run(f"{t} ipm_init", jax.vmap(lambda sc: Q._ipm_init(sc, ea, er)), (sc,))
+        ks = pr.run(f"{t} ipm_system", jax.vmap(lambda sc: ipm.system(sc, un, block)), (sc,))
+        st = pr.run(f"{t} ipm_init", jax.vmap(lambda sc: ipm.init(sc, tol, near)), (sc,))
 
         def steps(st, sc, ks, k):
             for _ in range(k):
-                st = Q._ipm_measure(Q._ipm_step(st, sc, ks, un), sc, ea, er)
+                st = ipm.measure(ipm.step(st, sc, ks, s.ipm, un), sc, tol, near)
             return st
 
         pr.run(f"{t} 1 step", jax.vmap(lambda *a: steps(*a, 1)), (st, sc, ks))
         st6 = pr.run(f"{t} 6 steps", jax.vmap(lambda *a: steps(*a, 6)), (st, sc, ks))
         for c in (0, 2, 4):
-            sa = Q.QPSettings(method="ipm", polish_active_set_iter=c)
+            sa = QPSettings(method="ipm", polish=PolishSettings(active_set_iter=c))
 
-            def polish(ist, sc, sa=sa):
+            def polished(ist, sc, sa=sa):
                 zi = jnp.clip(jnp.where(sc.free, sc.A @ ist.x, ist.w), sc.l, sc.u)
-                return Q._polish_checked(ist.x, zi, ist.y, sc, sa, ea, er)
+                return polish.polish_checked(ist.x, zi, ist.y, sc, sa, tol)
 
-            pr.run(f"{t} polish, {c} corrections", jax.vmap(polish), (st6, sc))
-        # the step's m x m inverse against the n x n one of the primal-space form (not kept:
-        # docs/performance.md), on the same scaled problems
+            pr.run(f"{t} polish, {c} corrections", jax.vmap(polished), (st6, sc))
+        # the dual form's m x m inverse against the primal form's n x n one, on the same
+        # scaled problems
         sig = jnp.abs(jax.random.normal(jax.random.PRNGKey(2), (B, m), dt)) + 0.1
         pr.run(
             f"{t} m x m inverse (G + D)",
-            jax.vmap(lambda G, d: Q._spd_inverse(G + jnp.diag(d), un)),
+            jax.vmap(lambda G, d: linalg.spd_inverse(G + jnp.diag(d), un, block)),
             (ks.G, sig),
         )
         pr.run(
             f"{t} n x n inverse (P + A' D^-1 A)",
-            jax.vmap(lambda P, A, d: Q._spd_inverse(P + A.T @ (d[:, None] * A), un)),
+            jax.vmap(lambda P, A, d: linalg.spd_inverse(P + A.T @ (d[:, None] * A), un, block)),
             (sc.P, sc.A, sig),
         )
         for k in (n, m, n + m):
             M = spd_batch(B, k, dt)
             b = M[:, 0]
-            pr.run(f"k={k} gauss-jordan inverse", jax.vmap(lambda M: Q._spd_inverse(M, un)), (M,))
+            pr.run(
+                f"k={k} gauss-jordan inverse",
+                jax.vmap(lambda M: linalg.spd_inverse(M, un, block)),
+                (M,),
+            )
             pr.run(
                 f"k={k} lu_factor + solve", jax.vmap(lambda M, b: lu_solve(lu_factor(M), b)), (M, b)
             )
@@ -168,55 +199,45 @@ def stages(pr: Probe, B, dt):
 
 
 def blocks(pr: Probe, B, dt, refs):
-    default = Q._GJ_BLOCK
     for k in (24, 30):
         M = spd_batch(B, k, dt, 1)
         for b in (1, 2, 3, 4):
             pr.run(
                 f"k={k} gauss-jordan, {b} pivots per pass",
-                jax.vmap(lambda M, b=b: Q._spd_inverse(M, True, b)),
+                jax.vmap(lambda M, b=b: linalg.spd_inverse(M, True, b)),
                 (M,),
             )
-    try:
-        for n, m in SIZES:
-            prob = problems(n, m, B, dt)
-            for b in (1, 2, 3, 4):
-                Q._GJ_BLOCK = b  # read when the solve is traced (run compiles it right away)
-                # unrolled: the blocks apply only there (the GPU default; forced on CPU)
-                s = Q.QPSettings(method="ipm", polish_active_set_iter=4, unroll=True)
-                ref = refs[f"{n}x{m}"]
-                pr.run(
-                    f"{n}x{m} solve_qp_batch, block {b}",
-                    lambda *a, s=s: Q.solve_qp_batch(*a, settings=s),
-                    prob,
-                    check=lambda sol, ref=ref: accuracy(sol.x, ref),
-                )
-    finally:
-        Q._GJ_BLOCK = default
+    for n, m in SIZES:
+        prob = problems(n, m, B, dt)
+        for b in (1, 2, 3, 4):
+            # unrolled: the blocks apply only there (the GPU default; forced on CPU)
+            s = dataclasses.replace(IPM4, unroll=True, ipm=IPMSettings(gj_block=b))
+            ref = refs[f"{n}x{m}"]
+            pr.run(
+                f"{n}x{m} solve_qp_batch, block {b}",
+                lambda *a, s=s: Q.solve_qp_batch(*a, settings=s),
+                prob,
+                check=lambda sol, ref=ref: accuracy(sol.x, ref),
+            )
 
 
 def refine(pr: Probe, B, dt, refs):
-    default = Q._BATCH_FIRST_REFINE
-    try:
-        for n, m in SIZES:
-            prob = problems(n, m, B, dt)
-            compiled = {}
-            for r in (3, 1):
-                Q._BATCH_FIRST_REFINE = r  # read at trace time: compile now
-                s = Q.QPSettings(method="ipm", polish_active_set_iter=4)
-                g = jax.jit(lambda *a, s=s: Q.solve_qp_batch(*a, settings=s))
-                compiled[r] = (g, jax.block_until_ready(g(*prob)))
-            for rep in range(2):
-                for r, (g, sol) in compiled.items():
-                    pr.row(
-                        name=f"{n}x{m} solve_qp_batch, first-pass refinements {r}",
-                        B=B,
-                        rep=rep,
-                        us_per=1e6 * pr.time(g, prob) / B,
-                        **accuracy(sol.x, refs[f"{n}x{m}"]),
-                    )
-    finally:
-        Q._BATCH_FIRST_REFINE = default
+    for n, m in SIZES:
+        prob = problems(n, m, B, dt)
+        compiled = {}
+        for r in (3, 1):
+            b = BatchSettings(polish_refine_iter=r)
+            g = jax.jit(lambda *a, b=b: Q.solve_qp_batch(*a, settings=IPM4, batch=b))
+            compiled[r] = (g, jax.block_until_ready(g(*prob)))
+        for rep in range(2):
+            for r, (g, sol) in compiled.items():
+                pr.row(
+                    name=f"{n}x{m} solve_qp_batch, first-pass refinements {r}",
+                    B=B,
+                    rep=rep,
+                    us_per=1e6 * pr.time(g, prob) / B,
+                    **accuracy(sol.x, refs[f"{n}x{m}"]),
+                )
 
 
 # (first_iter, B / correction_size (0: no correction stage), B / tail_size)
@@ -233,25 +254,26 @@ SPLITS = (
 )
 
 
-def trip(pr: Probe, B, prob, s1, status, size):
+def trip(pr: Probe, B, prob, s1, b, status, size):
     """One trip of the correction stage alone: ``ceil(B / 8)`` of the problems the first pass
-    (settings ``s1``) left, polished again from its iterate with 0 and 2 corrections; us per
-    problem of the trip and per problem of the whole batch."""
+    (settings ``s1``, stages ``b``) left, polished again from its iterate with 0 and 2
+    corrections; us per problem of the trip and per problem of the whole batch."""
     C = -(-B // 8)
     left = np.flatnonzero(status != Q.SOLVED)
     if left.size == 0:
         return
     idx = jnp.asarray(left[np.arange(C) % left.size])
-    full = jax.jit(jax.vmap(lambda *a: Q._batch_first_pass(*a, s1, True)))
-    _, _, sol, it = full(*prob)
+    full = jax.jit(jax.vmap(lambda *a: first_pass(s1, b, True, *a)))
+    res = full(*prob)
     args = (
         *(v[idx] for v in prob),
-        jax.tree_util.tree_map(lambda v: v[idx], it),
-        sol.iterations[idx],
+        jax.tree_util.tree_map(lambda v: v[idx], res.iterate),
+        res.primal.solution.iterations[idx],
     )
+    tol = s1.tolerances.cast(prob[0].dtype)
     for c in (0, 2):
-        s2 = dataclasses.replace(s1, polish_active_set_iter=c)
-        g = jax.jit(jax.vmap(lambda *a, s2=s2: Q._polish_again(*a, s2)[2].status))
+        s2 = dataclasses.replace(s1, polish=dataclasses.replace(s1.polish, active_set_iter=c))
+        g = jax.jit(jax.vmap(lambda *a, s2=s2: qp_batch.correct(*a, s2, tol).solution.status))
         st2 = jax.block_until_ready(g(*args))
         t = pr.time(g, args)
         pr.row(
@@ -265,28 +287,26 @@ def trip(pr: Probe, B, prob, s1, status, size):
 
 
 def split(pr: Probe, B, dt, refs):
-    s = Q.QPSettings(method="ipm", polish_active_set_iter=4)
+    s = IPM4
     for n, m in SIZES:
         prob = problems(n, m, B, dt)
         for k in (6, 7, 8):
-            s1 = Q._batch_first_settings(s, k, 0)
-            f = jax.vmap(lambda *a, s1=s1: first_status(s1, *a))
+            b = BatchSettings(ipm_steps=k)
+            s1 = qp_batch.first_pass_settings(s, b, 0)
+            f = jax.vmap(lambda *a, s1=s1, b=b: first_status(s1, b, *a))
             st = pr.run(
                 f"{n}x{m} first pass alone, {k} steps, verified polish",
                 f,
                 prob,
                 check=lambda st: dict(unverified=int(np.sum(np.asarray(st) != Q.SOLVED))),
             )
-            if k == Q._BATCH_FIRST_IPM:
-                trip(pr, B, prob, s1, np.asarray(st), f"{n}x{m}")
+            if k == BatchSettings().ipm_steps:
+                trip(pr, B, prob, s1, b, np.asarray(st), f"{n}x{m}")
         compiled = {}
         for k, cdiv, tdiv in SPLITS:
             cs = 0 if cdiv == 0 else -(-B // cdiv)
-            g = jax.jit(
-                lambda *a, k=k, cs=cs, ts=-(-B // tdiv): Q.solve_qp_batch(
-                    *a, settings=s, first_iter=k, correction_size=cs, tail_size=ts
-                )
-            )
+            b = BatchSettings(ipm_steps=k, correction_size=cs, tail_size=-(-B // tdiv))
+            g = jax.jit(lambda *a, b=b: Q.solve_qp_batch(*a, settings=s, batch=b))
             t0 = time.perf_counter()
             sol = jax.block_until_ready(g(*prob))
             compiled[(k, cdiv, tdiv)] = (g, sol, time.perf_counter() - t0)
@@ -300,16 +320,15 @@ def split(pr: Probe, B, dt, refs):
                 batch_row(pr, name, B, prob, refs[f"{n}x{m}"], entry, rep)
 
 
-def first_status(s1, *prob, schur=None):
-    """Status of solve_qp_batch's first pass (settings ``s1``) on one problem: SOLVED where its
-    polish is KKT-verified. ``schur``: its first solve through the Schur complement (None:
-    ``qp._BATCH_FIRST_SCHUR``)."""
-    return Q._batch_first_pass(*prob, s1, True, schur)[2].status
+def first_status(s1, b, *prob):
+    """Status of solve_qp_batch's first pass (settings ``s1``, stages ``b``) on one problem:
+    SOLVED where its polish is KKT-verified."""
+    return first_pass(s1, b, True, *prob).primal.solution.status
 
 
 # The first pass alone: (steps, form of the steps' Newton system, first polish solve ("lu",
 # "schur": the m x m Schur system, "schur-n": its n active rows of largest score gathered,
-# n x n, qp._SCHUR_ROWS), predictor refinements, corrector refinements)
+# n x n), predictor refinements, corrector refinements)
 FIRSTS = (
     (7, "primal", "schur-n", 0, 0),
     (7, "primal", "schur-n", 1, 1),
@@ -317,14 +336,7 @@ FIRSTS = (
     (8, "primal", "schur-n", 0, 0),
 )
 # solve_qp_batch: (steps, form, first solve, predictor, corrector refinements,
-# B / correction_size, B / tail_size); the first row is the defaults (fortieth session).
-# Earlier runs had other rows: results/bench/h100_2026-12-22_s38/first*.json (code f7472aa:
-# no form, all dual), results/bench/h200_2026-12-23_s39/qp_first_12x24_uncapped.json (code
-# 274e49b: the primal form uncapped, qp._ipm_primal_cap), results/bench/h100_2026-12-23_s39/
-# qp_first.json (code 56b6070: the dual-form defaults against primal first passes with 1 / 2
-# and 1 / 1), results/bench/h100_2026-12-23_s40/qp_first.json (code ee582f1: the gathered
-# Schur polish, trips of B/6 and B/64, matrix products as dot or as sum: sum, since removed,
-# was slower at 15 x 30).
+# B / correction_size, B / tail_size); the first row is BatchSettings' defaults.
 FIRST_BATCHES = (
     (7, "primal", "schur-n", 0, 0, 6, 64),
     (7, "primal", "schur-n", 0, 0, 8, 64),
@@ -335,11 +347,18 @@ FIRST_BATCHES = (
 SOLVES = ("lu", "schur", "schur-n")
 
 
-def _set_first(form, solve, p, c):
-    """Set the module constants of solve_qp_batch's first pass (read at trace time)."""
-    Q._BATCH_FIRST_SCHUR = solve != "lu"
-    Q._SCHUR_ROWS = "gathered" if solve == "schur-n" else "all"
-    Q._BATCH_FIRST_IPM_REFINE, Q._BATCH_FIRST_FORM = {form: (p, c)}, form
+def first_settings(k, form, solve, p, c, **sizes) -> BatchSettings:
+    """The ``BatchSettings`` of a first pass of ``k`` steps in ``form``, its first polish
+    solve ``solve`` (``SOLVES``) and ``p`` / ``c`` predictor / corrector refinements."""
+    return BatchSettings(
+        ipm_steps=k,
+        ipm_form=form,
+        schur_first_solve=solve != "lu",
+        schur_rows="gathered" if solve == "schur-n" else "all",
+        ipm_predictor_refine_iter=p,
+        ipm_refine_iter=c,
+        **sizes,
+    )
 
 
 def batch_row(pr: Probe, name, B, prob, ref, entry, rep):
@@ -369,58 +388,40 @@ def first_row(pr: Probe, B, size, prob, refs, key, entry, rep):
 
 
 def first(pr: Probe, B, dt, refs, sizes=SIZES, batches=FIRST_BATCHES, alone=True):
-    """The first pass's choices: the form of its steps' Newton system (``qp._BATCH_FIRST_FORM``,
-    dual or primal), its first polish solve by LU or through the IPM's Schur complement
-    (``qp._BATCH_FIRST_SCHUR``; its rows, ``qp._SCHUR_ROWS``) and the refinements of its
-    steps' predictor and corrector solves (``qp._BATCH_FIRST_IPM_REFINE``). The first pass
-    alone (``FIRSTS``; verified polish: time and how many problems it leaves), then
-    ``solve_qp_batch`` in the configurations ``batches`` (default ``FIRST_BATCHES``), each
+    """The first pass's choices: the form of its steps' Newton system (dual or primal), its
+    first polish solve by LU or through the IPM's Schur complement (m x m or gathered n x n)
+    and the refinements of its steps' predictor and corrector solves (``first_settings``).
+    The first pass alone (``FIRSTS``; verified polish: time and how many problems it leaves),
+    then ``solve_qp_batch`` in the configurations ``batches`` (default ``FIRST_BATCHES``), each
     timed once right after its compile (a run cut short keeps those rows) and once more in
     turn after all compiled. ``alone``: False skips the first-pass rows. The tail keeps the
     settings' (dual) form and 2 / 2 refinements."""
-    s = Q.QPSettings(method="ipm", polish_active_set_iter=4)
-    default = (
-        Q._BATCH_FIRST_SCHUR,
-        Q._SCHUR_ROWS,
-        Q._BATCH_FIRST_IPM_REFINE,
-        Q._BATCH_FIRST_FORM,
-    )
-    try:
-        for n, m in sizes:
-            prob = problems(n, m, B, dt)
-            for k, form, solve, p, c in FIRSTS if alone else ():
-                _set_first(form, solve, p, c)  # read at trace time (run compiles right away)
-                s1 = Q._batch_first_settings(s, k, 0)
-                f = jax.vmap(lambda *a, s1=s1, sf=solve != "lu": first_status(s1, *a, schur=sf))
-                pr.run(
-                    f"{n}x{m} first pass alone, {k} {form} steps, {solve} first solve, "
-                    f"refinements {p} / {c}",
-                    f,
-                    prob,
-                    check=lambda st: dict(unverified=int(np.sum(np.asarray(st) != Q.SOLVED))),
-                )
-            compiled = {}
-            for key in batches:
-                k, form, solve, p, c, cdiv, tdiv = key
-                _set_first(form, solve, p, c)
-                g = jax.jit(
-                    lambda *a, k=k, cs=-(-B // cdiv), ts=-(-B // tdiv): Q.solve_qp_batch(
-                        *a, settings=s, first_iter=k, correction_size=cs, tail_size=ts
-                    )
-                )
-                t0 = time.perf_counter()
-                sol = jax.block_until_ready(g(*prob))
-                compiled[key] = (g, sol, time.perf_counter() - t0)
-                first_row(pr, B, f"{n}x{m}", prob, refs, key, compiled[key], 0)
-            for key, entry in compiled.items():
-                first_row(pr, B, f"{n}x{m}", prob, refs, key, entry, 1)
-    finally:
-        (
-            Q._BATCH_FIRST_SCHUR,
-            Q._SCHUR_ROWS,
-            Q._BATCH_FIRST_IPM_REFINE,
-            Q._BATCH_FIRST_FORM,
-        ) = default
+    s = IPM4
+    for n, m in sizes:
+        prob = problems(n, m, B, dt)
+        for k, form, solve, p, c in FIRSTS if alone else ():
+            b = first_settings(k, form, solve, p, c)
+            s1 = qp_batch.first_pass_settings(s, b, 0)
+            pr.run(
+                f"{n}x{m} first pass alone, {k} {form} steps, {solve} first solve, "
+                f"refinements {p} / {c}",
+                jax.vmap(lambda *a, s1=s1, b=b: first_status(s1, b, *a)),
+                prob,
+                check=lambda st: dict(unverified=int(np.sum(np.asarray(st) != Q.SOLVED))),
+            )
+        compiled = {}
+        for key in batches:
+            k, form, solve, p, c, cdiv, tdiv = key
+            b = first_settings(
+                k, form, solve, p, c, correction_size=-(-B // cdiv), tail_size=-(-B // tdiv)
+            )
+            g = jax.jit(lambda *a, b=b: Q.solve_qp_batch(*a, settings=s, batch=b))
+            t0 = time.perf_counter()
+            sol = jax.block_until_ready(g(*prob))
+            compiled[key] = (g, sol, time.perf_counter() - t0)
+            first_row(pr, B, f"{n}x{m}", prob, refs, key, compiled[key], 0)
+        for key, entry in compiled.items():
+            first_row(pr, B, f"{n}x{m}", prob, refs, key, entry, 1)
 
 
 def main(argv=None):

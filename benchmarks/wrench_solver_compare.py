@@ -1,4 +1,4 @@
-"""The wrench QP's linear solves (``QPSettings.linear_solver``) compared in the closed loop:
+"""The wrench QP's linear solves (``qp.ADMMSettings.linear_solver``) compared in the closed loop:
 the same CAM pushes with each solver, against the first one (or a saved reference run).
 Measures and prints (docs/performance.md, "A pushed batch"); CPU, a few minutes per solver.
 

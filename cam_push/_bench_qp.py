@@ -170,27 +170,53 @@ def _timing_row(solver: str, dtype, B: int, t: float, t_first: float, x, refs) -
     }
 
 
+def _row_settings(options: dict):
+    """The ``QPSettings`` of one row's options (the command line's names: ``eps_abs``,
+    ``eps_rel``, ``polish_active_set_iter``, ``method``, ``unroll``, ``ipm_max_iter``,
+    ``ipm_polish_after``; absent ones keep the defaults)."""
+    import dataclasses
+
+    from cam_push import qp
+
+    ipm = qp.IPMSettings()
+    if "ipm_max_iter" in options:
+        ipm = dataclasses.replace(ipm, max_iter=options["ipm_max_iter"])
+    if "ipm_polish_after" in options:
+        ipm = dataclasses.replace(ipm, polish_after=options["ipm_polish_after"])
+    tol = qp.Tolerances()
+    if "eps_abs" in options or "eps_rel" in options:
+        tol = qp.Tolerances(
+            eps_abs=options.get("eps_abs", tol.eps_abs), eps_rel=options.get("eps_rel", tol.eps_rel)
+        )
+    return qp.QPSettings(
+        method=options.get("method", "admm"),
+        tolerances=tol,
+        ipm=ipm,
+        polish=qp.PolishSettings(active_set_iter=options.get("polish_active_set_iter", 0)),
+        unroll=options.get("unroll"),
+    )
+
+
 def _bench_ours(
     probs, batches, dtype, refs, reps, budget, log, label_tol=None, entry=None, **options
 ):
     """Our solver's rows; the name carries ``eps=...`` when ``eps_abs`` is not ``label_tol``.
     ``entry``: None for ``jit(vmap(solve_qp))``, or ``(first_iter, first_corrections)`` for
-    ``jit(solve_qp_batch)`` with that first pass."""
+    ``jit(solve_qp_batch)`` with that first pass. ``options``: see :func:`_row_settings`."""
     import jax
     import jax.numpy as jnp
 
-    from cam_push.qp import QPSettings, solve_qp, solve_qp_batch
+    from cam_push.qp import BatchSettings, solve_qp, solve_qp_batch
 
+    settings = _row_settings(options)
     if entry is None:
-        f = jax.jit(jax.vmap(lambda P, q, A, l, u: solve_qp(P, q, A, l, u, **options)))
+        f = jax.jit(jax.vmap(lambda P, q, A, l, u: solve_qp(P, q, A, l, u, settings=settings)))
     else:
         fi, fc = entry
+        first = BatchSettings(ipm_steps=fi, admm_iter=fi, corrections=fc)
         f = jax.jit(
-            lambda P, q, A, l, u: solve_qp_batch(
-                P, q, A, l, u, first_iter=fi, first_corrections=fc, **options
-            )
+            lambda P, q, A, l, u: solve_qp_batch(P, q, A, l, u, settings=settings, batch=first)
         )
-    settings = QPSettings(**options)  # every option is a QPSettings field: the row's settings
     out = []
     for B in batches:
         args = tuple(jnp.asarray(a, dtype) for a in _tile(probs, B))
@@ -222,8 +248,8 @@ def _bench_ours(
             method=method,
             polish_active_set_iter=k,
             unroll=unroll,
-            ipm_max_iter=settings.ipm_max_iter if method == "ipm" else None,
-            ipm_polish_after=settings.ipm_polish_after if method == "ipm" else None,
+            ipm_max_iter=settings.ipm.max_iter if method == "ipm" else None,
+            ipm_polish_after=settings.ipm.polish_after if method == "ipm" else None,
             iterations_mean=float(np.mean(np.asarray(sol.iterations))),
             iterations_max=int(np.max(np.asarray(sol.iterations))),
             solved_fraction=float(np.mean(np.asarray(sol.status) == 0)),
@@ -357,7 +383,7 @@ def main(argv: list[str] | None = None) -> int:
         "--our-active-set-iter",
         type=int,
         default=0,
-        help="polish_active_set_iter of our solver's rows (0: the default single polish)",
+        help="PolishSettings.active_set_iter of our solver's rows (0: the default single polish)",
     )
     p.add_argument(
         "--our-methods",
@@ -374,16 +400,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--our-ipm-max-iter",
         default=None,
-        help="comma list of QPSettings.ipm_max_iter values for our IPM rows (default: the "
+        help="comma list of IPMSettings.max_iter values for our IPM rows (default: the "
         "solver's); under vmap the IPM's batch runs as long as its slowest problem, a lower "
         "cap hands the few slow ones to the polish and the ADMM",
     )
     p.add_argument(
         "--our-ipm-polish-after",
         default=None,
-        help="comma list of QPSettings.ipm_polish_after values for our IPM rows: integers >= 1,"
-        " or none (one phase to convergence, as before 2026-12-21's thirty-third session); "
-        "default: the solver's",
+        help="comma list of IPMSettings.polish_after values for our IPM rows: integers >= 1,"
+        " or none (one phase to convergence); default: the solver's",
     )
     p.add_argument(
         "--our-entry",
@@ -436,7 +461,7 @@ def main(argv: list[str] | None = None) -> int:
         our_tols = [float(v) for v in (args.our_tols or str(args.tol)).split(",") if v.strip()]
     except ValueError:
         return _usage_error(f"--our-tols: comma list of positive numbers, got {args.our_tols!r}")
-    from cam_push.qp import _BATCH_FIRST_IPM, METHODS
+    from cam_push.qp import METHODS, BatchSettings
 
     methods = [v.strip() for v in args.our_methods.split(",") if v.strip()]
     if not methods or any(v not in METHODS for v in methods):
@@ -484,7 +509,8 @@ def main(argv: list[str] | None = None) -> int:
         if v == "vmap":
             entries.append(None)
         elif v == "batch":
-            entries.append((_BATCH_FIRST_IPM, 2))  # solve_qp_batch's defaults for "ipm"
+            first = BatchSettings()  # solve_qp_batch's defaults for "ipm"
+            entries.append((first.ipm_steps, first.corrections))
         else:
             parts = v.split(":")
             try:

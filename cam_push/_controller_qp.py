@@ -19,7 +19,8 @@ from cam_push import motion_opt, qp, wbc
 # An ADMM chunk longer than the controller's iteration budgets (200 each) would only be cut by
 # them: the largest check interval worth asking for.
 _MAX_CHECK_INTERVAL = min(
-    wbc.WbcConfig().qp_settings.max_iter, motion_opt.MotionOptConfig().qp_settings.max_iter
+    wbc.WbcConfig().qp_settings.admm.max_iter,
+    motion_opt.MotionOptConfig().qp_settings.admm.max_iter,
 )
 
 
@@ -30,10 +31,10 @@ class ControllerQP:
     Attributes:
       wrench_linear_solver: the wrench QP's ADMM linear solves, one of ``qp.LINEAR_SOLVERS``.
       wrench_check_interval: ADMM iterations of the wrench QP between two termination checks
-        (``QPSettings.check_interval``), 1..200.
+        (``qp.ADMMSettings.check_interval``), 1..200.
       motion_check_interval: the same for the motion QP's box-QP ADMM, 1..200.
       motion_active_set_iter: active-set steps of the motion QP's box solver before its ADMM
-        (``QPSettings.box_active_set_iter``), >= 0.
+        (``qp.BoxSettings.active_set_iter``), >= 0.
       unroll: both QPs' fixed-count inner loops as straight-line code (True) or as loops
         (False); ``QPSettings.unroll``, whose own default (None) unrolls on a GPU only.
     """
@@ -63,34 +64,36 @@ class ControllerQP:
 
     def wbc(self, cfg: wbc.WbcConfig) -> wbc.WbcConfig:
         """``cfg`` with the wrench QP's settings changed."""
-        changes = {
-            "linear_solver": self.wrench_linear_solver,
-            "check_interval": self.wrench_check_interval,
-            "unroll": self.unroll,
-        }
-        return dataclasses.replace(cfg, qp_settings=_replace(cfg.qp_settings, changes))
+        s = cfg.qp_settings
+        admm = _replace(
+            s.admm,
+            linear_solver=self.wrench_linear_solver,
+            check_interval=self.wrench_check_interval,
+        )
+        s = _replace(s, admm=admm, unroll=self.unroll)
+        return dataclasses.replace(cfg, qp_settings=s)
 
     def motion(self, cfg: motion_opt.MotionOptConfig) -> motion_opt.MotionOptConfig:
         """``cfg`` with the motion QP's settings changed."""
-        changes = {
-            "check_interval": self.motion_check_interval,
-            "box_active_set_iter": self.motion_active_set_iter,
-            "unroll": self.unroll,
-        }
-        return dataclasses.replace(cfg, qp_settings=_replace(cfg.qp_settings, changes))
+        s = cfg.qp_settings
+        admm = _replace(s.admm, check_interval=self.motion_check_interval)
+        box = _replace(s.box, active_set_iter=self.motion_active_set_iter)
+        s = _replace(s, admm=admm, box=box, unroll=self.unroll)
+        return dataclasses.replace(cfg, qp_settings=s)
 
 
-def _replace(s: qp.QPSettings, changes: dict) -> qp.QPSettings:
-    return dataclasses.replace(s, **{k: v for k, v in changes.items() if v is not None})
+def _replace(settings, **changes):
+    """``settings`` (a frozen dataclass) with the fields of ``changes`` that are not None."""
+    return dataclasses.replace(settings, **{k: v for k, v in changes.items() if v is not None})
 
 
 def settings(w: wbc.WbcConfig, m: motion_opt.MotionOptConfig) -> dict:
     """The values in effect (the benchmarks' JSON keys)."""
     return {
-        "wrench_linear_solver": w.qp_settings.linear_solver,
-        "wrench_check_interval": w.qp_settings.check_interval,
-        "motion_check_interval": m.qp_settings.check_interval,
-        "motion_active_set_iter": m.qp_settings.box_active_set_iter,
+        "wrench_linear_solver": w.qp_settings.admm.linear_solver,
+        "wrench_check_interval": w.qp_settings.admm.check_interval,
+        "motion_check_interval": m.qp_settings.admm.check_interval,
+        "motion_active_set_iter": m.qp_settings.box.active_set_iter,
         "wrench_unroll": w.qp_settings.unrolled(),
         "motion_unroll": m.qp_settings.unrolled(),
     }
@@ -107,8 +110,8 @@ def add_arguments(ap: argparse.ArgumentParser, *, solver_list: bool = False) -> 
         f"wrench QP's ADMM linear solves (default: the controller's, {wbc.WRENCH_LINEAR_SOLVER})",
     )
     for name, default in (
-        ("wrench", wbc.WbcConfig().qp_settings.check_interval),
-        ("motion", motion_opt.MotionOptConfig().qp_settings.check_interval),
+        ("wrench", wbc.WbcConfig().qp_settings.admm.check_interval),
+        ("motion", motion_opt.MotionOptConfig().qp_settings.admm.check_interval),
     ):
         ap.add_argument(
             f"--{name}-check-interval",
@@ -122,7 +125,7 @@ def add_arguments(ap: argparse.ArgumentParser, *, solver_list: bool = False) -> 
         type=_int_or_text,
         default=None,
         help="active-set steps of the motion QP's box solver before its ADMM (default: the "
-        f"controller's, {motion_opt.MotionOptConfig().qp_settings.box_active_set_iter})",
+        f"controller's, {motion_opt.MotionOptConfig().qp_settings.box.active_set_iter})",
     )
     ap.add_argument(
         "--qp-unroll",

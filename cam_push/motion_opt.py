@@ -120,7 +120,10 @@ class MotionOptConfig:
     joint_accel_max: float = 30.0  # rad/s^2
     swing_accel_max: float = 10.0  # m/s^2
     qp_settings: qp.QPSettings = dataclasses.field(
-        default_factory=lambda: qp.QPSettings(max_iter=200, eps_abs=1e-7, eps_rel=1e-7)
+        default_factory=lambda: qp.QPSettings(
+            tolerances=qp.Tolerances(eps_abs=1e-7, eps_rel=1e-7),
+            admm=qp.ADMMSettings(max_iter=200),
+        )
     )
 
     @property
@@ -345,7 +348,7 @@ def init_state(ref: Command, lay: Layout, cfg: MotionOptConfig) -> MotionOptStat
         primal_residual=jnp.zeros((), dt),
         dual_residual=jnp.zeros((), dt),
         iterations=jnp.zeros((), jnp.int32),
-        rho=jnp.full(rows, cfg.qp_settings.rho, dt),
+        rho=jnp.full(rows, cfg.qp_settings.admm.rho, dt),
     )
     return MotionOptState(
         rot_base=ref.rot_base, q_joints=q0, swing_pos=ref.swing_pos, xdot=jnp.zeros(k, dt), qp=sol

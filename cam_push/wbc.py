@@ -69,8 +69,8 @@ _F_SCALE = 100.0
 _T_SCALE = 10.0
 _N_ROWS_PER_FOOT = 11
 
-# The wrench QP's ADMM linear solves (``QPSettings.linear_solver``): the explicit inverse plus
-# one refinement step. In float32 the plain inverse's residual error (~cond(K) eps ~ 0.1 here)
+# The wrench QP's ADMM linear solves (``qp.ADMMSettings.linear_solver``): the explicit inverse
+# plus one refinement step. In float32 the plain inverse's residual error (~cond(K) eps ~ 0.1 here)
 # stalls the ADMM, which then runs its whole 200-iteration budget on every tick; the refined
 # inverse converges like the Cholesky solves (25 iterations per tick) with matvecs only.
 # Measured on an NVIDIA H200, float32, CAM on, a pushed batch of 4096: closed loop 0.55x bare
@@ -85,7 +85,8 @@ class WbcConfig:
     support: str = "double"  # "double" | "single_right"
     qp_settings: qp.QPSettings = dataclasses.field(
         default_factory=lambda: qp.QPSettings(
-            max_iter=200, eps_abs=1e-5, eps_rel=1e-5, linear_solver=WRENCH_LINEAR_SOLVER
+            tolerances=qp.Tolerances(eps_abs=1e-5, eps_rel=1e-5),
+            admm=qp.ADMMSettings(max_iter=200, linear_solver=WRENCH_LINEAR_SOLVER),
         )
     )
 
@@ -312,7 +313,7 @@ def init_state(cfg: WbcConfig, dtype=jnp.float64) -> WbcState:
         primal_residual=jnp.zeros((), dtype),
         dual_residual=jnp.zeros((), dtype),
         iterations=jnp.zeros((), jnp.int32),
-        rho=jnp.full(m, cfg.qp_settings.rho, dtype),
+        rho=jnp.full(m, cfg.qp_settings.admm.rho, dtype),
     )
     return WbcState(qp=sol)
 

@@ -1,61 +1,55 @@
-"""Problem generators and reference checks shared by the QP tests (test_qp*.py, test_golden.py).
+"""Problem sets and reference checks shared by the QP tests (test_qp*.py, test_golden.py,
+test_motion_opt.py).
 
-Random QPs in OSQP form (``l <= Ax <= u``), float64 numpy; padding into fixed-shape buckets
-(free variables and free rows), infeasible and unbounded variants, and the comparison with
-qpsolvers' references.
+Random QPs in OSQP form (``l <= Ax <= u``, float64 numpy; the generator is the benchmark's,
+``cam_push.qp.problems``), padded into fixed-shape buckets (free variables and free rows),
+infeasible and unbounded variants, problems with a strictly complementary solution for finite
+differences, and the comparisons with qpsolvers' references and between two compiled programs
+of one solve.
 """
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 
+from cam_push import qp
+from cam_push.qp.problems import random_feasible_qp, random_qp_batch
 
-def random_feasible_qp(
-    rng: np.random.Generator,
-    n: int,
-    m: int,
-    *,
-    n_eq: int | None = None,
-    frac_one_sided: float = 0.3,
-    cond: float = 1e3,
-):
-    """Random strictly convex, feasible QP in OSQP form (float64 numpy).
+__all__ = [
+    "BUCKETS",
+    "F32_PASS",
+    "F32_TOL",
+    "POLISHED_RESIDUAL",
+    "SAME_SOLVE_TOL",
+    "assert_matches_reference",
+    "assert_same_solve",
+    "box_problems",
+    "bucket_problems",
+    "central_difference",
+    "directions",
+    "infeasible_batch",
+    "pad_qp",
+    "random_feasible_qp",
+    "random_qp_batch",
+    "reference_solve",
+    "rel_error",
+    "row",
+    "smooth_instances",
+    "stack",
+]
 
-    P has eigenvalues log-uniform in [1/cond, 1] * 10 (condition number up to ``cond``); A is
-    Gaussian; bounds are built around a random feasible point: ``n_eq`` equality rows (default
-    random in [1, n // 3]), then two-sided rows, a fraction ``frac_one_sided`` of them one-sided.
+BUCKETS = ((12, 24), (40, 80))  # (n, m) padded shapes
+F32_TOL = 5e-3  # documented float32 accuracy (docs/qp.md): rel. error bound on >= 97% of QPs
+F32_PASS = 0.97
 
-    Returns ``P: (n, n), q: (n,), A: (m, n), l: (m,), u: (m,)``.
-    """
-    Q, _ = np.linalg.qr(rng.standard_normal((n, n)))
-    lam = 10.0 * 10.0 ** rng.uniform(-np.log10(cond), 0.0, n)
-    P = (Q * lam) @ Q.T
-    P = 0.5 * (P + P.T)
-    q = 10.0 * rng.standard_normal(n)
-    A = rng.standard_normal((m, n))
-    x0 = rng.standard_normal(n)
-    Ax0 = A @ x0
-    if n_eq is None:
-        n_eq = int(rng.integers(1, max(2, n // 3) + 1))
-    n_eq = min(n_eq, m, n - 1)
-    slack_l = rng.uniform(0.05, 1.0, m)
-    slack_u = rng.uniform(0.05, 1.0, m)
-    l = Ax0 - slack_l
-    u = Ax0 + slack_u
-    l[:n_eq] = u[:n_eq] = Ax0[:n_eq]
-    one = rng.uniform(size=m) < frac_one_sided
-    one[:n_eq] = False
-    side = rng.uniform(size=m) < 0.5
-    l[one & side] = -np.inf
-    u[one & ~side] = np.inf
-    return P, q, A, l, u
+_batched_solve = jax.jit(jax.vmap(qp.solve_qp))
+_single_solve = jax.jit(qp.solve_qp)
 
 
-def random_qp_batch(seed: int, count: int, n: int, m: int, **kw):
-    """``count`` problems of shape (n, m) stacked on a leading axis (the QP benchmark's)."""
-    rng = np.random.default_rng(seed)
-    probs = [random_feasible_qp(rng, n, m, **kw) for _ in range(count)]
-    return tuple(np.stack(v) for v in zip(*probs, strict=True))
+# ---------------------------------------------------------------------------------------------
+# Problem sets
+# ---------------------------------------------------------------------------------------------
 
 
 def pad_qp(P, q, A, l, u, N, M):
@@ -63,14 +57,14 @@ def pad_qp(P, q, A, l, u, N, M):
     n, m = q.size, l.size
     Pp = np.eye(N)
     Pp[:n, :n] = P
-    qp = np.zeros(N)
-    qp[:n] = q
+    qp_ = np.zeros(N)
+    qp_[:n] = q
     Ap = np.zeros((M, N))
     Ap[:m, :n] = A
     lp = np.full(M, -np.inf)
     up = np.full(M, np.inf)
     lp[:m], up[:m] = l, u
-    return Pp, qp, Ap, lp, up
+    return Pp, qp_, Ap, lp, up
 
 
 def stack(problems):
@@ -125,3 +119,179 @@ def box_problems(seed=21, count=40, n=12):
     lb[:, :2] = -np.inf
     ub[:, 2:4] = np.inf
     return P, q, lb, ub
+
+
+def smooth_instances(count, n=10, m=16, seed=3, margin=1e-3):
+    """Random QPs padded into the first bucket whose active set is strictly complementary by
+    ``margin`` (safe for finite differences)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    while len(out) < count:
+        P, q, A, l, u = pad_qp(*random_feasible_qp(rng, n, m, cond=1e2), *BUCKETS[0])
+        s = _single_solve(P, q, A, l, u)
+        y, Ax = np.asarray(s.y), A @ np.asarray(s.x)
+        eq = l == u
+        act = np.abs(y) > margin
+        slack = np.minimum(Ax - l, u - Ax)
+        if int(s.status) != qp.SOLVED or np.any(~act & ~eq & (slack < margin)):
+            continue
+        if act.sum() >= n - 1:  # keep some free directions so dx depends on everything
+            continue
+        out.append((P, q, A, l, u))
+    return stack(out)
+
+
+def directions(rng, P, q, A, l, u):
+    """Random tangent directions of a problem batch: symmetric dP, finite bounds only,
+    equalities kept equalities."""
+    dP = rng.standard_normal(P.shape)
+    dP = dP + np.swapaxes(dP, -1, -2)
+    dq, dA, dl, du = (rng.standard_normal(v.shape) for v in (q, A, l, u))
+    dl = np.where(np.isfinite(l), dl, 0.0)
+    du = np.where(np.isfinite(u), du, 0.0)
+    du = np.where(l == u, dl, du)  # keep equalities equalities
+    return dP, dq, dA, dl, du
+
+
+def central_difference(f, probs, dirs, h=1e-6):
+    """``(f(probs + h dirs) - f(probs - h dirs)) / 2h``."""
+    plus = f(*(p + h * d for p, d in zip(probs, dirs, strict=True)))
+    minus = f(*(p - h * d for p, d in zip(probs, dirs, strict=True)))
+    return (np.asarray(plus) - np.asarray(minus)) / (2 * h)
+
+
+# ---------------------------------------------------------------------------------------------
+# References
+# ---------------------------------------------------------------------------------------------
+
+
+def to_qpsolvers(P, q, A, l, u):
+    """l <= Ax <= u  ->  qpsolvers' (P, q, G, h, A_eq, b_eq) with G x <= h, A_eq x = b_eq."""
+    P, q, A, l, u = (np.asarray(v, dtype=np.float64) for v in (P, q, A, l, u))
+    fl, fu = np.isfinite(l), np.isfinite(u)
+    eq = fl & fu & (np.abs(u - l) <= 1e-12 * np.maximum(1.0, np.abs(l)))
+    up = fu & ~eq
+    lo = fl & ~eq
+    G = np.concatenate([A[up], -A[lo]])
+    h = np.concatenate([u[up], -l[lo]])
+    A_eq, b_eq = A[eq], l[eq]
+    return (
+        P,
+        q,
+        G if len(h) else None,
+        h if len(h) else None,
+        A_eq if len(b_eq) else None,
+        b_eq if len(b_eq) else None,
+    )
+
+
+def reference_solve(P, q, A, l, u, solver: str = "quadprog"):
+    """Solve one problem with qpsolvers (returns x, or None if the solver failed)."""
+    import qpsolvers
+
+    return qpsolvers.solve_qp(*to_qpsolvers(P, q, A, l, u), solver=solver)
+
+
+def rel_error(x, x_ref):
+    """|x - x_ref|_inf / (1 + |x_ref|_inf) (the acceptance metric)."""
+    x, x_ref = np.asarray(x, np.float64), np.asarray(x_ref, np.float64)
+    return float(np.max(np.abs(x - x_ref)) / (1.0 + np.max(np.abs(x_ref))))
+
+
+def assert_matches_reference(
+    P,
+    q,
+    A,
+    l,
+    u,
+    *,
+    x=None,
+    tol: float = 1e-4,
+    min_pass_rate: float = 1.0,
+    references: tuple[str, ...] = ("quadprog", "daqp"),
+) -> dict:
+    """Assert that solve_qp matches qpsolvers' references on one problem or a batch.
+
+    Args:
+      P: (n, n) or (B, n, n); q: (n,) or (B, n); A: (m, n) or (B, m, n); l, u: (m,) or (B, m).
+      x: optional solutions (n,) / (B, n) to check instead of calling ``solve_qp`` (float64,
+        default settings, ``jit(vmap)``).
+      tol: bound on ``|x - x_ref|_inf / (1 + |x_ref|_inf)``.
+      min_pass_rate: fraction of problems that must be within ``tol`` for each reference.
+      references: qpsolvers solver names.
+
+    Returns:
+      ``{reference: per-problem relative errors (np.ndarray)}``.
+    """
+    P, q, A, l, u = (np.asarray(v, np.float64) for v in (P, q, A, l, u))
+    single = q.ndim == 1
+    if single:
+        P, q, A, l, u = P[None], q[None], A[None], l[None], u[None]
+        x = None if x is None else np.asarray(x)[None]
+    if x is None:
+        x = np.asarray(_batched_solve(P, q, A, l, u).x)
+    out = {}
+    for ref in references:
+        errs = []
+        for i in range(q.shape[0]):
+            xr = reference_solve(P[i], q[i], A[i], l[i], u[i], solver=ref)
+            assert xr is not None, f"{ref} failed on problem {i}"
+            errs.append(rel_error(x[i], xr))
+        errs = np.asarray(errs)
+        rate = float(np.mean(errs <= tol))
+        assert rate >= min_pass_rate, (
+            f"{ref}: only {rate:.3f} of {errs.size} within {tol:g} "
+            f"(worst {np.sort(errs)[-5:]}, indices {np.argsort(errs)[-5:]})"
+        )
+        out[ref] = errs
+    return out
+
+
+# Two compilations of one solve (jit against jit(vmap), another batch shape, unrolled inner
+# loops, an ``active`` argument) run the same iterations with other rounding: fusion and
+# summation order change each result by ~eps = 2.2e-16 relative, and the CPU's vector width
+# changes it from one machine to the next. What that can change (``assert_same_solve``):
+# * the exit: a residual that passes its test at a check by less than its round-off passes in
+#   one program and not in the other, which moves the exit by one check: ``check_interval``
+#   ADMM iterations, one interior-point iteration (``exit_slack``).
+# * the solution: the polish solves the KKT system at the active set the last iterate points
+#   to. Where it is accepted in both (status SOLVED, residuals <= POLISHED_RESIDUAL, asserted:
+#   measured <= 6e-14 on bucket 0), both x solve the problem's KKT conditions (P is positive
+#   definite: one solution) to that residual, so they lie within |K^-1| (r_a + r_b) of each
+#   other: on bucket 0 cond(K) <= 1.2e3 and |K| ~ 10 (measured), <= 2.4e-10 at the bound, the
+#   duals alike, z = Ax by |A| (~8) more. SAME_SOLVE_TOL (absolute; z: 10x) leaves 4x at the
+#   bound. Where no polish was accepted (an infeasible problem's last iterate) only x is
+#   compared, where both programs stopped at the same iteration, relative to 1 + |x|_inf:
+#   the ADMM's x settles there while its duals grow without bound and amplify round-off
+#   (measured: y 7e-8 apart, relative, at 8e3).
+POLISHED_RESIDUAL = 1e-12
+SAME_SOLVE_TOL = 1e-9
+
+
+def row(sol: qp.QPSolution, i: int) -> qp.QPSolution:
+    """Problem ``i`` of a batched solution."""
+    return jax.tree.map(lambda v: v[i], sol)
+
+
+def assert_same_solve(a: qp.QPSolution, b: qp.QPSolution, exit_slack: int) -> None:
+    """``a``, ``b``: one problem or a batch of the same problems, solved by two compiled
+    programs of the same solver settings: the same statuses, exits at most ``exit_slack``
+    iterations apart, x, y, z within ``SAME_SOLVE_TOL`` where both are polished KKT points
+    and, where not, x within ``SAME_SOLVE_TOL (1 + |x|_inf)`` if both stopped at the same
+    iteration (see above)."""
+    st_a, st_b = np.asarray(a.status), np.asarray(b.status)
+    np.testing.assert_array_equal(st_a, st_b, err_msg="status")
+    it_a, it_b = np.asarray(a.iterations), np.asarray(b.iterations)
+    assert np.all(np.abs(it_a - it_b) <= exit_slack), (it_a, it_b)
+    solved = st_a == qp.SOLVED
+    for s in (a, b):
+        r = np.maximum(np.asarray(s.primal_residual), np.asarray(s.dual_residual))
+        assert np.all(r[solved] <= POLISHED_RESIDUAL), r[solved]
+    same_exit = ~solved & (it_a == it_b)
+    for name, scale in (("x", 1.0), ("y", 1.0), ("z", 10.0)):
+        va, vb = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+        err = np.abs(va - vb).max(axis=-1)
+        size = 1.0 + np.maximum(np.abs(va), np.abs(vb)).max(axis=-1)
+        tol = SAME_SOLVE_TOL * scale * np.where(solved, 1.0, size)
+        bad = (solved | (same_exit & (name == "x"))) & (err > tol)
+        assert not np.any(bad), (name, err, tol)

@@ -29,11 +29,17 @@ def test_each_field_reaches_its_qp_and_nothing_else():
     )
     w0, m0 = wbc.WbcConfig(support="single_right"), motion_opt.MotionOptConfig("single_right")
     w, m = c.wbc(w0), c.motion(m0)
+    ws, ms = w0.qp_settings, m0.qp_settings
     assert w.qp_settings == dataclasses.replace(
-        w0.qp_settings, linear_solver="cholesky", check_interval=5, unroll=True
+        ws,
+        admm=dataclasses.replace(ws.admm, linear_solver="cholesky", check_interval=5),
+        unroll=True,
     )
     assert m.qp_settings == dataclasses.replace(
-        m0.qp_settings, check_interval=7, box_active_set_iter=3, unroll=True
+        ms,
+        admm=dataclasses.replace(ms.admm, check_interval=7),
+        box=dataclasses.replace(ms.box, active_set_iter=3),
+        unroll=True,
     )
     assert (w.support, m.support) == ("single_right", "single_right")
     assert dataclasses.replace(w, qp_settings=w0.qp_settings) == w0

@@ -59,18 +59,22 @@ def _mixed():
 # vmap(solve_qp) settings: the ADMM's three linear solves, a loose ADMM tolerance with the
 # polish's active-set corrections, the ADMM without a polish, the interior-point method in both
 # forms and phases.
-SOLVE_QP_OPTIONS = {
-    "admm": {},
-    "admm_refined_loose_corrected": {
-        "linear_solver": "inverse_refined",
-        "eps_abs": 1e-3,
-        "eps_rel": 1e-3,
-        "polish_active_set_iter": 8,
-    },
-    "admm_cholesky_no_polish": {"linear_solver": "cholesky", "polish": False},
-    "ipm": {"method": "ipm", "polish_active_set_iter": 4},
-    "ipm_primal_one_phase": {"method": "ipm", "ipm_form": "primal", "ipm_polish_after": None},
+SOLVE_QP_SETTINGS = {
+    "admm": qp.QPSettings(),
+    "admm_refined_loose_corrected": qp.QPSettings(
+        tolerances=qp.Tolerances(eps_abs=1e-3, eps_rel=1e-3),
+        admm=qp.ADMMSettings(linear_solver="inverse_refined"),
+        polish=qp.PolishSettings(active_set_iter=8),
+    ),
+    "admm_cholesky_no_polish": qp.QPSettings(
+        admm=qp.ADMMSettings(linear_solver="cholesky"), polish=qp.PolishSettings(enabled=False)
+    ),
+    "ipm": qp.QPSettings(method="ipm", polish=qp.PolishSettings(active_set_iter=4)),
+    "ipm_primal_one_phase": qp.QPSettings(
+        method="ipm", ipm=qp.IPMSettings(form="primal", polish_after=None)
+    ),
 }
+IPM4 = SOLVE_QP_SETTINGS["ipm"]
 
 
 def _fields(sol) -> dict[str, np.ndarray]:
@@ -86,8 +90,8 @@ def compute_qp() -> dict[str, np.ndarray]:
             out[f"{case}/{f}"] = v
 
     mixed = _mixed()
-    for case, opts in SOLVE_QP_OPTIONS.items():
-        put(case, jax.jit(jax.vmap(lambda *a, o=opts: qp.solve_qp(*a, **o)))(*mixed))
+    for case, st in SOLVE_QP_SETTINGS.items():
+        put(case, jax.jit(jax.vmap(lambda *a, st=st: qp.solve_qp(*a, settings=st)))(*mixed))
 
     # warm start from the ADMM solution after a change of q, every third problem skipped
     P, q, A, l, u = mixed
@@ -102,38 +106,30 @@ def compute_qp() -> dict[str, np.ndarray]:
 
     # solve_qp_batch: short first pass, several correction and tail trips (test_qp_batch.py's
     # configuration), and the default path on the benchmark's problems
-    ipm = {"method": "ipm", "polish_active_set_iter": 4}
-    put(
-        "batch_short_first_pass",
-        jax.jit(
-            lambda *a: qp.solve_qp_batch(*a, first_iter=3, tail_size=5, correction_size=6, **ipm)
-        )(*mixed),
-    )
+    short = qp.BatchSettings(ipm_steps=3, tail_size=5, correction_size=6)
+    batch = jax.jit(lambda *a: qp.solve_qp_batch(*a, settings=IPM4, batch=short))
+    put("batch_short_first_pass", batch(*mixed))
     bench = random_qp_batch(1012, 64, 12, 24)
-    put("batch_default", jax.jit(lambda *a: qp.solve_qp_batch(*a, **ipm))(*bench))
-    put(
-        "batch_admm",
-        jax.jit(lambda *a: qp.solve_qp_batch(*a, first_iter=25, tail_size=4))(*mixed[:5]),
-    )
+    put("batch_default", jax.jit(lambda *a: qp.solve_qp_batch(*a, settings=IPM4))(*bench))
+    admm_first = qp.BatchSettings(admm_iter=25, tail_size=4)
+    batch_admm = jax.jit(lambda *a: qp.solve_qp_batch(*a, batch=admm_first))
+    put("batch_admm", batch_admm(*mixed[:5]))
 
     # box QPs: ADMM, the active-set steps first, warm-started with skipped problems
     box = tuple(v[:16] for v in box_problems())
     put("box", jax.jit(jax.vmap(qp.solve_box_qp))(*box))
-    as8 = jax.jit(jax.vmap(lambda *a: qp.solve_box_qp(*a, box_active_set_iter=8)))(*box)
+    as8_settings = qp.QPSettings(box=qp.BoxSettings(active_set_iter=8))
+    as8 = jax.jit(jax.vmap(lambda *a: qp.solve_box_qp(*a, settings=as8_settings)))(*box)
     put("box_active_set", as8)
     Pb, qb, lb, ub = box
     qb2 = qb + 0.05 * np.random.default_rng(23).standard_normal(qb.shape)
     bactive = np.arange(len(qb)) % 4 != 0
-    put(
-        "box_warm_skipped",
-        jax.jit(
-            jax.vmap(
-                lambda P, q, lb, ub, i, a: qp.solve_box_qp(
-                    P, q, lb, ub, init=i, active=a, box_active_set_iter=2
-                )
-            )
-        )(Pb, qb2, lb, ub, as8, bactive),
-    )
+    as2 = qp.QPSettings(box=qp.BoxSettings(active_set_iter=2))
+
+    def box_warm(P, q, lb, ub, i, a):
+        return qp.solve_box_qp(P, q, lb, ub, init=i, active=a, settings=as2)
+
+    put("box_warm_skipped", jax.jit(jax.vmap(box_warm))(Pb, qb2, lb, ub, as8, bactive))
 
     # forward-mode tangents (implicit differentiation at the final active set)
     rng = np.random.default_rng(4)
@@ -262,7 +258,7 @@ def test_qp_cases_are_the_stored_ones(qp_golden):
 
 
 SOLUTION_CASES = (
-    *SOLVE_QP_OPTIONS,
+    *SOLVE_QP_SETTINGS,
     "admm_warm_skipped",
     "batch_short_first_pass",
     "batch_default",

@@ -513,7 +513,7 @@ def test_leg_rows_bound_the_leg_joint_rates(setup):
     nearly the rate K_a,leg (q - q_lo) allows, and a CAM demand that asks for more of the same
     motion, the QP with the leg rows (17') holds G xdot_a at that bound, matches quadprog on the
     same QP, and differs from the box QP alone, which drives the knees past the bound."""
-    from test_qp import assert_matches_reference
+    from helpers import assert_matches_reference
 
     s = setup
     cfg = motion_opt.MotionOptConfig("double")

@@ -1,38 +1,55 @@
-"""Tests of the batched differentiable QP solver (cam_push.qp).
+"""Tests of the batched differentiable QP solver (cam_push.qp): solve_qp's ADMM path and the
+box QP.
 
 Random problems of different (n, m) are padded into two fixed-shape buckets so each compiled
-function is built once and vmapped over all instances. ``assert_matches_reference`` is meant to be
-reused by other tests (e.g. on the controller's wrench-distribution / motion-optimization QPs):
-``from test_qp import assert_matches_reference``.
+function is built once and vmapped over all instances (tests/helpers.py: the problem sets and
+``assert_matches_reference``, reusable for other problem families).
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import (
+    BUCKETS,
+    F32_PASS,
+    F32_TOL,
+    SAME_SOLVE_TOL,
+    assert_matches_reference,
+    assert_same_solve,
+    box_problems,
+    bucket_problems,
+    central_difference,
+    directions,
+    infeasible_batch,
+    pad_qp,
+    random_feasible_qp,
+    row,
+    smooth_instances,
+)
 
-from cam_push._bench_qp import random_feasible_qp, reference_solve, rel_error
 from cam_push.qp import (
     DUAL_INFEASIBLE,
     PRIMAL_INFEASIBLE,
     SKIPPED,
     SOLVED,
+    ADMMSettings,
+    BoxSettings,
+    IPMSettings,
+    PolishSettings,
     QPSettings,
     QPSolution,
+    Tolerances,
     solve_box_qp,
     solve_qp,
 )
 
-BUCKETS = ((12, 24), (40, 80))  # (n, m) padded shapes
-F32_TOL = 5e-3  # documented float32 accuracy (docs/qp.md): rel. error bound on >= 97% of QPs
-F32_PASS = 0.97
-
-
-# ---------------------------------------------------------------------------------------------
-# Reusable helper
-# ---------------------------------------------------------------------------------------------
+CHECK = QPSettings().admm.check_interval  # one termination check: an exit that moved
+IPM4 = QPSettings(method="ipm", polish=PolishSettings(active_set_iter=4))
 
 _batched_solve = jax.jit(jax.vmap(solve_qp))
 _single_solve = jax.jit(solve_qp)
@@ -51,103 +68,9 @@ _batched_grad = jax.jit(
 )
 
 
-def assert_matches_reference(
-    P,
-    q,
-    A,
-    l,
-    u,
-    *,
-    x=None,
-    tol: float = 1e-4,
-    min_pass_rate: float = 1.0,
-    references: tuple[str, ...] = ("quadprog", "daqp"),
-) -> dict:
-    """Assert that solve_qp matches qpsolvers' references on one problem or a batch.
-
-    Args:
-      P: (n, n) or (B, n, n); q: (n,) or (B, n); A: (m, n) or (B, m, n); l, u: (m,) or (B, m).
-      x: optional solutions (n,) / (B, n) to check instead of calling ``solve_qp`` (float64,
-        default settings, ``jit(vmap)``).
-      tol: bound on ``|x - x_ref|_inf / (1 + |x_ref|_inf)``.
-      min_pass_rate: fraction of problems that must be within ``tol`` for each reference.
-      references: qpsolvers solver names.
-
-    Returns:
-      ``{reference: per-problem relative errors (np.ndarray)}``.
-    """
-    P, q, A, l, u = (np.asarray(v, np.float64) for v in (P, q, A, l, u))
-    single = q.ndim == 1
-    if single:
-        P, q, A, l, u = P[None], q[None], A[None], l[None], u[None]
-        x = None if x is None else np.asarray(x)[None]
-    if x is None:
-        x = np.asarray(_batched_solve(P, q, A, l, u).x)
-    out = {}
-    for ref in references:
-        errs = []
-        for i in range(q.shape[0]):
-            xr = reference_solve(P[i], q[i], A[i], l[i], u[i], solver=ref)
-            assert xr is not None, f"{ref} failed on problem {i}"
-            errs.append(rel_error(x[i], xr))
-        errs = np.asarray(errs)
-        rate = float(np.mean(errs <= tol))
-        assert rate >= min_pass_rate, (
-            f"{ref}: only {rate:.3f} of {errs.size} within {tol:g} "
-            f"(worst {np.sort(errs)[-5:]}, indices {np.argsort(errs)[-5:]})"
-        )
-        out[ref] = errs
-    return out
-
-
-# Two compilations of one solve (jit against jit(vmap), another batch shape, unrolled inner
-# loops, an ``active`` argument) run the same iterations with other rounding: fusion and
-# summation order change each result by ~eps = 2.2e-16 relative, and the CPU's vector width
-# changes it from one machine to the next. What that can change (``assert_same_solve``):
-# * the exit: a residual that passes its test at a check by less than its round-off passes in
-#   one program and not in the other, which moves the exit by one check: ``check_interval``
-#   ADMM iterations, one interior-point iteration (``exit_slack``).
-# * the solution: the polish solves the KKT system at the active set the last iterate points
-#   to. Where it is accepted in both (status SOLVED, residuals <= POLISHED_RESIDUAL, asserted:
-#   measured <= 6e-14 on bucket 0), both x solve the problem's KKT conditions (P is positive
-#   definite: one solution) to that residual, so they lie within |K^-1| (r_a + r_b) of each
-#   other: on bucket 0 cond(K) <= 1.2e3 and |K| ~ 10 (measured), <= 2.4e-10 at the bound, the
-#   duals alike, z = Ax by |A| (~8) more. SAME_SOLVE_TOL (absolute; z: 10x) leaves 4x at the
-#   bound (measured: 0, the programs happened to round alike). Where no polish was accepted
-#   (an infeasible problem's last iterate) only x is compared, where both programs stopped at
-#   the same iteration, relative to 1 + |x|_inf: the ADMM's x settles there while its duals
-#   grow without bound and amplify round-off (measured: y 7e-8 apart, relative, at 8e3).
-POLISHED_RESIDUAL = 1e-12
-SAME_SOLVE_TOL = 1e-9
-
-
-def _row(sol: QPSolution, i: int) -> QPSolution:
-    """Problem ``i`` of a batched solution."""
-    return jax.tree.map(lambda v: v[i], sol)
-
-
-def assert_same_solve(a: QPSolution, b: QPSolution, exit_slack: int) -> None:
-    """``a``, ``b``: one problem or a batch of the same problems, solved by two compiled
-    programs of the same solver settings: the same statuses, exits at most ``exit_slack``
-    iterations apart, x, y, z within ``SAME_SOLVE_TOL`` where both are polished KKT points
-    and, where not, x within ``SAME_SOLVE_TOL (1 + |x|_inf)`` if both stopped at the same
-    iteration (see above)."""
-    st_a, st_b = np.asarray(a.status), np.asarray(b.status)
-    np.testing.assert_array_equal(st_a, st_b, err_msg="status")
-    it_a, it_b = np.asarray(a.iterations), np.asarray(b.iterations)
-    assert np.all(np.abs(it_a - it_b) <= exit_slack), (it_a, it_b)
-    solved = st_a == SOLVED
-    for s in (a, b):
-        r = np.maximum(np.asarray(s.primal_residual), np.asarray(s.dual_residual))
-        assert np.all(r[solved] <= POLISHED_RESIDUAL), r[solved]
-    same_exit = ~solved & (it_a == it_b)
-    for name, scale in (("x", 1.0), ("y", 1.0), ("z", 10.0)):
-        va, vb = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
-        err = np.abs(va - vb).max(axis=-1)
-        size = 1.0 + np.maximum(np.abs(va), np.abs(vb)).max(axis=-1)
-        tol = SAME_SOLVE_TOL * scale * np.where(solved, 1.0, size)
-        bad = (solved | (same_exit & (name == "x"))) & (err > tol)
-        assert not np.any(bad), (name, err, tol)
+def _vsolve(settings: QPSettings):
+    """``jit(vmap(solve_qp))`` with ``settings``."""
+    return jax.jit(jax.vmap(lambda *a: solve_qp(*a, settings=settings)))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -155,38 +78,12 @@ def assert_same_solve(a: QPSolution, b: QPSolution, exit_slack: int) -> None:
 # ---------------------------------------------------------------------------------------------
 
 
-def pad_qp(P, q, A, l, u, N, M):
-    """Pad to (N, M): free variables (P = I, q = 0) and free rows (0 <= +-inf)."""
-    n, m = q.size, l.size
-    Pp = np.eye(N)
-    Pp[:n, :n] = P
-    qp = np.zeros(N)
-    qp[:n] = q
-    Ap = np.zeros((M, N))
-    Ap[:m, :n] = A
-    lp = np.full(M, -np.inf)
-    up = np.full(M, np.inf)
-    lp[:m], up[:m] = l, u
-    return Pp, qp, Ap, lp, up
-
-
-def _bucket_problems(seed, count, N, M, n_min):
-    rng = np.random.default_rng(seed)
-    probs, sizes = [], []
-    for _ in range(count):
-        n = int(rng.integers(n_min, N + 1))
-        m = int(rng.integers(n // 2, 2 * n + 1))
-        probs.append(pad_qp(*random_feasible_qp(rng, n, m), N, M))
-        sizes.append((n, m))
-    return tuple(np.stack(v) for v in zip(*probs, strict=True)), sizes
-
-
 @pytest.fixture(scope="module")
 def random_sets():
     """>= 200 random QPs (n 6..40, m up to 2n) in two padded buckets, with float64 solutions."""
     sets = []
     for (N, M), (seed, count, n_min) in zip(BUCKETS, ((1, 120, 6), (2, 100, 13)), strict=True):
-        probs, sizes = _bucket_problems(seed, count, N, M, n_min)
+        probs, sizes = bucket_problems(seed, count, N, M, n_min)
         sol = _batched_solve(*probs)
         sets.append((probs, sizes, sol))
     return sets
@@ -240,12 +137,12 @@ def test_single_problem_and_batched_agree(random_sets):
     f = _single_solve
     for i in (0, 7, 31):
         s = f(*(a[i] for a in probs))
-        assert_same_solve(s, _row(sol, i), QPSettings().check_interval)
+        assert_same_solve(s, row(sol, i), CHECK)
 
 
 def test_without_polish_admm_alone_is_accurate(random_sets):
     probs, _, _ = random_sets[0]
-    sol = jax.jit(jax.vmap(lambda *a: solve_qp(*a, polish=False)))(*probs)
+    sol = _vsolve(QPSettings(polish=PolishSettings(enabled=False)))(*probs)
     assert np.mean(np.asarray(sol.status) == SOLVED) >= 0.99
     assert_matches_reference(*probs, x=np.asarray(sol.x), min_pass_rate=0.99, references=("daqp",))
 
@@ -265,10 +162,10 @@ def test_float32_accuracy(random_sets):
 
 @pytest.mark.parametrize("linear_solver", ["inverse_refined", "cholesky"])
 def test_linear_solvers_match_quadprog(random_sets, linear_solver):
-    """The ADMM's other KKT solves (``QPSettings.linear_solver``) are as accurate as the
+    """The ADMM's other KKT solves (``ADMMSettings.linear_solver``) are as accurate as the
     default inverse: float64 to 1e-4 on >= 99 %, float32 to the documented bound."""
     probs, _, ref = random_sets[0]
-    f = jax.jit(jax.vmap(lambda *a: solve_qp(*a, linear_solver=linear_solver)))
+    f = _vsolve(QPSettings(admm=ADMMSettings(linear_solver=linear_solver)))
     sol = f(*probs)
     assert np.mean(np.asarray(sol.status) == SOLVED) >= 0.99
     assert_matches_reference(*probs, x=np.asarray(sol.x), min_pass_rate=0.99)
@@ -285,11 +182,11 @@ def test_polish_active_set_iter_recovers_loose_admm(random_sets):
     """ADMM at eps 1e-3 stops early; OSQP's active-set guess is then often a row or two off
     (mostly the optimal set plus nearly active rows: a singular KKT system), and the polish
     alone is rejected. The single-row corrections recover the exact solution."""
-    loose = {"eps_abs": 1e-3, "eps_rel": 1e-3}
+    loose = Tolerances(eps_abs=1e-3, eps_rel=1e-3)
     probs, _, _ = random_sets[1]  # (40, 80) bucket: n 13..40
 
     def solve(k, dtype=jnp.float64, probs=probs):
-        f = jax.jit(jax.vmap(lambda *a: solve_qp(*a, polish_active_set_iter=k, **loose)))
+        f = _vsolve(QPSettings(tolerances=loose, polish=PolishSettings(active_set_iter=k)))
         sol = f(*(jnp.asarray(a, dtype) for a in probs))
         assert np.all(np.isfinite(np.asarray(sol.x))) and np.all(np.isfinite(np.asarray(sol.y)))
         return sol
@@ -299,12 +196,12 @@ def test_polish_active_set_iter_recovers_loose_admm(random_sets):
         sols[k] = sol = solve(k)
         errs = assert_matches_reference(*probs, x=np.asarray(sol.x), min_pass_rate=0.0)
         rates[k] = min(float(np.mean(e <= 1e-4)) for e in errs.values())
-    print("pass rate at eps 1e-3, polish_active_set_iter 0 / 8:", rates)
+    print("pass rate at eps 1e-3, active_set_iter 0 / 8:", rates)
     assert rates[8] >= 0.96 and rates[8] > rates[0]
     # post-processing only: the same ADMM run (in another compiled program: its exit may move
     # by one check, see assert_same_solve), and the residuals reported are the returned point's
     it0, it8 = np.asarray(sols[0].iterations), np.asarray(sol.iterations)
-    assert np.all(np.abs(it0 - it8) <= QPSettings().check_interval)
+    assert np.all(np.abs(it0 - it8) <= CHECK)
     P, q, A, _, _ = probs
     x, y = np.asarray(sol.x), np.asarray(sol.y)
     dual = np.einsum("bij,bj->bi", P, x) + q + np.einsum("bji,bj->bi", A, y)
@@ -335,33 +232,8 @@ def test_unconstrained_and_no_rows():
 # ---------------------------------------------------------------------------------------------
 
 
-def _infeasible_batch(seed, count, N=12, M=24):
-    """Primal-infeasible (two contradicting rows) and dual-infeasible (a flat, unbounded
-    direction) problems built from random feasible ones."""
-    rng = np.random.default_rng(seed)
-    prim, dual = [], []
-    for _ in range(count):
-        n = int(rng.integers(6, N + 1))
-        P, q, A, l, u = random_feasible_qp(rng, n, n)
-        a = rng.standard_normal(n)
-        A2 = np.vstack([A, a, a])
-        lo = rng.uniform(1.0, 2.0)
-        l2 = np.concatenate([l, [-np.inf, lo]])
-        u2 = np.concatenate([u, [lo - rng.uniform(0.5, 1.0), np.inf]])
-        prim.append(pad_qp(P, q, A2, l2, u2, N, M))
-        # dual infeasible: P loses one direction d, no row restricts d, q'd < 0
-        d = rng.standard_normal(n)
-        d /= np.linalg.norm(d)
-        Pd = (np.eye(n) - np.outer(d, d)) @ P @ (np.eye(n) - np.outer(d, d))
-        Ad = A - np.outer(A @ d, d)  # rows orthogonal to d
-        qd = q - (q @ d + 1.0) * d
-        dual.append(pad_qp(Pd, qd, Ad, l, u, N, M))
-    stack = lambda ps: tuple(np.stack(v) for v in zip(*ps, strict=True))  # noqa: E731
-    return stack(prim), stack(dual)
-
-
 def test_infeasible_and_unbounded_are_flagged():
-    prim, dual = _infeasible_batch(11, 16)
+    prim, dual = infeasible_batch(11, 16)
     sp = _batched_solve(*prim)
     sd = _batched_solve(*dual)
     assert np.all(np.asarray(sp.status) == PRIMAL_INFEASIBLE), np.asarray(sp.status)
@@ -375,11 +247,11 @@ def test_infeasible_and_unbounded_are_flagged():
     for probs, sb in ((prim, sp), (dual, sd)):
         for i in (0, 5):
             s = f(*(a[i] for a in probs))
-            assert_same_solve(s, _row(sb, i), QPSettings().check_interval)
+            assert_same_solve(s, row(sb, i), CHECK)
 
 
 def test_gradients_finite_on_infeasible():
-    prim, _ = _infeasible_batch(12, 6)
+    prim, _ = infeasible_batch(12, 6)
     g = _batched_grad(np.ones(prim[1].shape), *prim)
     for gi in g:
         assert np.all(np.isfinite(np.asarray(gi)))
@@ -390,46 +262,11 @@ def test_gradients_finite_on_infeasible():
 # ---------------------------------------------------------------------------------------------
 
 
-def _smooth_instances(count, n=10, m=16, seed=3, margin=1e-3):
-    """Random QPs whose active set is strictly complementary by ``margin`` (FD-safe)."""
-    rng = np.random.default_rng(seed)
-    out = []
-    while len(out) < count:
-        P, q, A, l, u = pad_qp(*random_feasible_qp(rng, n, m, cond=1e2), *BUCKETS[0])
-        s = _single_solve(P, q, A, l, u)
-        y, Ax = np.asarray(s.y), A @ np.asarray(s.x)
-        eq = l == u
-        act = np.abs(y) > margin
-        slack = np.minimum(Ax - l, u - Ax)
-        if int(s.status) != SOLVED or np.any(~act & ~eq & (slack < margin)):
-            continue
-        if act.sum() >= n - 1:  # keep some free directions so dx depends on everything
-            continue
-        out.append((P, q, A, l, u))
-    return tuple(np.stack(v) for v in zip(*out, strict=True))
-
-
-def _directions(rng, P, q, A, l, u):
-    dP = rng.standard_normal(P.shape)
-    dP = dP + np.swapaxes(dP, -1, -2)
-    dq, dA, dl, du = (rng.standard_normal(v.shape) for v in (q, A, l, u))
-    dl = np.where(np.isfinite(l), dl, 0.0)
-    du = np.where(np.isfinite(u), du, 0.0)
-    du = np.where(l == u, dl, du)  # keep equalities equalities
-    return dP, dq, dA, dl, du
-
-
 @pytest.fixture(scope="module")
 def smooth_set():
-    probs = _smooth_instances(6)
-    dirs = _directions(np.random.default_rng(4), *probs)
+    probs = smooth_instances(6)
+    dirs = directions(np.random.default_rng(4), *probs)
     return probs, dirs
-
-
-def _fd(f, probs, dirs, h=1e-6):
-    plus = f(*(p + h * d for p, d in zip(probs, dirs, strict=True)))
-    minus = f(*(p - h * d for p, d in zip(probs, dirs, strict=True)))
-    return (np.asarray(plus) - np.asarray(minus)) / (2 * h)
 
 
 def _fx(*a):
@@ -443,18 +280,18 @@ def _fy(*a):
 def test_jvp_matches_finite_differences(smooth_set):
     probs, dirs = smooth_set
     _, (tx, ty) = _batched_jvp(probs, dirs)
-    fd = _fd(_fx, probs, dirs)
+    fd = central_difference(_fx, probs, dirs)
     rel = np.abs(np.asarray(tx) - fd).max(axis=1) / np.abs(fd).max(axis=1)
     print("JVP rel. error vs central FD:", rel)
     assert np.all(rel <= 1e-4), rel
-    fdy = _fd(_fy, probs, dirs)
+    fdy = central_difference(_fy, probs, dirs)
     rel_y = np.abs(np.asarray(ty) - fdy).max(axis=1) / np.abs(fdy).max(axis=1)
     assert np.all(rel_y <= 1e-4), rel_y
     # per-argument directions too (P, q, A, l, u separately)
     for k in range(5):
         d_k = tuple(d if i == k else np.zeros_like(d) for i, d in enumerate(dirs))
         _, (tk, _) = _batched_jvp(probs, d_k)
-        fdk = _fd(_fx, probs, d_k)
+        fdk = central_difference(_fx, probs, d_k)
         scale = np.maximum(np.abs(fdk).max(axis=1), 1e-12)
         assert np.all(np.abs(np.asarray(tk) - fdk).max(axis=1) / scale <= 1e-4), k
 
@@ -467,7 +304,7 @@ def test_vjp_matches_finite_differences(smooth_set):
         np.sum(np.asarray(g) * d, axis=tuple(range(1, d.ndim)))
         for g, d in zip(grads, dirs, strict=True)
     )
-    fd = np.sum(w * _fd(_fx, probs, dirs), axis=1)
+    fd = np.sum(w * central_difference(_fx, probs, dirs), axis=1)
     rel = np.abs(directional - fd) / np.abs(fd)
     print("VJP rel. error vs central FD:", rel)
     assert np.all(rel <= 1e-4), rel
@@ -521,18 +358,20 @@ def test_inactive_problems_keep_their_warm_start(random_sets, method):
     init = jax.tree.map(lambda v: v[:6], sol)
     q2 = q + 1e-2 * np.random.default_rng(31).standard_normal(q.shape)
     active = np.array([True, False, True, False, False, True])
-    opts = {"method": method, "polish_active_set_iter": 4 if method == "ipm" else 0}
+    st = IPM4 if method == "ipm" else QPSettings()
 
     def one(P, q, A, l, u, init, a):
-        return solve_qp(P, q, A, l, u, init=init, active=a, **opts)
+        return solve_qp(P, q, A, l, u, init=init, active=a, settings=st)
 
     with_arg = jax.jit(jax.vmap(one))
     out = with_arg(P, q2, A, l, u, init, active)
-    ref = jax.jit(jax.vmap(lambda *a: solve_qp(*a[:5], init=a[5], **opts)))(P, q2, A, l, u, init)
+    ref = jax.jit(jax.vmap(lambda *a: solve_qp(*a[:5], init=a[5], settings=st)))(
+        P, q2, A, l, u, init
+    )
     on, off = active, ~active
     # out and ref are two compiled programs (assert_same_solve); one interior-point iteration
     # or one ADMM check is an exit that moved
-    slack = 1 if method == "ipm" else QPSettings().check_interval
+    slack = 1 if method == "ipm" else CHECK
     pick = lambda s: jax.tree.map(lambda v: np.asarray(v)[on], s)  # noqa: E731
     assert_same_solve(pick(out), pick(ref), slack)
     assert np.all(np.asarray(ref.status)[on] == SOLVED)
@@ -555,7 +394,9 @@ def test_inactive_problems_keep_their_warm_start(random_sets, method):
     dq = np.random.default_rng(32).standard_normal(q.shape)
     _, tx = jax.jvp(lambda q: with_arg(P, q, A, l, u, init, active).x, (q2,), (dq,))
     _, tr = jax.jvp(
-        lambda q: jax.vmap(lambda *a: solve_qp(*a[:5], init=a[5], **opts))(P, q, A, l, u, init).x,
+        lambda q: (
+            jax.vmap(lambda *a: solve_qp(*a[:5], init=a[5], settings=st))(P, q, A, l, u, init).x
+        ),
         (q2,),
         (dq,),
     )
@@ -568,16 +409,18 @@ def test_inactive_problems_keep_their_warm_start(random_sets, method):
 @pytest.mark.parametrize("active_set_iter", [0, 4])
 def test_inactive_box_problems_keep_their_warm_start(box_set, active_set_iter):
     P, q, lb, ub = (a[:6] for a in box_set)
-    opts = {"box_active_set_iter": active_set_iter}
-    init = jax.jit(jax.vmap(lambda *a: solve_box_qp(*a, **opts)))(P, q, lb, ub)
+    st = QPSettings(box=BoxSettings(active_set_iter=active_set_iter))
+    init = jax.jit(jax.vmap(lambda *a: solve_box_qp(*a, settings=st)))(P, q, lb, ub)
     q2 = q + 0.5 * np.random.default_rng(33).standard_normal(q.shape)
     active = np.array([False, True, True, False, True, False])
     out = jax.jit(
-        jax.vmap(lambda P, q, lb, ub, i, a: solve_box_qp(P, q, lb, ub, init=i, active=a, **opts))
+        jax.vmap(
+            lambda P, q, lb, ub, i, a: solve_box_qp(P, q, lb, ub, init=i, active=a, settings=st)
+        )
     )(P, q2, lb, ub, init, active)
-    ref = jax.jit(jax.vmap(lambda P, q, lb, ub, i: solve_box_qp(P, q, lb, ub, init=i, **opts)))(
-        P, q2, lb, ub, init
-    )
+    ref = jax.jit(
+        jax.vmap(lambda P, q, lb, ub, i: solve_box_qp(P, q, lb, ub, init=i, settings=st))
+    )(P, q2, lb, ub, init)
     on, off = active, ~active
     # two compiled programs: x to the polish's round-off (assert_same_solve; the box QP's
     # polish, from the same kind of problems: cond(P) <= 1e3)
@@ -602,22 +445,32 @@ def test_unrolled_inner_loops_give_the_same_solutions(random_sets, method):
     statuses as the loops (float64; only the order of float operations may differ)."""
     probs, _, _ = random_sets[0]
     args = tuple(v[:24] for v in probs)
-    opts = {"method": method, "polish_active_set_iter": 4 if method == "ipm" else 0}
-    loops = jax.jit(jax.vmap(lambda *a: solve_qp(*a, **opts)))(*args)
-    unrolled = jax.jit(jax.vmap(lambda *a: solve_qp(*a, unroll=True, **opts)))(*args)
+    st = IPM4 if method == "ipm" else QPSettings()
+    loops = _vsolve(st)(*args)
+    unrolled = _vsolve(dataclasses.replace(st, unroll=True))(*args)
     assert np.all(np.asarray(loops.status) == SOLVED)
     # exits one chunk apart at most (an interior-point exit moves by less), x to the polish's
     # round-off
-    assert_same_solve(unrolled, loops, QPSettings().check_interval)
+    assert_same_solve(unrolled, loops, CHECK)
 
 
 def test_settings_are_static_and_validated():
-    s = QPSettings(max_iter=100)
-    assert hash(s) == hash(QPSettings(max_iter=100))
-    with pytest.raises(ValueError):
-        QPSettings(alpha=2.5)
+    s = QPSettings(admm=ADMMSettings(max_iter=100))
+    assert hash(s) == hash(QPSettings(admm=ADMMSettings(max_iter=100)))
+    assert s != QPSettings()
+    with pytest.raises(ValueError, match="alpha"):
+        ADMMSettings(alpha=2.5)
+    with pytest.raises(ValueError, match="linear_solver"):
+        ADMMSettings(linear_solver="lu")
+    for field in ("max_iter", "check_interval", "adaptive_rho_interval"):
+        with pytest.raises(ValueError, match=field):
+            ADMMSettings(**{field: 0})
     with pytest.raises(ValueError, match="unroll"):
         QPSettings(unroll="yes")
+    with pytest.raises(ValueError, match="admm"):
+        QPSettings(admm=IPMSettings())
+    with pytest.raises(ValueError, match="active_set_iter"):
+        PolishSettings(active_set_iter=-1)
     # unroll=None (the default) unrolls on a GPU only; explicit values are kept
     assert QPSettings().unrolled() == (jax.default_backend() == "gpu")
     assert QPSettings(unroll=True).unrolled() and not QPSettings(unroll=False).unrolled()
@@ -626,9 +479,43 @@ def test_settings_are_static_and_validated():
     # a tiny budget ends with MAX_ITER_REACHED and a finite x
     rng = np.random.default_rng(2)
     prob = random_feasible_qp(rng, 12, 24)
-    sol = jax.jit(lambda *a: solve_qp(*a, max_iter=25, polish=False))(*prob)
+    tiny = QPSettings(admm=ADMMSettings(max_iter=25), polish=PolishSettings(enabled=False))
+    sol = jax.jit(lambda *a: solve_qp(*a, settings=tiny))(*prob)
     assert int(sol.status) == 1 and int(sol.iterations) == 25
     assert np.all(np.isfinite(np.asarray(sol.x)))
+
+
+def test_traced_tolerances_are_the_static_ones(random_sets):
+    """``tolerances`` passed as an argument (traced under jit): the results of the same
+    tolerances held in the static settings, for the ADMM, the interior-point method and the
+    box QP, and one compiled program for every value."""
+    probs, _, _ = random_sets[0]
+    args = tuple(v[:16] for v in probs)
+    loose = Tolerances(eps_abs=1e-3, eps_rel=1e-3)
+    box = box_problems(count=8)
+    for st in (QPSettings(polish=PolishSettings(active_set_iter=4)), IPM4):
+        traced = jax.jit(
+            jax.vmap(
+                lambda *a, st=st: solve_qp(*a[:5], settings=st, tolerances=a[5]),
+                in_axes=(0, 0, 0, 0, 0, None),
+            )
+        )
+        static = _vsolve(dataclasses.replace(st, tolerances=loose))(*args)
+        assert_same_solve(traced(*args, loose), static, 0)
+        tight = traced(*args, Tolerances())
+        assert traced._cache_size() == 1  # a new value is not a new program
+        assert np.mean(np.asarray(tight.iterations)) > np.mean(np.asarray(static.iterations))
+    traced_box = jax.jit(
+        jax.vmap(lambda *a: solve_box_qp(*a[:4], tolerances=a[4]), in_axes=(0, 0, 0, 0, None))
+    )
+    static_box = jax.jit(
+        jax.vmap(lambda *a: solve_box_qp(*a, settings=QPSettings(tolerances=loose)))
+    )(*box)
+    out = traced_box(*box, loose)
+    np.testing.assert_array_equal(np.asarray(out.status), np.asarray(static_box.status))
+    np.testing.assert_allclose(
+        np.asarray(out.x), np.asarray(static_box.x), rtol=0, atol=SAME_SOLVE_TOL
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -638,15 +525,7 @@ def test_settings_are_static_and_validated():
 
 @pytest.fixture(scope="module")
 def box_set():
-    rng = np.random.default_rng(21)
-    B, n = 40, 12
-    P = np.stack([random_feasible_qp(rng, n, 1)[0] for _ in range(B)])
-    q = 10.0 * rng.standard_normal((B, n))
-    lb = -rng.uniform(0.1, 1.0, (B, n))
-    ub = rng.uniform(0.1, 1.0, (B, n))
-    lb[:, :2] = -np.inf
-    ub[:, 2:4] = np.inf
-    return P, q, lb, ub
+    return box_problems()
 
 
 _batched_box = jax.jit(jax.vmap(solve_box_qp))
@@ -689,7 +568,7 @@ def test_box_qp_gradients_and_infeasible(box_set):
     fx = jax.vmap(lambda *a: solve_box_qp(*a).x)
     probs = (P, q, lb, ub)
     _, tx = jax.jit(lambda p, d: jax.jvp(fx, p, d))(probs, dirs)
-    fd = _fd(_box_x, probs, dirs)
+    fd = central_difference(_box_x, probs, dirs)
     rel = np.abs(np.asarray(tx) - fd).max(axis=1) / np.abs(fd).max(axis=1)
     assert np.all(rel <= 1e-4), rel
     w = rng.standard_normal(q.shape)
@@ -705,7 +584,8 @@ def test_box_qp_gradients_and_infeasible(box_set):
 def test_box_qp_unrolled_gives_the_same_solutions(box_set):
     P, q, lb, ub = (a[:12] for a in box_set)
     loops = _batched_box(P, q, lb, ub)
-    unrolled = jax.jit(jax.vmap(lambda *a: solve_box_qp(*a, unroll=True)))(P, q, lb, ub)
+    st = QPSettings(unroll=True)
+    unrolled = jax.jit(jax.vmap(lambda *a: solve_box_qp(*a, settings=st)))(P, q, lb, ub)
     assert np.all(np.asarray(loops.status) == SOLVED)
     # two compiled programs: the same statuses, x to the polish's round-off (assert_same_solve)
     np.testing.assert_array_equal(np.asarray(unrolled.status), np.asarray(loops.status))
@@ -715,11 +595,11 @@ def test_box_qp_unrolled_gives_the_same_solutions(box_set):
 
 
 def test_box_active_set_iter_solves_exactly_without_admm(box_set):
-    """``box_active_set_iter``: active-set steps reach the exact solution (no ADMM iteration)
-    cold within 8 steps on these problems, warm (after a small change of q) within 2; the
-    derivatives are those of the ADMM path; an empty box is still flagged."""
+    """``BoxSettings.active_set_iter``: active-set steps reach the exact solution (no ADMM
+    iteration) cold within 8 steps on these problems, warm (after a small change of q) within
+    2; the derivatives are those of the ADMM path; an empty box is still flagged."""
     P, q, lb, ub = box_set
-    s = QPSettings(box_active_set_iter=8)
+    s = QPSettings(box=BoxSettings(active_set_iter=8))
     solve = jax.jit(jax.vmap(lambda *a: solve_box_qp(*a, settings=s)))
     sol = solve(P, q, lb, ub)
     assert np.all(np.asarray(sol.status) == SOLVED)
@@ -730,7 +610,7 @@ def test_box_active_set_iter_solves_exactly_without_admm(box_set):
     np.testing.assert_allclose(np.asarray(sol.y), y_admm, atol=1e-5)
 
     q2 = q + 0.05 * np.random.default_rng(23).standard_normal(q.shape)
-    s2 = QPSettings(box_active_set_iter=2)
+    s2 = QPSettings(box=BoxSettings(active_set_iter=2))
     warm = jax.jit(
         jax.vmap(lambda p, qq, lo, hi, init: solve_box_qp(p, qq, lo, hi, init=init, settings=s2))
     )(P, q2, lb, ub, sol)
@@ -738,7 +618,7 @@ def test_box_active_set_iter_solves_exactly_without_admm(box_set):
     assert_matches_reference(P, q2, eye, lb, ub, x=np.asarray(warm.x), tol=1e-8)
 
     # with one step only, most cold problems fall back to ADMM and still solve
-    s1 = QPSettings(box_active_set_iter=1)
+    s1 = QPSettings(box=BoxSettings(active_set_iter=1))
     one = jax.jit(jax.vmap(lambda *a: solve_box_qp(*a, settings=s1)))(P, q, lb, ub)
     assert np.any(np.asarray(one.iterations) > 0)
     assert_matches_reference(P, q, eye, lb, ub, x=np.asarray(one.x), tol=1e-6)
@@ -756,5 +636,5 @@ def test_box_active_set_iter_solves_exactly_without_admm(box_set):
     bad = solve(P, q, ub + 1.0, ub)
     assert np.all(np.asarray(bad.status) == PRIMAL_INFEASIBLE)
     assert np.all(np.isfinite(np.asarray(bad.x)))
-    with pytest.raises(ValueError, match="box_active_set_iter"):
-        QPSettings(box_active_set_iter=-1)
+    with pytest.raises(ValueError, match="active_set_iter"):
+        BoxSettings(active_set_iter=-1)

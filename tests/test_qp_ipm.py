@@ -1,8 +1,8 @@
 """Tests of the interior-point method of cam_push.qp (``QPSettings.method = "ipm"``).
 
-The same random problem buckets as test_qp.py (free variables and free rows from the padding,
-equality and one-sided rows), checked against qpsolvers' quadprog / daqp; the problems the IPM
-does not solve (infeasible, unbounded) go on to the ADMM, which flags them.
+The same random problem buckets as test_qp.py (tests/helpers.py: free variables and free rows
+from the padding, equality and one-sided rows), checked against qpsolvers' quadprog / daqp; the
+problems the IPM does not solve (infeasible, unbounded) go on to the ADMM, which flags them.
 """
 
 from __future__ import annotations
@@ -11,28 +11,42 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_qp import (
+from helpers import (
     BUCKETS,
     F32_PASS,
     F32_TOL,
-    _bucket_problems,
-    _directions,
-    _fd,
-    _infeasible_batch,
-    _row,
-    _smooth_instances,
     assert_matches_reference,
     assert_same_solve,
+    bucket_problems,
+    central_difference,
+    directions,
+    infeasible_batch,
+    random_feasible_qp,
+    row,
+    smooth_instances,
 )
 
 from cam_push import qp
-from cam_push.qp import DUAL_INFEASIBLE, PRIMAL_INFEASIBLE, SOLVED, QPSettings, solve_qp
+from cam_push.qp import (
+    DUAL_INFEASIBLE,
+    PRIMAL_INFEASIBLE,
+    SOLVED,
+    IPMSettings,
+    PolishSettings,
+    QPSettings,
+    linalg,
+    scaling,
+    solve_qp,
+)
+from cam_push.qp import ipm as ipm_mod
 
-IPM = {"method": "ipm"}
+IPM = QPSettings(method="ipm")
+CHECK = QPSettings().admm.check_interval
+MAX_ITER = IPMSettings().max_iter
 
 
 def _solve(*a):
-    return solve_qp(*a, **IPM)
+    return solve_qp(*a, settings=IPM)
 
 
 _batched = jax.jit(jax.vmap(_solve))
@@ -51,7 +65,7 @@ def ipm_sets():
     """The two padded buckets of test_qp.py (220 problems, n 6..40), solved by the IPM."""
     sets = []
     for (N, M), (seed, count, n_min) in zip(BUCKETS, ((1, 120, 6), (2, 100, 13)), strict=True):
-        probs, _ = _bucket_problems(seed, count, N, M, n_min)
+        probs, _ = bucket_problems(seed, count, N, M, n_min)
         sets.append((probs, _batched(*probs)))
     return sets
 
@@ -77,7 +91,7 @@ def test_ipm_needs_few_iterations_and_no_admm(ipm_sets):
     for _, sol in ipm_sets:
         it = np.asarray(sol.iterations)
         print("IPM iterations: mean", it.mean(), "max", it.max())
-        assert np.mean(it <= QPSettings().ipm_max_iter) >= 0.99
+        assert np.mean(it <= MAX_ITER) >= 0.99
         assert it.mean() <= 20
         assert np.all(it >= 1)
 
@@ -88,15 +102,16 @@ def test_ipm_single_and_batched_agree(ipm_sets):
     probs, sol = ipm_sets[0]
     for i in (0, 7, 31):
         s = _single(*(a[i] for a in probs))
-        assert_same_solve(s, _row(sol, i), 1)
+        assert_same_solve(s, row(sol, i), 1)
 
 
 def test_ipm_float32_with_active_set_polish():
     """float32: the IPM stalls just short of its tolerance on a few problems (the m x m system
     loses digits near the solution); the polish from its last iterate, with single-row
     corrections, then finds the exact active set, and no problem needs the ADMM."""
-    probs, _ = _bucket_problems(1, 120, *BUCKETS[0], 6)
-    f = jax.jit(jax.vmap(lambda *a: solve_qp(*a, polish_active_set_iter=4, **IPM)))
+    probs, _ = bucket_problems(1, 120, *BUCKETS[0], 6)
+    st = QPSettings(method="ipm", polish=PolishSettings(active_set_iter=4))
+    f = jax.jit(jax.vmap(lambda *a: solve_qp(*a, settings=st)))
     sol = f(*(jnp.asarray(a, jnp.float32) for a in probs))
     assert sol.x.dtype == jnp.float32
     assert np.all(np.isfinite(np.asarray(sol.x)))
@@ -109,11 +124,11 @@ def test_ipm_float32_with_active_set_polish():
         f"max err {errs['quadprog'].max():.1e}, iterations mean {it.mean():.1f} max {it.max()}"
     )
     assert np.mean(errs["quadprog"] <= 1e-4) >= 0.97
-    assert np.mean(it <= QPSettings().ipm_max_iter) >= 0.97
+    assert np.mean(it <= MAX_ITER) >= 0.97
 
 
 def test_ipm_infeasible_and_unbounded_are_flagged():
-    prim, dual = _infeasible_batch(11, 16)
+    prim, dual = infeasible_batch(11, 16)
     sp, sd = _batched(*prim), _batched(*dual)
     assert np.all(np.asarray(sp.status) == PRIMAL_INFEASIBLE), np.asarray(sp.status)
     assert np.all(np.asarray(sd.status) == DUAL_INFEASIBLE), np.asarray(sd.status)
@@ -121,18 +136,18 @@ def test_ipm_infeasible_and_unbounded_are_flagged():
         for leaf in (s.x, s.y, s.z, s.primal_residual, s.dual_residual):
             assert np.all(np.isfinite(np.asarray(leaf)))
         # the IPM ran its full budget before handing over to the ADMM
-        assert np.all(np.asarray(s.iterations) > QPSettings().ipm_max_iter // 2)
+        assert np.all(np.asarray(s.iterations) > MAX_ITER // 2)
     # single and batched (two compiled programs): the ADMM fallback's exit one check apart at
     # most, its last iterate's x where both stopped at the same iteration
     s = _single(*(a[0] for a in prim))
-    assert_same_solve(s, _row(sp, 0), QPSettings().check_interval)
+    assert_same_solve(s, row(sp, 0), CHECK)
 
 
 def test_ipm_jvp_matches_finite_differences():
-    probs = _smooth_instances(6)
-    dirs = _directions(np.random.default_rng(4), *probs)
+    probs = smooth_instances(6)
+    dirs = directions(np.random.default_rng(4), *probs)
     _, tx = _batched_jvp(probs, dirs)
-    fd = _fd(jax.jit(jax.vmap(_x)), probs, dirs)
+    fd = central_difference(jax.jit(jax.vmap(_x)), probs, dirs)
     rel = np.abs(np.asarray(tx) - fd).max(axis=1) / np.abs(fd).max(axis=1)
     print("IPM JVP rel. error vs central FD:", rel)
     assert np.all(rel <= 1e-4), rel
@@ -154,12 +169,12 @@ def test_spd_inverse_matches_numpy():
         ev = np.geomspace(1.0, cond, k)
         d = np.exp(rng.uniform(-4, 4, k))  # badly scaled rows: the Jacobi scaling's job
         M = d[:, None] * (Q * ev) @ Q.T * d[None, :]
-        Minv = np.asarray(jax.jit(qp._spd_inverse)(jnp.asarray(M)))
+        Minv = np.asarray(jax.jit(lambda M: linalg.spd_inverse(M, False, 1))(jnp.asarray(M)))
         np.testing.assert_allclose(Minv @ M, np.eye(k), atol=1e-7 * cond)
         np.testing.assert_allclose(Minv, Minv.T, atol=0)
         # unrolled, several pivots per pass (the GPU default; k need not divide by the block)
         for block in (1, 2, 3, 4):
-            f = jax.jit(lambda M, b=block: qp._spd_inverse(M, True, b))
+            f = jax.jit(lambda M, b=block: linalg.spd_inverse(M, True, b))
             Mb = np.asarray(f(jnp.asarray(M)))
             np.testing.assert_allclose(Mb @ M, np.eye(k), atol=1e-7 * cond)
             np.testing.assert_allclose(Mb, Minv, rtol=0, atol=1e-9 * cond * np.abs(Minv).max())
@@ -180,7 +195,7 @@ def test_blocked_spd_inverse_float32_as_accurate_as_single_pivots():
         M32 = jnp.asarray(np.stack(Ms), jnp.float32)
 
         def errors(block, M32=M32, refs=refs):
-            f = jax.jit(jax.vmap(lambda A: qp._spd_inverse(A, True, block)))
+            f = jax.jit(jax.vmap(lambda A: linalg.spd_inverse(A, True, block)))
             X = np.asarray(f(M32), np.float64)
             return np.array(
                 [
@@ -190,7 +205,7 @@ def test_blocked_spd_inverse_float32_as_accurate_as_single_pivots():
                 ]
             )
 
-        one, dflt = errors(1), errors(qp._GJ_BLOCK)
+        one, dflt = errors(1), errors(IPMSettings().gj_block)
         assert np.median(one) < 1e-2  # cond 1e5 in float32: a few digits
         assert np.median(dflt) <= 2.0 * np.median(one)
         assert np.max(dflt) <= 4.0 * np.max(one)
@@ -201,23 +216,20 @@ def test_ipm_stops_at_the_last_finite_iterate_on_breakdown():
     rng = np.random.default_rng(6)
     P, q, A, l, u = (jnp.asarray(v) for v in qp_problem(rng))
     s = QPSettings(method="ipm")
-    sc = qp._scale_problem(P, q, A, l, u, s)
+    tol = s.tolerances.cast(jnp.float64)
+    sc = scaling.scale_problem(P, q, A, l, u, s)
     sc = sc._replace(q=sc.q.at[0].set(jnp.nan))  # every step is NaN from the first one
-    st = jax.jit(lambda sc: qp._ipm(sc, s, *s.eps_for(jnp.float64)))(sc)
-    start = qp._ipm_start(sc)
+    st = jax.jit(lambda sc: ipm_mod.run(sc, s, tol))(sc)
+    start = ipm_mod.start(sc)
     assert bool(st.failed) and not bool(st.converged) and int(st.iteration) == 1
     for a, b in zip((st.x, st.w, st.y, st.z_l, st.z_u), start[1:6], strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     # a healthy problem does not set the flag
-    st = jax.jit(lambda sc: qp._ipm(sc, s, *s.eps_for(jnp.float64)))(
-        qp._scale_problem(P, q, A, l, u, s)
-    )
+    st = jax.jit(lambda sc: ipm_mod.run(sc, s, tol))(scaling.scale_problem(P, q, A, l, u, s))
     assert bool(st.converged) and not bool(st.failed)
 
 
 def qp_problem(rng):
-    from cam_push._bench_qp import random_feasible_qp
-
     return random_feasible_qp(rng, 8, 12)
 
 
@@ -226,26 +238,28 @@ def test_ipm_settings_are_validated():
     assert QPSettings(method="ipm") != QPSettings()
     with pytest.raises(ValueError, match="method"):
         QPSettings(method="simplex")
-    with pytest.raises(ValueError, match="ipm_max_iter"):
-        QPSettings(method="ipm", ipm_max_iter=0)
-    for field in ("ipm_refine_iter", "ipm_predictor_refine_iter"):
+    with pytest.raises(ValueError, match="max_iter"):
+        IPMSettings(max_iter=0)
+    for field in ("refine_iter", "predictor_refine_iter"):
         with pytest.raises(ValueError, match=field):
-            QPSettings(method="ipm", **{field: -1})
-    with pytest.raises(ValueError, match="ipm_form"):
-        QPSettings(method="ipm", ipm_form="normal")
+            IPMSettings(**{field: -1})
+    with pytest.raises(ValueError, match="form"):
+        IPMSettings(form="normal")
+    with pytest.raises(ValueError, match="gj_block"):
+        IPMSettings(gj_block=0)
     assert "ipm" in qp.METHODS
 
 
 def test_ipm_polish_after_phases_agree(ipm_sets):
-    """QPSettings.ipm_polish_after: the first phase stops after k steps (or at a near iterate)
+    """IPMSettings.polish_after: the first phase stops after k steps (or at a near iterate)
     for the polish, and only the problems it did not solve resume. k = 2 sends most problems
     to the second phase, None runs one phase to convergence: both find the same solutions as
     the default, batched and single solves agree (the second phase runs inside a batch-level
-    "if", _run_if), and one phase needs at least as many steps."""
+    "if", control.run_if), and one phase needs at least as many steps."""
     probs, sol_default = ipm_sets[0]
     for after in (2, None):
-        kw = {**IPM, "ipm_polish_after": after}
-        sol = jax.jit(jax.vmap(lambda *a, kw=kw: solve_qp(*a, **kw)))(*probs)
+        st = QPSettings(method="ipm", ipm=IPMSettings(polish_after=after))
+        sol = jax.jit(jax.vmap(lambda *a, st=st: solve_qp(*a, settings=st)))(*probs)
         assert np.mean(np.asarray(sol.status) == SOLVED) >= 0.99
         assert_matches_reference(*probs, x=np.asarray(sol.x), min_pass_rate=0.99)
         both = (np.asarray(sol.status) == SOLVED) & (np.asarray(sol_default.status) == SOLVED)
@@ -259,24 +273,25 @@ def test_ipm_polish_after_phases_agree(ipm_sets):
             # phase 2 ran on some problems, and those were solved
             resumed = (it > after) & (np.asarray(sol.status) == SOLVED)
             assert resumed.any() and (it <= after).any()
-            single = jax.jit(lambda *a, kw=kw: solve_qp(*a, **kw))
+            single = jax.jit(lambda *a, st=st: solve_qp(*a, settings=st))
             for i in (int(np.argmax(it > after)), int(np.argmax(it <= after))):
                 s = single(*(a[i] for a in probs))
-                assert_same_solve(s, _row(sol, i), 1)  # two compiled programs
+                assert_same_solve(s, row(sol, i), 1)  # two compiled programs
 
 
 def test_ipm_polish_after_is_validated():
-    with pytest.raises(ValueError, match="ipm_polish_after"):
-        QPSettings(method="ipm", ipm_polish_after=0)
-    assert QPSettings(ipm_polish_after=None).ipm_polish_after is None
+    with pytest.raises(ValueError, match="polish_after"):
+        IPMSettings(polish_after=0)
+    assert IPMSettings(polish_after=None).first_phase == IPMSettings().max_iter
 
 
 def test_ipm_mixed_batch_keeps_the_solved_problems(ipm_sets):
     """A batch where some problems need the ADMM (infeasible ones) and the rest were solved by
-    the IPM path: the ADMM stage runs (``_run_if``) but leaves the solved problems' results as
-    they are in a batch where no problem needs it, and the infeasible ones are flagged."""
+    the IPM path: the ADMM stage runs (``control.run_if``) but leaves the solved problems'
+    results as they are in a batch where no problem needs it, and the infeasible ones are
+    flagged."""
     probs, sol = ipm_sets[0]
-    prim, _ = _infeasible_batch(11, 8)
+    prim, _ = infeasible_batch(11, 8)
     k = 8
     mixed = tuple(np.concatenate([a[:k], b]) for a, b in zip(probs, prim, strict=True))
     s = _batched(*mixed)
@@ -288,7 +303,7 @@ def test_ipm_mixed_batch_keeps_the_solved_problems(ipm_sets):
 
 
 def test_ipm_primal_form_step_is_the_dual_step():
-    """QPSettings.ipm_form: the primal n x n form of the Newton system gives the same step as the
+    """IPMSettings.form: the primal n x n form of the Newton system gives the same step as the
     dual m x m form (float64, from the same iterates of bucket 0's problems, padded with free
     variables and free rows). Both solve the same regularized system and refine against the
     same true one; with 4 refinements they agree to 1e-12 (with the default 2, to 2e-8 on a
@@ -296,20 +311,24 @@ def test_ipm_primal_form_step_is_the_dual_step():
     equality rows' duals: the primal form recovers them as ``(A dx - r2) / delta``, which
     amplifies dx's rounding by ``1 / delta`` (1e10 in float64; the next steps' dual residual
     corrects them)."""
-    probs, _ = _bucket_problems(5, 16, *BUCKETS[0], 6)
+    probs, _ = bucket_problems(5, 16, *BUCKETS[0], 6)
     s = QPSettings(method="ipm")
-    ea, er = s.eps_for(jnp.float64)
+    tol = s.tolerances.cast(jnp.float64)
+    near = s.ipm.near_factor
+    forms = {
+        f: IPMSettings(form=f, refine_iter=4, predictor_refine_iter=4) for f in ("dual", "primal")
+    }
 
     def steps(P, q, A, l, u):
-        sc = qp._scale_problem(0.5 * (P + P.T), q, A, l, u, s)
-        ks = qp._ipm_system(sc)
-        st = qp._ipm_init(sc, ea, er)
+        sc = scaling.scale_problem(0.5 * (P + P.T), q, A, l, u, s)
+        ks = ipm_mod.system(sc, False, 1)
+        st = ipm_mod.init(sc, tol, near)
         out = []
         for _ in range(4):  # from the start and from three later iterates
-            dual = qp._ipm_step(st, sc, ks, refine=(4, 4), form="dual")
-            primal = qp._ipm_step(st, sc, ks, refine=(4, 4), form="primal")
+            dual = ipm_mod.step(st, sc, ks, forms["dual"], False)
+            primal = ipm_mod.step(st, sc, ks, forms["primal"], False)
             out.append((dual, primal))
-            st = qp._ipm_measure(dual, sc, ea, er)
+            st = ipm_mod.measure(dual, sc, tol, near)
         return out, sc.eq
 
     out, eq = jax.jit(jax.vmap(steps))(*probs)
@@ -327,8 +346,9 @@ def test_ipm_primal_form_step_is_the_dual_step():
 
 def test_ipm_primal_form_matches_quadprog():
     """solve_qp with the primal form's steps, float64: the answers of quadprog and daqp."""
-    probs, _ = _bucket_problems(6, 40, *BUCKETS[0], 6)
-    sol = jax.jit(jax.vmap(lambda *a: solve_qp(*a, method="ipm", ipm_form="primal")))(*probs)
+    probs, _ = bucket_problems(6, 40, *BUCKETS[0], 6)
+    st = QPSettings(method="ipm", ipm=IPMSettings(form="primal"))
+    sol = jax.jit(jax.vmap(lambda *a: solve_qp(*a, settings=st)))(*probs)
     assert np.mean(np.asarray(sol.status) == SOLVED) >= 0.99
     assert np.asarray(sol.iterations).mean() <= 20  # no ADMM fallback to speak of
     assert_matches_reference(*probs, x=np.asarray(sol.x), min_pass_rate=0.99)

@@ -15,8 +15,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from helpers import assert_matches_reference
 from mujoco import mjx
-from test_qp import assert_matches_reference
 
 from cam_push import dynamics, rollout, wbc
 
@@ -91,7 +91,10 @@ def test_float32_refined_inverse_converges_where_the_inverse_stalls(sampled_prob
     args = [jnp.asarray(a, jnp.float32) for a in (prob.P, prob.q, prob.A, prob.l, prob.u)]
     iters = {}
     for ls in qp.LINEAR_SOLVERS:
-        s = qp.QPSettings(max_iter=1000, eps_abs=1e-5, eps_rel=1e-5, linear_solver=ls)
+        s = qp.QPSettings(
+            tolerances=qp.Tolerances(eps_abs=1e-5, eps_rel=1e-5),
+            admm=qp.ADMMSettings(max_iter=1000, linear_solver=ls),
+        )
         sol = jax.jit(jax.vmap(lambda *a, s=s: qp.solve_qp(*a, settings=s)))(*args)
         assert np.all(np.asarray(sol.status) == qp.SOLVED), ls  # the polish saves the inverse
         iters[ls] = np.asarray(sol.iterations)
@@ -180,9 +183,9 @@ def test_batch_solves_match_quadprog(sampled_problems, dtype):
 
     prob, _, _, _ = sampled_problems
     args = [np.asarray(a, dtype) for a in (prob.P, prob.q, prob.A, prob.l, prob.u)]
-    sol = jax.jit(
-        lambda *a: qp.solve_qp_batch(*a, method="ipm", polish_active_set_iter=4, correction_size=8)
-    )(*args)
+    s = qp.QPSettings(method="ipm", polish=qp.PolishSettings(active_set_iter=4))
+    b = qp.BatchSettings(correction_size=8)
+    sol = jax.jit(lambda *a: qp.solve_qp_batch(*a, settings=s, batch=b))(*args)
     assert np.all(np.asarray(sol.status) == qp.SOLVED)
     x = np.asarray(sol.x, np.float64)
     tol = 1e-6 if dtype == np.float64 else 3e-2  # measured 2.5e-11 / 1.1e-2

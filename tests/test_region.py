@@ -481,19 +481,23 @@ def test_make_runner_controller_qp_keeps_the_support():
         w, m = cfg.wbc, cfg.motion
         assert w.support == default.wbc.support == support
         assert m.support == default.motion.support == support
-        assert w.qp_settings.linear_solver == "cholesky"
-        assert default.wbc.qp_settings.linear_solver == wbc.WRENCH_LINEAR_SOLVER
-        assert wbc.WRENCH_LINEAR_SOLVER == "inverse_refined"
-        assert (w.qp_settings.check_interval, m.qp_settings.check_interval) == (5, 10)
+        assert w.qp_settings.admm.linear_solver == "cholesky"
+        assert default.wbc.qp_settings.admm.linear_solver == wbc.WRENCH_LINEAR_SOLVER
+        assert (w.qp_settings.admm.check_interval, m.qp_settings.admm.check_interval) == (5, 10)
         # nothing else of the controller's settings changes
+        wd, md = default.wbc.qp_settings, default.motion.qp_settings
         assert dataclasses.replace(
             w.qp_settings,
-            linear_solver=wbc.WRENCH_LINEAR_SOLVER,
-            check_interval=default.wbc.qp_settings.check_interval,
-        ) == (default.wbc.qp_settings)
+            admm=dataclasses.replace(
+                w.qp_settings.admm,
+                linear_solver=wd.admm.linear_solver,
+                check_interval=wd.admm.check_interval,
+            ),
+        ) == (wd)
         assert dataclasses.replace(
-            m.qp_settings, check_interval=default.motion.qp_settings.check_interval
-        ) == (default.motion.qp_settings)
+            m.qp_settings,
+            admm=dataclasses.replace(m.qp_settings.admm, check_interval=md.admm.check_interval),
+        ) == (md)
         assert (
             region.make_runner(support, 0.3, False, controller_qp=ControllerQP()).sim.cfg == default
         )
