@@ -20,12 +20,13 @@
 #                 OUTDIR/tune_random/tuned.yaml the same way
 #   nb03_field    notebook 03's sections 1-2 (float64), headless, in the background: writes
 #                 results/tuning/gradient_field/ and OUTDIR/figures/; `wait_bg` joins it
-#   bench_rollout bench_region bench_grad bench_qp   the `cam-push bench` benchmarks (bench_qp:
-#                 ADMM and interior-point rows, both with 4 active-set corrections of the polish)
-#   bench_profile the time of each stage of a CAM-on tick (cam-push bench profile), batch 4096
+#   bench_rollout bench_region bench_grad bench_qp   benchmarks/*_bench.py (bench_qp: ADMM and
+#                 interior-point rows, both with 4 active-set corrections of the polish)
+#   bench_profile the time of each stage of a CAM-on tick (benchmarks/profile_bench.py), batch
+#                 4096
 #   bench_region_refined  the CAM-on map with the wrench QP's inverse plus one refinement step
-#                 (QPSettings.linear_solver="inverse_refined", the controller's default since
-#                 2026-12-20, so bench_region's CAM-on map is the same program)
+#                 (qp.ADMMSettings.linear_solver="inverse_refined", the controller's default,
+#                 so bench_region's CAM-on map is the same program)
 #   bench_region_inverse  the CAM-on map with the wrench QP's former default, the plain inverse
 #   bench_grad_1 bench_grad_8   bench_grad's one- and eight-tangent programs as two processes
 #                 (the primal is timed in both; GRAD_STEPS, default 1000)
@@ -39,7 +40,7 @@
 #   bench_region_ci bench_rollout_ci   the CAM-on map, and the CAM-on closed loop at 4096 (also
 #                 with the controller's settings, one process each), with the QPs' ADMM
 #                 termination checks every 5 iterations instead of 25 ($CI_ARGS)
-#   bench_qp_unroll  float32 ADMM and IPM rows at B = 4096, 16384 with QPSettings.unroll off
+#   bench_qp_unroll  float32 ADMM and IPM rows at B = 4096, 16384 with qp.QPSettings.unroll off
 #                 and on (the fixed-count inner loops as straight-line code), no jaxopt
 #   bench_rollout_unroll bench_region_unroll bench_region_loops   the CAM-on closed loop at 4096
 #                 with the QPs' inner loops as loops (--no-qp-unroll) and unrolled (--qp-unroll,
@@ -57,29 +58,27 @@
 #   bench_rollout_pushed  the CAM-on closed loop at 1024, 4096, 8192, 16384 (a pushed batch),
 #                 one process
 #   bench_region_nocam    bench_region's CAM-off map alone
-#   bench_qp_ipm_cap  float32 IPM rows at B = 4096, 16384 with QPSettings.ipm_max_iter 40 (the
+#   bench_qp_ipm_cap  float32 IPM rows at B = 4096, 16384 with qp.IPMSettings.max_iter 40 (the
 #                 default), 20 and 14, beside jaxopt's BoxOSQP (lu) in the same process
 #   bench_qp_polish_after  float32 IPM rows at B = 4096, 16384, 65536 with
-#                 QPSettings.ipm_polish_after 10 (the default since 2026-12-21's thirty-third
-#                 session: polish after 10 steps, the rest resume), 8 and none (one phase to
-#                 convergence, as before), beside jaxopt's BoxOSQP (lu) in the same process
+#                 qp.IPMSettings.polish_after 10 (the default: polish after 10 steps, the rest
+#                 resume), 8 and none (one phase to convergence), beside jaxopt's BoxOSQP (lu)
+#                 in the same process
 #   bench_qp_batch  float32 IPM rows at B = 4096, 16384, 65536 (QP_BATCHES): jit(vmap(solve_qp))
 #                 beside jit(solve_qp_batch) with its defaults (QP_ENTRIES, qp_bench.py
-#                 --our-entry; before 2026-12-23 also first passes of 6 / 5 / 7 steps and
-#                 2 corrections and of 6 / 7 steps and 1), and jaxopt's BoxOSQP (lu), one process
-#   probe_qp_split  solve_qp_batch with and without its correction stage (2026-12-22,
-#                 thirty-seventh session), first passes of 6-8 steps, correction / tail trips of
-#                 B/8 - B/64, and the first pass alone with how many problems it leaves
-#                 (benchmarks/qp_probe.py --parts split, B = 65536, float32), one process
-#   probe_qp_first  the first pass's steps in the primal (default since 2026-12-23) or dual
-#                 form, its first polish solve (LU, the IPM's m x m Schur complement or its
-#                 n x n gathered rows), its steps' predictor / corrector refinements and the
-#                 stage's and tail's trips: the first pass alone and solve_qp_batch, the
-#                 defaults against other first passes (qp_probe.py FIRSTS / FIRST_BATCHES:
-#                 now trips of B/8 and B/128, 8 steps, the thirty-ninth session's defaults;
-#                 --parts first, B = 65536, float32), one process; both sizes about 5 min on
-#                 an H100 (18 compiles of 20-28 s; 22 took 440 s): QP_SIZES=12x24 (or 15x30)
-#                 runs one, into OUTDIR/qp_first_<sizes>.json
+#                 --our-entry), and jaxopt's BoxOSQP (lu), one process
+#   probe_qp_split  solve_qp_batch with and without its correction stage, first passes of 6-8
+#                 steps, correction / tail trips of B/8 - B/64, and the first pass alone with
+#                 how many problems it leaves (benchmarks/qp_probe.py --parts split,
+#                 B = 65536, float32), one process
+#   probe_qp_first  the first pass's steps in the primal (the default) or dual form, its first
+#                 polish solve (LU, the IPM's m x m Schur complement or its n x n gathered
+#                 rows), its steps' predictor / corrector refinements and the stage's and
+#                 tail's trips: the first pass alone and solve_qp_batch, the defaults against
+#                 other first passes (qp_probe.py FIRSTS / FIRST_BATCHES; --parts first,
+#                 B = 65536, float32), one process; both sizes about 5 min on an H100 (18
+#                 compiles of 20-28 s): QP_SIZES=12x24 (or 15x30) runs one, into
+#                 OUTDIR/qp_first_<sizes>.json
 #
 # Every step's outputs except sweep chunk files are also packed into $OUT/all.tgz (when $OUT is
 # set, as on the lent device) after each step and every 60 s, so a run cut short still returns.
@@ -93,7 +92,8 @@ export JAX_DEFAULT_MATMUL_PRECISION=highest # scripts outside the CLI too (no TF
 CP=${CP:-"python3 -m cam_push.cli"}
 # XLA's default command buffer types plus WHILE and CONDITIONAL (the *_cmdbuf steps)
 CMDBUF_FLAGS=${CMDBUF_FLAGS:-"--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"}
-# The QPs' termination checks of the *_ci steps (QPSettings.check_interval; the controller's: 25)
+# The QPs' termination checks of the *_ci steps (qp.ADMMSettings.check_interval; the
+# controller's: 25)
 CI_ARGS=${CI_ARGS:-"--wrench-check-interval 5 --motion-check-interval 5"}
 
 stamp() { date +%s.%N; }
@@ -196,66 +196,66 @@ step_tune_check_random() { # the random-search baseline's result on the same ind
     timed tune_check_random $CP region "$R/tune_check_random.yaml" --out "$R/tune_check_random"
 }
 step_bench_rollout() {
-  timed bench_rollout $CP bench rollout --batch 1024,4096,16384 --steps 500 \
+  timed bench_rollout python3 benchmarks/rollout_bench.py --batch 1024,4096,16384 --steps 500 \
     --json "$R/bench_rollout.json"
-  timed bench_rollout_cam $CP bench rollout --batch 4096,16384 --steps 500 --cam \
+  timed bench_rollout_cam python3 benchmarks/rollout_bench.py --batch 4096,16384 --steps 500 --cam \
     --json "$R/bench_rollout_cam.json"
 }
 step_bench_rollout_solvers() { # the wrench QP's linear solvers, CAM on, batch 4096, one process
-  timed bench_rollout_cam_solvers $CP bench rollout --batch 4096 --steps 500 --cam \
+  timed bench_rollout_cam_solvers python3 benchmarks/rollout_bench.py --batch 4096 --steps 500 --cam \
     --wrench-linear-solver inverse,inverse_refined,cholesky \
     --json "$R/bench_rollout_cam_solvers.json"
 }
 step_bench_region_refined() { # the CAM-on map with the wrench QP's refined inverse
-  timed bench_region_cam_inverse_refined $CP bench region --directions 72 --resolution 0.5 \
+  timed bench_region_cam_inverse_refined python3 benchmarks/region_bench.py --directions 72 --resolution 0.5 \
     --horizon 3.0 --batch 4096 --cam --wrench-linear-solver inverse_refined \
     --json "$R/bench_region_cam_inverse_refined.json"
 }
 step_bench_region_inverse() { # the CAM-on map with the wrench QP's former default, the inverse
-  timed bench_region_cam_inverse $CP bench region --directions 72 --resolution 0.5 \
+  timed bench_region_cam_inverse python3 benchmarks/region_bench.py --directions 72 --resolution 0.5 \
     --horizon 3.0 --batch 4096 --cam --wrench-linear-solver inverse \
     --json "$R/bench_region_cam_inverse.json"
 }
 step_bench_region_cmdbuf() { # the CAM-on map, command buffers for loops and conditionals
-  XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF_FLAGS" timed bench_region_cam_cmdbuf $CP bench region \
+  XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF_FLAGS" timed bench_region_cam_cmdbuf python3 benchmarks/region_bench.py \
     --directions 72 --resolution 0.5 --horizon 3.0 --batch 4096 --cam \
     --json "$R/bench_region_cam_cmdbuf.json"
 }
 step_bench_rollout_cmdbuf() {
-  XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF_FLAGS" timed bench_rollout_cam_cmdbuf $CP bench rollout \
+  XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF_FLAGS" timed bench_rollout_cam_cmdbuf python3 benchmarks/rollout_bench.py \
     --batch 4096 --steps 500 --cam --json "$R/bench_rollout_cam_cmdbuf.json"
 }
 step_bench_profile_cmdbuf() {
-  XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF_FLAGS" timed bench_profile_cmdbuf $CP bench profile \
+  XLA_FLAGS="${XLA_FLAGS:-} $CMDBUF_FLAGS" timed bench_profile_cmdbuf python3 benchmarks/profile_bench.py \
     --batch 4096 --reps 100 --json "$R/bench_profile_cmdbuf.json"
 }
 step_bench_profile() { # where a CAM-on tick's time goes, stage by stage, batch 4096
-  timed bench_profile $CP bench profile --batch 4096 --reps 100 --json "$R/bench_profile.json"
+  timed bench_profile python3 benchmarks/profile_bench.py --batch 4096 --reps 100 --json "$R/bench_profile.json"
 }
 step_bench_region() {
-  timed bench_region $CP bench region --directions 72 --resolution 0.5 --horizon 3.0 \
+  timed bench_region python3 benchmarks/region_bench.py --directions 72 --resolution 0.5 --horizon 3.0 \
     --batch 4096 --json "$R/bench_region.json"
   step_bench_region_cam
 }
 step_bench_region_cam() {
-  timed bench_region_cam $CP bench region --directions 72 --resolution 0.5 --horizon 3.0 \
+  timed bench_region_cam python3 benchmarks/region_bench.py --directions 72 --resolution 0.5 --horizon 3.0 \
     --batch 4096 --cam --json "$R/bench_region_cam.json"
 }
 step_bench_region_nofreeze() { # the CAM-on map with fallen rollouts' QPs still solving
-  timed bench_region_cam_nofreeze $CP bench region --directions 72 --resolution 0.5 \
+  timed bench_region_cam_nofreeze python3 benchmarks/region_bench.py --directions 72 --resolution 0.5 \
     --horizon 3.0 --batch 4096 --cam --no-freeze-qps-after-fall \
     --json "$R/bench_region_cam_nofreeze.json"
 }
 step_bench_region_ci() { # the CAM-on map with the QPs' termination checks of $CI_ARGS
   # shellcheck disable=SC2086 # CI_ARGS is a list of options
-  timed bench_region_cam_ci $CP bench region --directions 72 --resolution 0.5 --horizon 3.0 \
+  timed bench_region_cam_ci python3 benchmarks/region_bench.py --directions 72 --resolution 0.5 --horizon 3.0 \
     --batch 4096 --cam $CI_ARGS --json "$R/bench_region_cam_ci.json"
 }
 step_bench_rollout_ci() { # the CAM-on closed loop at 4096, the controller's checks and $CI_ARGS
-  timed bench_rollout_cam_ci_default $CP bench rollout --batch 4096 --steps 500 --cam \
+  timed bench_rollout_cam_ci_default python3 benchmarks/rollout_bench.py --batch 4096 --steps 500 --cam \
     --json "$R/bench_rollout_cam_ci_default.json"
   # shellcheck disable=SC2086
-  timed bench_rollout_cam_ci $CP bench rollout --batch 4096 --steps 500 --cam $CI_ARGS \
+  timed bench_rollout_cam_ci python3 benchmarks/rollout_bench.py --batch 4096 --steps 500 --cam $CI_ARGS \
     --json "$R/bench_rollout_cam_ci.json"
 }
 step_bench_qp_unroll() { # our solver's inner loops as loops and unrolled, same call
@@ -265,56 +265,56 @@ step_bench_qp_unroll() { # our solver's inner loops as loops and unrolled, same 
     --json "$R/qp_unroll.json"
 }
 step_bench_rollout_unroll() { # the CAM-on closed loop at 4096, the QPs' loops and unrolled
-  timed bench_rollout_cam_loops $CP bench rollout --batch 4096 --steps 500 --cam --no-qp-unroll \
+  timed bench_rollout_cam_loops python3 benchmarks/rollout_bench.py --batch 4096 --steps 500 --cam --no-qp-unroll \
     --json "$R/bench_rollout_cam_loops.json"
-  timed bench_rollout_cam_unroll $CP bench rollout --batch 4096 --steps 500 --cam --qp-unroll \
+  timed bench_rollout_cam_unroll python3 benchmarks/rollout_bench.py --batch 4096 --steps 500 --cam --qp-unroll \
     --json "$R/bench_rollout_cam_unroll.json"
 }
 step_bench_region_unroll() { # the CAM-on map with both QPs' inner loops unrolled
-  timed bench_region_cam_unroll $CP bench region --directions 72 --resolution 0.5 \
+  timed bench_region_cam_unroll python3 benchmarks/region_bench.py --directions 72 --resolution 0.5 \
     --horizon 3.0 --batch 4096 --cam --qp-unroll --json "$R/bench_region_cam_unroll.json"
 }
 step_bench_region_loops() { # the CAM-on map with both QPs' inner loops as loops
-  timed bench_region_cam_loops $CP bench region --directions 72 --resolution 0.5 \
+  timed bench_region_cam_loops python3 benchmarks/region_bench.py --directions 72 --resolution 0.5 \
     --horizon 3.0 --batch 4096 --cam --no-qp-unroll --json "$R/bench_region_cam_loops.json"
 }
 step_bench_region_cholesky() { # the map with the wrench QP's Cholesky solves, CAM off and on
-  timed bench_region_cholesky $CP bench region --directions 72 --resolution 0.5 --horizon 3.0 \
+  timed bench_region_cholesky python3 benchmarks/region_bench.py --directions 72 --resolution 0.5 --horizon 3.0 \
     --batch 4096 --wrench-linear-solver cholesky --json "$R/bench_region_cholesky.json"
-  timed bench_region_cam_cholesky $CP bench region --directions 72 --resolution 0.5 \
+  timed bench_region_cam_cholesky python3 benchmarks/region_bench.py --directions 72 --resolution 0.5 \
     --horizon 3.0 --batch 4096 --cam --wrench-linear-solver cholesky \
     --json "$R/bench_region_cam_cholesky.json"
 }
 step_bench_region_1round() {
-  timed bench_region_1round $CP bench region --directions 72 --resolution 0.5 --horizon 3.0 \
+  timed bench_region_1round python3 benchmarks/region_bench.py --directions 72 --resolution 0.5 --horizon 3.0 \
     --rounds 1 --batch auto --json "$R/bench_region_1round.json"
 }
 step_bench_grad() {
-  timed bench_grad $CP bench grad --batch 4096 --steps 1000 --tangents 1,8 \
+  timed bench_grad python3 benchmarks/grad_bench.py --batch 4096 --steps 1000 --tangents 1,8 \
     --json "$R/bench_grad.json"
 }
 step_bench_grad_1() { # bench_grad in two processes, so that a call cut short keeps the first
-  timed bench_grad_1 $CP bench grad --batch 4096 --steps ${GRAD_STEPS:-1000} --tangents 1 \
+  timed bench_grad_1 python3 benchmarks/grad_bench.py --batch 4096 --steps ${GRAD_STEPS:-1000} --tangents 1 \
     --json "$R/bench_grad_1.json"
 }
 step_bench_grad_8() {
-  timed bench_grad_8 $CP bench grad --batch 4096 --steps ${GRAD_STEPS:-1000} --tangents 8 \
+  timed bench_grad_8 python3 benchmarks/grad_bench.py --batch 4096 --steps ${GRAD_STEPS:-1000} --tangents 8 \
     --json "$R/bench_grad_8.json"
 }
 step_bench_grad_1_contact() {
-  timed bench_grad_1_contact $CP bench grad --batch 4096 --steps ${GRAD_STEPS:-1000} \
+  timed bench_grad_1_contact python3 benchmarks/grad_bench.py --batch 4096 --steps ${GRAD_STEPS:-1000} \
     --tangents 1 --contact-tangents implicit,unrolled --json "$R/bench_grad_1_contact.json"
 }
 step_bench_grad_8_contact() { # the constraint solve's tangents: implicit, then unrolled
-  timed bench_grad_8_contact $CP bench grad --batch 4096 --steps ${GRAD_STEPS:-1000} \
+  timed bench_grad_8_contact python3 benchmarks/grad_bench.py --batch 4096 --steps ${GRAD_STEPS:-1000} \
     --tangents 8 --contact-tangents implicit,unrolled --json "$R/bench_grad_8_contact.json"
 }
 step_bench_rollout_pushed() { # the CAM-on closed loop at every batch of issue 9, pushed
-  timed bench_rollout_pushed $CP bench rollout --batch 1024,4096,8192,16384 --steps 500 --cam \
+  timed bench_rollout_pushed python3 benchmarks/rollout_bench.py --batch 1024,4096,8192,16384 --steps 500 --cam \
     --json "$R/bench_rollout_pushed.json"
 }
 step_bench_region_nocam() { # the CAM-off map
-  timed bench_region $CP bench region --directions 72 --resolution 0.5 --horizon 3.0 \
+  timed bench_region python3 benchmarks/region_bench.py --directions 72 --resolution 0.5 --horizon 3.0 \
     --batch 4096 --json "$R/bench_region.json"
 }
 step_bench_qp_ipm_cap() { # the IPM's iteration cap: under vmap the slowest problem sets it

@@ -46,9 +46,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.linalg import lu_factor, lu_solve
 
+from benchmarks.qp_bench import tile
 from cam_push import _files
 from cam_push import qp as Q
-from cam_push._bench_qp import _tile
 from cam_push.qp import (
     BatchSettings,
     IPMSettings,
@@ -95,7 +95,7 @@ class Probe:
 
 
 def problems(n, m, B, dt):
-    return tuple(jnp.asarray(a, dt) for a in _tile(random_qp_batch(1000 + n, 512, n, m), B))
+    return tuple(jnp.asarray(a, dt) for a in tile(random_qp_batch(1000 + n, 512, n, m), B))
 
 
 def accuracy(x, ref):

@@ -16,8 +16,11 @@ wrench (N) differences.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import numpy as np
 
@@ -34,8 +37,8 @@ def run(solver: str, impulses, directions, start_s: float, horizon_s: float) -> 
     import jax
     import jax.numpy as jnp
 
+    from benchmarks.controller_qp import ControllerQP
     from cam_push import rollout, wbc
-    from cam_push._controller_qp import ControllerQP
 
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     cfg = rollout.RolloutConfig(

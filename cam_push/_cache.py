@@ -23,7 +23,7 @@ def enable_compilation_cache() -> Path:
     path.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(path))
     # Cache every program, however small: with a 0.5 s threshold a second CLI start still
-    # compiled ~140 small programs (6 s, measured by `cam-push bench region`); with 0 it
+    # compiled ~140 small programs (6 s, measured by benchmarks/region_bench.py); with 0 it
     # compiles none.
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

@@ -283,23 +283,6 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
-# Benchmarks: `cam-push bench NAME ARGS...` runs ``cam_push._bench_NAME.main(ARGS)``.
-BENCHMARKS = ("qp", "rollout", "region", "grad", "profile")
-
-
-def _cmd_bench(args: argparse.Namespace) -> int:
-    import importlib
-
-    if args.what not in BENCHMARKS:
-        allowed = ", ".join(BENCHMARKS)
-        raise UsageError(f"bench: unknown benchmark {args.what!r} (allowed: {allowed})")
-    from cam_push._cache import enable_compilation_cache
-
-    enable_compilation_cache()
-    mod = importlib.import_module(f"cam_push._bench_{args.what}")
-    return int(mod.main(args.rest))
-
-
 def _cmd_sweep(args: argparse.Namespace) -> int:
     """Validate first (no files on bad input), then run the chunks not yet on disk."""
     from cam_push import sweep
@@ -352,7 +335,6 @@ EXAMPLES = {
     "sweep": "cam-push sweep configs/quickstart.yaml --out runs/quickstart",
     "grad": "cam-push grad configs/grad.yaml --out runs/grad --fd",
     "tune": "cam-push tune configs/tune_quick.yaml --out runs/tune",
-    "bench": "cam-push bench qp --batch 1024",
 }
 
 
@@ -479,10 +461,6 @@ def build_parser() -> argparse.ArgumentParser:
         "--fresh", action="store_true", help="start over in a DIR that holds another run"
     )
     pt.set_defaults(func=_cmd_tune)
-    pb = _add_command(sub, "bench", "benchmarks (" + ", ".join(BENCHMARKS) + ")")
-    pb.add_argument("what", help="which benchmark: " + " | ".join(BENCHMARKS))
-    pb.add_argument("rest", nargs=argparse.REMAINDER, help="arguments of the benchmark")
-    pb.set_defaults(func=_cmd_bench)
     return p
 
 

@@ -73,8 +73,7 @@ import numpy as np
 import pandas as pd
 
 from cam_push import config as cfgmod
-from cam_push import motion_opt, outdir, rollout, wbc
-from cam_push._controller_qp import NO_CHANGE, ControllerQP
+from cam_push import motion_opt, outdir, qp, rollout, wbc
 from cam_push._search import first_failure_bracket, interior_points
 from cam_push.config import (
     Boolean,
@@ -427,22 +426,25 @@ def make_runner(
     horizon_s: float,
     cam: bool,
     joint_share: motion_opt.JointLimitShare = motion_opt.FULL_LIMITS,
-    controller_qp: ControllerQP = NO_CHANGE,
+    wbc_qp: qp.QPSettings | None = None,
+    motion_qp: qp.QPSettings | None = None,
     push_start_s: float | None = None,
     freeze_qps_after_fall: bool = True,
 ) -> Runner:
     """The simulator of one (support, CAM) pair in the current precision (float64 iff x64 is
     enabled) and ``rollout.batched`` of it (compiles on its first call).
-    ``controller_qp``: changes to the controller's QP settings (the default changes nothing),
-    for benchmarks of the solver options. ``push_start_s`` (s): share the ticks before a push
+    ``wbc_qp``, ``motion_qp``: the wrench and motion QPs' settings (None: the controller's
+    own), for benchmarks of the solver options. ``push_start_s`` (s): share the ticks before a push
     that starts then (``Runner.prefix``) when they are at least ``MIN_PREFIX_STEPS``; None:
     never. ``freeze_qps_after_fall``: ``rollout.RolloutConfig``'s (a map reads only
     ``recovered``, which it leaves unchanged)."""
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
-    motion = controller_qp.motion(
-        motion_opt.MotionOptConfig(support=support, joint_share=joint_share)
-    )
-    w = controller_qp.wbc(wbc.WbcConfig(support=support))
+    motion = motion_opt.MotionOptConfig(support=support, joint_share=joint_share)
+    if motion_qp is not None:
+        motion = dataclasses.replace(motion, qp_settings=motion_qp)
+    w = wbc.WbcConfig(support=support)
+    if wbc_qp is not None:
+        w = dataclasses.replace(w, qp_settings=wbc_qp)
     rcfg = rollout.RolloutConfig(
         support=support,
         horizon_s=horizon_s,

@@ -537,7 +537,7 @@ def _plant(sim: Simulator, params: RolloutParams) -> mjx.Model:
     return plant_model(sim.mx, params.plant) if sim.cfg.plant_variation else sim.mx
 
 
-# The stages of a tick (``_advance``), also timed one by one by ``cam-push bench profile``.
+# The stages of a tick (``_advance``), also timed one by one by benchmarks/profile_bench.py.
 
 
 def _cam_stage(sim: Simulator, params: RolloutParams, carry: RolloutState):

@@ -1,5 +1,5 @@
-"""`cam-push bench region` and `cam-push bench grad` on tiny CPU problems, and the persistent
-compile cache across process starts.
+"""The benchmarks (benchmarks/*_bench.py) on tiny CPU problems, and the persistent compile
+cache across process starts.
 
 Shapes are shared with tests/test_region.py (0.3 s horizon, CAM off, batch 8), so the closed
 loop compiles once for both files (and not at all with a warm persistent cache).
@@ -18,8 +18,9 @@ import numpy as np
 import pytest
 from tolerances import UPRIGHT_ATOL, UPRIGHT_RTOL
 
-from cam_push import cli, region
-from cam_push._bench_region import batch_arg
+from benchmarks import grad_bench, profile_bench, qp_bench, region_bench, rollout_bench
+from benchmarks.region_bench import batch_arg
+from cam_push import region
 from cam_push._cache import cache_dir
 from cam_push.config import ConfigError
 
@@ -68,9 +69,20 @@ def _same_boundary_within_one(a: list[dict], b: list[dict]) -> None:
         assert (lo_a, hi_a) == (lo_b, hi_b) or hi_a == lo_b or hi_b == lo_a, (ra, rb)
 
 
+# benchmarks/NAME_bench.py's main, by NAME
+MAINS = {
+    "qp": qp_bench.main,
+    "rollout": rollout_bench.main,
+    "region": region_bench.main,
+    "grad": grad_bench.main,
+    "profile": profile_bench.main,
+}
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
 def _bench(tmp_path: Path, name: str, *args: str) -> dict:
     out = tmp_path / f"{name}.json"
-    assert cli.main(["bench", name, *args, "--json", str(out)]) == 0
+    assert MAINS[name]([*args, "--json", str(out)]) == 0
     return json.loads(out.read_text())
 
 
@@ -201,9 +213,9 @@ def test_bench_grad_json(tmp_path):
 def test_bench_rollout_json_one_bare_run_per_solver_list(tmp_path):
     """Two wrench-QP solvers against one bare run, the pushes inside the short horizon."""
     out = tmp_path / "rollout.json"
-    argv = ["rollout", "--batch", "2", "--steps", "30", "--cam"]
+    argv = ["--batch", "2", "--steps", "30", "--cam"]
     argv += ["--wrench-linear-solver", "inverse,inverse_refined", "--json", str(out)]
-    assert cli.main(["bench", *argv]) == 0
+    assert rollout_bench.main(argv) == 0
     r = json.loads(out.read_text())
     rows = r["runs"]
     assert [x["wrench_linear_solver"] for x in rows] == ["inverse", "inverse_refined"]
@@ -218,10 +230,10 @@ def test_bench_rollout_json_one_bare_run_per_solver_list(tmp_path):
 def test_bench_profile_json(tmp_path):
     """Three stages of a CAM-on tick at a mid-push state: times, and the harness subtracted."""
     out = tmp_path / "profile.json"
-    argv = ["profile", "--batch", "2", "--reps", "3", "--prefix", "60"]
+    argv = ["--batch", "2", "--reps", "3", "--prefix", "60"]
     argv += ["--stages", "null,cam_reference,wrench_qp", "--json", str(out)]
     argv += ["--wrench-check-interval", "5", "--motion-check-interval", "10"]
-    assert cli.main(["bench", *argv]) == 0
+    assert profile_bench.main(argv) == 0
     r = json.loads(out.read_text())
     assert (r["batch"], r["reps"], r["prefix_ticks"]) == (2, 3, 60)
     assert r["wrench_linear_solver"] == "inverse_refined"  # the controller's default
@@ -280,7 +292,6 @@ def test_profile_stages_compose_to_the_tick():
     import jax.numpy as jnp
 
     from cam_push import rollout
-    from cam_push._bench_profile import _stage_functions
 
     k = 80
     sim = rollout.make_simulator(
@@ -288,7 +299,7 @@ def test_profile_stages_compose_to_the_tick():
     )
     p = rollout.default_params(sim)
     p = p._replace(push=p.push._replace(impulse_Ns=jnp.asarray(40.0), start_s=jnp.asarray(0.02)))
-    fns, inputs = _stage_functions(sim, k)
+    fns, inputs = profile_bench._stage_functions(sim, k)
     with jax.default_matmul_precision("highest"):
         st = jax.jit(lambda p: sim.prefix(p, k))(p)
         staged = jax.jit(lambda p, st: fns["physics"](p, st, inputs(p, st)))(p, st)
@@ -305,10 +316,10 @@ def test_profile_stages_compose_to_the_tick():
 def test_bench_qp_json_with_both_methods(tmp_path):
     """Rows of both methods on the same problems, each with its accuracy vs quadprog."""
     out = tmp_path / "qp.json"
-    argv = ["qp", "--quick", "--batch", "4", "--sizes", "6x12", "--no-jaxopt"]
+    argv = ["--quick", "--batch", "4", "--sizes", "6x12", "--no-jaxopt"]
     argv += ["--no-cpu-solvers", "--ref-count", "4", "--our-methods", "admm,ipm"]
     argv += ["--our-ipm-max-iter", "40,2"]
-    assert cli.main(["bench", *argv, "--json", str(out)]) == 0
+    assert qp_bench.main([*argv, "--json", str(out)]) == 0
     rows = json.loads(out.read_text())["runs"]
     by_name = {r["solver"]: r for r in rows}
     assert set(by_name) == {
@@ -330,10 +341,10 @@ def test_bench_qp_json_with_both_methods(tmp_path):
 def test_bench_qp_batch_entry(tmp_path):
     """`--our-entry`: jit(vmap(solve_qp)) and jit(solve_qp_batch) rows on the same problems."""
     out = tmp_path / "qp.json"
-    argv = ["qp", "--quick", "--batch", "4", "--sizes", "6x12", "--no-jaxopt"]
+    argv = ["--quick", "--batch", "4", "--sizes", "6x12", "--no-jaxopt"]
     argv += ["--no-cpu-solvers", "--ref-count", "4", "--our-methods", "ipm"]
     argv += ["--our-entry", "vmap,batch:2:1"]
-    assert cli.main(["bench", *argv, "--json", str(out)]) == 0
+    assert qp_bench.main([*argv, "--json", str(out)]) == 0
     rows = {r["solver"]: r for r in json.loads(out.read_text())["runs"]}
     assert set(rows) == {"cam_push.solve_qp ipm", "cam_push.solve_qp_batch first=2 corr=1 ipm"}
     batch = rows["cam_push.solve_qp_batch first=2 corr=1 ipm"]
@@ -382,14 +393,15 @@ def test_bench_qp_batch_entry(tmp_path):
     ],
 )
 def test_bench_bad_arguments_exit_2(argv, capsys):
-    assert cli.main(["bench", *argv]) == 2
+    name, *args = argv
+    assert MAINS[name](args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "error" in err[0]
 
 
 @pytest.mark.slow
 def test_second_process_start_compiles_nothing(tmp_path):
-    """Two process starts of `cam-push bench region` on the same persistent cache: the second
+    """Two process starts of benchmarks/region_bench.py on the same persistent cache: the second
     compiles no program at all (every one is loaded from the cache; ``--cache-all`` writes
     also the programs that compile in under 0.5 s). Asserted from JAX's cache events, not from
     wall time. The cache directory persists between test sessions (cold: one closed-loop
@@ -399,8 +411,8 @@ def test_second_process_start_compiles_nothing(tmp_path):
     runs = []
     for i in range(2):
         out = tmp_path / f"run{i}.json"
-        argv = ["bench", "region", "--directions", "2", *TINY_REGION, "--cache-all"]
-        cmd = [sys.executable, "-m", "cam_push.cli", *argv, "--json", str(out)]
+        argv = ["--directions", "2", *TINY_REGION, "--cache-all"]
+        cmd = [sys.executable, str(BENCHMARKS / "region_bench.py"), *argv, "--json", str(out)]
         p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
         assert p.returncode == 0, p.stderr[-2000:]
         runs.append(json.loads(out.read_text()))

@@ -1,4 +1,5 @@
-"""The benchmarks' changes to the controller's QP settings (``cam_push._controller_qp``)."""
+"""The closed-loop benchmarks' changes to the controller's QP settings
+(``benchmarks/controller_qp.py``)."""
 
 from __future__ import annotations
 
@@ -7,9 +8,9 @@ import dataclasses
 
 import pytest
 
-from cam_push import _controller_qp as controller_qp
+from benchmarks import controller_qp
+from benchmarks.controller_qp import ControllerQP
 from cam_push import motion_opt, wbc
-from cam_push._controller_qp import ControllerQP
 
 
 def test_no_change_keeps_the_controllers_settings():

@@ -35,3 +35,30 @@ def test_the_editable_install_is_a_plain_pth_entry():
     st = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
     assert st["package-dir"] == {"": "."}
     assert st["packages"]["find"]["include"] == ["cam_push*"]
+
+
+def test_the_package_imports_no_development_dependency():
+    """The installed package (``cam_push``) works on a plain install: no module of it imports
+    a package that only the ``dev`` extra installs (qpsolvers, jaxopt, pytest, ...). The
+    benchmarks that use them live in ``benchmarks/``, outside the package."""
+    import ast
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    extras = project["optional-dependencies"]
+    other = {_name(r) for k, reqs in extras.items() if k != "dev" for r in reqs}
+    dev_only = (
+        {_name(r) for r in extras["dev"]} - other - {_name(r) for r in project["dependencies"]}
+    )
+    dev_only = {n.replace("-", "_") for n in dev_only}
+    assert {"qpsolvers", "jaxopt"} <= dev_only
+    for path in sorted((ROOT / "cam_push").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                names = [node.module]
+            else:
+                continue
+            for name in names:
+                assert name.split(".")[0] not in dev_only, (path.relative_to(ROOT), name)
+    assert not list((ROOT / "cam_push").glob("_bench*.py"))

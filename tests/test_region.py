@@ -14,8 +14,7 @@ import pandas as pd
 import pytest
 from tolerances import UPRIGHT_ATOL, UPRIGHT_RTOL, VERDICT_MARGIN
 
-from cam_push import cli, config, region, wbc
-from cam_push._controller_qp import ControllerQP
+from cam_push import cli, config, qp, region, wbc
 
 SMALL = {
     "name": "t",
@@ -469,38 +468,24 @@ def test_joint_limit_shares_reach_every_rollout_config():
     assert sim.cfg.motion.joint_share == share
 
 
-def test_make_runner_controller_qp_keeps_the_support():
-    """``make_runner``'s ``controller_qp`` (for ``cam-push bench region``) reaches the two QPs'
-    settings and keeps the support's ``WbcConfig`` and ``MotionOptConfig`` (building only)."""
-    change = ControllerQP(
-        wrench_linear_solver="cholesky", wrench_check_interval=5, motion_check_interval=10
-    )
+def test_make_runner_qp_settings_keep_the_support():
+    """``make_runner``'s ``wbc_qp`` and ``motion_qp`` (for benchmarks/region_bench.py) become
+    the two QPs' settings and keep the support's ``WbcConfig`` and ``MotionOptConfig``; None
+    keeps the controller's own (building only)."""
+    wrench = qp.QPSettings(admm=qp.ADMMSettings(linear_solver="cholesky", check_interval=5))
+    motion = qp.QPSettings(admm=qp.ADMMSettings(check_interval=10))
     for support in ("double", "single_right"):
         default = region.make_runner(support, 0.3, False).sim.cfg
-        cfg = region.make_runner(support, 0.3, False, controller_qp=change).sim.cfg
+        assert default.wbc == wbc.WbcConfig(support=support)
+        assert default.wbc.qp_settings.admm.linear_solver == wbc.WRENCH_LINEAR_SOLVER
+        cfg = region.make_runner(support, 0.3, False, wbc_qp=wrench, motion_qp=motion).sim.cfg
         w, m = cfg.wbc, cfg.motion
         assert w.support == default.wbc.support == support
         assert m.support == default.motion.support == support
-        assert w.qp_settings.admm.linear_solver == "cholesky"
-        assert default.wbc.qp_settings.admm.linear_solver == wbc.WRENCH_LINEAR_SOLVER
-        assert (w.qp_settings.admm.check_interval, m.qp_settings.admm.check_interval) == (5, 10)
-        # nothing else of the controller's settings changes
-        wd, md = default.wbc.qp_settings, default.motion.qp_settings
-        assert dataclasses.replace(
-            w.qp_settings,
-            admm=dataclasses.replace(
-                w.qp_settings.admm,
-                linear_solver=wd.admm.linear_solver,
-                check_interval=wd.admm.check_interval,
-            ),
-        ) == (wd)
-        assert dataclasses.replace(
-            m.qp_settings,
-            admm=dataclasses.replace(m.qp_settings.admm, check_interval=md.admm.check_interval),
-        ) == (md)
-        assert (
-            region.make_runner(support, 0.3, False, controller_qp=ControllerQP()).sim.cfg == default
-        )
+        assert (w.qp_settings, m.qp_settings) == (wrench, motion)
+        # nothing else of the controller's configs changes
+        assert dataclasses.replace(w, qp_settings=default.wbc.qp_settings) == default.wbc
+        assert dataclasses.replace(m, qp_settings=default.motion.qp_settings) == default.motion
 
 
 def test_region_plot_is_polar_with_three_directions_and_bars_below(tmp_path, monkeypatch):

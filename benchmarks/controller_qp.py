@@ -5,8 +5,9 @@ The wrench QP (``wbc.WbcConfig.qp_settings``, Sec. II-B) and the motion QP
 the jit cache key. ``ControllerQP`` names the few fields the benchmarks vary
 (``--wrench-linear-solver``, ``--wrench-check-interval``, ``--motion-check-interval``,
 ``--motion-active-set-iter``, ``--qp-unroll``); None keeps the controller's own value.
-``add_arguments`` and ``from_args`` give every ``cam-push bench`` command the same options and
-the same one-line errors.
+``add_arguments`` and ``from_args`` give every closed-loop benchmark (``benchmarks/
+rollout_bench.py``, ``region_bench.py``, ``grad_bench.py``, ``profile_bench.py``) the same
+options and the same one-line errors.
 """
 
 from __future__ import annotations
