@@ -122,6 +122,15 @@ def unscale(fin: ScaledResult, sc: Scaled, extra_iterations=0) -> PrimalSolve:
     )
 
 
+class Skipped(NamedTuple):
+    """The problems :func:`solve_qp` skips (``active=False``) and their warm start's own
+    residuals on the problem, which they report."""
+
+    mask: jax.Array  # () bool
+    primal_residual: jax.Array  # ()
+    dual_residual: jax.Array  # ()
+
+
 class IPMStage(NamedTuple):
     """The interior-point stage's result (scaled problem).
 
@@ -225,19 +234,23 @@ def ipm_stage(
 
 
 def admm_stage(
-    sc: Scaled, start: Start, s: QPSettings, tol: Tolerances, status0=None, start_res=None
-):
+    sc: Scaled,
+    start: Start,
+    s: QPSettings,
+    tol: Tolerances,
+    status0=None,
+    skipped: Skipped | None = None,
+) -> ScaledResult:
     """Steps 3-4 for the ADMM: its iterations from ``start`` (``status0``: see
     :func:`cam_push.qp.admm.run`), then the polish, accepted where the ADMM ended SOLVED or
     MAX_ITER_REACHED (not on infeasible problems), its candidate is finite with duals of the
-    right sign and its residuals are not worse than the iterate's. ``start_res``: None, or
-    ``(skip, primal, dual)``: a skipped problem reports the residuals of its start."""
+    right sign and its residuals are not worse than the iterate's. ``skipped``: the skipped
+    problems report their start's residuals."""
     st = admm.run(sc, start, s, tol, status0=status0)
-    if start_res is not None:
-        skip, rp0, rd0 = start_res
+    if skipped is not None:
         st = st._replace(
-            primal_residual=jnp.where(skip, rp0, st.primal_residual),
-            dual_residual=jnp.where(skip, rd0, st.dual_residual),
+            primal_residual=jnp.where(skipped.mask, skipped.primal_residual, st.primal_residual),
+            dual_residual=jnp.where(skipped.mask, skipped.dual_residual, st.dual_residual),
         )
     xs, zs, ys = st.x, st.z, st.y
     status, r_prim, r_dual = st.status, st.primal_residual, st.dual_residual
@@ -275,21 +288,22 @@ def solve_primal(P, q, A, l, u, init, s: QPSettings, tol: Tolerances, skip=None)
         stage = ipm_stage(sc, start, s, tol, skip)
         sc, start = stage.scaled, stage.start
         status0 = jnp.where(stage.done, SOLVED, RUNNING)
-    start_res = None
+    skipped = None
     if skip is not None:
         # frozen at the warm start: the ADMM's loop only runs while a problem is RUNNING, and
         # it reports the warm start's own residuals on this problem
         status0 = jnp.where(skip, SKIPPED, RUNNING if status0 is None else status0)
         r0 = residuals(start.x, start.z, start.y, sc)
-        start_res = (skip, r0.primal, r0.dual)
+        skipped = Skipped(skip, r0.primal, r0.dual)
     if s.method == "admm":
-        return unscale(admm_stage(sc, start, s, tol, status0, start_res), sc)
+        return unscale(admm_stage(sc, start, s, tol, status0, skipped), sc)
     # Problems the interior-point stage solved, and skipped ones, run neither the ADMM nor its
     # polish (their result is final): under vmap both then cost nothing in a batch where no
     # problem needs them.
     rp, rd = stage.primal_residual, stage.dual_residual
-    if start_res is not None:
-        rp, rd = jnp.where(skip, start_res[1], rp), jnp.where(skip, start_res[2], rd)
+    if skipped is not None:
+        rp = jnp.where(skip, skipped.primal_residual, rp)
+        rd = jnp.where(skip, skipped.dual_residual, rd)
     frozen = ScaledResult(
         start.x,
         start.z,
@@ -301,7 +315,7 @@ def solve_primal(P, q, A, l, u, init, s: QPSettings, tol: Tolerances, skip=None)
         start.rho,
     )
     fin = run_if(
-        status0 == RUNNING, lambda _: admm_stage(sc, start, s, tol, status0, start_res), frozen
+        status0 == RUNNING, lambda _: admm_stage(sc, start, s, tol, status0, skipped), frozen
     )
     return unscale(fin, sc, stage.iterate.iteration)
 
