@@ -21,7 +21,7 @@ import pandas as pd
 import pytest
 from tolerances import FALL_TIME_ATOL, UPRIGHT_ATOL, UPRIGHT_RTOL, VERDICT_MARGIN
 
-from cam_push import cli, sweep
+from cam_push import cli, config, sweep
 from cam_push.config import ConfigError
 
 SMALL = {
@@ -332,12 +332,23 @@ def test_ray_backend_matches_default_backend(tmp_path, reference):
     assert json.loads((out / "meta.json").read_text())["status"] == "complete"
 
 
+# paper_ss: paper_ds's single-support variant (configs/README.md)
+PAPER_SS = ["support=single_right", "push.impulse_Ns.min=5.0", "push.impulse_Ns.max=39.5"]
+
+
 @pytest.mark.parametrize(
-    "name", ["quickstart", "paper_ds", "paper_ss", "alpha_beta_grid", "robustness"]
+    ("name", "sets"),
+    [
+        ("quickstart", []),
+        ("paper_ds", []),
+        ("paper_ds", PAPER_SS),
+        ("alpha_beta_grid", []),
+        ("robustness", []),
+    ],
 )
-def test_shipped_sweep_configs_validate(name):
+def test_shipped_sweep_configs_validate(name, sets):
     root = Path(__file__).resolve().parent.parent
-    cfg = sweep.load_sweep_config(root / "configs" / f"{name}.yaml")
+    cfg = sweep.load_sweep_config(config.apply_overrides(root / "configs" / f"{name}.yaml", sets))
     df = sweep.expand(cfg)
     assert len(df) == cfg.n_rollouts >= 24
     assert not df.duplicated([c for c in df.columns if c != "case"]).any()
