@@ -10,7 +10,8 @@ Modules follow the paper (Schuller et al., RA-L 2021):
 * ``motion_opt``: CAM motion optimization (Sec. III-A).
 * ``push``, ``rollout``, ``metrics``: the push, the closed loop in MJX, recovery and margin.
 * ``sweep``: chunked, resumable parameter sweeps (local devices or Ray).
-* ``tune``: forward-mode margin gradients, the boundary gradient, Adam and random search.
+* ``gradients``: forward-mode margin gradients, finite differences, the boundary gradient.
+* ``tune``: Adam and random search over the design parameters.
 * ``config``, ``simulate``, ``region``, ``cli``: validated configs and the ``cam-push`` command.
 
 The names a researcher uses are importable from the package itself (``__all__``), e.g.::
@@ -72,7 +73,7 @@ _SOURCES = {
     **dict.fromkeys(
         ("QPSettings", "QPSolution", "solve_box_qp", "solve_qp", "solve_qp_batch"), "cam_push.qp"
     ),
-    # Margin gradients and tuning (cam_push.tune).
+    # Margin gradients (cam_push.gradients) and tuning (cam_push.tune).
     **dict.fromkeys(
         (
             "BoundaryGrad",
@@ -82,13 +83,13 @@ _SOURCES = {
             "design_to_vector",
             "fd_gradient",
             "load_grad_config",
-            "load_tune_config",
             "make_margin_batch",
             "make_margin_fn",
             "make_margin_grad",
         ),
-        "cam_push.tune",
+        "cam_push.gradients",
     ),
+    "load_tune_config": "cam_push.tune",
     # Stability regions (cam_push.region) and sweeps (cam_push.sweep).
     **dict.fromkeys(
         ("RegionConfig", "load_region_config", "run_region", "write_region"), "cam_push.region"
@@ -191,6 +192,18 @@ if TYPE_CHECKING:  # what the lazy names are, for type checkers and editors
         read_mapping,
         to_dict,
     )
+    from cam_push.gradients import (
+        BoundaryGrad,
+        MarginGrad,
+        boundary_gradient,
+        design_from_vector,
+        design_to_vector,
+        fd_gradient,
+        load_grad_config,
+        make_margin_batch,
+        make_margin_fn,
+        make_margin_grad,
+    )
     from cam_push.metrics import (
         STATUS_DIVERGED,
         STATUS_FELL,
@@ -219,16 +232,4 @@ if TYPE_CHECKING:  # what the lazy names are, for type checkers and editors
         with_storage_bound,
     )
     from cam_push.sweep import SweepConfig, load_sweep_config, run_sweep
-    from cam_push.tune import (
-        BoundaryGrad,
-        MarginGrad,
-        boundary_gradient,
-        design_from_vector,
-        design_to_vector,
-        fd_gradient,
-        load_grad_config,
-        load_tune_config,
-        make_margin_batch,
-        make_margin_fn,
-        make_margin_grad,
-    )
+    from cam_push.tune import load_tune_config

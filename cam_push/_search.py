@@ -1,5 +1,5 @@
 """The bracket update shared by the impulse searches of ``region`` (max recoverable impulse per
-case) and ``tune.bisect_istar`` (I* per push): a round evaluates impulses inside each bracket
+case) and ``gradients.bisect_istar`` (I* per push): a round evaluates impulses inside each bracket
 ``[lo, hi]`` (``lo`` recovered, ``hi`` not) and keeps the sub-bracket where recovery first fails,
 recovery being assumed monotone in the impulse (docs/tuning.md measures where it is not)."""
 

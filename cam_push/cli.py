@@ -317,10 +317,10 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _cmd_grad(args: argparse.Namespace) -> int:
-    from cam_push import tune
+    from cam_push import gradients
 
-    cfg, out = _prepare(args, tune.load_grad_config)
-    return int(tune.grad_main(cfg, out, args, log=_log))
+    cfg, out = _prepare(args, gradients.load_grad_config)
+    return int(gradients.grad_main(cfg, out, args, log=_log))
 
 
 def _cmd_tune(args: argparse.Namespace) -> int:

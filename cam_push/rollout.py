@@ -70,7 +70,7 @@ class RolloutConfig:
     # one forward-kinematics pass instead of two.
     plant_variation: bool = False
     # N m, temperature of the CAM reference's smoothed threshold logic (``cam_reference.step``'s
-    # ``smoothing``; 0 = the exact logic of eqs. 23-24). For gradients (``cam_push.tune``).
+    # ``smoothing``; 0 = the exact logic of eqs. 23-24). For gradients (``cam_push.gradients``).
     cam_smoothing: float = 0.0
     # After the robot has fallen (``metrics``: a fall criterion violated, or diverged) its two
     # QPs stop iterating and reuse the last tick's solutions (``qp.SKIPPED``). A fall is final

@@ -6,9 +6,9 @@
 The base config is a ``cam-push grad`` config (design, support, horizon, push timing), with
 ``--set KEY=VALUE`` overrides as ``cam-push grad`` takes them; its push direction and impulse
 are replaced by the grid ``--directions`` x ``--impulses``. Per push it
-compares the forward-mode gradient ``d margin / d theta`` (``tune.make_margin_grad``, every
+compares the forward-mode gradient ``d margin / d theta`` (``gradients.make_margin_grad``, every
 ``grad.params`` name) with central differences at two steps, ``h`` and ``2 h``
-(``h = fd_rel_step * max(|theta|, 0.1)``, ``tune.fd_gradient``):
+(``h = fd_rel_step * max(|theta|, 0.1)``, ``gradients.fd_gradient``):
 
 * ``smooth``: the margin is smooth in theta across the step, judged from the differences alone
   (``|fd_h - fd_2h| <= 0.05 |fd_h|``: a phase switch or contact event inside the step makes a
@@ -63,12 +63,12 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     import pandas as pd
 
-    from cam_push import _cache, config, simulate, tune
+    from cam_push import _cache, config, gradients, simulate
     from cam_push._device import device_label
 
     _cache.enable_compilation_cache()
     try:
-        cfg = tune.load_grad_config(config.apply_overrides(args.config, args.overrides))
+        cfg = gradients.load_grad_config(config.apply_overrides(args.config, args.overrides))
         dirs, imps = _floats(args.directions), _floats(args.impulses)
     except (config.ConfigError, ValueError) as e:
         given = config.override_source(getattr(e, "field", ""), args.overrides)
@@ -80,10 +80,10 @@ def main(argv=None) -> int:
     if not dirs or not imps:
         print("grad_check: error: --directions and --impulses need a value each", file=sys.stderr)
         return 2
-    sim = tune._sim_for(cfg.sim, cfg.grad)
+    sim = gradients._sim_for(cfg.sim, cfg.grad)
     dt = sim.total_mass.dtype
     base = simulate.rollout_params(sim, cfg.sim)
-    theta = tune.design_to_vector(simulate.design_from_config(cfg.sim.controller, dt))
+    theta = gradients.design_to_vector(simulate.design_from_config(cfg.sim.controller, dt))
     grid = [(d, i) for d in dirs for i in imps]
     b = len(grid)
     pushes = jax.tree.map(lambda x: jnp.broadcast_to(x, (b, *jnp.shape(x))), base.push)
@@ -93,14 +93,14 @@ def main(argv=None) -> int:
     )
     names = cfg.grad.params
     t0 = time.perf_counter()
-    g = jax.tree.map(np.asarray, tune.make_margin_grad(sim, base, names)(theta, pushes))
+    g = jax.tree.map(np.asarray, gradients.make_margin_grad(sim, base, names)(theta, pushes))
     t_ad = time.perf_counter() - t0
     print(f"forward mode: {b} pushes x {len(names)} tangents in {t_ad:.1f} s", flush=True)
-    mb = tune.make_margin_batch(sim, base)  # in blocks on the CPU (rollout.CPU_BLOCK)
+    mb = gradients.make_margin_batch(sim, base)  # in blocks on the CPU (rollout.CPU_BLOCK)
     t0 = time.perf_counter()
     step = cfg.grad.fd_rel_step
-    fd1 = tune.fd_gradient(mb, theta, pushes, names, step)
-    fd2 = tune.fd_gradient(mb, theta, pushes, names, 2.0 * step)
+    fd1 = gradients.fd_gradient(mb, theta, pushes, names, step)
+    fd2 = gradients.fd_gradient(mb, theta, pushes, names, 2.0 * step)
     t_fd = time.perf_counter() - t0
     print(f"central differences: {4 * len(names) * b} rollouts in {t_fd:.1f} s", flush=True)
 

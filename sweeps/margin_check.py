@@ -15,13 +15,13 @@ half of I* over the margin without a push, and whether the margin falls strictly
 
 ``gradients``: 12 pushes k = 0 .. 11 at 30 k deg, 14 + 4 (k mod 4) N s over 0.1 + 0.1 (k mod 3)
 s (a grid fixed in advance, not selected for smoothness). For alpha_y, beta_y, kp and mu: the
-forward-mode derivative of the margin (``tune.make_margin_grad``; exact, and with
-``tune.GradSmoothing`` for each ``--pairs`` x ``--rel-sigma``), against central differences of
-the exact margin at each relative step of ``--steps`` (``tune.fd_gradient``:
+forward-mode derivative of the margin (``gradients.make_margin_grad``; exact, and with
+``gradients.GradSmoothing`` for each ``--pairs`` x ``--rel-sigma``), against central differences of
+the exact margin at each relative step of ``--steps`` (``gradients.fd_gradient``:
 ``h = step * max(|theta|, 0.1)``). Writes ``gradients_<margin>.csv`` (one row per push and
 parameter) and ``gradients_<margin>.json`` (the agreement counts of docs/tuning.md: pairs whose
 difference at step 0.01 exceeds 0.02 in magnitude, and how many of them each gradient predicts
-within 25 % or 0.02, ``tune.ad_agrees``; timings; device; provenance).
+within 25 % or 0.02, ``gradients.ad_agrees``; timings; device; provenance).
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ def _ints(text: str) -> list[int]:
 def _setup(margin: str):
     import jax.numpy as jnp
 
-    from cam_push import metrics, push, rollout, tune
+    from cam_push import gradients, metrics, push, rollout
 
     sim = rollout.make_simulator(
         rollout.RolloutConfig(
@@ -64,7 +64,7 @@ def _setup(margin: str):
         )
     )
     base = rollout.default_params(sim)
-    theta = tune.design_to_vector(rollout.default_design(sim.total_mass.dtype))
+    theta = gradients.design_to_vector(rollout.default_design(sim.total_mass.dtype))
     dt = sim.total_mass.dtype
 
     def pushes(directions, impulses, durations):
@@ -126,7 +126,7 @@ def gradients(out: Path, margin: str, steps, pairs, sigmas) -> dict:
     import jax
     import pandas as pd
 
-    from cam_push import tune
+    from cam_push import gradients
 
     sim, base, theta, pushes = _setup(margin)
     k = np.arange(12)
@@ -134,20 +134,20 @@ def gradients(out: Path, margin: str, steps, pairs, sigmas) -> dict:
     pp = pushes(d, i, t)
     grads, seconds = {}, {}
     variants = [("exact", None)] + [
-        (f"smooth_p{p}_s{s:g}", tune.GradSmoothing(pairs=p, rel_sigma=s))
+        (f"smooth_p{p}_s{s:g}", gradients.GradSmoothing(pairs=p, rel_sigma=s))
         for p in pairs
         for s in sigmas
     ]
     for label, sm in variants:
         t0 = time.perf_counter()
-        fn = tune.make_margin_grad(sim, base, NAMES, wrt_impulse=True, smoothing=sm)
+        fn = gradients.make_margin_grad(sim, base, NAMES, wrt_impulse=True, smoothing=sm)
         grads[label] = jax.tree.map(np.asarray, fn(theta, pp))
         seconds[label] = time.perf_counter() - t0
-    mb = tune.make_margin_batch(sim, base)
+    mb = gradients.make_margin_batch(sim, base)
     fds = {}
     for h in steps:
         t0 = time.perf_counter()
-        fds[h] = tune.fd_gradient(mb, theta, pp, NAMES, h)
+        fds[h] = gradients.fd_gradient(mb, theta, pp, NAMES, h)
         seconds[f"fd_{h:g}"] = time.perf_counter() - t0
     rows = []
     exact = grads["exact"]
@@ -171,13 +171,13 @@ def gradients(out: Path, margin: str, steps, pairs, sigmas) -> dict:
     big = np.abs(ref) > ABS_TOL
     agree = {}
     for lab in grads:
-        ok = tune.ad_agrees(table[f"ad_{lab}"].to_numpy(), ref.to_numpy(), REL_TOL, ABS_TOL)
+        ok = gradients.ad_agrees(table[f"ad_{lab}"].to_numpy(), ref.to_numpy(), REL_TOL, ABS_TOL)
         agree[lab] = {
             "of_significant": int(np.sum(ok & big)),
             "per_step": {
                 f"{h:g}": int(
                     np.sum(
-                        tune.ad_agrees(
+                        gradients.ad_agrees(
                             table[f"ad_{lab}"].to_numpy(),
                             table[f"fd_{h:g}"].to_numpy(),
                             REL_TOL,

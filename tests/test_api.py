@@ -47,10 +47,10 @@ def test_an_unknown_name_is_an_attribute_error():
 
 
 def test_submodules_still_import_by_name():
-    from cam_push import config, rollout, tune
+    from cam_push import config, gradients, rollout
 
     assert rollout.Simulator is cam_push.Simulator
-    assert tune.make_margin_grad is cam_push.make_margin_grad
+    assert gradients.make_margin_grad is cam_push.make_margin_grad
     assert config.load_config is cam_push.load_config
 
 

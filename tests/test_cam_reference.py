@@ -400,7 +400,7 @@ def test_init_state_and_params_make():
 
 
 # --------------------------------------------------------------------------------------------
-# Smoothed threshold logic (``smoothing`` > 0, for gradients; cam_push.tune)
+# Smoothed threshold logic (``smoothing`` > 0, for gradients; cam_push.gradients)
 
 _run_smooth = jax.jit(cr.rollout, static_argnames=("smoothing",))
 

@@ -199,10 +199,10 @@ def test_duplicate_keys_are_errors(tmp_path, text, field):
 def test_push_must_end_within_the_horizon_in_every_command():
     """start 2.9 s + 0.435 s in a 3 s run: refused by simulate (and grad, video) as by region,
     sweep and tune, naming the push's start."""
-    from cam_push import region, sweep, tune
+    from cam_push import gradients, region, sweep, tune
 
     late = {"horizon_s": 3.0, "push": {"start_s": 2.9, "duration_s": 0.435}}
-    for loader in (load_config, tune.load_grad_config, region.load_region_config):
+    for loader in (load_config, gradients.load_grad_config, region.load_region_config):
         with pytest.raises(ConfigError, match=r"^push\.start_s: the push must end within"):
             loader(late)
     with pytest.raises(ConfigError, match=r"^push\.start_s: "):
@@ -352,13 +352,13 @@ def _shipped_configs():
 def test_every_shipped_config_validates(path, cmd):
     """A shipped config that its own command would refuse (a renamed key, a range) fails here,
     not in a user's run; its header says which command reads it."""
-    from cam_push import region, sweep, tune
+    from cam_push import gradients, region, sweep, tune
 
     loaders = {
         "simulate": load_config,
         "region": region.load_region_config,
         "sweep": sweep.load_sweep_config,
-        "grad": tune.load_grad_config,
+        "grad": gradients.load_grad_config,
         "tune": tune.load_tune_config,
     }
     assert cmd in loaders, f"{path.name}: its header names no command"

@@ -19,7 +19,7 @@ import pandas as pd
 import pytest
 import yaml
 
-from cam_push import cli, config, rollout, tune
+from cam_push import cli, config, gradients, rollout, tune
 from cam_push import push as push_mod
 
 HORIZON = 1.0  # s
@@ -58,30 +58,30 @@ def _pushes(impulses, directions, dtype=jnp.float64) -> push_mod.PushParams:
 
 def test_transforms_keep_ranges_and_invert():
     rng = np.random.default_rng(0)
-    u = jnp.asarray(rng.normal(0, 30, (200, tune.N_THETA)))
-    th = np.asarray(jax.vmap(tune.from_unconstrained)(u))
+    u = jnp.asarray(rng.normal(0, 30, (200, gradients.N_THETA)))
+    th = np.asarray(jax.vmap(gradients.from_unconstrained)(u))
     assert np.all((th[:, :3] > 0) & (th[:, :3] < 1))  # alpha in [0, 1]
     assert np.all((th[:, 3:6] > 0) & (th[:, 3:6] <= 1))  # beta in (0, 1]
     assert np.all(th[:, 6:10] > 0)  # gains
     assert np.all((th[:, 10] > 0) & (th[:, 10] <= 2))  # mu in (0, 2]
-    theta = tune.design_to_vector(rollout.default_design())
-    back = tune.from_unconstrained(tune.to_unconstrained(theta))
+    theta = gradients.design_to_vector(rollout.default_design())
+    back = gradients.from_unconstrained(gradients.to_unconstrained(theta))
     np.testing.assert_allclose(np.asarray(back), np.asarray(theta), rtol=1e-12)
     # the transform's derivative is what the tuner's chain rule uses: check it
-    u0 = tune.to_unconstrained(theta)
+    u0 = gradients.to_unconstrained(theta)
     d = tune._du_dtheta_jac(u0)
     h = 1e-6
-    fd = (tune.from_unconstrained(u0 + h) - tune.from_unconstrained(u0 - h)) / (2 * h)
+    fd = (gradients.from_unconstrained(u0 + h) - gradients.from_unconstrained(u0 - h)) / (2 * h)
     np.testing.assert_allclose(d, np.asarray(fd), rtol=1e-6)
 
 
 def test_design_vector_roundtrip_names():
     d = rollout.default_design()._replace(kp=jnp.asarray(2.5), mu=jnp.asarray(0.7))
-    v = tune.design_to_vector(d)
+    v = gradients.design_to_vector(d)
     assert v.shape == (11,)
-    named = dict(zip(tune.NAMES, map(float, v), strict=True))
+    named = dict(zip(gradients.NAMES, map(float, v), strict=True))
     assert named == pytest.approx(rollout.design_of(d))
-    assert jax.tree.all(jax.tree.map(jnp.array_equal, tune.design_from_vector(v), d))
+    assert jax.tree.all(jax.tree.map(jnp.array_equal, gradients.design_from_vector(v), d))
 
 
 def test_softmin_between_min_and_mean_and_weights():
@@ -99,8 +99,8 @@ def test_fd_gradient_of_a_design_stack_equals_one_call_per_design():
     """Central differences of a known smooth 'margin' (no rollout): exact for a quadratic,
     and a (P, 11) stack of designs gives each design's (B, k) block of the one-design call."""
     rng = np.random.default_rng(3)
-    w = rng.normal(size=tune.N_THETA)
-    c = rng.normal(size=tune.N_THETA)
+    w = rng.normal(size=gradients.N_THETA)
+    c = rng.normal(size=gradients.N_THETA)
 
     def margin_batch(theta, pushes):  # m = w.theta + I (theta - c)^2 / 2, per row
         th = np.asarray(theta)
@@ -109,14 +109,14 @@ def test_fd_gradient_of_a_design_stack_equals_one_call_per_design():
         return m, m > 0
 
     names = ("alpha_y", "beta_y", "kp")
-    idx = [tune.NAMES.index(n) for n in names]
+    idx = [gradients.NAMES.index(n) for n in names]
     pushes = _pushes(np.array([1.0, 2.0, 3.0]), np.zeros(3))
-    base = np.asarray(tune.design_to_vector(rollout.default_design()))
-    stack = base + 0.1 * rng.normal(size=(4, tune.N_THETA))
-    fd = tune.fd_gradient(margin_batch, stack, pushes, names, 1e-3)
+    base = np.asarray(gradients.design_to_vector(rollout.default_design()))
+    stack = base + 0.1 * rng.normal(size=(4, gradients.N_THETA))
+    fd = gradients.fd_gradient(margin_batch, stack, pushes, names, 1e-3)
     assert fd.shape == (4, 3, 3)
     for p_, th in enumerate(stack):
-        one = tune.fd_gradient(margin_batch, th, pushes, names, 1e-3)
+        one = gradients.fd_gradient(margin_batch, th, pushes, names, 1e-3)
         np.testing.assert_allclose(fd[p_], one, rtol=1e-9, atol=1e-9)  # BLAS order
         exact = w[idx][None] + np.asarray(pushes.impulse_Ns)[:, None] * (th - c)[idx][None]
         np.testing.assert_allclose(one, exact, rtol=1e-7, atol=1e-9)
@@ -126,8 +126,10 @@ def test_ad_agrees_is_the_documented_rule():
     """``|AD - FD| <= max(rel |FD|, abs)``, elementwise (``cam-push grad --fd``)."""
     ad = np.array([1.0, 1.0, 0.0, 0.967])
     fd = np.array([0.8, 0.7, 0.019, 0.311])  # 25 % of 0.8 = 0.2: agrees; 0.3 > 0.175: not
-    np.testing.assert_array_equal(tune.ad_agrees(ad, fd, 0.25, 0.02), [True, False, True, False])
-    assert tune.ad_agrees(0.0, 0.03, 0.25, 0.02) is False
+    np.testing.assert_array_equal(
+        gradients.ad_agrees(ad, fd, 0.25, 0.02), [True, False, True, False]
+    )
+    assert gradients.ad_agrees(0.0, 0.03, 0.25, 0.02) is False
 
 
 def test_adam_converges_on_a_quadratic():
@@ -158,7 +160,7 @@ def test_tuned_yaml_is_a_valid_simulate_config():
     cfg = tune.load_tune_config(
         {"name": "t", "params": ["alpha_x", "kp"], "pushes": {"impulse_Ns": [20.0]}}
     )
-    theta = np.array(tune.design_to_vector(rollout.default_design()))
+    theta = np.array(gradients.design_to_vector(rollout.default_design()))
     theta[6] = 500.0  # above the config's range: clipped to 100
     theta[0] = 0.37
     text = tune.tuned_yaml(cfg, theta, note="test")
@@ -192,7 +194,7 @@ def test_tuned_yaml_is_a_valid_simulate_config():
 )
 def test_bad_grad_config_names_the_field(bad, field):
     with pytest.raises(config.ConfigError) as e:
-        tune.load_grad_config(bad)
+        gradients.load_grad_config(bad)
     assert e.value.field == field
     assert "\n" not in str(e.value)
 
@@ -238,13 +240,13 @@ def loop():
         rollout.RolloutConfig("double", horizon_s=HORIZON, cam_enabled=True)
     )
     base = rollout.default_params(sim)
-    theta = tune.design_to_vector(rollout.default_design())
+    theta = gradients.design_to_vector(rollout.default_design())
     return {
         "sim": sim,
         "base": base,
         "theta": theta,
-        "margin": tune.make_margin_batch(sim, base, chunk=2 * len(FD_NAMES) * B),
-        "grad": tune.make_margin_grad(sim, base, FD_NAMES, wrt_impulse=True),
+        "margin": gradients.make_margin_batch(sim, base, chunk=2 * len(FD_NAMES) * B),
+        "grad": gradients.make_margin_grad(sim, base, FD_NAMES, wrt_impulse=True),
     }
 
 
@@ -257,7 +259,7 @@ def ad_fd(loop):
     impulses = np.full(B, IMPULSE)
     pushes = _pushes(impulses, directions)
     g = jax.tree.map(np.asarray, loop["grad"](loop["theta"], pushes))
-    fd = tune.fd_gradient(loop["margin"], loop["theta"], pushes, FD_NAMES, FD_REL)
+    fd = gradients.fd_gradient(loop["margin"], loop["theta"], pushes, FD_NAMES, FD_REL)
     return g, fd, directions
 
 
@@ -310,7 +312,7 @@ def test_smoothed_gradient_is_the_mean_over_jittered_designs():
     theta +- sigma eps_j (antithetic, the same draws on every call), the margin and verdict
     those at theta; across a kink it tends to the secant the exact derivative misses."""
     names = ("alpha_y", "kp")
-    idx = [tune.NAMES.index(n) for n in names]
+    idx = [gradients.NAMES.index(n) for n in names]
     c = np.array([0.9005, 1.0])  # the kink of |alpha_y - c0| lies inside the jitter
 
     def exact(theta, pushes):  # margin 1 - |alpha_y - c0| - (kp - c1)^2, per push
@@ -318,21 +320,21 @@ def test_smoothed_gradient_is_the_mean_over_jittered_designs():
         m = 1.0 - jnp.abs(th[0] - c[0]) - (th[1] - c[1]) ** 2
         g = jnp.stack([-jnp.sign(th[0] - c[0]), -2.0 * (th[1] - c[1])])
         b = pushes.shape[0]
-        return tune.MarginGrad(
+        return gradients.MarginGrad(
             margin=jnp.full(b, m),
             dtheta=jnp.broadcast_to(g, (b, 2)),
             dimpulse=jnp.full(b, -0.03),
             recovered=jnp.full(b, m > 0),
         )
 
-    theta = tune.design_to_vector(rollout.default_design())
-    sm = tune.GradSmoothing(pairs=64, rel_sigma=0.01, seed=3)
-    got = tune.smooth_gradient(exact, names, sm)(theta, jnp.zeros(2))
+    theta = gradients.design_to_vector(rollout.default_design())
+    sm = gradients.GradSmoothing(pairs=64, rel_sigma=0.01, seed=3)
+    got = gradients.smooth_gradient(exact, names, sm)(theta, jnp.zeros(2))
     jit = sm.jitter(2)
     assert jit.shape == (129, 2) and np.all(jit[0] == 0)
     np.testing.assert_array_equal(jit[1:65], -jit[65:])
     np.testing.assert_array_equal(
-        jit, tune.GradSmoothing(pairs=64, rel_sigma=0.01, seed=3).jitter(2)
+        jit, gradients.GradSmoothing(pairs=64, rel_sigma=0.01, seed=3).jitter(2)
     )
     sigma = 0.01 * np.maximum(np.abs(np.asarray(theta)[idx]), 0.1)
     pts = np.asarray(theta)[idx] + jit[1:] * sigma
@@ -347,7 +349,7 @@ def test_smoothed_gradient_is_the_mean_over_jittered_designs():
     secant = (abs(0.9 - h - c[0]) - abs(0.9 + h - c[0])) / (2 * h)
     assert float(got.dtheta[0, 0]) < 0.5 and abs(float(got.dtheta[0, 0]) - secant) < 0.3
     with pytest.raises(ValueError, match="pairs"):
-        tune.GradSmoothing(pairs=-1)
+        gradients.GradSmoothing(pairs=-1)
 
 
 def test_grad_cli_writes_gradient_json(tmp_path):
@@ -377,7 +379,7 @@ def test_tune_quick_config_runs_and_writes_outputs(tmp_path):
     assert cli.main(["tune", "configs/tune_quick.yaml", "--out", str(out)]) == 0
     hist = pd.read_parquet(out / "history.parquet")
     assert list(hist.iteration) == [0, 1]
-    for col in ("objective", "grad_norm", "rollouts", "tangents", "cost", *tune.NAMES):
+    for col in ("objective", "grad_norm", "rollouts", "tangents", "cost", *gradients.NAMES):
         assert col in hist and np.all(np.isfinite(hist[col]))
     assert hist.grad_norm.iloc[0] > 0
     k = len(cfg.params)
@@ -385,7 +387,7 @@ def test_tune_quick_config_runs_and_writes_outputs(tmp_path):
     # the first Adam step moves the tuned parameters (by about lr in u where the gradient is not 0)
     names = list(cfg.params)
     assert np.any(hist[names].iloc[1].to_numpy() != hist[names].iloc[0].to_numpy())
-    untuned = [n for n in tune.NAMES if n not in names]
+    untuned = [n for n in gradients.NAMES if n not in names]
     assert np.all(hist[untuned].iloc[1].to_numpy() == hist[untuned].iloc[0].to_numpy())
     tuned = config.load_config(out / "tuned.yaml")
     assert tuned.controller.cam_enabled
@@ -417,7 +419,7 @@ def _synthetic(theta_slope=5.0):
     def margin_grad(theta, pushes):
         b = len(pushes.impulse_Ns)
         m, r = margin_batch(theta, pushes)
-        return tune.MarginGrad(
+        return gradients.MarginGrad(
             margin=m, dtheta=np.full((b, 1), theta_slope), dimpulse=-np.ones(b), recovered=r
         )
 
@@ -430,7 +432,7 @@ def test_bisect_istar_brackets_a_synthetic_boundary(points):
     theta = np.full(11, 0.5)
     # the last two directions put I* above / below the range
     pushes = _pushes(np.zeros(5), [0.0, 90.0, 270.0, 6000.0, -3000.0])
-    br = tune.bisect_istar(mb, theta, pushes, 0.0, 64.0, rounds=6, points=points)
+    br = gradients.bisect_istar(mb, theta, pushes, 0.0, 64.0, rounds=6, points=points)
     np.testing.assert_array_equal(br.status, [0, 0, 0, 2, 1])
     truth = istar(theta, pushes)
     ok = br.status == 0
@@ -445,7 +447,7 @@ def test_boundary_gradient_is_the_implicit_function_derivative():
     _, mb, mg = _synthetic(theta_slope=5.0)
     theta = np.full(11, 0.5)
     pushes = _pushes(np.zeros(3), [0.0, 180.0, -3000.0])
-    bg = tune.boundary_gradient(mb, mg, theta, pushes, 0.0, 64.0, rounds=10, points=1)
+    bg = gradients.boundary_gradient(mb, mg, theta, pushes, 0.0, 64.0, rounds=10, points=1)
     np.testing.assert_array_equal(bg.status, [0, 0, 1])
     # dI*/dtheta = -(dm/dtheta) / (dm/dI) = -5 / -1; nothing below range
     np.testing.assert_allclose(bg.dtheta[:, 0], [5.0, 5.0, 0.0])
@@ -459,7 +461,7 @@ def test_boundary_gradient_is_the_implicit_function_derivative():
         g = mg2(theta, pushes)
         return g._replace(dimpulse=np.zeros_like(g.dimpulse))
 
-    bg2 = tune.boundary_gradient(mb2, flat, theta, pushes, 0.0, 64.0, rounds=4)
+    bg2 = gradients.boundary_gradient(mb2, flat, theta, pushes, 0.0, 64.0, rounds=4)
     np.testing.assert_array_equal(bg2.dtheta, 0.0)
 
 
@@ -474,7 +476,7 @@ class _FakeTuner:
     def __init__(self, cfg):
         self.cfg = cfg
         self.dtype = jnp.float64
-        self.idx = np.array([tune.NAMES.index(n) for n in cfg.params], int)
+        self.idx = np.array([gradients.NAMES.index(n) for n in cfg.params], int)
         self.last_istar = None
 
     def pushes(self, rng):
@@ -546,7 +548,7 @@ def test_tune_refuses_a_dir_of_another_run(tmp_path, capsys):
     ck = tune.TuneCheckpoint(
         config_hash="0" * 16,
         iteration=0,
-        u=np.zeros(tune.N_THETA),
+        u=np.zeros(gradients.N_THETA),
         adam=tune.AdamState(m=np.zeros(1), v=np.zeros(1), t=np.zeros((), np.int32)),
         rng_state=np.random.default_rng(0).bit_generator.state,
         rollouts=1.0,
@@ -601,7 +603,7 @@ def _checkpoint(cfg, provenance=None) -> tune.TuneCheckpoint:
     return tune.TuneCheckpoint(
         config_hash=tune.tune_config_hash(cfg),
         iteration=0,
-        u=np.zeros(tune.N_THETA),
+        u=np.zeros(gradients.N_THETA),
         adam=tune.AdamState(m=np.zeros(1), v=np.zeros(1), t=np.zeros((), np.int32)),
         rng_state=np.random.default_rng(0).bit_generator.state,
         rollouts=1.0,
