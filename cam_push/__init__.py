@@ -9,7 +9,8 @@ Modules follow the paper (Schuller et al., RA-L 2021):
 * ``cam_reference``: three-phase CAM reference (Sec. III-C).
 * ``motion_opt``: CAM motion optimization (Sec. III-A).
 * ``push``, ``rollout``, ``metrics``: the push, the closed loop in MJX, recovery and margin.
-* ``sweep``: chunked, resumable parameter sweeps (local devices or Ray).
+* ``sweep_config``, ``sweep``: parameter sweeps: the schema and its expansion; the chunked,
+  resumable run (local devices or Ray).
 * ``gradients``: forward-mode margin gradients, finite differences, the boundary gradient.
 * ``tune``: Adam and random search over the design parameters.
 * ``config``, ``simulate``, ``region``, ``cli``: validated configs and the ``cam-push`` command.
@@ -90,11 +91,12 @@ _SOURCES = {
         "cam_push.gradients",
     ),
     "load_tune_config": "cam_push.tune",
-    # Stability regions (cam_push.region) and sweeps (cam_push.sweep).
+    # Stability regions (cam_push.region) and sweeps (cam_push.sweep_config, cam_push.sweep).
     **dict.fromkeys(
         ("RegionConfig", "load_region_config", "run_region", "write_region"), "cam_push.region"
     ),
-    **dict.fromkeys(("SweepConfig", "load_sweep_config", "run_sweep"), "cam_push.sweep"),
+    **dict.fromkeys(("SweepConfig", "load_sweep_config"), "cam_push.sweep_config"),
+    "run_sweep": "cam_push.sweep",
     # Configs (cam_push.config).
     **dict.fromkeys(
         (
@@ -231,5 +233,6 @@ if TYPE_CHECKING:  # what the lazy names are, for type checkers and editors
         make_simulator,
         with_storage_bound,
     )
-    from cam_push.sweep import SweepConfig, load_sweep_config, run_sweep
+    from cam_push.sweep import run_sweep
+    from cam_push.sweep_config import SweepConfig, load_sweep_config
     from cam_push.tune import load_tune_config

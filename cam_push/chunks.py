@@ -1,7 +1,7 @@
 """Sweep chunks: how a sweep's rollouts are cut into compiled batches, and how one runs.
 
-``plan_chunks`` groups the rollouts of an expansion (``cam_push.sweep.expand``) by their static
-settings (support, CAM on/off) and cuts each group into chunks; ``ChunkRunner`` builds the
+``plan_chunks`` groups the rollouts of an expansion (``cam_push.sweep_config.expand``) by their
+static settings (support, CAM on/off) and cuts each group into chunks; ``ChunkRunner`` builds the
 jitted, vmapped closed loop of a group once and runs a chunk of it (sharded over the local
 devices), and ``outcome_frame`` turns its metrics into the outcome columns of the results
 table. ``runner_for`` keeps one runner per static setting in the process.

@@ -307,9 +307,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     """Validate first (no files on bad input), then run the chunks not yet on disk."""
-    from cam_push import sweep
+    from cam_push import sweep, sweep_config
 
-    cfg, out = _prepare(args, sweep.load_sweep_config, resumable=True)
+    cfg, out = _prepare(args, sweep_config.load_sweep_config, resumable=True)
     try:
         return int(sweep.main(cfg, out, args, log=_log))
     except sweep.SweepError as e:

@@ -23,13 +23,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from cam_push import _files, sweep
+from cam_push import _files, sweep, sweep_config
 
 
 def swept(table: pd.DataFrame) -> list[str]:
     """Parameter columns that take more than one value in ``table`` (a table written before a
     column existed simply lacks it)."""
-    return [c for c in sweep.PARAM_COLUMNS if c in table and table[c].nunique() > 1]
+    return [c for c in sweep_config.PARAM_COLUMNS if c in table and table[c].nunique() > 1]
 
 
 def curate(src: Path, out: Path) -> dict:

@@ -185,11 +185,11 @@ def test_exponent_floats_are_numbers(tmp_path):
     ],
 )
 def test_duplicate_keys_are_errors(tmp_path, text, field):
-    from cam_push import region, sweep
+    from cam_push import region, sweep_config
 
     path = tmp_path / "dup.yaml"
     path.write_text(text)
-    for loader in (load_config, region.load_region_config, sweep.load_sweep_config):
+    for loader in (load_config, region.load_region_config, sweep_config.load_sweep_config):
         with pytest.raises(ConfigError) as info:
             loader(path)
         assert info.value.field == field and "duplicate key" in str(info.value)
@@ -199,21 +199,21 @@ def test_duplicate_keys_are_errors(tmp_path, text, field):
 def test_push_must_end_within_the_horizon_in_every_command():
     """start 2.9 s + 0.435 s in a 3 s run: refused by simulate (and grad, video) as by region,
     sweep and tune, naming the push's start."""
-    from cam_push import gradients, region, sweep, tune
+    from cam_push import gradients, region, sweep_config, tune
 
     late = {"horizon_s": 3.0, "push": {"start_s": 2.9, "duration_s": 0.435}}
     for loader in (load_config, gradients.load_grad_config, region.load_region_config):
         with pytest.raises(ConfigError, match=r"^push\.start_s: the push must end within"):
             loader(late)
     with pytest.raises(ConfigError, match=r"^push\.start_s: "):
-        sweep.load_sweep_config(late)
+        sweep_config.load_sweep_config(late)
     with pytest.raises(ConfigError, match=r"^pushes\.start_s: "):
         tune.load_tune_config({"horizon_s": 3.0, "pushes": {"start_s": 2.9, "duration_s": 0.435}})
     assert load_config({"horizon_s": 3.0, "push": {"start_s": 2.5, "duration_s": 0.5}})
 
 
 def test_cam_only_values_warn_when_cam_is_off():
-    from cam_push import region, sweep
+    from cam_push import region, sweep_config
 
     with pytest.warns(config.ConfigWarning) as rec:
         load_config({"controller": {"alpha": 0.5, "beta": {"y": 0.3}, "mu": 0.7}})
@@ -225,7 +225,7 @@ def test_cam_only_values_warn_when_cam_is_off():
         "the CAM hip strategy)",
     ]  # mu acts on the balancer's wrench QP: no warning
     with pytest.warns(config.ConfigWarning, match="controller.ql"):
-        sweep.load_sweep_config({"controller": {"cam_enabled": [False], "ql": [1, 2]}})
+        sweep_config.load_sweep_config({"controller": {"cam_enabled": [False], "ql": [1, 2]}})
     with pytest.warns(config.ConfigWarning, match="controller.l_max"):
         region.load_region_config({"controller": {"l_max": 8.0}})
     import warnings
@@ -233,7 +233,7 @@ def test_cam_only_values_warn_when_cam_is_off():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         load_config({"controller": {"cam_enabled": True, "alpha": 0.5}})
-        sweep.load_sweep_config({"controller": {"cam_enabled": [False, True], "alpha": 0.5}})
+        sweep_config.load_sweep_config({"controller": {"cam_enabled": [False, True], "alpha": 0.5}})
         region.load_region_config({"controller": {"cam_enabled": [True], "beta": 0.5}})
         load_config({"controller": {"mu": 0.7}})
 
@@ -352,12 +352,12 @@ def _shipped_configs():
 def test_every_shipped_config_validates(path, cmd):
     """A shipped config that its own command would refuse (a renamed key, a range) fails here,
     not in a user's run; its header says which command reads it."""
-    from cam_push import gradients, region, sweep, tune
+    from cam_push import gradients, region, sweep_config, tune
 
     loaders = {
         "simulate": load_config,
         "region": region.load_region_config,
-        "sweep": sweep.load_sweep_config,
+        "sweep": sweep_config.load_sweep_config,
         "grad": gradients.load_grad_config,
         "tune": tune.load_tune_config,
     }

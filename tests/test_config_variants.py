@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from cam_push import config, gradients, region, sweep, tune
+from cam_push import config, gradients, region, sweep_config, tune
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS_README = ROOT / "configs" / "README.md"
@@ -20,7 +20,7 @@ CONFIGS_README = ROOT / "configs" / "README.md"
 LOADERS = {
     "simulate": config.load_config,
     "region": region.load_region_config,
-    "sweep": sweep.load_sweep_config,
+    "sweep": sweep_config.load_sweep_config,
     "grad": gradients.load_grad_config,
     "tune": tune.load_tune_config,
 }

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from cam_push import cli, config, gradients, region, sweep, tune
+from cam_push import cli, config, gradients, region, sweep_config, tune
 from cam_push.config import ConfigError, apply_overrides, parse_override
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -86,7 +86,7 @@ def test_overrides_of_a_file_validate_as_the_file_does():
     ("loader", "path", "text", "field"),
     [
         (region.load_region_config, "configs/region.yaml", "search=fastest", "search"),
-        (sweep.load_sweep_config, "configs/quickstart.yaml", "batch_size=0", "batch_size"),
+        (sweep_config.load_sweep_config, "configs/quickstart.yaml", "batch_size=0", "batch_size"),
         (
             gradients.load_grad_config,
             "configs/grad.yaml",

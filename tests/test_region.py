@@ -462,7 +462,7 @@ def test_joint_limit_shares_reach_every_rollout_config():
     sweep configs end up in the simulator's ``MotionOptConfig`` (building simulators only,
     nothing compiles)."""
     from cam_push import config as cfgmod
-    from cam_push import motion_opt, simulate, sweep
+    from cam_push import motion_opt, simulate, sweep, sweep_config
 
     share = motion_opt.JointLimitShare(rate=0.85, range=0.97)
     keys = {"joint_rate_fraction": 0.85, "joint_range_fraction": 0.97}
@@ -473,7 +473,7 @@ def test_joint_limit_shares_reach_every_rollout_config():
     rc = region.load_region_config(keys)
     runner = region.make_runner("double", 0.3, True, cfgmod.joint_share(rc))
     assert runner.sim.cfg.motion.joint_share == share
-    sc = sweep.load_sweep_config(keys)
+    sc = sweep_config.load_sweep_config(keys)
     chunk_runner = sweep.runner_for(0.3, False, None, cfgmod.joint_share(sc))
     sim, _, _ = chunk_runner._get("double", True)
     assert sim.cfg.motion.joint_share == share

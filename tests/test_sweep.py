@@ -21,7 +21,7 @@ import pandas as pd
 import pytest
 from tolerances import FALL_TIME_ATOL, UPRIGHT_ATOL, UPRIGHT_RTOL, VERDICT_MARGIN
 
-from cam_push import cli, sweep
+from cam_push import cli, sweep, sweep_config
 from cam_push.config import ConfigError
 
 SMALL = {
@@ -50,7 +50,9 @@ def assert_same_table(a: pd.DataFrame, b: pd.DataFrame) -> None:
     but its fall time, to a tick. The verdicts are compared where the margins are far from 0.
     """
     assert list(a.columns) == list(b.columns) and len(a) == len(b)
-    floats = [c for c in a.columns if a[c].dtype.kind == "f" and c not in sweep.PARAM_COLUMNS]
+    floats = [
+        c for c in a.columns if a[c].dtype.kind == "f" and c not in sweep_config.PARAM_COLUMNS
+    ]
     exact = [c for c in a.columns if c not in floats]
     pd.testing.assert_frame_equal(a[exact], b[exact], check_exact=True)
     assert (a.margin.abs() > VERDICT_MARGIN).all(), a.margin.tolist()
@@ -65,14 +67,14 @@ def assert_same_table(a: pd.DataFrame, b: pd.DataFrame) -> None:
     np.testing.assert_allclose(b.fall_time_s[~up], a.fall_time_s[~up], rtol=0, atol=FALL_TIME_ATOL)
 
 
-def _cfg(**over) -> sweep.SweepConfig:
+def _cfg(**over) -> sweep_config.SweepConfig:
     data = json.loads(json.dumps(SMALL))
     for k, v in over.items():
         if isinstance(v, dict) and isinstance(data.get(k), dict):
             data[k] |= v
         else:
             data[k] = v
-    return sweep.load_sweep_config(data)
+    return sweep_config.load_sweep_config(data)
 
 
 # --------------------------------------------------------------------------------------------
@@ -80,16 +82,16 @@ def _cfg(**over) -> sweep.SweepConfig:
 
 
 def test_grid_is_the_cartesian_product_in_order():
-    cfg = sweep.load_sweep_config(
+    cfg = sweep_config.load_sweep_config(
         {
             "support": ["double", "single_right"],
             "push": {"impulse_Ns": {"min": 10, "max": 30, "num": 3}, "direction_deg": [0, 90]},
             "controller": {"cam_enabled": [False, True], "alpha": {"y": [0.5, 0.9]}, "kp": 2.0},
         }
     )
-    df = sweep.expand(cfg)
+    df = sweep_config.expand(cfg)
     assert cfg.n_rollouts == len(df) == 2 * 3 * 2 * 2 * 2
-    assert list(df.columns[1:]) == list(sweep.PARAM_COLUMNS)
+    assert list(df.columns[1:]) == list(sweep_config.PARAM_COLUMNS)
     # Every combination exactly once.
     key = ["support", "impulse_Ns", "direction_deg", "cam_enabled", "alpha_y"]
     assert not df.duplicated(key).any()
@@ -104,12 +106,14 @@ def test_grid_is_the_cartesian_product_in_order():
 
 @pytest.mark.filterwarnings("ignore::cam_push.config.ConfigWarning")  # CAM off: no effect
 def test_joint_per_axis_leaf_sets_all_axes():
-    df = sweep.expand(sweep.load_sweep_config({"controller": {"beta": [0.2, 0.6]}}))
+    df = sweep_config.expand(sweep_config.load_sweep_config({"controller": {"beta": [0.2, 0.6]}}))
     assert len(df) == 2
     for a in "xyz":
         assert df[f"beta_{a}"].tolist() == [0.2, 0.6]
         assert df[f"l_max_{a}"].tolist() == [0.0, 0.0]  # default: no storage bound
-    df = sweep.expand(sweep.load_sweep_config({"controller": {"l_max": {"y": [0, 8]}}}))
+    df = sweep_config.expand(
+        sweep_config.load_sweep_config({"controller": {"l_max": {"y": [0, 8]}}})
+    )
     assert df.l_max_y.tolist() == [0.0, 8.0] and (df.l_max_x == 0.0).all()
 
 
@@ -120,9 +124,9 @@ def test_random_leaves_are_seeded_in_range_and_times_the_grid():
         "push": {"direction_deg": [0, 180]},
         "model": {"mass_scale": {"normal": [1.0, 0.6]}, "friction": {"uniform": [0.4, 0.9]}},
     }
-    a = sweep.expand(sweep.load_sweep_config(data))
-    b = sweep.expand(sweep.load_sweep_config(data))
-    c = sweep.expand(sweep.load_sweep_config(data | {"seed": 4}))
+    a = sweep_config.expand(sweep_config.load_sweep_config(data))
+    b = sweep_config.expand(sweep_config.load_sweep_config(data))
+    c = sweep_config.expand(sweep_config.load_sweep_config(data | {"seed": 4}))
     assert len(a) == 100
     pd.testing.assert_frame_equal(a, b)
     assert not np.allclose(a.mass_scale, c.mass_scale)
@@ -162,7 +166,7 @@ def test_random_leaves_are_seeded_in_range_and_times_the_grid():
 )
 def test_bad_configs_name_the_field(data, field):
     with pytest.raises(ConfigError) as e:
-        sweep.load_sweep_config(data)
+        sweep_config.load_sweep_config(data)
     assert e.value.field == field
     assert "\n" not in str(e.value)
 
@@ -222,7 +226,14 @@ def reference(tmp_path_factory) -> pd.DataFrame:
 def test_results_table_columns_and_physics(reference):
     t = reference
     assert len(t) == 4 and t.case.tolist() == [0, 1, 2, 3]
-    for col in (*sweep.PARAM_COLUMNS, "recovered", "margin", "status", "fall_time_s", "chunk"):
+    for col in (
+        *sweep_config.PARAM_COLUMNS,
+        "recovered",
+        "margin",
+        "status",
+        "fall_time_s",
+        "chunk",
+    ):
         assert col in t.columns
     for col in ("cam_peak_x_Nms", "hip_torque_peak_Nm", "cop_margin_min_m", "seed"):
         assert col in t.columns
@@ -265,7 +276,7 @@ def test_resume_after_a_crash_and_identical_results(tmp_path, reference, monkeyp
     pd.testing.assert_frame_equal(table, reference)
     pd.testing.assert_frame_equal(pd.read_parquet(out / "results.parquet"), reference)
     meta = json.loads((out / "meta.json").read_text())
-    assert meta["status"] == "complete" and meta["config_hash"] == sweep.config_hash(_cfg())
+    assert meta["status"] == "complete" and meta["config_hash"] == sweep_config.config_hash(_cfg())
     assert meta["n_rollouts"] == 4 and meta["versions"]["jax"] and meta["end"]
     assert (out / "stability.png").stat().st_size > 1000
 
@@ -293,12 +304,12 @@ _SHARD_SCRIPT = textwrap.dedent(
     import json, sys
     import jax
     jax.config.update("jax_enable_x64", True)
-    from cam_push import sweep
+    from cam_push import sweep, sweep_config
     from cam_push._cache import enable_compilation_cache
     enable_compilation_cache()
     assert len(jax.devices()) == 2, jax.devices()
     data = json.loads(sys.argv[1])
-    cfg = sweep.load_sweep_config(data)
+    cfg = sweep_config.load_sweep_config(data)
     a = sweep.run_sweep(cfg, sys.argv[2] + "/one", log=lambda m: None, devices=jax.devices()[:1])
     b = sweep.run_sweep(cfg, sys.argv[2] + "/two", log=lambda m: None)
     a.to_parquet(sys.argv[2] + "/one.parquet")
@@ -337,8 +348,8 @@ def test_ray_backend_matches_default_backend(tmp_path, reference):
 )
 def test_shipped_sweep_configs_validate(name):
     root = Path(__file__).resolve().parent.parent
-    cfg = sweep.load_sweep_config(root / "configs" / f"{name}.yaml")
-    df = sweep.expand(cfg)
+    cfg = sweep_config.load_sweep_config(root / "configs" / f"{name}.yaml")
+    df = sweep_config.expand(cfg)
     assert len(df) == cfg.n_rollouts >= 24
     assert not df.duplicated([c for c in df.columns if c != "case"]).any()
 
