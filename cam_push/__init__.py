@@ -8,7 +8,8 @@ Modules follow the paper (Schuller et al., RA-L 2021):
 * ``wbc``: passivity-based balancer with wrench distribution (Sec. II-B).
 * ``cam_reference``: three-phase CAM reference (Sec. III-C).
 * ``motion_opt``: CAM motion optimization (Sec. III-A).
-* ``push``, ``rollout``, ``metrics``: the push, the closed loop in MJX, recovery and margin.
+* ``push``, ``rollout``, ``metrics``: the push, the closed loop in MJX, recovery and margin;
+  ``rollout_summary``: a rollout's online peaks and per-step record.
 * ``sweep_config``, ``sweep``: parameter sweeps: the schema and its expansion; the chunked,
   resumable run (local devices or Ray).
 * ``gradients``: forward-mode margin gradients, finite differences, the boundary gradient.
@@ -45,7 +46,6 @@ _SOURCES = {
             "RolloutConfig",
             "RolloutParams",
             "RolloutResult",
-            "RolloutSummary",
             "Simulator",
             "apply_design",
             "batched",
@@ -56,6 +56,7 @@ _SOURCES = {
         ),
         "cam_push.rollout",
     ),
+    "RolloutSummary": "cam_push.rollout_summary",
     # The push (cam_push.push).
     **dict.fromkeys(("PushParams", "peak_force", "push_force"), "cam_push.push"),
     # Recovery criteria and the margin (cam_push.metrics).
@@ -224,7 +225,6 @@ if TYPE_CHECKING:  # what the lazy names are, for type checkers and editors
         RolloutConfig,
         RolloutParams,
         RolloutResult,
-        RolloutSummary,
         Simulator,
         apply_design,
         batched,
@@ -233,6 +233,7 @@ if TYPE_CHECKING:  # what the lazy names are, for type checkers and editors
         make_simulator,
         with_storage_bound,
     )
+    from cam_push.rollout_summary import RolloutSummary
     from cam_push.sweep import run_sweep
     from cam_push.sweep_config import SweepConfig, load_sweep_config
     from cam_push.tune import load_tune_config

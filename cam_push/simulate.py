@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from cam_push import _files, metrics, motion_opt, provenance, push, rollout, toro
+from cam_push import _files, metrics, motion_opt, provenance, push, rollout, rollout_summary, toro
 from cam_push import config as config_mod
 from cam_push._device import device_label
 
@@ -149,9 +149,9 @@ def column_unit(name: str) -> str:
     return TRAJECTORY_UNITS[max(matches, key=len)]
 
 
-def trajectory_frame(rec: rollout.Record, cam_enabled: bool = True) -> pd.DataFrame:
-    """The recorded time series as a table (a row per step; SI units as in ``rollout.Record``,
-    each column's in ``column_unit``).
+def trajectory_frame(rec: rollout_summary.Record, cam_enabled: bool = True) -> pd.DataFrame:
+    """The recorded time series as a table (a row per step; SI units as in
+    ``rollout_summary.Record``, each column's in ``column_unit``).
 
     ``t`` is the start of the step; ``qpos_0 .. qpos_{nq-1}`` are MuJoCo's ``qpos`` at its end.
     With ``cam_enabled`` false the CAM reference columns (``CAM_REFERENCE_COLUMNS``) are zero:

@@ -150,16 +150,16 @@ def test_trajectory_columns_carry_units(simulated):
 def test_cam_reference_columns_are_zero_with_cam_off(simulated):
     import numpy as np
 
-    from cam_push import rollout, simulate
+    from cam_push import rollout_summary, simulate
 
     t = 5
     shapes = {"cop": 2, "qpos": 9, "w_des": 6, "wrench": 12, "tau": 4, "qvel": 8}
     flat = {"t", "pelvis_height", "contact_fz", "f_vz", "qp_status", "qp_iterations"}
     flat |= {"motion_qp_iterations"}
-    rec = rollout.Record(
+    rec = rollout_summary.Record(
         **{
             f: np.ones(t) if f in flat else np.ones((t, shapes.get(f, 3)))
-            for f in rollout.Record._fields
+            for f in rollout_summary.Record._fields
         }
     )
     cam = [f"{c}{a}" for c in simulate.CAM_REFERENCE_COLUMNS for a in "xyz"]
