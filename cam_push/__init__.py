@@ -8,9 +8,12 @@ Modules follow the paper (Schuller et al., RA-L 2021):
 * ``wbc``: passivity-based balancer with wrench distribution (Sec. II-B).
 * ``cam_reference``: three-phase CAM reference (Sec. III-C).
 * ``motion_opt``: CAM motion optimization (Sec. III-A).
-* ``push``, ``rollout``, ``metrics``: the push, the closed loop in MJX, recovery and margin.
-* ``sweep``: chunked, resumable parameter sweeps (local devices or Ray).
-* ``tune``: forward-mode margin gradients, the boundary gradient, Adam and random search.
+* ``push``, ``rollout``, ``metrics``: the push, the closed loop in MJX, recovery and margin;
+  ``rollout_summary``: a rollout's online peaks and per-step record.
+* ``sweep_config``, ``sweep``: parameter sweeps: the schema and its expansion; the chunked,
+  resumable run (local devices or Ray).
+* ``gradients``: forward-mode margin gradients, finite differences, the boundary gradient.
+* ``tune``: Adam and random search over the design parameters.
 * ``config``, ``simulate``, ``region``, ``cli``: validated configs and the ``cam-push`` command.
 
 The names a researcher uses are importable from the package itself (``__all__``), e.g.::
@@ -43,7 +46,6 @@ _SOURCES = {
             "RolloutConfig",
             "RolloutParams",
             "RolloutResult",
-            "RolloutSummary",
             "Simulator",
             "apply_design",
             "batched",
@@ -54,6 +56,7 @@ _SOURCES = {
         ),
         "cam_push.rollout",
     ),
+    "RolloutSummary": "cam_push.rollout_summary",
     # The push (cam_push.push).
     **dict.fromkeys(("PushParams", "peak_force", "push_force"), "cam_push.push"),
     # Recovery criteria and the margin (cam_push.metrics).
@@ -72,7 +75,7 @@ _SOURCES = {
     **dict.fromkeys(
         ("QPSettings", "QPSolution", "solve_box_qp", "solve_qp", "solve_qp_batch"), "cam_push.qp"
     ),
-    # Margin gradients and tuning (cam_push.tune).
+    # Margin gradients (cam_push.gradients) and tuning (cam_push.tune).
     **dict.fromkeys(
         (
             "BoundaryGrad",
@@ -82,18 +85,19 @@ _SOURCES = {
             "design_to_vector",
             "fd_gradient",
             "load_grad_config",
-            "load_tune_config",
             "make_margin_batch",
             "make_margin_fn",
             "make_margin_grad",
         ),
-        "cam_push.tune",
+        "cam_push.gradients",
     ),
-    # Stability regions (cam_push.region) and sweeps (cam_push.sweep).
+    "load_tune_config": "cam_push.tune",
+    # Stability regions (cam_push.region) and sweeps (cam_push.sweep_config, cam_push.sweep).
     **dict.fromkeys(
         ("RegionConfig", "load_region_config", "run_region", "write_region"), "cam_push.region"
     ),
-    **dict.fromkeys(("SweepConfig", "load_sweep_config", "run_sweep"), "cam_push.sweep"),
+    **dict.fromkeys(("SweepConfig", "load_sweep_config"), "cam_push.sweep_config"),
+    "run_sweep": "cam_push.sweep",
     # Configs (cam_push.config).
     **dict.fromkeys(
         (
@@ -191,6 +195,18 @@ if TYPE_CHECKING:  # what the lazy names are, for type checkers and editors
         read_mapping,
         to_dict,
     )
+    from cam_push.gradients import (
+        BoundaryGrad,
+        MarginGrad,
+        boundary_gradient,
+        design_from_vector,
+        design_to_vector,
+        fd_gradient,
+        load_grad_config,
+        make_margin_batch,
+        make_margin_fn,
+        make_margin_grad,
+    )
     from cam_push.metrics import (
         STATUS_DIVERGED,
         STATUS_FELL,
@@ -209,7 +225,6 @@ if TYPE_CHECKING:  # what the lazy names are, for type checkers and editors
         RolloutConfig,
         RolloutParams,
         RolloutResult,
-        RolloutSummary,
         Simulator,
         apply_design,
         batched,
@@ -218,17 +233,7 @@ if TYPE_CHECKING:  # what the lazy names are, for type checkers and editors
         make_simulator,
         with_storage_bound,
     )
-    from cam_push.sweep import SweepConfig, load_sweep_config, run_sweep
-    from cam_push.tune import (
-        BoundaryGrad,
-        MarginGrad,
-        boundary_gradient,
-        design_from_vector,
-        design_to_vector,
-        fd_gradient,
-        load_grad_config,
-        load_tune_config,
-        make_margin_batch,
-        make_margin_fn,
-        make_margin_grad,
-    )
+    from cam_push.rollout_summary import RolloutSummary
+    from cam_push.sweep import run_sweep
+    from cam_push.sweep_config import SweepConfig, load_sweep_config
+    from cam_push.tune import load_tune_config

@@ -290,9 +290,9 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     """Validate first (no files on bad input), then run the chunks not yet on disk."""
-    from cam_push import sweep
+    from cam_push import sweep, sweep_config
 
-    cfg, out = _prepare(args, sweep.load_sweep_config, resumable=True)
+    cfg, out = _prepare(args, sweep_config.load_sweep_config, resumable=True)
     try:
         return int(sweep.main(cfg, out, args, log=_log))
     except sweep.SweepError as e:
@@ -300,10 +300,10 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _cmd_grad(args: argparse.Namespace) -> int:
-    from cam_push import tune
+    from cam_push import gradients
 
-    cfg, out = _prepare(args, tune.load_grad_config)
-    return int(tune.grad_main(cfg, out, args, log=_log))
+    cfg, out = _prepare(args, gradients.load_grad_config)
+    return int(gradients.grad_main(cfg, out, args, log=_log))
 
 
 def _cmd_tune(args: argparse.Namespace) -> int:
