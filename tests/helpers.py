@@ -14,7 +14,7 @@ import jax
 import numpy as np
 
 from cam_push import qp
-from cam_push.qp.problems import random_feasible_qp, random_qp_batch
+from cam_push.qp.problems import random_feasible_qp, random_qp_batch, to_qpsolvers
 
 __all__ = [
     "BUCKETS",
@@ -163,26 +163,6 @@ def central_difference(f, probs, dirs, h=1e-6):
 # ---------------------------------------------------------------------------------------------
 # References
 # ---------------------------------------------------------------------------------------------
-
-
-def to_qpsolvers(P, q, A, l, u):
-    """l <= Ax <= u  ->  qpsolvers' (P, q, G, h, A_eq, b_eq) with G x <= h, A_eq x = b_eq."""
-    P, q, A, l, u = (np.asarray(v, dtype=np.float64) for v in (P, q, A, l, u))
-    fl, fu = np.isfinite(l), np.isfinite(u)
-    eq = fl & fu & (np.abs(u - l) <= 1e-12 * np.maximum(1.0, np.abs(l)))
-    up = fu & ~eq
-    lo = fl & ~eq
-    G = np.concatenate([A[up], -A[lo]])
-    h = np.concatenate([u[up], -l[lo]])
-    A_eq, b_eq = A[eq], l[eq]
-    return (
-        P,
-        q,
-        G if len(h) else None,
-        h if len(h) else None,
-        A_eq if len(b_eq) else None,
-        b_eq if len(b_eq) else None,
-    )
 
 
 def reference_solve(P, q, A, l, u, solver: str = "quadprog"):

@@ -1,7 +1,8 @@
 """Random QPs in OSQP form (float64 numpy): the problem sets of the QP benchmark
 (``benchmarks/qp_bench.py``, ``benchmarks/qp_probe.py``) and of the tests.
 
-``random_qp_batch(1000 + n, count, n, m)`` is the benchmark's set of size (n, m).
+``random_qp_batch(1000 + n, count, n, m)`` is the benchmark's set of size (n, m);
+``to_qpsolvers`` converts a problem to the form of the qpsolvers references.
 """
 
 from __future__ import annotations
@@ -56,3 +57,23 @@ def random_qp_batch(seed: int, count: int, n: int, m: int, **kw):
     rng = np.random.default_rng(seed)
     probs = [random_feasible_qp(rng, n, m, **kw) for _ in range(count)]
     return tuple(np.stack(v) for v in zip(*probs, strict=True))
+
+
+def to_qpsolvers(P, q, A, l, u):
+    """l <= Ax <= u  ->  qpsolvers' (P, q, G, h, A_eq, b_eq) with G x <= h, A_eq x = b_eq."""
+    P, q, A, l, u = (np.asarray(v, dtype=np.float64) for v in (P, q, A, l, u))
+    fl, fu = np.isfinite(l), np.isfinite(u)
+    eq = fl & fu & (np.abs(u - l) <= 1e-12 * np.maximum(1.0, np.abs(l)))
+    up = fu & ~eq
+    lo = fl & ~eq
+    G = np.concatenate([A[up], -A[lo]])
+    h = np.concatenate([u[up], -l[lo]])
+    A_eq, b_eq = A[eq], l[eq]
+    return (
+        P,
+        q,
+        G if len(h) else None,
+        h if len(h) else None,
+        A_eq if len(b_eq) else None,
+        b_eq if len(b_eq) else None,
+    )
