@@ -293,6 +293,46 @@ def test_ad_matches_central_differences(ad_fd):
     assert np.all(g.dimpulse < 0)
 
 
+# A push whose phase 1 starts inside the tuner's step: 12 N s from behind peaks just above
+# 0.89 of the ankle-torque limit here, so with alpha_y = 0.885 and the relative step 0.01 of
+# `cam-push grad --fd`, phase 1 starts at alpha_y - h and not at alpha_y + h. The second push
+# (14 N s) is inside phase 1 over the whole step (its end moves with alpha_y).
+SWITCH_ALPHA = 0.885
+SWITCH_IMPULSES = (12.0, 14.0)  # N s, from behind
+
+
+def test_gradient_at_a_phase_1_start_inside_the_step(loop):
+    """At the tuner's step (h = 0.01 relative), where the y-axis phase 1 starts inside the step:
+    the margin is continuous across the start, and the exact forward-mode derivative agrees with
+    the central difference as the acceptance counts it (25 % or 0.02); inside phase 1 it agrees
+    within 25 %."""
+    i = gradients.NAMES.index("alpha_y")
+    theta = np.asarray(loop["theta"]).copy()
+    theta[i] = SWITCH_ALPHA
+    h = 0.01 * SWITCH_ALPHA
+    offsets = np.array([h, 2 * h, -h, -2 * h, h, -h])  # 6 designs x 2 pushes: the chunk of 12
+    thetas = np.repeat(theta[None], 12, axis=0)
+    thetas[:, i] += np.repeat(offsets, 2)
+    pushes = _pushes(np.tile(SWITCH_IMPULSES, 6), np.zeros(12))
+    m, rec = loop["margin"](jnp.asarray(thetas), pushes)
+    assert np.all(rec)
+    m = m.reshape(6, 2)  # (design, push)
+    # 12 N s: above the start alpha_y has no effect at all (no phase 1), below it acts
+    assert m[0, 0] == pytest.approx(m[1, 0], abs=1e-12), m[:, 0]
+    assert abs(m[2, 0] - m[3, 0]) > 1e-9, m[:, 0]
+    # 14 N s: phase 1 at every design of the step
+    assert abs(m[0, 1] - m[1, 1]) > 1e-9, m[:, 1]
+    # no jump at the start: across the step the margin moves less than a 0.01 N s larger push
+    g = jax.tree.map(np.asarray, loop["grad"](jnp.asarray(theta), _pushes(SWITCH_IMPULSES, [0, 0])))
+    assert abs(m[0, 0] - m[2, 0]) <= 0.01 * abs(g.dimpulse[0]), (m[:, 0], g.dimpulse)
+    fd = (m[0] - m[2]) / (2 * h)  # central differences, (2,)
+    ad = g.dtheta[:, FD_NAMES.index("alpha_y")]
+    _report("phase_switch", {"alpha_y": SWITCH_ALPHA, "h": h, "ad": ad.tolist(), "fd": fd.tolist()})
+    assert np.all(gradients.ad_agrees(ad, fd, 0.25, 0.02)), (ad, fd)  # the acceptance count
+    assert abs(ad[1] - fd[1]) <= 0.25 * abs(fd[1]), (ad, fd)
+    assert ad[0] == pytest.approx(0.0, abs=1e-3) and fd[0] == pytest.approx(0.0, abs=1e-3)
+
+
 def test_margin_falls_with_the_impulse_from_standing_to_the_boundary(loop):
     """The capture-point margin measures the distance to falling: it decreases strictly along
     the impulse (sagittal and lateral) and has used about half its range at half the largest
