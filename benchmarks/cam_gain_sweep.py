@@ -16,8 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from cam_push import rollout
 from cam_push._cache import enable_compilation_cache
+from cam_push.sim import rollout
 
 
 def main() -> None:

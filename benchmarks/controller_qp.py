@@ -15,7 +15,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-from cam_push import motion_opt, qp, wbc
+from cam_push import qp
+from cam_push.control import motion_opt, wbc
 
 # An ADMM chunk longer than the controller's iteration budgets (200 each) would only be cut by
 # them: the largest check interval worth asking for.

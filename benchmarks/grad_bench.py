@@ -38,8 +38,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import controller_qp
-from cam_push import _files
-from cam_push._contact_solve import CONTACT_TANGENTS
+from cam_push.sim.contact_solve import CONTACT_TANGENTS
+from cam_push.studies import files as _files
 
 # The design scalars the tangents span, in this order: alpha_x, alpha_y, alpha_z, beta_x,
 # beta_y, beta_z, kp, ql (rollout.DESIGN_NAMES without qp, ka, mu).
@@ -60,7 +60,7 @@ def _log(msg: str) -> None:
 def tangent_basis(k: int, dtype):
     """``rollout.Design`` with a leading axis ``k``: the first ``k`` unit vectors of ``SUBSET``
     (the other design scalars get zero tangent)."""
-    from cam_push import rollout
+    from cam_push.sim import rollout
 
     eye = np.eye(len(SUBSET))[:k]
     return rollout.Design(
@@ -105,7 +105,8 @@ def bench(
     """Time the primal and the jvps; returns the result row (see the module doc).
     ``changes``: to the controller's QP settings (the default changes nothing);
     ``contact_tangents``: ``RolloutConfig.contact_tangents`` values, one tangent run each."""
-    from cam_push import motion_opt, rollout, wbc
+    from cam_push.control import motion_opt, wbc
+    from cam_push.sim import rollout
 
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     horizon = steps * DT_S

@@ -17,8 +17,9 @@ import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from cam_push import rollout, toro  # noqa: E402
 from cam_push._cache import enable_compilation_cache  # noqa: E402
+from cam_push.robot import toro  # noqa: E402
+from cam_push.sim import rollout  # noqa: E402
 
 
 def main() -> None:

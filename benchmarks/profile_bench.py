@@ -47,7 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import controller_qp
-from cam_push import _files
+from cam_push.studies import files as _files
 
 STAGES = (
     "null",
@@ -98,7 +98,9 @@ def _stage_functions(sim, first_tick: int):
     ``_motion_stage``, ``_balance_stage``, ``_post_stage``), called as the tick calls them."""
     from mujoco import mjx
 
-    from cam_push import dynamics, motion_opt, qp, rollout, wbc
+    from cam_push import dynamics, qp
+    from cam_push.control import motion_opt, wbc
+    from cam_push.sim import rollout
 
     cfg, mx, idx = sim.cfg, sim.mx, sim.idx
     dt = float(mx.opt.timestep)
@@ -192,7 +194,8 @@ def bench(
 ) -> dict:
     """The stage table of a CAM-on tick (module docstring); ``changes``: to the controller's
     QP settings (the default changes nothing)."""
-    from cam_push import motion_opt, rollout, wbc
+    from cam_push.control import motion_opt, wbc
+    from cam_push.sim import rollout
 
     w = changes.wbc(wbc.WbcConfig())
     m = changes.motion(motion_opt.MotionOptConfig())

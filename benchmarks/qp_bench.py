@@ -26,8 +26,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import numpy as np
 
-from cam_push import _files
 from cam_push.qp.problems import random_qp_batch, to_qpsolvers
+from cam_push.studies import files as _files
 
 DEFAULT_BATCHES = (1, 256, 4096, 16384)
 DEFAULT_SIZES = ((12, 24), (15, 30))

@@ -47,7 +47,6 @@ import numpy as np
 from jax.scipy.linalg import lu_factor, lu_solve
 
 from benchmarks.qp_bench import tile
-from cam_push import _files
 from cam_push import qp as Q
 from cam_push.qp import (
     BatchSettings,
@@ -61,6 +60,7 @@ from cam_push.qp import (
 )
 from cam_push.qp import batch as qp_batch
 from cam_push.qp.problems import random_qp_batch
+from cam_push.studies import files as _files
 
 SIZES = ((12, 24), (15, 30))
 

@@ -1,4 +1,4 @@
-"""Time to a stability map: the batched multisection search of ``cam_push.region``.
+"""Time to a stability map: the batched multisection search of ``cam_push.studies.region``.
 
 ``python benchmarks/region_bench.py [--directions 72] [--resolution 0.5] [--horizon 3.0]
 [--batch 4096] [--rounds R] [--cam] [--json OUT]``. One (support, CAM) map: the largest
@@ -13,7 +13,7 @@ round larger than ``--batch`` runs as several calls. ``--batch auto`` (or ``0``)
 batch of a whole round, so every round is one call; without ``--rounds`` or ``--points`` that
 is one round. ``--rounds 1`` is a grid search: ``ceil(max / resolution) + 1`` evenly spaced
 impulses per direction from 0 to ``--max-impulse`` (72 x 129 = 9288 rollouts for 0 .. 64 N s at
-0.5 N s), and the bracket is the one every round of ``cam_push.region`` keeps: the last
+0.5 N s), and the bracket is the one every round of ``cam_push.studies.region`` keeps: the last
 recovered impulse before the first failure along the grid, and that failure
 (``_search.first_failure_bracket``). Where recovery is monotone in the impulse it brackets the
 same boundary as the multi-round search, within the resolution (and identically where the two
@@ -56,7 +56,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import controller_qp
-from cam_push import _files
+from cam_push.studies import files as _files
 
 # Issue 9's target: 72 directions at 0.5 N s with 3 s rollouts in <= 30 s on one GPU.
 TARGET_MAP_SECONDS = 30.0
@@ -155,7 +155,8 @@ def batch_arg(text: str) -> int | None:
 
 def bench(args: argparse.Namespace) -> dict:
     """Compile, then time one stability map; returns the result row (see the module doc)."""
-    from cam_push import motion_opt, region, wbc
+    from cam_push.control import motion_opt, wbc
+    from cam_push.studies import region
 
     start = args.push_start
     if start is None:
@@ -338,7 +339,7 @@ def main(argv: list[str] | None = None) -> int:
         help="write every compiled program to the persistent cache, also those under 0.5 s",
     )
     args = ap.parse_args(argv)
-    from cam_push.config import ConfigError
+    from cam_push.studies.config import ConfigError
 
     if args.cache_all:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)

@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 
 from benchmarks import controller_qp
-from cam_push import _files
+from cam_push.studies import files as _files
 
 
 def _peak_memory() -> int | None:
@@ -60,7 +60,8 @@ def _time(fn, *args) -> tuple[float, float]:
 
 
 def _simulator(steps: int, cam: bool, dtype, changes: controller_qp.ControllerQP):
-    from cam_push import motion_opt, rollout, wbc
+    from cam_push.control import motion_opt, wbc
+    from cam_push.sim import rollout
 
     cfg = rollout.RolloutConfig(
         support="double",
@@ -88,7 +89,7 @@ def bench(
     controller's QP settings; the default changes nothing)."""
     from mujoco import mjx
 
-    from cam_push import rollout
+    from cam_push.sim import rollout
 
     sims = [_simulator(steps, cam, dtype, c) for c in changes]
     mx = sims[0].mx

@@ -38,7 +38,8 @@ def run(solver: str, impulses, directions, start_s: float, horizon_s: float) -> 
     import jax.numpy as jnp
 
     from benchmarks.controller_qp import ControllerQP
-    from cam_push import rollout, wbc
+    from cam_push.control import wbc
+    from cam_push.sim import rollout
 
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     cfg = rollout.RolloutConfig(

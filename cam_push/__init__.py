@@ -1,20 +1,19 @@
 """cam_push: differentiable batch simulation of humanoid push recovery (TORO, CAM hip strategy).
 
-Modules follow the paper (Schuller et al., RA-L 2021):
+Subpackages follow the paper (Schuller et al., RA-L 2021); each imports only those above it:
 
-* ``toro``: the TORO MJCF and its names (Sec. IV).
+* ``robot``: the TORO MJCF and its names (Sec. IV).
 * ``dynamics``: CoM, centroidal momentum matrix, the paper's coordinates (Sec. II-A).
-* ``qp``: batched, differentiable dense QP solver (OSQP-style ADMM).
-* ``wbc``: passivity-based balancer with wrench distribution (Sec. II-B).
-* ``cam_reference``: three-phase CAM reference (Sec. III-C).
-* ``motion_opt``: CAM motion optimization (Sec. III-A).
-* ``push``, ``rollout``, ``metrics``: the push, the closed loop in MJX, recovery and margin;
-  ``rollout_summary``: a rollout's online peaks and per-step record.
-* ``sweep_config``, ``sweep``: parameter sweeps: the schema and its expansion; the chunked,
-  resumable run (local devices or Ray).
-* ``gradients``: forward-mode margin gradients, finite differences, the boundary gradient.
-* ``tune``: Adam and random search over the design parameters.
-* ``config``, ``simulate``, ``region``, ``cli``: validated configs and the ``cam-push`` command.
+* ``qp``: batched, differentiable dense QP solver (OSQP-style ADMM, interior point).
+* ``control``: the passivity-based balancer with wrench distribution (``wbc``, Sec. II-B), the
+  three-phase CAM reference (``cam_reference``, Sec. III-C) and the CAM motion optimization
+  (``motion_opt``, Sec. III-A).
+* ``sim``: the push, the closed loop in MJX, a rollout's summary and metrics (recovery and
+  margin), the contact solve's implicit tangents, videos.
+* ``studies``: validated configs and runs from them: single runs, parameter sweeps (local
+  devices or Ray), stability regions, margin gradients, tuning, the paper's reproductions, and
+  the output folders, provenance and result files they write.
+* ``cli``: the ``cam-push`` command.
 
 The names a researcher uses are importable from the package itself (``__all__``), e.g.::
 
@@ -37,7 +36,7 @@ _quiet.install()  # MJX's "Failed to import warp" notice on every start (Warp is
 
 # Public name -> the module that defines it.
 _SOURCES = {
-    # The closed loop (cam_push.rollout): static settings, traced parameters, results.
+    # The closed loop (cam_push.sim.rollout): static settings, traced parameters, results.
     **dict.fromkeys(
         (
             "DESIGN_NAMES",
@@ -54,12 +53,12 @@ _SOURCES = {
             "make_simulator",
             "with_storage_bound",
         ),
-        "cam_push.rollout",
+        "cam_push.sim.rollout",
     ),
-    "RolloutSummary": "cam_push.rollout_summary",
-    # The push (cam_push.push).
-    **dict.fromkeys(("PushParams", "peak_force", "push_force"), "cam_push.push"),
-    # Recovery criteria and the margin (cam_push.metrics).
+    "RolloutSummary": "cam_push.sim.summary",
+    # The push (cam_push.sim.push).
+    **dict.fromkeys(("PushParams", "peak_force", "push_force"), "cam_push.sim.push"),
+    # Recovery criteria and the margin (cam_push.sim.metrics).
     **dict.fromkeys(
         (
             "RecoveryCriteria",
@@ -69,13 +68,13 @@ _SOURCES = {
             "STATUS_NOT_SETTLED",
             "STATUS_RECOVERED",
         ),
-        "cam_push.metrics",
+        "cam_push.sim.metrics",
     ),
     # The QP solvers (attributes of the module cam_push.qp).
     **dict.fromkeys(
         ("QPSettings", "QPSolution", "solve_box_qp", "solve_qp", "solve_qp_batch"), "cam_push.qp"
     ),
-    # Margin gradients (cam_push.gradients) and tuning (cam_push.tune).
+    # Margin gradients (cam_push.studies.gradients) and tuning (cam_push.studies.tune).
     **dict.fromkeys(
         (
             "BoundaryGrad",
@@ -89,16 +88,18 @@ _SOURCES = {
             "make_margin_fn",
             "make_margin_grad",
         ),
-        "cam_push.gradients",
+        "cam_push.studies.gradients",
     ),
-    "load_tune_config": "cam_push.tune",
-    # Stability regions (cam_push.region) and sweeps (cam_push.sweep_config, cam_push.sweep).
+    "load_tune_config": "cam_push.studies.tune",
+    # Stability regions (cam_push.studies.region) and sweeps (cam_push.studies.sweep_config,
+    # cam_push.studies.sweep).
     **dict.fromkeys(
-        ("RegionConfig", "load_region_config", "run_region", "write_region"), "cam_push.region"
+        ("RegionConfig", "load_region_config", "run_region", "write_region"),
+        "cam_push.studies.region",
     ),
-    **dict.fromkeys(("SweepConfig", "load_sweep_config"), "cam_push.sweep_config"),
-    "run_sweep": "cam_push.sweep",
-    # Configs (cam_push.config).
+    **dict.fromkeys(("SweepConfig", "load_sweep_config"), "cam_push.studies.sweep_config"),
+    "run_sweep": "cam_push.studies.sweep",
+    # Configs (cam_push.studies.config).
     **dict.fromkeys(
         (
             "ConfigError",
@@ -109,7 +110,7 @@ _SOURCES = {
             "read_mapping",
             "to_dict",
         ),
-        "cam_push.config",
+        "cam_push.studies.config",
     ),
 }
 
@@ -186,28 +187,8 @@ def __dir__() -> list[str]:
 
 
 if TYPE_CHECKING:  # what the lazy names are, for type checkers and editors
-    from cam_push.config import (
-        ConfigError,
-        ConfigWarning,
-        SimConfig,
-        apply_overrides,
-        load_config,
-        read_mapping,
-        to_dict,
-    )
-    from cam_push.gradients import (
-        BoundaryGrad,
-        MarginGrad,
-        boundary_gradient,
-        design_from_vector,
-        design_to_vector,
-        fd_gradient,
-        load_grad_config,
-        make_margin_batch,
-        make_margin_fn,
-        make_margin_grad,
-    )
-    from cam_push.metrics import (
+    from cam_push.qp import QPSettings, QPSolution, solve_box_qp, solve_qp, solve_qp_batch
+    from cam_push.sim.metrics import (
         STATUS_DIVERGED,
         STATUS_FELL,
         STATUS_NOT_SETTLED,
@@ -215,10 +196,8 @@ if TYPE_CHECKING:  # what the lazy names are, for type checkers and editors
         RecoveryCriteria,
         RolloutMetrics,
     )
-    from cam_push.push import PushParams, peak_force, push_force
-    from cam_push.qp import QPSettings, QPSolution, solve_box_qp, solve_qp, solve_qp_batch
-    from cam_push.region import RegionConfig, load_region_config, run_region, write_region
-    from cam_push.rollout import (
+    from cam_push.sim.push import PushParams, peak_force, push_force
+    from cam_push.sim.rollout import (
         DESIGN_NAMES,
         Design,
         PlantParams,
@@ -233,7 +212,29 @@ if TYPE_CHECKING:  # what the lazy names are, for type checkers and editors
         make_simulator,
         with_storage_bound,
     )
-    from cam_push.rollout_summary import RolloutSummary
-    from cam_push.sweep import run_sweep
-    from cam_push.sweep_config import SweepConfig, load_sweep_config
-    from cam_push.tune import load_tune_config
+    from cam_push.sim.summary import RolloutSummary
+    from cam_push.studies.config import (
+        ConfigError,
+        ConfigWarning,
+        SimConfig,
+        apply_overrides,
+        load_config,
+        read_mapping,
+        to_dict,
+    )
+    from cam_push.studies.gradients import (
+        BoundaryGrad,
+        MarginGrad,
+        boundary_gradient,
+        design_from_vector,
+        design_to_vector,
+        fd_gradient,
+        load_grad_config,
+        make_margin_batch,
+        make_margin_fn,
+        make_margin_grad,
+    )
+    from cam_push.studies.region import RegionConfig, load_region_config, run_region, write_region
+    from cam_push.studies.sweep import run_sweep
+    from cam_push.studies.sweep_config import SweepConfig, load_sweep_config
+    from cam_push.studies.tune import load_tune_config

@@ -1,9 +1,9 @@
 """The ``cam-push`` command line (``cam-push --help``).
 
 Bad input never produces a traceback: it prints one line naming the field and what is allowed,
-and exits with status 2 (see ``cam_push.config.ConfigError``); no result file is written then.
-A command that renders (``--video``, ``cam-push video``) without a usable OpenGL also prints one
-line and exits with status 2, after writing the results that need no rendering.
+and exits with status 2 (see ``cam_push.studies.config.ConfigError``); no result file is written
+then. A command that renders (``--video``, ``cam-push video``) without a usable OpenGL also prints
+one line and exits with status 2, after writing the results that need no rendering.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import contextlib
 import json
 import sys
 
-from cam_push import outdir
+from cam_push.studies import outdir
 
 
 class UsageError(Exception):
@@ -31,7 +31,7 @@ def _cmd_model(args: argparse.Namespace) -> int:
     import mujoco
     import numpy as np
 
-    from cam_push import toro
+    from cam_push.robot import toro
 
     m = toro.load_model()
     d = mujoco.MjData(m)
@@ -129,7 +129,7 @@ def _load(loader, source, overrides=()):
     ``cam-push: warning: ...``."""
     import warnings
 
-    from cam_push import config
+    from cam_push.studies import config
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", config.ConfigWarning)
@@ -151,7 +151,7 @@ def _load(loader, source, overrides=()):
 def _cmd_simulate(args: argparse.Namespace) -> int:
     """Validate the config first (no files on bad input), then simulate and write results; with
     --video also DIR/run.mp4 (after the other files, so they are written even without OpenGL)."""
-    from cam_push import config, simulate
+    from cam_push.studies import config, simulate
 
     cfg, out = _prepare(args, config.load_config)
     _log(f"simulating {cfg.name}: {cfg.support} support, {cfg.horizon_s:g} s ...")
@@ -162,7 +162,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         "trajectory.parquet, run.png"
     )
     if args.video:
-        from cam_push import video
+        from cam_push.sim import video
 
         _check_gl(args)
         _write_video(args, [video.clip_from_outputs(summary, df)], out / "run.mp4")
@@ -177,7 +177,7 @@ def _check_gl(args: argparse.Namespace) -> None:
 
 def _write_video(args: argparse.Namespace, clips, path) -> None:
     """Render ``clips`` side by side into ``path`` and log the rendering speed."""
-    from cam_push import video
+    from cam_push.sim import video
 
     labels = " | ".join(c.label for c in clips)
     _log(f"rendering {path} ({labels}; {args.video_settings.fps} fps) ...")
@@ -197,7 +197,8 @@ def _cmd_video(args: argparse.Namespace) -> int:
     render them all side by side into one MP4."""
     from pathlib import Path
 
-    from cam_push import config, video
+    from cam_push.sim import video
+    from cam_push.studies import config
 
     out = Path(args.out)
     if out.suffix.lower() != ".mp4":
@@ -234,8 +235,8 @@ def _cmd_video(args: argparse.Namespace) -> int:
         if isinstance(src, video.Clip):
             clips.append(src)
             continue
-        from cam_push import simulate
         from cam_push._cache import enable_compilation_cache
+        from cam_push.studies import simulate
 
         enable_compilation_cache()
         cfg, label = src
@@ -250,8 +251,8 @@ def _cmd_region(args: argparse.Namespace) -> int:
     """Validate first (no files on bad input), then search and write the boundary table."""
     import time
 
-    from cam_push import config, provenance, region
     from cam_push._device import device_label
+    from cam_push.studies import config, provenance, region
 
     cfg, out = _prepare(args, region.load_region_config)
     start = time.strftime("%Y-%m-%dT%H:%M:%S")
@@ -274,7 +275,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     --video also <target>.mp4 and <target>_frames.png (after the others)."""
     import time
 
-    from cam_push import reproduce, video
+    from cam_push.sim import video
+    from cam_push.studies import reproduce
 
     _, out = _prepare(args)
     t0 = time.perf_counter()
@@ -290,7 +292,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     """Validate first (no files on bad input), then run the chunks not yet on disk."""
-    from cam_push import sweep, sweep_config
+    from cam_push.studies import sweep, sweep_config
 
     cfg, out = _prepare(args, sweep_config.load_sweep_config, resumable=True)
     try:
@@ -300,14 +302,14 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _cmd_grad(args: argparse.Namespace) -> int:
-    from cam_push import gradients
+    from cam_push.studies import gradients
 
     cfg, out = _prepare(args, gradients.load_grad_config)
     return int(gradients.grad_main(cfg, out, args, log=_log))
 
 
 def _cmd_tune(args: argparse.Namespace) -> int:
-    from cam_push import tune
+    from cam_push.studies import tune
 
     cfg, out = _prepare(args, tune.load_tune_config, resumable=True)
     try:
@@ -352,7 +354,7 @@ class _Version(argparse.Action):
         super().__init__(option_strings, dest, nargs=0, help="print the version and exit")
 
     def __call__(self, parser, namespace, values, option_string=None):
-        from cam_push import provenance
+        from cam_push.studies import provenance
 
         rec = {"code": provenance.code_version()}
         version = rec["code"]["package_version"]
@@ -521,7 +523,7 @@ def _prepare_rendering(args: argparse.Namespace) -> None:
     args.gl_error = None
     if not (getattr(args, "video", False) or args.command == "video"):
         return
-    from cam_push import video
+    from cam_push.sim import video
 
     if args.command == "reproduce" and args.target == "fig3":
         raise UsageError("--video: only exp1 and exp2 have a video (allowed targets: exp1, exp2)")

@@ -39,7 +39,7 @@ from mujoco import mjx
 from mujoco.mjx._src import smooth as mjx_smooth
 from mujoco.mjx._src.types import DisableBit
 
-from cam_push import toro
+from cam_push.robot import toro
 
 __all__ = [
     "CentroidalFrame",

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from cam_push import _files
+from cam_push.studies import files as _files
 
 KEYS = ("support", "cam_enabled", "direction_deg")
 

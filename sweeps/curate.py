@@ -5,7 +5,7 @@
 reads ``DIR/results.parquet`` and ``DIR/meta.json`` (written by ``cam-push sweep``) and writes:
 
 * ``boundary.csv``: per setting (every swept parameter except the impulse), the largest impulse
-  below which every impulse of the grid recovered (``cam_push.sweep.boundary``);
+  below which every impulse of the grid recovered (``cam_push.studies.sweep.boundary``);
 * ``recovered_share.csv``: the recovered share per impulse and setting of the static keys
   (support, CAM) and the model keys;
 * ``polar.png``: the boundary vs push direction, one line per setting (if directions vary);
@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from cam_push import _files, sweep, sweep_config
+from cam_push.studies import files as _files
+from cam_push.studies import sweep, sweep_config
 
 
 def swept(table: pd.DataFrame) -> list[str]:

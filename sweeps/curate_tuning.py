@@ -31,10 +31,11 @@ from pathlib import Path
 
 import pandas as pd
 
-from cam_push import _files
+from cam_push.studies import files as _files
 
 RUN_FILES = ("history.parquet", "tuned.yaml", "convergence.png", "meta.json")
-# what a run stopped before its end has (cam_push.tune.tune_main rewrites them every iteration)
+# what a run stopped before its end has (cam_push.studies.tune.tune_main rewrites them every
+# iteration)
 UNFINISHED_FILES = ("history.parquet", "tuned.yaml")
 CHECK_FILES = ("meta.json", "region.png")
 
@@ -155,7 +156,7 @@ def curate(
     written = []
     out.mkdir(parents=True, exist_ok=True)
     if unfinished:
-        from cam_push import tune  # jax and matplotlib only for this branch
+        from cam_push.studies import tune  # jax and matplotlib only for this branch
 
         for f in UNFINISHED_FILES:
             shutil.copy2(run / f, out / f)

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cam_push import _files
+from cam_push.studies import files as _files
 
 
 def _floats(text: str) -> list[float]:
@@ -63,8 +63,9 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     import pandas as pd
 
-    from cam_push import _cache, config, gradients, simulate
+    from cam_push import _cache
     from cam_push._device import device_label
+    from cam_push.studies import config, gradients, simulate
 
     _cache.enable_compilation_cache()
     try:

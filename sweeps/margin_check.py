@@ -53,7 +53,8 @@ def _ints(text: str) -> list[int]:
 def _setup(margin: str):
     import jax.numpy as jnp
 
-    from cam_push import gradients, metrics, push, rollout
+    from cam_push.sim import metrics, push, rollout
+    from cam_push.studies import gradients
 
     sim = rollout.make_simulator(
         rollout.RolloutConfig(
@@ -84,7 +85,7 @@ def monotone(out: Path, istar: list[float], margin: str) -> dict:
     import jax
     import pandas as pd
 
-    from cam_push import rollout
+    from cam_push.sim import rollout
 
     sim, base, _, pushes = _setup(margin)
     d = np.repeat(DIRECTIONS, len(FRACTIONS))
@@ -126,7 +127,7 @@ def gradients(out: Path, margin: str, steps, pairs, sigmas) -> dict:
     import jax
     import pandas as pd
 
-    from cam_push import gradients
+    from cam_push.studies import gradients
 
     sim, base, theta, pushes = _setup(margin)
     k = np.arange(12)
@@ -224,8 +225,10 @@ def main(argv=None) -> int:
     jax.config.update("jax_enable_x64", os.environ.get("CAM_PUSH_PRECISION") != "float32")
     jax.config.update("jax_default_matmul_precision", "highest")
 
-    from cam_push import _cache, _files, provenance
+    from cam_push import _cache
     from cam_push._device import device_label
+    from cam_push.studies import files as _files
+    from cam_push.studies import provenance
 
     _cache.enable_compilation_cache()
     out = Path(args.out)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import yaml
 
-from cam_push import config, region
+from cam_push.studies import config, region
 
 KEYS = ("alpha", "beta", "mu", "kp", "ql", "qp", "ka")
 

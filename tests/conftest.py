@@ -22,7 +22,8 @@ import mujoco  # noqa: E402
 import pytest  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
-from cam_push import dynamics, toro  # noqa: E402
+from cam_push import dynamics  # noqa: E402
+from cam_push.robot import toro  # noqa: E402
 
 
 @pytest.fixture(scope="session")
@@ -57,7 +58,7 @@ CAM_PUSH_HORIZON_S = 1.5
 @pytest.fixture(scope="session")
 def cam_push_record():
     """``cam_push_record(support) -> (Simulator, Record)`` (numpy), computed once per support."""
-    from cam_push import rollout
+    from cam_push.sim import rollout
 
     cache = {}
 

@@ -47,7 +47,8 @@ def test_an_unknown_name_is_an_attribute_error():
 
 
 def test_submodules_still_import_by_name():
-    from cam_push import config, gradients, rollout
+    from cam_push.sim import rollout
+    from cam_push.studies import config, gradients
 
     assert rollout.Simulator is cam_push.Simulator
     assert gradients.make_margin_grad is cam_push.make_margin_grad

@@ -20,9 +20,9 @@ from tolerances import UPRIGHT_ATOL, UPRIGHT_RTOL
 
 from benchmarks import grad_bench, profile_bench, qp_bench, region_bench, rollout_bench
 from benchmarks.region_bench import batch_arg
-from cam_push import region
 from cam_push._cache import cache_dir
-from cam_push.config import ConfigError
+from cam_push.studies import region
+from cam_push.studies.config import ConfigError
 
 # 0.3 s rollouts, push 0.1-0.2 s, 0 .. 60 N s at 5 N s: 2 directions x 4 impulses = batch 8.
 TINY_REGION = ["--horizon", "0.3", "--resolution", "5", "--max-impulse", "60", "--batch", "8"]
@@ -291,7 +291,7 @@ def test_profile_stages_compose_to_the_tick():
     import jax
     import jax.numpy as jnp
 
-    from cam_push import rollout
+    from cam_push.sim import rollout
 
     k = 80
     sim = rollout.make_simulator(

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cam_push import cam_reference as cr
+from cam_push.control import cam_reference as cr
 
 DT = 0.001  # s
 N = 1500  # ticks (1.5 s)
@@ -400,7 +400,7 @@ def test_init_state_and_params_make():
 
 
 # --------------------------------------------------------------------------------------------
-# Smoothed threshold logic (``smoothing`` > 0, for gradients; cam_push.gradients)
+# Smoothed threshold logic (``smoothing`` > 0, for gradients; cam_push.studies.gradients)
 
 _run_smooth = jax.jit(cr.rollout, static_argnames=("smoothing",))
 

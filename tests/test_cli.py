@@ -93,7 +93,8 @@ def _strict_json(path):
 
 
 def test_simulate_records_provenance(simulated):
-    from cam_push import _files, provenance
+    from cam_push.studies import files as _files
+    from cam_push.studies import provenance
 
     summary = _strict_json(simulated / "summary.json")
     rec = summary["provenance"]
@@ -109,7 +110,7 @@ def test_simulate_records_provenance(simulated):
 
 def test_non_finite_numbers_are_null_in_strict_json(simulated, tmp_path):
     """A diverged run's NaN margin is written as null, with the status that says why."""
-    from cam_push import simulate
+    from cam_push.studies import simulate
 
     summary = json.loads((simulated / "summary.json").read_text())
     df = pd.read_parquet(simulated / "trajectory.parquet")
@@ -125,7 +126,7 @@ def test_non_finite_numbers_are_null_in_strict_json(simulated, tmp_path):
 def test_trajectory_columns_carry_units(simulated):
     import pyarrow.parquet as pq
 
-    from cam_push import simulate
+    from cam_push.studies import simulate
 
     schema = pq.read_schema(simulated / "trajectory.parquet")
     units = {f.name: (f.metadata or {}).get(b"unit", b"").decode() for f in schema}
@@ -150,7 +151,8 @@ def test_trajectory_columns_carry_units(simulated):
 def test_cam_reference_columns_are_zero_with_cam_off(simulated):
     import numpy as np
 
-    from cam_push import rollout_summary, simulate
+    from cam_push.sim import summary as rollout_summary
+    from cam_push.studies import simulate
 
     t = 5
     shapes = {"cop": 2, "qpos": 9, "w_des": 6, "wrench": 12, "tau": 4, "qvel": 8}
@@ -221,7 +223,7 @@ def test_a_warning_is_one_line_beside_the_error(tmp_path, capsys):
 def test_a_locked_out_is_refused_at_once(tmp_path, capsys, monkeypatch):
     import os
 
-    from cam_push import simulate
+    from cam_push.studies import simulate
 
     out = tmp_path / "out"
     out.mkdir()
@@ -276,7 +278,7 @@ def test_the_warp_notice_is_silenced_and_nothing_else():
     from cam_push import _quiet
 
     p = subprocess.run(
-        [sys.executable, "-c", "import cam_push.rollout; print('imported')"],
+        [sys.executable, "-c", "import cam_push.sim.rollout; print('imported')"],
         capture_output=True,
         text=True,
         timeout=300,

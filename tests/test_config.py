@@ -8,8 +8,8 @@ import json
 import pytest
 import yaml
 
-from cam_push import config
-from cam_push.config import ConfigError, load_config
+from cam_push.studies import config
+from cam_push.studies.config import ConfigError, load_config
 
 PAPER_EXPERIMENT_1 = """\
 name: paper_push_1
@@ -69,7 +69,7 @@ def test_yaml_file_and_round_trip(tmp_path):
         cfg.seed = 4
 
 
-@pytest.mark.filterwarnings("ignore::cam_push.config.ConfigWarning")  # CAM off: no effect
+@pytest.mark.filterwarnings("ignore::cam_push.studies.config.ConfigWarning")  # CAM off: no effect
 def test_per_axis_gains():
     c = load_config({"controller": {"alpha": 0.7, "beta": {"x": 0.3, "y": 0.5, "z": 1.0}}})
     assert c.controller.alpha == (0.7, 0.7, 0.7)
@@ -185,7 +185,7 @@ def test_exponent_floats_are_numbers(tmp_path):
     ],
 )
 def test_duplicate_keys_are_errors(tmp_path, text, field):
-    from cam_push import region, sweep_config
+    from cam_push.studies import region, sweep_config
 
     path = tmp_path / "dup.yaml"
     path.write_text(text)
@@ -199,7 +199,7 @@ def test_duplicate_keys_are_errors(tmp_path, text, field):
 def test_push_must_end_within_the_horizon_in_every_command():
     """start 2.9 s + 0.435 s in a 3 s run: refused by simulate (and grad, video) as by region,
     sweep and tune, naming the push's start."""
-    from cam_push import gradients, region, sweep_config, tune
+    from cam_push.studies import gradients, region, sweep_config, tune
 
     late = {"horizon_s": 3.0, "push": {"start_s": 2.9, "duration_s": 0.435}}
     for loader in (load_config, gradients.load_grad_config, region.load_region_config):
@@ -213,7 +213,7 @@ def test_push_must_end_within_the_horizon_in_every_command():
 
 
 def test_cam_only_values_warn_when_cam_is_off():
-    from cam_push import region, sweep_config
+    from cam_push.studies import region, sweep_config
 
     with pytest.warns(config.ConfigWarning) as rec:
         load_config({"controller": {"alpha": 0.5, "beta": {"y": 0.3}, "mu": 0.7}})
@@ -270,7 +270,7 @@ def test_unknown_keys_and_bad_sections(data, expected):
 
 def test_margin_kinds_are_the_metrics_ones():
     """config.MARGINS spells metrics.MARGINS (config does not import JAX to read a file)."""
-    from cam_push import metrics
+    from cam_push.sim import metrics
 
     assert config.MARGINS == metrics.MARGINS
     assert _error({"margin": "distance"}).startswith("margin: must be one of")
@@ -352,7 +352,7 @@ def _shipped_configs():
 def test_every_shipped_config_validates(path, cmd):
     """A shipped config that its own command would refuse (a renamed key, a range) fails here,
     not in a user's run; its header says which command reads it."""
-    from cam_push import gradients, region, sweep_config, tune
+    from cam_push.studies import gradients, region, sweep_config, tune
 
     loaders = {
         "simulate": load_config,

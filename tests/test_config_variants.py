@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from cam_push import config, gradients, region, sweep_config, tune
+from cam_push.studies import config, gradients, region, sweep_config, tune
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS_README = ROOT / "configs" / "README.md"

@@ -1,4 +1,4 @@
-"""The constraint solve with implicit tangents (cam_push._contact_solve), float64: its primal is
+"""The constraint solve with implicit tangents (cam_push.sim.contact_solve), float64: its primal is
 ``mjx.solve``'s bit for bit; its tangents match central differences of a converged solve and
 ``mjx.solve``'s own (unrolled) tangents, one at a time and under ``vmap``."""
 
@@ -9,8 +9,7 @@ import pytest
 from mujoco import mjx
 from mujoco.mjx._src.types import ConeType
 
-from cam_push import _contact_solve as contact_solve
-from cam_push import rollout
+from cam_push.sim import contact_solve, rollout
 
 
 @pytest.fixture(scope="module")

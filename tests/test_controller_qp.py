@@ -10,7 +10,7 @@ import pytest
 
 from benchmarks import controller_qp
 from benchmarks.controller_qp import ControllerQP
-from cam_push import motion_opt, wbc
+from cam_push.control import motion_opt, wbc
 
 
 def test_no_change_keeps_the_controllers_settings():

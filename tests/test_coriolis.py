@@ -1,12 +1,12 @@
 """How large are the velocity-product (Coriolis/centrifugal) torques the balancer leaves out?
 
-``cam_push.wbc`` omits the Coriolis feedforward ``C nu_cmd`` of eqs. (8), (9), (20) (it vanishes in
-balancing, ``nu_cmd = 0``) and the feedback never compensates ``C(q, qdot) qdot`` either; its docs
-call the velocity-product terms negligible in balancing. This measures them along a real closed
-loop: a 20 N s push from behind (0.1 s at t = 1 s) in double support, 3 s, plain balancer. At every
-10th recorded step MuJoCo's C API gives the bias force at the recorded state; its velocity part
-``c(q, qdot) = qfrc_bias(q, qdot) - qfrc_bias(q, 0)`` on the 27 joint rows is compared with the
-gravity torques ``g(q) = qfrc_bias(q, 0)`` on the same rows.
+``cam_push.control.wbc`` omits the Coriolis feedforward ``C nu_cmd`` of eqs. (8), (9), (20) (it
+vanishes in balancing, ``nu_cmd = 0``) and the feedback never compensates ``C(q, qdot) qdot``
+either; its docs call the velocity-product terms negligible in balancing. This measures them along a
+real closed loop: a 20 N s push from behind (0.1 s at t = 1 s) in double support, 3 s, plain
+balancer. At every 10th recorded step MuJoCo's C API gives the bias force at the recorded state; its
+velocity part ``c(q, qdot) = qfrc_bias(q, qdot) - qfrc_bias(q, 0)`` on the 27 joint rows is compared
+with the gravity torques ``g(q) = qfrc_bias(q, 0)`` on the same rows.
 
 Measured (float64, CPU): max |c_joints| = 0.146 N m (t = 1.08 s, left knee), max |g_joints| =
 12.9 N m, ratio 1.13 %. The bound below is about 2.7x that.
@@ -20,7 +20,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from cam_push import metrics, rollout
+from cam_push.sim import metrics, rollout
 
 IMPULSE_NS = 20.0
 EVERY = 10

@@ -196,7 +196,8 @@ SUMMARY_VERDICT = ("recovered", "status_code")
 def compute_rollout() -> dict:
     """The verdict, margin, slacks and peaks of ``ROLLOUT`` (those of ``cam-push simulate``'s
     summary.json)."""
-    from cam_push import config, metrics, rollout, simulate
+    from cam_push.sim import metrics, rollout
+    from cam_push.studies import config, simulate
 
     cfg = config.load_config(ROLLOUT)
     sim = rollout.make_simulator(simulate.rollout_config(cfg, record=False))
@@ -222,7 +223,7 @@ def compute_rollout() -> dict:
 
 def compute_region() -> list[dict]:
     """Each direction's status and bracket of the ``REGION`` map."""
-    from cam_push import region
+    from cam_push.studies import region
 
     df = region.run_region(region.load_region_config(REGION), log=lambda *_: None)
     keys = ("direction_deg", "status", "max_impulse_Ns", "upper_bracket_Ns")

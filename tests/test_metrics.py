@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from cam_push import metrics, toro
+from cam_push.robot import toro
+from cam_push.sim import metrics
 
 CRIT = metrics.RecoveryCriteria()
 Z2 = np.zeros(2)  # a CoM at rest (m/s)

@@ -18,7 +18,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from cam_push import dynamics, motion_opt, rollout, toro
+from cam_push import dynamics
+from cam_push.control import motion_opt
+from cam_push.robot import toro
+from cam_push.sim import rollout
 
 DT = 1e-3
 QPOS = jnp.asarray(toro.keyframe_qpos(toro.load_model(), "stand"))  # the measured state: stand

@@ -11,7 +11,8 @@ import sys
 
 import pytest
 
-from cam_push import _files, outdir, provenance
+from cam_push.studies import files as _files
+from cam_push.studies import outdir, provenance
 
 
 def _dead_pid() -> int:
@@ -32,7 +33,7 @@ def test_the_lock_is_exclusive_nested_and_released(tmp_path):
             [
                 sys.executable,
                 "-c",
-                "import sys; from cam_push import outdir\n"
+                "import sys; from cam_push.studies import outdir\n"
                 "try:\n    outdir.OutputLock(sys.argv[1]).acquire()\n"
                 "except outdir.OutDirError as e:\n    print(e); sys.exit(2)",
                 str(tmp_path),

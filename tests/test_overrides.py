@@ -9,8 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from cam_push import cli, config, gradients, region, sweep_config, tune
-from cam_push.config import ConfigError, apply_overrides, parse_override
+from cam_push import cli
+from cam_push.studies import config, gradients, region, sweep_config, tune
+from cam_push.studies.config import ConfigError, apply_overrides, parse_override
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from cam_push import push, toro
+from cam_push.robot import toro
+from cam_push.sim import push
 
 
 @pytest.fixture(scope="module")

@@ -18,7 +18,9 @@ import pytest
 from helpers import assert_matches_reference
 from mujoco import mjx
 
-from cam_push import dynamics, rollout, wbc
+from cam_push import dynamics
+from cam_push.control import wbc
+from cam_push.sim import rollout
 
 N_SAMPLES = 40
 
@@ -123,7 +125,7 @@ def sampled_motion_problems(toro_model):
     velocity bounds become active); the box
     QP of every sampled tick is rebuilt from the recorded state (A_a), the weights and the
     recorded q and bounds."""
-    from cam_push import motion_opt
+    from cam_push.control import motion_opt
 
     sim = rollout.make_simulator(
         rollout.RolloutConfig("double", horizon_s=1.5, cam_enabled=True, record=True)

@@ -14,7 +14,9 @@ import pandas as pd
 import pytest
 from tolerances import UPRIGHT_ATOL, UPRIGHT_RTOL, VERDICT_MARGIN
 
-from cam_push import cli, config, qp, region, wbc
+from cam_push import cli, qp
+from cam_push.control import wbc
+from cam_push.studies import config, region
 
 SMALL = {
     "name": "t",
@@ -239,7 +241,7 @@ def test_multisection_matches_bisection_simulated(runner_03):
 def test_quiet_steps_end_before_the_push_acts(runner_03):
     """``rollout.quiet_steps``: every tick before it has exactly zero push force, and the push
     acts within two ticks after it; clipped to [0, horizon]."""
-    from cam_push import push, rollout
+    from cam_push.sim import push, rollout
 
     sim = runner_03.sim
     dt = float(sim.mx.opt.timestep)
@@ -332,7 +334,7 @@ def test_shared_prefix_must_end_before_the_configs_push(prefix_runner_03):
 
 def test_gain_scalings_reach_the_motion_optimization(runner_03):
     """kp/ql/qp/ka (what tuned.yaml holds) scale motion_opt's defaults on every row."""
-    from cam_push import motion_opt
+    from cam_push.control import motion_opt
 
     cfg = region.load_region_config(
         {"controller": {"kp": 2.0, "ql": 0.5, "qp": 3.0, "ka": 1.5, "mu": 0.7, "l_max": {"y": 8}}}
@@ -351,8 +353,8 @@ def test_gain_scalings_reach_the_motion_optimization(runner_03):
     # the storage bound on y only; 0 (no bound) becomes inf, which leaves the paper's generator
     np.testing.assert_array_equal(p.cam.l_max, [[np.inf, 8.0, np.inf]] * 2)
     # `cam-push simulate` configs take the same key
-    from cam_push import config as cfgmod
-    from cam_push import simulate
+    from cam_push.studies import config as cfgmod
+    from cam_push.studies import simulate
 
     one = simulate.rollout_params(sim, cfgmod.load_config({"controller": {"l_max": {"x": 5}}}))
     np.testing.assert_array_equal(one.cam.l_max, [5.0, np.inf, np.inf])
@@ -374,7 +376,7 @@ def _load_script(name):
 
 def test_tuned_region_config_carries_the_tuned_design(tmp_path):
     """sweeps/tuned_region.py: tuned.yaml's controller replaces the template's, validated."""
-    from cam_push import tune
+    from cam_push.studies import tune
 
     template = str(ROOT / "configs/region_tune_check.yaml")
 
@@ -460,8 +462,9 @@ def test_joint_limit_shares_reach_every_rollout_config():
     """The static ``joint_rate_fraction`` / ``joint_range_fraction`` of simulate, region and
     sweep configs end up in the simulator's ``MotionOptConfig`` (building simulators only,
     nothing compiles)."""
-    from cam_push import config as cfgmod
-    from cam_push import motion_opt, simulate, sweep, sweep_config
+    from cam_push.control import motion_opt
+    from cam_push.studies import config as cfgmod
+    from cam_push.studies import simulate, sweep, sweep_config
 
     share = motion_opt.JointLimitShare(rate=0.85, range=0.97)
     keys = {"joint_rate_fraction": 0.85, "joint_range_fraction": 0.97}
@@ -639,7 +642,7 @@ def test_curate_tuning_collects_the_run_and_its_checks(tmp_path, capsys):
 
 
 def _tune_history(n):
-    # the columns cam_push.tune.tune_main writes after every iteration
+    # the columns cam_push.studies.tune.tune_main writes after every iteration
     return pd.DataFrame(
         {
             "iteration": range(n),
@@ -741,7 +744,8 @@ def test_region_meta_records_provenance_as_strict_json(tmp_path, monkeypatch):
 
     import pandas as pd
 
-    from cam_push import _files, provenance
+    from cam_push.studies import files as _files
+    from cam_push.studies import provenance
 
     df = pd.DataFrame(
         {"support": ["double"] * 2, "cam_enabled": [False] * 2, "direction_deg": [0.0, 180.0]}

@@ -12,7 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cam_push import cli, metrics, reproduce, rollout
+from cam_push import cli
+from cam_push.sim import metrics, rollout
+from cam_push.studies import reproduce
 
 
 def test_paper_push_parameters():

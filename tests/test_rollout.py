@@ -12,7 +12,9 @@ import numpy as np
 import pytest
 from tolerances import FALL_TIME_ATOL, UPRIGHT_ATOL, UPRIGHT_RTOL, VERDICT_MARGIN
 
-from cam_push import metrics, rollout, simulate, toro
+from cam_push.robot import toro
+from cam_push.sim import metrics, rollout
+from cam_push.studies import simulate
 
 IMPULSES = (0.0, 5.0, 90.0)
 
@@ -160,12 +162,12 @@ def test_make_simulator_float32_builds_without_truncation_warnings():
     code = (
         "import warnings; warnings.simplefilter('error', UserWarning)\n"
         "import jax; jax.config.update('jax_enable_x64', False)\n"
-        "from cam_push import rollout\n"
+        "from cam_push.sim import rollout\n"
         "sim = rollout.make_simulator(rollout.RolloutConfig())\n"
         "print(sim.total_mass.dtype, sim.limits.q_lo.dtype, sim.support_box.dtype)\n"
         # the design defaults and the tuner's final design (written to tuned.yaml every
         # iteration) ask for float64 too
-        "import numpy as np; from cam_push import tune\n"
+        "import numpy as np; from cam_push.studies import tune\n"
         "d = rollout.default_design()\n"
         f"cfg = tune.load_tune_config({str(root / 'configs' / 'tune_quick.yaml')!r})\n"
         "theta = tune.final_theta(cfg, np.zeros(11))\n"

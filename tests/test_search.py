@@ -1,11 +1,12 @@
-"""The bracket update shared by region's and tune's impulse searches (cam_push/_search.py)."""
+"""The bracket update shared by region's and tune's impulse searches
+(cam_push/studies/search.py)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from cam_push._search import first_failure_bracket, interior_points
+from cam_push.studies.search import first_failure_bracket, interior_points
 
 
 def test_first_failure_bracket_cases():

@@ -21,8 +21,9 @@ import pandas as pd
 import pytest
 from tolerances import FALL_TIME_ATOL, UPRIGHT_ATOL, UPRIGHT_RTOL, VERDICT_MARGIN
 
-from cam_push import cli, config, sweep, sweep_config
-from cam_push.config import ConfigError
+from cam_push import cli
+from cam_push.studies import config, sweep, sweep_config
+from cam_push.studies.config import ConfigError
 
 SMALL = {
     "name": "small",
@@ -104,7 +105,7 @@ def test_grid_is_the_cartesian_product_in_order():
     assert df.case.tolist() == list(range(len(df)))
 
 
-@pytest.mark.filterwarnings("ignore::cam_push.config.ConfigWarning")  # CAM off: no effect
+@pytest.mark.filterwarnings("ignore::cam_push.studies.config.ConfigWarning")  # CAM off: no effect
 def test_joint_per_axis_leaf_sets_all_axes():
     df = sweep_config.expand(sweep_config.load_sweep_config({"controller": {"beta": [0.2, 0.6]}}))
     assert len(df) == 2
@@ -304,7 +305,7 @@ _SHARD_SCRIPT = textwrap.dedent(
     import json, sys
     import jax
     jax.config.update("jax_enable_x64", True)
-    from cam_push import sweep, sweep_config
+    from cam_push.studies import sweep, sweep_config
     from cam_push._cache import enable_compilation_cache
     enable_compilation_cache()
     assert len(jax.devices()) == 2, jax.devices()
@@ -382,7 +383,7 @@ def _write_cfg(tmp_path, **over) -> Path:
 
 def _other_code(monkeypatch, commit="f" * 40):
     """Make this process look like another code version (a new commit)."""
-    from cam_push import provenance
+    from cam_push.studies import provenance
 
     real = provenance.code_version
     monkeypatch.setattr(provenance, "code_version", lambda: real() | {"commit": commit})
@@ -403,7 +404,8 @@ def _count_chunk_runs(monkeypatch) -> list:
 def test_chunks_record_provenance_and_other_code_is_refused(tmp_path, monkeypatch, capsys):
     """A rerun after a code change (here: another commit) never labels old rows as new: it is
     refused with one line that says how to proceed; --fresh recomputes every chunk."""
-    from cam_push import _files, provenance
+    from cam_push.studies import files as _files
+    from cam_push.studies import provenance
 
     cfg, out = _write_cfg(tmp_path), tmp_path / "run"
     assert cli.main(["sweep", str(cfg), "--out", str(out)]) == 0

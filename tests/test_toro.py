@@ -8,7 +8,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from cam_push import _model_build, toro
+from cam_push.robot import build as _model_build
+from cam_push.robot import toro
 
 TABLE = Path(__file__).resolve().parents[2] / "shared" / "toro" / "toro_parameters.json"
 

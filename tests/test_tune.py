@@ -19,8 +19,10 @@ import pandas as pd
 import pytest
 import yaml
 
-from cam_push import cli, config, gradients, rollout, tune
-from cam_push import push as push_mod
+from cam_push import cli
+from cam_push.sim import push as push_mod
+from cam_push.sim import rollout
+from cam_push.studies import config, gradients, tune
 
 HORIZON = 1.0  # s
 START = 0.3  # s, push start
@@ -659,7 +661,7 @@ def _checkpoint(cfg, provenance=None) -> tune.TuneCheckpoint:
 def test_tune_refuses_to_resume_iterations_of_other_code(tmp_path, capsys, recorded):
     """The same config's checkpoint, written by other code (or by code that recorded no
     provenance): one line that says how to proceed, exit 2, nothing run."""
-    from cam_push import provenance
+    from cam_push.studies import provenance
 
     p = tmp_path / "t.yaml"
     p.write_text("iterations: 1\n")

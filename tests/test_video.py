@@ -1,6 +1,7 @@
-"""Videos of rollouts (cam_push.video): a short rollout rendered to an H.264 MP4 of the simulated
-length whose frames change, ``--video`` leaving summary.json byte-identical, the side-by-side
-``cam-push video`` of two runs, one-line errors with exit status 2 (bad input, no OpenGL).
+"""Videos of rollouts (cam_push.sim.video): a short rollout rendered to an H.264 MP4 of the
+simulated length whose frames change, ``--video`` leaving summary.json byte-identical, the
+side-by-side ``cam-push video`` of two runs, one-line errors with exit status 2 (bad input, no
+OpenGL).
 
 Rendering runs in child processes (``python -m cam_push.cli``): ``mujoco`` takes its OpenGL
 backend when it is imported, and this process imported it before any backend was chosen.
@@ -16,7 +17,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from cam_push import cli, video
+from cam_push import cli
+from cam_push.sim import video
 
 imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")
 

@@ -99,7 +99,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from cam_push import toro
+from cam_push.robot import toro
 
 __all__ = [
     "MARGINS",

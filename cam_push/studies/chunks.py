@@ -1,10 +1,11 @@
 """Sweep chunks: how a sweep's rollouts are cut into compiled batches, and how one runs.
 
-``plan_chunks`` groups the rollouts of an expansion (``cam_push.sweep_config.expand``) by their
-static settings (support, CAM on/off) and cuts each group into chunks; ``ChunkRunner`` builds the
-jitted, vmapped closed loop of a group once and runs a chunk of it (sharded over the local
+``plan_chunks`` groups the rollouts of an expansion (``cam_push.studies.sweep_config.expand``) by
+their static settings (support, CAM on/off) and cuts each group into chunks; ``ChunkRunner`` builds
+the jitted, vmapped closed loop of a group once and runs a chunk of it (sharded over the local
 devices), and ``outcome_frame`` turns its metrics into the outcome columns of the results
-table. ``runner_for`` keeps one runner per static setting in the process.
+table. ``runner_for`` keeps one runner per static setting in the process. ``SweepError``
+is the sweep's user-facing error, raised by ``sweep`` and ``ray_backend``.
 """
 
 from __future__ import annotations
@@ -14,20 +15,25 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 import pandas as pd
 
-from cam_push.config import AXES
+from cam_push.studies.config import AXES
 
 if TYPE_CHECKING:  # annotations only: the module imports jax lazily
-    from cam_push import motion_opt
+    from cam_push.control import motion_opt
 
 __all__ = [
     "Chunk",
     "ChunkRunner",
+    "SweepError",
     "outcome_frame",
     "plan_chunks",
     "plant_variation",
     "runner_for",
     "simulated_rollouts",
 ]
+
+
+class SweepError(Exception):
+    """A user-facing problem with the output directory (e.g. it holds another config's results)."""
 
 
 def _dtype_name() -> str:
@@ -74,7 +80,7 @@ def simulated_rollouts(batch: int, devices: int = 1, cpu: bool = False) -> int:
     ``rollout.vmap_blocks``), elsewhere the batch as it is."""
     if not cpu:
         return batch
-    from cam_push.rollout import CPU_BLOCK
+    from cam_push.sim.rollout import CPU_BLOCK
 
     per = -(-batch // devices)
     if per > CPU_BLOCK:
@@ -118,7 +124,8 @@ class ChunkRunner:
         import jax
         import jax.numpy as jnp
 
-        from cam_push import motion_opt, rollout
+        from cam_push.control import motion_opt
+        from cam_push.sim import rollout
 
         key = (support, cam)
         if key not in self._compiled:
@@ -160,7 +167,7 @@ class ChunkRunner:
         import jax
         import jax.numpy as jnp
 
-        from cam_push import push, rollout
+        from cam_push.sim import push, rollout
 
         sim, fn, sharding = self._get(chunk.support, chunk.cam_enabled)
         rows = df.set_index("case").loc[chunk.cases]

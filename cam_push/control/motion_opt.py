@@ -60,9 +60,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from cam_push import dynamics, qp, toro
+from cam_push import dynamics, qp
+from cam_push.control.wbc import Command, orientation_error
 from cam_push.dynamics import ModelIndex, PaperDynamics
-from cam_push.wbc import Command, orientation_error
+from cam_push.robot import toro
 
 __all__ = [
     "ADJUSTED_ARM_JOINTS",

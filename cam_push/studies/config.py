@@ -5,7 +5,7 @@ Schema (YAML; every key optional, defaults are those of the dataclasses below)::
     name: exp                # str, non-empty
     support: double          # double | single_right
     horizon_s: 3.0           # > 0, simulated time (s)
-    push:                    # cam_push.push.PushParams (same field names)
+    push:                    # cam_push.sim.push.PushParams (same field names)
       start_s: 1.0           # >= 0
       impulse_Ns: 18.0       # >= 0
       direction_deg: 0.0     # any finite number (0 = +x = push from behind, 90 = +y)
@@ -368,7 +368,7 @@ JOINT_RANGE_FRACTION_DOC = "share of the joint position ranges eq. (17) lets the
 
 def joint_share(cfg):
     """``motion_opt.JointLimitShare`` of a simulate, region or sweep config."""
-    from cam_push.motion_opt import JointLimitShare
+    from cam_push.control.motion_opt import JointLimitShare
 
     return JointLimitShare(rate=cfg.joint_rate_fraction, range=cfg.joint_range_fraction)
 
@@ -384,7 +384,7 @@ MARGIN_DOC = (
 
 @dataclasses.dataclass(frozen=True)
 class PushConfig:
-    """The push (``cam_push.push``; the field names are those of ``PushParams``)."""
+    """The push (``cam_push.sim.push``; the field names are those of ``PushParams``)."""
 
     start_s: float = option(1.0, Number(lo=0.0), "s, start time t0")
     impulse_Ns: float = option(18.0, Number(lo=0.0), "N s, impulse I")

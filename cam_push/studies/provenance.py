@@ -46,7 +46,7 @@ __all__ = [
 # The libraries whose versions a result records (distribution names).
 LIBRARIES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy", "pandas")
 
-_PACKAGE_DIR = Path(__file__).resolve().parent
+_PACKAGE_DIR = Path(__file__).resolve().parents[1]  # cam_push/
 
 
 def _git(*args: str) -> str | None:
@@ -66,7 +66,7 @@ def _git(*args: str) -> str | None:
 def _source_files() -> list[Path]:
     """The package's own files that decide what it computes: Python sources and assets."""
     files = [p for p in _PACKAGE_DIR.rglob("*.py") if "__pycache__" not in p.parts]
-    files += [p for p in (_PACKAGE_DIR / "assets").rglob("*") if p.is_file()]
+    files += [p for p in (_PACKAGE_DIR / "robot" / "assets").rglob("*") if p.is_file()]
     return sorted(files)
 
 

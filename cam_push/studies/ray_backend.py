@@ -15,7 +15,7 @@ from collections.abc import Iterator
 
 import pandas as pd
 
-from cam_push import config as cfgmod
+from cam_push.studies import config as cfgmod
 
 __all__ = ["run_chunks"]
 
@@ -34,14 +34,14 @@ def _task(
 
     # The driver's precision (workers are fresh processes with JAX's default float32).
     jax.config.update("jax_enable_x64", x64)
-    from cam_push import chunks
     from cam_push._cache import enable_compilation_cache
+    from cam_push.studies import chunks
 
     enable_compilation_cache()
     # One device per task: Ray assigns the GPU (CUDA_VISIBLE_DEVICES) or a CPU. The worker
     # process keeps the runner for its later tasks.
     runner = chunks.runner_for(horizon_s, pv, jax.local_devices()[:1], joint_share)
-    from cam_push import provenance
+    from cam_push.studies import provenance
 
     return runner.run(rows, chunk), provenance.device()
 
@@ -52,7 +52,7 @@ def run_chunks(df: pd.DataFrame, todo, cfg, plant_variation: bool, address: str 
     try:
         import ray
     except ImportError:
-        from cam_push.sweep import SweepError
+        from cam_push.studies.chunks import SweepError
 
         raise SweepError(
             "--backend ray: Ray is not installed (pip install 'cam-push[ray]')"

@@ -18,7 +18,7 @@ from typing import Any
 
 __all__ = ["atomic_write", "dumps", "strict", "write_json", "write_parquet"]
 
-# Parquet file metadata key of a result's provenance (cam_push.provenance.record(), JSON).
+# Parquet file metadata key of a result's provenance (cam_push.studies.provenance.record(), JSON).
 PROVENANCE_KEY = b"cam_push.provenance"
 
 

@@ -4,7 +4,7 @@ A sweep config names thousands of closed-loop rollouts over a grid and/or random
 push, controller and model parameters; ``load_sweep_config`` validates it, ``expand`` lists its
 rollouts, a row each, and ``config_hash`` identifies what determines their results.
 
-Config (extends the ``simulate`` schema, ``cam_push.config``)::
+Config (extends the ``simulate`` schema, ``cam_push.studies.config``)::
 
     name: paper_ds
     support: double               # double | single_right, or a list of them (grid axis)
@@ -35,7 +35,7 @@ docs/cam.md) take these forms for all three axes at once, or a mapping
 ``{x: .., y: .., z: ..}`` of them (one axis each). ``cam_enabled`` and ``support`` are a value
 or a list. The rollouts are the Cartesian product of the grid axes with the ``samples`` draws
 (each draw sets all random leaves at once). Unknown keys, values out of range and wrong types
-are one-line errors naming the field (``cam_push.config.ConfigError``).
+are one-line errors naming the field (``cam_push.studies.config.ConfigError``).
 
 The gain keys ``kp``, ``ql``, ``qp``, ``ka`` scale the diagonal matrices K_p, Q_l, Q_p, K_a of
 the motion optimization (eqs. 13-17) relative to their hand-tuned defaults
@@ -63,8 +63,8 @@ from typing import Any, NamedTuple
 import numpy as np
 import pandas as pd
 
-from cam_push import config as cfgmod
-from cam_push.config import (
+from cam_push.studies import config as cfgmod
+from cam_push.studies.config import (
     AXES,
     GAIN_SCALE,
     Boolean,

@@ -72,10 +72,12 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from cam_push import config as cfgmod
-from cam_push import motion_opt, outdir, qp, rollout, wbc
-from cam_push._search import first_failure_bracket, interior_points
-from cam_push.config import (
+from cam_push import qp
+from cam_push.control import motion_opt, wbc
+from cam_push.sim import rollout
+from cam_push.studies import config as cfgmod
+from cam_push.studies import outdir
+from cam_push.studies.config import (
     Boolean,
     Choice,
     ConfigError,
@@ -88,6 +90,7 @@ from cam_push.config import (
     parse_section,
     section,
 )
+from cam_push.studies.search import first_failure_bracket, interior_points
 
 __all__ = [
     "SEARCH_METHODS",
@@ -740,7 +743,7 @@ def plot_region(df: pd.DataFrame, path: str, title: str) -> None:
 def write_region(out: Path, cfg: RegionConfig, df: pd.DataFrame, meta: dict) -> None:
     """``boundary.parquet`` (``meta["provenance"]`` in its file metadata), ``region.png`` and
     ``meta.json`` (strict JSON) into ``out``, atomically each."""
-    from cam_push import _files
+    from cam_push.studies import files as _files
 
     out.mkdir(parents=True, exist_ok=True)
     _files.write_parquet(out / "boundary.parquet", df, provenance=meta.get("provenance"))

@@ -6,7 +6,7 @@ temporary names and renamed, so an interrupted run leaves no half-written result
 
 ``summary.json`` is strict JSON: a quantity that is not finite (the margin of a diverged run)
 is ``null``, and ``status`` says why; ``fall_time_s`` is ``null`` when the robot did not fall.
-``provenance`` is ``cam_push.provenance.record()``: the code version (git commit and dirty
+``provenance`` is ``cam_push.studies.provenance.record()``: the code version (git commit and dirty
 flag, package version, source digest), the library versions, the precision and the device.
 
 ``trajectory.parquet`` holds the unit of every column as its parquet field metadata
@@ -26,9 +26,14 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from cam_push import _files, metrics, motion_opt, provenance, push, rollout, rollout_summary, toro
-from cam_push import config as config_mod
 from cam_push._device import device_label
+from cam_push.control import motion_opt
+from cam_push.robot import toro
+from cam_push.sim import metrics, push, rollout
+from cam_push.sim import summary as rollout_summary
+from cam_push.studies import config as config_mod
+from cam_push.studies import files as _files
+from cam_push.studies import provenance
 
 __all__ = [
     "CAM_REFERENCE_COLUMNS",
@@ -185,7 +190,7 @@ def trajectory_frame(rec: rollout_summary.Record, cam_enabled: bool = True) -> p
     cols["qp_iterations"] = r.qp_iterations
     cols["motion_qp_iterations"] = r.motion_qp_iterations
     # MuJoCo qpos at the end of each step (free joint: position m, quaternion; hinges: rad), so
-    # a finished run can be rendered (cam_push.video) without simulating again.
+    # a finished run can be rendered (cam_push.sim.video) without simulating again.
     for k in range(r.qpos.shape[1]):
         cols[f"qpos_{k}"] = r.qpos[:, k]
     if not cam_enabled:

@@ -19,7 +19,7 @@ and rendering never touches the physics.
   force's, ``ARROW_M_PER_N`` m long per N (at most ``ARROW_MAX_M``), drawn while the force is
   non-zero.
 * Overlay: the run's label, the time (s), the CAM reference phase per axis (0 idle,
-  1 generation, 2 reduction, 3 posture recovery; ``cam_push.cam_reference``), the push force
+  1 generation, 2 reduction, 3 posture recovery; ``cam_push.control.cam_reference``), the push force
   while it acts (N) and the run's verdict.
 * Encoding: H.264 (libx264, yuv420p) in an MP4, through ``imageio-ffmpeg``'s bundled ffmpeg.
 
@@ -79,7 +79,7 @@ CAMERA_ELEVATION_DEG = -12.0
 # clipped to LOOKAT_Z_M: down to -0.4 m the camera (0.67 m above it) stays above the floor.
 LOOKAT_Z_M = (-0.4, 0.9)
 FLOOR_ALPHA = 0.55
-# The CAM reference's phases (cam_push.cam_reference: IDLE, GENERATION, REDUCTION,
+# The CAM reference's phases (cam_push.control.cam_reference: IDLE, GENERATION, REDUCTION,
 # POSTURE_RECOVERY), as the overlay writes them.
 PHASE_LABELS = ("idle", "1 generation", "2 reduction", "3 recovery")
 ARROW_RGBA = (0.9, 0.15, 0.1, 1.0)
@@ -354,7 +354,7 @@ def render_model(width: int, height: int):
     ``width`` x ``height`` px."""
     import mujoco
 
-    from cam_push import toro
+    from cam_push.robot import toro
 
     spec = mujoco.MjSpec.from_file(toro.model_xml_path())
     spec.add_texture(
@@ -411,7 +411,7 @@ class RunRenderer:
     def __init__(self, width: int, height: int):
         import mujoco
 
-        from cam_push import toro
+        from cam_push.robot import toro
 
         self.width, self.height = width, height
         self.model = render_model(width, height)

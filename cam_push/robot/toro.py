@@ -1,7 +1,7 @@
 """The TORO humanoid model (27 actuated DoF + free-floating pelvis) and its names.
 
-The MJCF lives in ``cam_push/assets/toro.xml``; it is generated from the TORO parameter table by
-``cam_push._model_build`` (which documents every modelling decision: mass reconciliation to the
+The MJCF lives in ``cam_push/robot/assets/toro.xml``; it is generated from the TORO parameter table
+by ``cam_push.robot.build`` (which documents every modelling decision: mass reconciliation to the
 paper's 79.2 kg, welded hand rolls, sole boxes, drive armature). Other modules take names and
 index sets from here, never magic offsets.
 """
@@ -15,7 +15,7 @@ from importlib import resources
 import mujoco
 import numpy as np
 
-from cam_push._model_build import JOINT_GROUPS
+from cam_push.robot.build import JOINT_GROUPS
 
 __all__ = [
     "ARM_JOINTS",
@@ -59,7 +59,7 @@ ARM_JOINTS = (*JOINT_GROUPS["right_arm"], *JOINT_GROUPS["left_arm"])
 
 def model_xml_path() -> str:
     """Path of the packaged TORO MJCF."""
-    return str(resources.files("cam_push") / "assets" / "toro.xml")
+    return str(resources.files("cam_push.robot") / "assets" / "toro.xml")
 
 
 @functools.cache

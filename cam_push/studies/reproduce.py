@@ -15,7 +15,7 @@
 
 Each writes PNGs and a JSON summary (recovered, margin, phase sequence per axis, peak CAM) into
 ``DIR`` atomically; with ``--video`` exp1 and exp2 also write the run as ``<target>.mp4`` and a
-strip of its key frames as ``<target>_frames.png`` (``cam_push.video``). The functions that
+strip of its key frames as ``<target>_frames.png`` (``cam_push.sim.video``). The functions that
 build parameters, extract phase boundaries and plot are pure and take numpy inputs, so they can
 be tested without a rollout.
 """
@@ -34,8 +34,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from cam_push import push, rollout, simulate, toro
 from cam_push._device import device_label
+from cam_push.robot import toro
+from cam_push.sim import push, rollout
+from cam_push.studies import simulate
 
 __all__ = [
     "EXP1",
@@ -515,7 +517,8 @@ def _caption(exp: Experiment, s: dict) -> str:
 
 def _write_json(path: Path, obj) -> None:
     """``obj`` as strict JSON (``_files``), with the provenance of the code that made it."""
-    from cam_push import _files, provenance
+    from cam_push.studies import files as _files
+    from cam_push.studies import provenance
 
     _files.write_json(path, {**obj, "provenance": provenance.record()})
 
@@ -528,7 +531,7 @@ def run(
 ) -> dict:
     """Simulate ``which`` (fig3 | exp1 | exp2) and write its PNGs and ``<which>.json``.
 
-    With ``video_settings`` (a ``cam_push.video.VideoSettings``; exp1 and exp2 only) also the
+    With ``video_settings`` (a ``cam_push.sim.video.VideoSettings``; exp1 and exp2 only) also the
     run's video ``<which>.mp4`` and its key frames ``<which>_frames.png``, after the rest (a
     ``video.RenderError`` leaves the figures and the JSON written).
     """
@@ -625,7 +628,7 @@ def run(
 def write_videos(exp: Experiment, rec, s: dict, out: Path, settings, log) -> None:
     """``<name>.mp4`` (the run, real time) and ``<name>_frames.png`` (its key frames) of one
     experiment's run: ``rec`` its numpy ``Record``, ``s`` its ``summarize`` dict."""
-    from cam_push import video
+    from cam_push.sim import video
 
     clip = video.Clip(
         label=f"{exp.name}: CAM on",

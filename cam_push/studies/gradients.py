@@ -45,13 +45,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cam_push import _files, provenance, rollout, simulate
-from cam_push import config as cfgmod
-from cam_push import push as push_mod
-from cam_push._contact_solve import CONTACT_TANGENTS
 from cam_push._device import device_label
-from cam_push._search import first_failure_bracket, interior_points
-from cam_push.config import Choice, ConfigError, Number, Spec, option, parse_section
+from cam_push.sim import push as push_mod
+from cam_push.sim import rollout
+from cam_push.sim.contact_solve import CONTACT_TANGENTS
+from cam_push.studies import config as cfgmod
+from cam_push.studies import files as _files
+from cam_push.studies import provenance, simulate
+from cam_push.studies.config import Choice, ConfigError, Number, Spec, option, parse_section
+from cam_push.studies.search import first_failure_bracket, interior_points
 
 # How MJX's constraint solve is differentiated (``RolloutConfig.contact_tangents``).
 CONTACT_TANGENTS_DOC = (

@@ -40,12 +40,14 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from cam_push import _files, metrics, outdir, provenance, rollout, simulate
-from cam_push import config as cfgmod
-from cam_push import push as push_mod
-from cam_push._contact_solve import CONTACT_TANGENTS
 from cam_push._device import device_label
-from cam_push.config import (
+from cam_push.sim import metrics, rollout
+from cam_push.sim import push as push_mod
+from cam_push.sim.contact_solve import CONTACT_TANGENTS
+from cam_push.studies import config as cfgmod
+from cam_push.studies import files as _files
+from cam_push.studies import outdir, provenance, simulate
+from cam_push.studies.config import (
     Choice,
     ConfigError,
     ControllerConfig,
@@ -57,7 +59,7 @@ from cam_push.config import (
     parse_section,
     section,
 )
-from cam_push.gradients import (
+from cam_push.studies.gradients import (
     CONTACT_TANGENTS_DOC,
     N_THETA,
     NAMES,

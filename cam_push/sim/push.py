@@ -27,7 +27,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import mujoco
 
-from cam_push import toro
+from cam_push.robot import toro
 
 __all__ = [
     "PushIds",

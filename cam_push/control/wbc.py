@@ -40,8 +40,9 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from cam_push import qp, toro
+from cam_push import qp
 from cam_push.dynamics import CentroidalFrame, ModelIndex, PaperDynamics, commanded_motion, skew
+from cam_push.robot import toro
 
 __all__ = [
     "SUPPORT_MODES",

@@ -28,8 +28,12 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from cam_push import _contact_solve, cam_reference, dynamics, metrics, motion_opt, push, toro, wbc
-from cam_push.rollout_summary import (
+from cam_push import dynamics
+from cam_push.control import cam_reference, motion_opt, wbc
+from cam_push.robot import toro
+from cam_push.sim import contact_solve as _contact_solve
+from cam_push.sim import metrics, push
+from cam_push.sim.summary import (
     Record,
     RolloutSummary,
     initial_summary,
@@ -75,7 +79,8 @@ class RolloutConfig:
     # one forward-kinematics pass instead of two.
     plant_variation: bool = False
     # N m, temperature of the CAM reference's smoothed threshold logic (``cam_reference.step``'s
-    # ``smoothing``; 0 = the exact logic of eqs. 23-24). For gradients (``cam_push.gradients``).
+    # ``smoothing``; 0 = the exact logic of eqs. 23-24). For gradients
+    # (``cam_push.studies.gradients``).
     cam_smoothing: float = 0.0
     # After the robot has fallen (``metrics``: a fall criterion violated, or diverged) its two
     # QPs stop iterating and reuse the last tick's solutions (``qp.SKIPPED``). A fall is final

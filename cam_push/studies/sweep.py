@@ -1,6 +1,6 @@
 """Parameter sweeps at scale: ``cam-push sweep CONFIG.yaml --out DIR``.
 
-A sweep runs thousands of closed-loop rollouts (``cam_push.rollout``) over a grid and/or random
+A sweep runs thousands of closed-loop rollouts (``cam_push.sim.rollout``) over a grid and/or random
 samples of push, controller and model parameters, and leaves one table, ``DIR/results.parquet``,
 with a row per rollout.
 
@@ -50,18 +50,19 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from cam_push import config as cfgmod
-from cam_push import outdir
-from cam_push.chunks import (
+from cam_push.studies import config as cfgmod
+from cam_push.studies import outdir
+from cam_push.studies.chunks import (
     Chunk,
     ChunkRunner,
+    SweepError,
     outcome_frame,
     plan_chunks,
     plant_variation,
     runner_for,
     simulated_rollouts,
 )
-from cam_push.sweep_config import SweepConfig, config_hash, expand, resolved
+from cam_push.studies.sweep_config import SweepConfig, config_hash, expand, resolved
 
 __all__ = [
     "Chunk",
@@ -77,10 +78,6 @@ __all__ = [
 ]
 
 
-class SweepError(Exception):
-    """A user-facing problem with the output directory (e.g. it holds another config's results)."""
-
-
 # --------------------------------------------------------------------------------------------
 # The run
 
@@ -90,7 +87,7 @@ def _chunk_path(out: Path, index: int) -> Path:
 
 
 def _write_json(path: Path, data: dict) -> None:
-    from cam_push import _files
+    from cam_push.studies import files as _files
 
     _files.write_json(path, data)
 
@@ -110,7 +107,8 @@ def _chunk_files(out: Path) -> list[Path]:
 def _check_chunk_code(out: Path, prov: dict, log: Callable[[str], None]) -> None:
     """Refuse chunk files that other code computed (``provenance.difference``); note chunks
     of another device kind (agreeing to round-off, so they are kept)."""
-    from cam_push import _files, provenance
+    from cam_push.studies import files as _files
+    from cam_push.studies import provenance
 
     files = _chunk_files(out)
     foreign, devices = [], set()
@@ -150,7 +148,7 @@ def prepare_dir(
     results of another config, or chunks that other code computed (``prov``: this run's
     ``provenance.record()``), are refused with a ``SweepError`` that says how to proceed.
     """
-    from cam_push import provenance
+    from cam_push.studies import provenance
 
     prov = prov if prov is not None else provenance.record()
     h = config_hash(cfg)
@@ -217,7 +215,7 @@ class Progress:
 
 
 def _write_chunk(out: Path, chunk: Chunk, res: pd.DataFrame, prov: dict) -> None:
-    from cam_push import _files
+    from cam_push.studies import files as _files
 
     _files.write_parquet(_chunk_path(out, chunk.index), res, provenance=prov)
 
@@ -232,7 +230,7 @@ def _run_local(df, todo, cfg, out, progress, pv, devices, prov):
 
 
 def _run_ray(df, todo, cfg, out, progress, pv, address, prov):
-    from cam_push import _ray_backend
+    from cam_push.studies import ray_backend as _ray_backend
 
     for chunk, res, device in _ray_backend.run_chunks(df, todo, cfg, pv, address):
         outdir.check_interrupted()
@@ -258,7 +256,7 @@ def _padding_note(chunks: list[Chunk], devices: int, cpu: bool) -> str:
 
 
 def _cpu_block() -> int:
-    from cam_push.rollout import CPU_BLOCK
+    from cam_push.sim.rollout import CPU_BLOCK
 
     return CPU_BLOCK
 
@@ -287,7 +285,7 @@ def run_sweep(
     """
     import jax
 
-    from cam_push import provenance
+    from cam_push.studies import provenance
 
     out = Path(out)
     df = expand(cfg)
@@ -337,7 +335,7 @@ def consolidate(
 ) -> pd.DataFrame:
     """Join the chunk files with the expansion into ``out/results.parquet`` (ordered by case;
     ``prov``: the provenance its file metadata records)."""
-    from cam_push import _files
+    from cam_push.studies import files as _files
 
     parts = [pd.read_parquet(_chunk_path(out, c.index)) for c in chunks]
     res = pd.concat(parts, ignore_index=True)
@@ -383,7 +381,7 @@ def write_figure(out: Path, table: pd.DataFrame, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from cam_push._files import atomic_write as _atomic_write
+    from cam_push.studies.files import atomic_write as _atomic_write
 
     groups = list(table.groupby(["support", "cam_enabled"], sort=True))
     polar = table["direction_deg"].nunique() > 1
