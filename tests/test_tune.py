@@ -295,8 +295,8 @@ def test_ad_matches_central_differences(ad_fd):
     assert np.all(g.dimpulse < 0)
 
 
-# A push whose phase 1 starts inside the tuner's step: 12 N s from behind peaks just above
-# 0.89 of the ankle-torque limit here, so with alpha_y = 0.885 and the relative step 0.01 of
+# A push whose phase 1 starts inside the tuner's step: 12 N s from behind peaks at 0.886-0.892
+# of the ankle-torque limit here, so with alpha_y = 0.885 and the relative step 0.01 of
 # `cam-push grad --fd`, phase 1 starts at alpha_y - h and not at alpha_y + h. The second push
 # (14 N s) is inside phase 1 over the whole step (its end moves with alpha_y).
 SWITCH_ALPHA = 0.885
