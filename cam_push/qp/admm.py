@@ -27,7 +27,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from cam_push.qp import linalg
-from cam_push.qp.control import loop_unroll
+from cam_push.qp.control import admm_steps
 from cam_push.qp.linalg import inf_norm, safe_div
 from cam_push.qp.scaling import Scaled, residuals
 from cam_push.qp.types import (
@@ -169,17 +169,8 @@ def run(sc: Scaled, start: Start, s: QPSettings, tol: Tolerances, status0=None) 
     )
 
     def chunk(F, rv, st: QPState):
-        def one(_, c):
-            x, z, y, _, _ = c
-            xn, zn, yn = step(F, rv, (x, z, y), sc, a)
-            return xn, zn, yn, x, y
-
-        x, z, y, xp, yp = lax.fori_loop(
-            0,
-            a.check_interval,
-            one,
-            (st.x, st.z, st.y, st.x_prev, st.y_prev),
-            unroll=loop_unroll(s.unrolled(), a.check_interval),
+        x, z, y, xp, yp = admm_steps(
+            lambda c: step(F, rv, c, sc, a), st.x, st.z, st.y, a.check_interval, s.unrolled()
         )
         st = st._replace(
             x=x, z=z, y=y, x_prev=xp, y_prev=yp, iteration=st.iteration + a.check_interval

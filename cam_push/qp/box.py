@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from jax import lax
 from jax.scipy.linalg import cho_factor, cho_solve
 
-from cam_push.qp.control import finite_or, loop_unroll
+from cam_push.qp.control import admm_steps, finite_or
 from cam_push.qp.implicit import implicit_solution
 from cam_push.qp.linalg import inf_norm, safe_div
 from cam_push.qp.polish import active_sets, kkt_tol, row_kkt_errors
@@ -208,17 +208,8 @@ def solve_primal(P, q, lb, ub, init, s: QPSettings, tol: Tolerances, skip=None):
         return rp, npn, rd, nd, sp, sd
 
     def chunk(st: QPState):
-        def one(_, cc):
-            x, z, y, _, _ = cc
-            xn, zn, yn = step(st.rho, (x, z, y))
-            return xn, zn, yn, x, y
-
-        x, z, y, xp, yp = lax.fori_loop(
-            0,
-            a.check_interval,
-            one,
-            (st.x, st.z, st.y, st.x_prev, st.y_prev),
-            unroll=loop_unroll(s.unrolled(), a.check_interval),
+        x, z, y, xp, yp = admm_steps(
+            lambda c: step(st.rho, c), st.x, st.z, st.y, a.check_interval, s.unrolled()
         )
         it = st.iteration + a.check_interval
         rp, npn, rd, nd, sp, sd = residuals(x, z, y)

@@ -19,6 +19,22 @@ def loop_unroll(unroll: bool, trips: int) -> bool | None:
     return True if unroll and trips > 0 else None
 
 
+def admm_steps(step, x, z, y, count: int, unroll: bool):
+    """``count`` ADMM steps ``step((x, z, y)) -> (x, z, y)`` as one ``fori_loop``: returns the
+    last iterate ``(x, z, y)`` and the one before it ``(x_prev, y_prev)``, whose difference the
+    infeasibility certificates use (OSQP, Sec. 3.4).
+
+    Shared by the general ADMM (``admm.run``) and the box QP's (``box.solve_box_qp``).
+    """
+
+    def one(_, c):
+        xk, zk, yk, _, _ = c
+        xn, zn, yn = step((xk, zk, yk))
+        return xn, zn, yn, xk, yk
+
+    return lax.fori_loop(0, count, one, (x, z, y, x, y), unroll=loop_unroll(unroll, count))
+
+
 def tree_where(c, a, b):
     """``jnp.where(c, a, b)`` leaf by leaf of two pytrees of the same structure."""
     return jax.tree_util.tree_map(lambda u, v: jnp.where(c, u, v), a, b)
