@@ -307,7 +307,7 @@ def make_simulator(
     mujoco.mj_resetDataKeyframe(m, d, m.key(cfg.keyframe).id)
     mujoco.mj_forward(m, d)
     dx0 = mjx.put_data(m, d, impl="jax")
-    dx0 = jax.jit(mjx.fwd_position)(mx, dx0)
+    dx0 = _fwd_position(mx, dx0)
     frame = dynamics.centroidal_frame(mx, dx0, idx)
     cmd = wbc.reference_command(frame, dx0.qpos, idx)
     lay = motion_opt.layout(m, idx, cfg.support)
@@ -441,6 +441,42 @@ def plant_model(mx: mjx.Model, plant: PlantParams) -> mjx.Model:
         body_inertia=mx.body_inertia * plant.mass_scale,
         pair_friction=fr,
     )
+
+
+# MJX's position stages as one jitted function. Called inside a traced rollout it becomes a
+# nested call that XLA inlines, so the compiled program is unchanged; its trace is made once per
+# model and data shapes and reused by every call site (each tick, the rollout's end) and by every
+# later program of the process, instead of tracing MJX's kinematics afresh each time.
+_fwd_position = jax.jit(mjx.fwd_position)
+
+
+def _tied_to(params: RolloutParams, state: RolloutState) -> RolloutState:
+    """``state``, value for value, but computed from every float leaf of ``params``.
+
+    Each leaf gets ``+ z`` with ``z = -0.0`` (exactly: ``x + (-0.0)`` is ``x`` for every
+    float, signed zeros and NaN included), ``z`` built from ``params`` so that it is batched
+    wherever ``params`` is and has a tangent wherever ``params`` has. ``lax.scan``'s batching
+    and forward-mode rules find the carry's batched and differentiated parts by a fixed point
+    that re-transforms the whole tick once per round; a carry that starts as constants (the
+    keyframe, controllers at rest) takes about four rounds, a carry tied to ``params`` one. The
+    numbers are the same; the trace of a batched rollout takes about half the time.
+    """
+    zeros = [
+        jnp.sum(jnp.where(jnp.isfinite(x), x, 0.0) * 0.0)  # +-0.0, finite
+        for x in jax.tree.leaves(params)
+        if jnp.issubdtype(jnp.result_type(x), jnp.floating)
+    ]
+    z = -jnp.abs(sum(zeros))  # -0.0
+
+    def tie(x):
+        x = jnp.asarray(x)
+        if jnp.issubdtype(x.dtype, jnp.floating):
+            return x + z.astype(x.dtype)
+        if x.dtype == jnp.bool_:
+            return x | (z > 0)
+        return x + z.astype(x.dtype)  # integers: int(-0.0) = 0
+
+    return jax.tree.map(tie, state)
 
 
 def _physics_after_control(
@@ -632,10 +668,10 @@ def _advance(
 
     def step(carry: RolloutState, k):
         t = k * dt
-        dx = mjx.fwd_position(mp, carry.dx)
+        dx = _fwd_position(mp, carry.dx)
         # What the controller believes: the nominal model's mass-dependent quantities (CoM,
         # CMM, M) at the measured state; kinematics are the same for both models.
-        dxc = mjx.fwd_position(mx, carry.dx) if cfg.plant_variation else dx
+        dxc = _fwd_position(mx, carry.dx) if cfg.plant_variation else dx
         frame = dynamics.centroidal_frame(mx, dxc, idx)
         pd = dynamics.paper_dynamics(frame, dynamics.inertia_matrix(mx, dxc), idx)
         # CAM reference (eqs. 22-27) and motion optimization (eqs. 13-17) -> command (eq. 5).
@@ -693,6 +729,7 @@ def _advance(
         )
         return new, rec
 
+    state = _tied_to(params, state)
     return jax.lax.scan(step, state, jnp.arange(first_step, first_step + n_steps))
 
 
@@ -701,7 +738,7 @@ def _finish(
 ) -> RolloutResult:
     """The rollout's result from its state after the last tick."""
     mp = _plant(sim, params)
-    final = mjx.fwd_position(mp, state.dx)
+    final = _fwd_position(mp, state.dx)
     com_ref = sim.cmd.com[:2]
     # final CoM via the whole-body subtree (metrics reads subtree_com[0])
     result = metrics.finalize(sim.cfg.criteria, state.metrics, final, com_ref)
