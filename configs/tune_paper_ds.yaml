@@ -2,7 +2,8 @@
 # Tune the hip strategy's design parameters for double support (CAM on), starting from the
 # paper's alpha = 0.9, beta = 0.4, unit gain scalings. Objective: the soft-min, over push
 # directions every 22.5 deg (jittered) and three impulses just below the paper design's worst
-# boundary (~22.5 N s at 0-45 deg), of the recovery margin; Adam on its forward-mode gradient.
+# boundary (28.9 N s at 185 deg in configs/region_tune_check.yaml), of the recovery margin; Adam
+# on its forward-mode gradient.
 # Why not `softmin_istar` (also available): near the 0-deg boundary the margin is erratic in
 # the impulse (on the CPU it recovers at 23.008 N s between falls at 23.0 and 23.0096 N s;
 # docs/tuning.md), where the implicit-function gradient of I* is not valid.
@@ -30,7 +31,7 @@ pushes:
   directions_deg: [0, 22.5, 45, 67.5, 90, 112.5, 135, 157.5, 180, 202.5, 225, 247.5, 270,
                    292.5, 315, 337.5]
   direction_jitter_deg: 11.25  # uniform, afresh each iteration (the region check uses others)
-  impulse_Ns: [18.0, 20.0, 22.0]  # below the worst boundary: fallen rollouts would dominate
+  impulse_Ns: [24.0, 26.0, 28.0]  # below the worst boundary: fallen rollouts would dominate
   impulse_jitter_Ns: 0.5
   start_s: 0.5
   duration_s: 0.1

@@ -13,8 +13,10 @@ mean, per direction). Bad input: one line, exit 2, and nothing written.
 
 ``--unfinished`` takes a run stopped before its end (a deadline or the device's command limit:
 ``history.parquet`` and ``tuned.yaml`` are rewritten after every iteration, ``convergence.png``
-and ``meta.json`` only at the end). It copies those two, draws ``convergence.png`` from the
-history and writes a ``meta.json`` with ``"finished": false`` and the iterations and cost done.
+only at the end, and ``meta.json`` at the end or with ``"status": "interrupted"`` when a signal
+stops the run). It copies those two, draws ``convergence.png`` from the history and writes a
+``meta.json`` with ``"finished": false``, the iterations and cost done, and the run's own
+config and provenance where its ``meta.json`` has them.
 
 ``--device NAME`` names the card in the copied ``meta.json`` files that give only the device id
 (``cuda:0``, as outputs written before the device's kind was recorded do).
@@ -80,9 +82,34 @@ def _copy_meta(src: Path, dst: Path, named: dict[Path, dict]) -> None:
         shutil.copy2(src, dst)
 
 
+def _run_meta(run: Path) -> dict | None:
+    """The run's own meta.json, None without one; one that is not a JSON object reads as
+    ``{}`` (a finished run's, whatever it holds)."""
+    path = run / "meta.json"
+    if not path.exists():
+        return None
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return meta if isinstance(meta, dict) else {}
+
+
+def _finished(meta: dict | None) -> bool:
+    """A run finished unless it has no meta.json or one whose status says it stopped early
+    (``cam-push tune`` writes ``"interrupted"`` on a signal, ``"failed"`` on an error)."""
+    return meta is not None and meta.get("status", "complete") == "complete"
+
+
 def _unfinished_meta(run: Path, hist: pd.DataFrame, device: str | None) -> dict:
     last = hist.iloc[-1]
+    own = _run_meta(run) or {}
     meta = {
+        **{
+            k: own[k]
+            for k in ("config", "device", "dtype", "provenance", "start", "end", "status")
+            if k in own
+        },
         "finished": False,
         "note": "stopped before its end; history.parquet and tuned.yaml are those of the "
         "last completed iteration",
@@ -108,8 +135,8 @@ def curate(
 ) -> list[Path]:
     """Copy the run and its checks into ``out``; returns the files written."""
     if unfinished:
-        if (run / "meta.json").exists():
-            raise CurateError(f"--unfinished: {run} is a finished run (it has meta.json)")
+        if _finished(_run_meta(run)):
+            raise CurateError(f"--unfinished: {run} is a finished run (its meta.json says so)")
         missing = [f for f in UNFINISHED_FILES if not (run / f).exists()]
         if missing:
             raise CurateError(f"{run}: not a cam-push tune --out (no {', '.join(missing)})")

@@ -87,6 +87,14 @@ def _load(command: str):
         return LOADERS[kind](config.apply_overrides(ROOT / path, sets))
 
 
+# Settings of a study changed after SEPARATE_FILES_COMMIT (CHANGELOG.md): its former file with
+# these overrides is the config its variant gives now.
+CHANGED_SINCE = {
+    "tune_paper_ds_mu": ["pushes.impulse_Ns=[24.0, 26.0, 28.0]"],
+    "tune_paper_ds_mu_random": ["pushes.impulse_Ns=[24.0, 26.0, 28.0]"],
+}
+
+
 def test_the_readme_lists_every_variant():
     documented = _documented_commands()
     for name, command in FORMER_FILES.items():
@@ -112,10 +120,12 @@ def _former_file(name: str) -> str:
 
 @pytest.mark.parametrize("name", sorted(FORMER_FILES))
 def test_a_variant_is_the_config_its_former_file_held(name):
-    """The command's config equals the former file's, every setting (parsed, defaults filled)."""
+    """The command's config equals the former file's, every setting (parsed, defaults filled),
+    with the settings changed since (``CHANGED_SINCE``)."""
     command = FORMER_FILES[name]
     kind = "grad" if command.startswith("python sweeps/grad_check.py") else command.split()[1]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", config.ConfigWarning)
-        former = LOADERS[kind](config.load_yaml(_former_file(name), name))
+        data = config.load_yaml(_former_file(name), name)
+        former = LOADERS[kind](config.apply_overrides(data, CHANGED_SINCE.get(name, [])))
     assert _load(command) == former

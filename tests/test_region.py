@@ -697,6 +697,16 @@ def test_curate_tuning_unfinished_run_and_device_name(tmp_path, capsys):
     assert mod.main([*argv, "--check", f"random={chk}"]) == 0
     cmeta = json.loads((out / "region_check_random" / "meta.json").read_text())
     assert cmeta["device"] == "cuda:0 (NVIDIA H100 80GB HBM3)"
+    # a run a signal stopped: its meta.json says "interrupted", and its config and provenance
+    # go into the curated one
+    prov = {"code": {"commit": "abc", "dirty": False}}
+    own = {"config": {"name": "x"}, "provenance": prov, "status": "interrupted"}
+    (run / "meta.json").write_text(json.dumps(own))
+    assert mod.main([*argv, "--check", f"random={chk}"]) == 0
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["finished"] is False and meta["status"] == "interrupted"
+    assert (meta["provenance"], meta["config"]) == (prov, {"name": "x"})
+    (run / "meta.json").unlink()
     capsys.readouterr()
     # bad input: one line, exit 2, nothing written
     finished = tmp_path / "finished"
