@@ -444,9 +444,9 @@ def plant_model(mx: mjx.Model, plant: PlantParams) -> mjx.Model:
 
 
 # MJX's position stages as one jitted function. Called inside a traced rollout it becomes a
-# nested call that XLA inlines, so the compiled program is unchanged; its trace is made once per
-# model and data shapes and reused by every call site (each tick, the rollout's end) and by every
-# later program of the process, instead of tracing MJX's kinematics afresh each time.
+# nested call, which XLA inlines; its trace is made once per model and data shapes and reused by
+# every call site (each tick, the rollout's end) and by every later program of the process,
+# instead of tracing MJX's kinematics afresh each time.
 _fwd_position = jax.jit(mjx.fwd_position)
 
 
@@ -458,8 +458,9 @@ def _tied_to(params: RolloutParams, state: RolloutState) -> RolloutState:
     wherever ``params`` is and has a tangent wherever ``params`` has. ``lax.scan``'s batching
     and forward-mode rules find the carry's batched and differentiated parts by a fixed point
     that re-transforms the whole tick once per round; a carry that starts as constants (the
-    keyframe, controllers at rest) takes about four rounds, a carry tied to ``params`` one. The
-    numbers are the same; the trace of a batched rollout takes about half the time.
+    keyframe, controllers at rest) takes about four rounds, a carry tied to ``params`` one, and
+    the trace of a batched rollout about half the time. The outputs are bit for bit the same
+    (with ``plant_variation`` the same to round-off: XLA fuses the program differently).
     """
     zeros = [
         jnp.sum(jnp.where(jnp.isfinite(x), x, 0.0) * 0.0)  # +-0.0, finite
