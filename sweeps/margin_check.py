@@ -2,6 +2,7 @@
 
     python sweeps/margin_check.py monotone --out results/tuning/margin_check
     python sweeps/margin_check.py gradients --out results/tuning/margin_check [--margin criteria]
+    python sweeps/margin_check.py boundary --out results/tuning/margin_check
 
 Double support, CAM on, the paper's design (alpha 0.9, beta 0.4, unit gain scalings, mu 0.5),
 3 s rollouts, half-sine pushes at hip height starting at 1 s; float64 unless
@@ -22,6 +23,13 @@ the exact margin at each relative step of ``--steps`` (``gradients.fd_gradient``
 parameter) and ``gradients_<margin>.json`` (the agreement counts of docs/tuning.md: pairs whose
 difference at step 0.01 exceeds 0.02 in magnitude, and how many of them each gradient predicts
 within 25 % or 0.02, ``gradients.ad_agrees``; timings; device; provenance).
+
+``boundary``: the boundary gradient dI*/dtheta by the implicit function theorem
+(``gradients.boundary_gradient``: I* bisected, then ``-(dm/dtheta) / (dm/dI)`` at it) against
+the central difference of the bisected I* at theta +- h (``h = --boundary-step * max(|theta|,
+0.1)``), for alpha_y, beta_y, kp and mu, on ``--boundary-directions`` (0.1 s pushes; I* in
+``[0, 64]`` N s to ``64 / 2**--rounds``). Writes ``boundary.csv`` (one row per direction and
+parameter) and ``boundary.json`` (how many pairs agree within 25 % or 0.02 N s per unit).
 """
 
 from __future__ import annotations
@@ -205,15 +213,82 @@ def gradients(out: Path, margin: str, steps, pairs, sigmas) -> dict:
     }
 
 
+def boundary(out: Path, margin: str, directions, rel_step: float, rounds: int) -> dict:
+    import jax.numpy as jnp
+    import pandas as pd
+
+    from cam_push.studies import gradients
+
+    sim, base, theta, pushes = _setup(margin)
+    theta = np.asarray(theta)
+    idx = [gradients.NAMES.index(n) for n in NAMES]
+    nd = len(directions)
+    pp = pushes(directions, np.zeros(nd), np.full(nd, 0.1))
+    mb = gradients.make_margin_batch(sim, base)
+    mg = gradients.make_margin_grad(sim, base, NAMES, wrt_impulse=True)
+    t0 = time.perf_counter()
+    bg = gradients.boundary_gradient(mb, mg, jnp.asarray(theta), pp, 0.0, 64.0, rounds)
+    ift_s = time.perf_counter() - t0
+    # theta +- h per parameter, every direction, in one bisection
+    h = rel_step * np.maximum(np.abs(theta[idx]), 0.1)
+    designs = []
+    for j, i in enumerate(idx):
+        for sign in (1.0, -1.0):
+            th = theta.copy()
+            th[i] += sign * h[j]
+            designs.append(th)
+    k = len(designs)
+    thetas = np.repeat(np.asarray(designs), nd, axis=0)  # (k nd, 11): design-major
+    tiled = pushes(np.tile(directions, k), np.zeros(k * nd), np.full(k * nd, 0.1))
+    t0 = time.perf_counter()
+    br = gradients.bisect_istar(mb, jnp.asarray(thetas), tiled, 0.0, 64.0, rounds)
+    fd_s = time.perf_counter() - t0
+    lo = np.where(br.status == 0, br.lo, np.nan).reshape(k, nd)
+    rows = []
+    for j, n in enumerate(NAMES):
+        plus, minus = lo[2 * j], lo[2 * j + 1]
+        for p, deg in enumerate(directions):
+            rows.append(
+                {
+                    "direction_deg": deg,
+                    "name": n,
+                    "h": h[j],
+                    "istar_Ns": bg.istar[p],
+                    "status": int(bg.status[p]),
+                    "ift": bg.dtheta[p, j],
+                    "dm_dimpulse": bg.dm_dI[p],
+                    "istar_plus_Ns": plus[p],
+                    "istar_minus_Ns": minus[p],
+                    "fd": (plus[p] - minus[p]) / (2.0 * h[j]),
+                }
+            )
+    table = pd.DataFrame(rows)
+    table.to_csv(out / "boundary.csv", index=False)
+    ok = gradients.ad_agrees(table.ift.to_numpy(), table.fd.to_numpy(), REL_TOL, ABS_TOL)
+    return {
+        "boundary": {
+            "pairs": len(table),
+            "agree": int(np.sum(ok)),
+            "resolution_Ns": 64.0 / 2**rounds,
+            "rel_step": rel_step,
+            "directions_deg": list(map(float, directions)),
+            "seconds": {"ift": ift_s, "fd": fd_s},
+        }
+    }
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("what", choices=("monotone", "gradients"))
+    ap.add_argument("what", choices=("monotone", "gradients", "boundary"))
     ap.add_argument("--out", required=True, help="output directory")
     ap.add_argument("--margin", default="capture", choices=("capture", "criteria"))
     ap.add_argument("--istar", default=",".join(map(str, MAP72_ISTAR)), help="N s, 8 values")
     ap.add_argument("--steps", default="0.005,0.01,0.02,0.05", help="relative FD steps")
     ap.add_argument("--pairs", default="4", help="GradSmoothing pairs, comma separated")
     ap.add_argument("--rel-sigma", default="0.01,0.02", help="GradSmoothing rel_sigma values")
+    ap.add_argument("--boundary-directions", default="0,180", help="deg, comma separated")
+    ap.add_argument("--boundary-step", type=float, default=0.02, help="relative FD step of I*")
+    ap.add_argument("--rounds", type=int, default=16, help="bisection rounds over 0-64 N s")
     args = ap.parse_args(argv)
     istar = _floats(args.istar)
     if len(istar) != len(DIRECTIONS):
@@ -235,6 +310,9 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     if args.what == "monotone":
         summary = monotone(out, istar, args.margin)
+    elif args.what == "boundary":
+        dirs = _floats(args.boundary_directions)
+        summary = boundary(out, args.margin, dirs, args.boundary_step, args.rounds)
     else:
         steps = _floats(args.steps)
         summary = gradients(out, args.margin, steps, _ints(args.pairs), _floats(args.rel_sigma))
@@ -244,7 +322,9 @@ def main(argv=None) -> int:
         "dtype": str(jax.numpy.zeros(()).dtype),
         "provenance": provenance.record(),
     }
-    name = "monotone.json" if args.what == "monotone" else f"gradients_{args.margin}.json"
+    name = {"monotone": "monotone.json", "boundary": "boundary.json"}.get(
+        args.what, f"gradients_{args.margin}.json"
+    )
     _files.write_json(out / name, summary)
     print(f"wrote {out / name}")
     return 0
