@@ -306,6 +306,7 @@ def main(argv=None) -> int:
     from cam_push.studies import provenance
 
     _cache.enable_compilation_cache()
+    prov = provenance.record()  # the code as it is when the run starts
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.what == "monotone":
@@ -320,7 +321,7 @@ def main(argv=None) -> int:
         "command": " ".join(["python", "sweeps/margin_check.py", *(argv or sys.argv[1:])]),
         "device": device_label(),
         "dtype": str(jax.numpy.zeros(()).dtype),
-        "provenance": provenance.record(),
+        "provenance": prov,
     }
     name = {"monotone": "monotone.json", "boundary": "boundary.json"}.get(
         args.what, f"gradients_{args.margin}.json"
