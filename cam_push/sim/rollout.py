@@ -471,8 +471,6 @@ def _tied_to(params: RolloutParams, state: RolloutState) -> RolloutState:
 
     def tie(x):
         x = jnp.asarray(x)
-        if jnp.issubdtype(x.dtype, jnp.floating):
-            return x + z.astype(x.dtype)
         if x.dtype == jnp.bool_:
             return x | (z > 0)
         return x + z.astype(x.dtype)  # integers: int(-0.0) = 0
