@@ -22,6 +22,7 @@ import pytest
 from tolerances import FALL_TIME_ATOL, UPRIGHT_ATOL, UPRIGHT_RTOL, VERDICT_MARGIN
 
 from cam_push import cli
+from cam_push.sim import metrics
 from cam_push.studies import config, sweep, sweep_config
 from cam_push.studies.config import ConfigError
 
@@ -250,6 +251,13 @@ def test_results_table_columns_and_physics(reference):
     assert (t.cop_margin_min_m < 0.1).all() and t.joint_limit_usage_max.between(0, 2).all()
     assert (t.opt_joint_usage_max <= t.joint_limit_usage_max).all()
     assert t.opt_speed_usage_max.between(0, 2).all()
+    # The criteria's slacks say why: all positive where recovered, one <= 0 where fallen.
+    slacks = t[[f"slack_{k}" for k in metrics.SLACK_NAMES]]
+    assert (slacks[t.recovered] > 0).all().all()
+    assert (slacks[t.status == "fell"].min(axis=1) <= 0).all()
+    # 4 N s keeps the capture point inside the support area (0 < s_cap <= 1); 60 N s does not.
+    assert small.capture_slack.between(0, 1, inclusive="right").all()
+    assert (big.capture_slack < 0).all()
 
 
 def test_resume_after_a_crash_and_identical_results(tmp_path, reference, monkeypatch):

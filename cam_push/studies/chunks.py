@@ -208,6 +208,7 @@ _STATUS = {0: "recovered", 1: "fell", 2: "diverged", 3: "not_settled"}
 
 def outcome_frame(m, s, n: int, cases: np.ndarray, chunk: int) -> pd.DataFrame:
     """The outcome columns of the first ``n`` rollouts of a batch (metrics ``m``, summary ``s``)."""
+    from cam_push.sim.metrics import SLACK_NAMES
     status = m.status[:n].astype(np.int64)
     margin = m.margin[:n].astype(np.float64)
     fall = m.fall_time_s[:n].astype(np.float64)
@@ -224,6 +225,11 @@ def outcome_frame(m, s, n: int, cases: np.ndarray, chunk: int) -> pd.DataFrame:
         # NaN (null in the parquet file) where the robot never fell, as null in summary.json
         "fall_time_s": np.where(np.isfinite(fall), fall, np.nan),
     }
+    # Which criterion ended a run, or came closest: each slack's extreme over the horizon
+    # (``metrics.slacks``; <= 0 violated), and the capture slack.
+    for k, name in enumerate(SLACK_NAMES):
+        out[f"slack_{name}"] = m.slacks[:n, k].astype(np.float64)
+    out["capture_slack"] = m.capture[:n].astype(np.float64)
     for k, a in enumerate(AXES):
         out[f"cam_peak_{a}_Nms"] = s.cam_peak[:n, k].astype(np.float64)
     out["hip_torque_peak_Nm"] = s.hip_torque_peak[:n].astype(np.float64)

@@ -32,7 +32,10 @@ Columns: the parameters (``impulse_Ns``, ``direction_deg``, ``duration_s``, ``st
 fell | diverged | not_settled), ``fall_time_s``, ``cam_peak_{x,y,z}_Nms``,
 ``hip_torque_peak_Nm``, ``cop_margin_min_m``, ``joint_limit_usage_max``,
 ``joint_speed_usage_max``, ``opt_joint_usage_max``, ``opt_speed_usage_max``; ``fall_time_s`` is
-NaN where the robot did not fall); and ``case`` (row of the expansion),
+NaN where the robot did not fall; ``slack_pelvis_height``, ``slack_sole_tilt``,
+``slack_sole_slide``, ``slack_body_clearance``, ``slack_final_com``, the recovery criteria's
+normalized slacks over the whole horizon (``metrics``; <= 0: violated, so the one that ended a
+fallen run is negative), and ``capture_slack``); and ``case`` (row of the expansion),
 ``chunk``, ``seed``. A rollout that diverged or produced NaN has status ``diverged`` and is
 never ``recovered``.
 """
