@@ -209,6 +209,7 @@ _STATUS = {0: "recovered", 1: "fell", 2: "diverged", 3: "not_settled"}
 def outcome_frame(m, s, n: int, cases: np.ndarray, chunk: int) -> pd.DataFrame:
     """The outcome columns of the first ``n`` rollouts of a batch (metrics ``m``, summary ``s``)."""
     from cam_push.sim.metrics import SLACK_NAMES
+
     status = m.status[:n].astype(np.int64)
     margin = m.margin[:n].astype(np.float64)
     fall = m.fall_time_s[:n].astype(np.float64)
