@@ -541,9 +541,9 @@ def _prepare_rendering(args: argparse.Namespace) -> None:
         args.gl_error = str(e)
 
 
-def _configure_precision() -> None:
+def _configure_precision(stack: contextlib.ExitStack) -> None:
     """float64 unless CAM_PUSH_PRECISION=float32 (the GPU speed setting; its accuracy:
-    docs/performance.md, "Precision")."""
+    docs/performance.md, "Precision"), and full-precision matmuls for the command."""
     import os
 
     import jax
@@ -552,9 +552,11 @@ def _configure_precision() -> None:
     if precision not in ("float32", "float64"):
         raise UsageError(f"CAM_PUSH_PRECISION: must be float32 or float64, got {precision!r}")
     jax.config.update("jax_enable_x64", precision == "float64")
-    # Full float32 matmuls everywhere (the GPU default is TensorFloat-32, too coarse for the
-    # dynamics and the QPs; see Simulator.rollout).
-    jax.config.update("jax_default_matmul_precision", "highest")
+    # Full float32 matmuls in everything the command traces (the GPU default is TensorFloat-32,
+    # too coarse for the dynamics and the QPs; see Simulator.rollout). Scoped to the command:
+    # the precision is part of every traced program, so a global setting would change the
+    # programs (and their compilation-cache keys) of whatever the process traces after it.
+    stack.enter_context(jax.default_matmul_precision("highest"))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -567,7 +569,7 @@ def main(argv: list[str] | None = None) -> int:
             args = parser.parse_args(argv)
             with contextlib.ExitStack() as stack:
                 args.stack = stack
-                _configure_precision()
+                _configure_precision(stack)
                 _prepare_rendering(args)
                 rc = int(args.func(args))
                 outdir.check_interrupted()  # a signal whose exception was lost on the way

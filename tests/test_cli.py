@@ -7,6 +7,7 @@ import json
 import subprocess
 import sys
 
+import jax
 import pandas as pd
 import pytest
 
@@ -98,7 +99,8 @@ def test_simulate_records_provenance(simulated):
 
     summary = _strict_json(simulated / "summary.json")
     rec = summary["provenance"]
-    assert provenance.difference(rec, provenance.record()) is None
+    with jax.default_matmul_precision("highest"):  # the CLI's, for its command only
+        assert provenance.difference(rec, provenance.record()) is None
     code = rec["code"]
     assert code["package_version"] and len(code["source_digest"]) == 16
     assert code["commit"] is None or (len(code["commit"]) == 40 and code["dirty"] in (True, False))
