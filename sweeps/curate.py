@@ -9,6 +9,11 @@ reads ``DIR/results.parquet`` and ``DIR/meta.json`` (written by ``cam-push sweep
 * ``recovered_share.csv``: the recovered share per impulse and setting of the static keys
   (support, CAM) and the model keys;
 * ``polar.png``: the boundary vs push direction, one line per setting (if directions vary);
+* with the criteria's slack columns (``cam-push sweep``'s ``slack_*``): ``criteria.csv``, per
+  rollout the setting, impulse, status, the criterion with the smallest slack (``limiting``:
+  for a fallen run, the one that ended it, unless another was violated later) and the slacks;
+  ``failures.csv``, per setting the first failure on the impulse grid, the largest recovered
+  impulse, the recovered share and the fallen runs per limiting criterion;
 * ``meta.json``: the source run's config hash, rollouts, device, versions, start/end times.
 
 The sweep table itself (``results.parquet``) stays out of git.
@@ -23,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from cam_push.sim.metrics import SLACK_NAMES
 from cam_push.studies import files as _files
 from cam_push.studies import sweep, sweep_config
 
@@ -45,6 +51,8 @@ def curate(src: Path, out: Path) -> dict:
     share.rename("recovered_share").reset_index().to_csv(
         out / "recovered_share.csv", index=False, float_format="%.4g"
     )
+    if all(f"slack_{k}" in table for k in SLACK_NAMES):
+        write_criteria(table, keys, out)
     if "direction_deg" in keys:
         plot_polar(bnd, [k for k in keys if k != "direction_deg"], out / "polar.png", meta)
     status = table["status"].astype(str).value_counts().to_dict()
@@ -58,12 +66,45 @@ def curate(src: Path, out: Path) -> dict:
         "device": meta.get("device"),
         "versions": meta.get("versions"),
         "git_commit": meta.get("git_commit"),
+        # commit, dirty flag and the package's source digest (provenance.record)
+        "code": meta.get("provenance", {}).get("code"),
         "start": meta.get("start"),
         "end": meta.get("end"),
         "config": meta["config"],
     }
     (out / "meta.json").write_text(_files.dumps(small, indent=2) + "\n")
     return small
+
+
+def write_criteria(table: pd.DataFrame, keys: list[str], out: Path) -> None:
+    """``criteria.csv`` and ``failures.csv`` (module docstring) from the slack columns."""
+    cols = [f"slack_{k}" for k in SLACK_NAMES]
+    limiting = table[cols].idxmin(axis=1).str.removeprefix("slack_")
+    rows = table[[*keys, "impulse_Ns", "status"]].assign(
+        limiting=limiting.where(table[cols].notna().all(axis=1), "diverged")
+    )
+    rows = pd.concat([rows, table[cols]], axis=1).sort_values([*keys, "impulse_Ns"])
+    rows.to_csv(out / "criteria.csv", index=False, float_format="%.4g")
+    summary = []
+    groups = (
+        rows.assign(recovered=table["recovered"]).groupby(keys, observed=True)
+        if keys
+        else [((), rows.assign(recovered=table["recovered"]))]
+    )
+    for key, g in groups:
+        key = key if isinstance(key, tuple) else (key,)
+        failed = g[~g.recovered]
+        entry = dict(zip(keys, key, strict=True))
+        entry["first_failure_Ns"] = failed.impulse_Ns.min() if len(failed) else np.nan
+        entry["max_recovered_Ns"] = g.impulse_Ns[g.recovered].max() if g.recovered.any() else np.nan
+        entry["recovered_share"] = g.recovered.mean()
+        fell = failed[failed.status.astype(str) == "fell"]
+        for k in SLACK_NAMES:
+            entry[f"fell_{k}"] = int((fell.limiting == k).sum())
+        for k in ("diverged", "not_settled"):
+            entry[k] = int((failed.status.astype(str) == k).sum())
+        summary.append(entry)
+    pd.DataFrame(summary).to_csv(out / "failures.csv", index=False, float_format="%.4g")
 
 
 def plot_polar(bnd: pd.DataFrame, keys: list[str], path: Path, meta: dict) -> None:

@@ -1,5 +1,5 @@
-"""Problem sets and reference checks shared by the QP tests (test_qp*.py, test_golden.py,
-test_motion_opt.py).
+"""Helpers shared by the tests: the QP problem sets and reference checks (test_qp*.py,
+test_golden.py, test_motion_opt.py), and ``load_script`` for the scripts under ``sweeps/``.
 
 Random QPs in OSQP form (``l <= Ax <= u``, float64 numpy; the generator is the benchmark's,
 ``cam_push.qp.problems``), padded into fixed-shape buckets (free variables and free rows),
@@ -29,6 +29,7 @@ __all__ = [
     "central_difference",
     "directions",
     "infeasible_batch",
+    "load_script",
     "pad_qp",
     "random_feasible_qp",
     "random_qp_batch",
@@ -275,3 +276,15 @@ def assert_same_solve(a: qp.QPSolution, b: qp.QPSolution, exit_slack: int) -> No
         tol = SAME_SOLVE_TOL * scale * np.where(solved, 1.0, size)
         bad = (solved | (same_exit & (name == "x"))) & (err > tol)
         assert not np.any(bad), (name, err, tol)
+
+
+def load_script(name: str):
+    """The module of ``sweeps/<name>.py`` (scripts outside the package, imported by path)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "sweeps" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod

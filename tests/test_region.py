@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 import pytest
+from helpers import load_script
 from tolerances import UPRIGHT_ATOL, UPRIGHT_RTOL, VERDICT_MARGIN
 
 from cam_push import cli, qp
@@ -364,16 +365,6 @@ def test_gain_scalings_reach_the_motion_optimization(runner_03):
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _load_script(name):
-    import importlib.util
-
-    path = ROOT / "sweeps" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_tuned_region_config_carries_the_tuned_design(tmp_path):
     """sweeps/tuned_region.py: tuned.yaml's controller replaces the template's, validated."""
     from cam_push.studies import tune
@@ -384,7 +375,7 @@ def test_tuned_region_config_carries_the_tuned_design(tmp_path):
     theta = np.array([0.8, 0.7, 0.85, 0.3, 0.35, 0.45, 1.3, 0.6, 2.0, 1.1, 0.5])
     (tmp_path / "tuned.yaml").write_text(tune.tuned_yaml(cfg, theta))
     out = tmp_path / "r.yaml"
-    mod = _load_script("tuned_region")
+    mod = load_script("tuned_region")
     assert mod.main([str(tmp_path / "tuned.yaml"), template, "--out", str(out)]) == 0
     r = region.load_region_config(str(out))
     paper = region.load_region_config(template)
@@ -531,7 +522,7 @@ def test_compare_regions_reports_the_worst_direction_change(tmp_path, capsys):
     bound they reached, and bad input as one line with exit 2."""
     import json
 
-    mod = _load_script("compare_regions")
+    mod = load_script("compare_regions")
 
     def write(name, istar, status):
         d = tmp_path / name
@@ -585,7 +576,7 @@ def test_curate_tuning_collects_the_run_and_its_checks(tmp_path, capsys):
     nothing."""
     import json
 
-    mod = _load_script("curate_tuning")
+    mod = load_script("curate_tuning")
     run = tmp_path / "run"
     run.mkdir()
     for f in ("history.parquet", "tuned.yaml", "convergence.png", "meta.json", "checkpoint.npz"):
@@ -662,7 +653,7 @@ def test_curate_tuning_unfinished_run_and_device_name(tmp_path, capsys):
     """--unfinished: a run stopped by its deadline (history.parquet and tuned.yaml only) gets a
     convergence plot drawn from its history and a meta.json that says it did not finish;
     --device names the card where a meta.json gives only cuda:0; bad input writes nothing."""
-    mod = _load_script("curate_tuning")
+    mod = load_script("curate_tuning")
     run = tmp_path / "run"
     run.mkdir()
     _tune_history(6).to_parquet(run / "history.parquet")

@@ -20,6 +20,7 @@ import jax
 import numpy as np
 import pandas as pd
 import pytest
+from helpers import load_script
 from tolerances import FALL_TIME_ATOL, UPRIGHT_ATOL, UPRIGHT_RTOL, VERDICT_MARGIN
 
 from cam_push import cli
@@ -259,6 +260,25 @@ def test_results_table_columns_and_physics(reference):
     # 4 N s keeps the capture point inside the support area (0 < s_cap <= 1); 60 N s does not.
     assert small.capture_slack.between(0, 1, inclusive="right").all()
     assert (big.capture_slack < 0).all()
+
+
+def test_curate_names_the_criterion_that_ended_each_run(reference, tmp_path):
+    """sweeps/curate.py: per rollout the limiting criterion, per setting the failures by it."""
+    src = tmp_path / "run"
+    src.mkdir()
+    reference.to_parquet(src / "results.parquet")
+    (src / "meta.json").write_text(json.dumps({"config": {"name": "small"}, "config_hash": "h"}))
+    load_script("curate").curate(src, tmp_path / "cur")
+    rows = pd.read_csv(tmp_path / "cur" / "criteria.csv")
+    assert len(rows) == len(reference) and set(rows.limiting) <= set(metrics.SLACK_NAMES)
+    fell = rows[rows.status == "fell"]
+    assert (fell[[f"slack_{k}" for k in metrics.SLACK_NAMES]].min(axis=1) <= 0).all()
+    fail = pd.read_csv(tmp_path / "cur" / "failures.csv")
+    keys = [c for c in fail.columns if c in sweep_config.PARAM_COLUMNS]
+    assert fail.recovered_share.between(0, 1).all() and len(fail) == reference.groupby(keys).ngroups
+    per_criterion = fail[[f"fell_{k}" for k in metrics.SLACK_NAMES]].sum(axis=1)
+    assert per_criterion.sum() == (reference.status == "fell").sum()
+    assert (fail.first_failure_Ns == 60.0).all() and (fail.max_recovered_Ns == 4.0).all()
 
 
 def test_resume_after_a_crash_and_identical_results(tmp_path, reference, monkeypatch):
