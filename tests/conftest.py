@@ -13,6 +13,10 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 import jax
 
 jax.config.update("jax_enable_x64", True)
+# The precision a `cam-push` command traces at (cli.main): a program a test builds itself and
+# the same program a command builds in this process are then one program, compiled once, and
+# every program's compilation-cache key is the same whatever the worker ran before.
+jax.config.update("jax_default_matmul_precision", "highest")
 
 from cam_push._cache import enable_compilation_cache  # noqa: E402
 

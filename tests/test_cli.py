@@ -93,14 +93,26 @@ def _strict_json(path):
     return json.loads(path.read_text(), parse_constant=refuse)
 
 
+def test_a_command_leaves_the_process_precision_as_it_was(capsys):
+    """cli.main traces at full matmul precision for its command only: after it the process's
+    setting is what it was (a global setting would change every program traced later)."""
+    before = jax.config.jax_default_matmul_precision
+    jax.config.update("jax_default_matmul_precision", None)
+    try:
+        assert cli.main(["model"]) == 0
+        assert jax.config.jax_default_matmul_precision is None
+    finally:
+        jax.config.update("jax_default_matmul_precision", before)
+    assert json.loads(capsys.readouterr().out)
+
+
 def test_simulate_records_provenance(simulated):
     from cam_push.studies import files as _files
     from cam_push.studies import provenance
 
     summary = _strict_json(simulated / "summary.json")
     rec = summary["provenance"]
-    with jax.default_matmul_precision("highest"):  # the CLI's, for its command only
-        assert provenance.difference(rec, provenance.record()) is None
+    assert provenance.difference(rec, provenance.record()) is None
     code = rec["code"]
     assert code["package_version"] and len(code["source_digest"]) == 16
     assert code["commit"] is None or (len(code["commit"]) == 40 and code["dirty"] in (True, False))

@@ -16,7 +16,6 @@ import textwrap
 import time
 from pathlib import Path
 
-import jax
 import numpy as np
 import pandas as pd
 import pytest
@@ -438,9 +437,7 @@ def test_chunks_record_provenance_and_other_code_is_refused(tmp_path, monkeypatc
 
     cfg, out = _write_cfg(tmp_path), tmp_path / "run"
     assert cli.main(["sweep", str(cfg), "--out", str(out)]) == 0
-    with jax.default_matmul_precision("highest"):  # the CLI's, for its command only
-        here = provenance.record()
-    assert provenance.record()["precision"]["matmul"] == "default"  # nothing leaks
+    here = provenance.record()
     for f in [*sorted((out / "chunks").iterdir()), out / "results.parquet"]:
         rec = _files.read_provenance(f)
         assert provenance.difference(rec, here) is None
