@@ -85,24 +85,20 @@ def write_criteria(table: pd.DataFrame, keys: list[str], out: Path) -> None:
     )
     rows = pd.concat([rows, table[cols]], axis=1).sort_values([*keys, "impulse_Ns"])
     rows.to_csv(out / "criteria.csv", index=False, float_format="%.4g")
+    data = rows.assign(recovered=table["recovered"], status=rows["status"].astype(str))
     summary = []
-    groups = (
-        rows.assign(recovered=table["recovered"]).groupby(keys, observed=True)
-        if keys
-        else [((), rows.assign(recovered=table["recovered"]))]
-    )
-    for key, g in groups:
+    for key, g in data.groupby(keys, observed=True) if keys else [((), data)]:
         key = key if isinstance(key, tuple) else (key,)
         failed = g[~g.recovered]
         entry = dict(zip(keys, key, strict=True))
         entry["first_failure_Ns"] = failed.impulse_Ns.min() if len(failed) else np.nan
         entry["max_recovered_Ns"] = g.impulse_Ns[g.recovered].max() if g.recovered.any() else np.nan
         entry["recovered_share"] = g.recovered.mean()
-        fell = failed[failed.status.astype(str) == "fell"]
+        fell = failed[failed.status == "fell"]
         for k in SLACK_NAMES:
             entry[f"fell_{k}"] = int((fell.limiting == k).sum())
         for k in ("diverged", "not_settled"):
-            entry[k] = int((failed.status.astype(str) == k).sum())
+            entry[k] = int((failed.status == k).sum())
         summary.append(entry)
     pd.DataFrame(summary).to_csv(out / "failures.csv", index=False, float_format="%.4g")
 
