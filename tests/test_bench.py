@@ -401,11 +401,12 @@ def test_bench_bad_arguments_exit_2(argv, capsys):
 
 @pytest.mark.slow
 def test_second_process_start_compiles_nothing(tmp_path):
-    """Two process starts of benchmarks/region_bench.py on the same persistent cache: the second
-    compiles no program at all (every one is loaded from the cache; ``--cache-all`` writes
-    also the programs that compile in under 0.5 s). Asserted from JAX's cache events, not from
-    wall time. The cache directory persists between test sessions (cold: one closed-loop
-    compile, about a minute on CPU)."""
+    """A process start of benchmarks/region_bench.py on a persistent cache that an earlier
+    start filled compiles no program at all (every one is loaded from the cache; ``--cache-all``
+    writes also the programs that compile in under 0.5 s). Asserted from JAX's cache events, not
+    from wall time. The cache directory persists between test sessions: a start that wrote
+    nothing to it is already such a start; otherwise (cold: one closed-loop compile, about a
+    minute on CPU) a second start is the one checked, and it returns the first one's map."""
     env = dict(os.environ, CAM_PUSH_CACHE_DIR=str(cache_dir()) + "_cache_check")
     env.setdefault("JAX_PLATFORMS", "cpu")
     runs = []
@@ -416,10 +417,12 @@ def test_second_process_start_compiles_nothing(tmp_path):
         p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
         assert p.returncode == 0, p.stderr[-2000:]
         runs.append(json.loads(out.read_text()))
-    first, second = (r["process_compiles"] for r in runs)
-    assert first["cache_requests"] > 0
-    assert second["compiled"] == 0 and second["cache_writes"] == 0, second
-    assert second["cache_hits"] == second["cache_requests"] > 0
-    # exact, legitimately: the second process runs the executables the first wrote (it
-    # compiled none), the same compiled functions on the same inputs
-    np.testing.assert_equal(runs[0]["boundary"], runs[1]["boundary"])
+        if runs[-1]["process_compiles"]["cache_writes"] == 0:
+            break
+    last = runs[-1]["process_compiles"]
+    assert last["compiled"] == 0 and last["cache_writes"] == 0, last
+    assert last["cache_hits"] == last["cache_requests"] > 0
+    if len(runs) == 2:
+        # exact, legitimately: the second process runs the executables the first wrote (it
+        # compiled none), the same compiled functions on the same inputs
+        np.testing.assert_equal(runs[0]["boundary"], runs[1]["boundary"])

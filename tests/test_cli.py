@@ -37,14 +37,28 @@ def _cli(*args, cwd=None):
         ("push:\n  impulse_Ns: 3\npush:\n  impulse_Ns: 4\n", "push"),
     ],
 )
-def test_bad_config_one_line_exit_2_no_files(tmp_path, text, field):
+def test_bad_config_one_line_exit_2_no_files(tmp_path, capsys, text, field):
     cfg = tmp_path / "bad.yaml"
     cfg.write_text(text)
+    out = tmp_path / "out"
+    rc = cli.main(["simulate", str(cfg), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and field in lines[0] and lines[0].startswith("cam-push: error:")
+    assert not out.exists()
+
+
+def test_bad_config_in_a_real_process_is_one_line_exit_2_no_traceback(tmp_path):
+    """``python -m cam_push.cli`` as a user runs it: exit status 2, one line on stderr (nothing
+    from the imports before it), no traceback, no files."""
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text("push:\n  impulse_Ns: -3\n")
     out = tmp_path / "out"
     p = _cli("simulate", str(cfg), "--out", str(out))
     assert p.returncode == 2
     lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1 and field in lines[0] and "Traceback" not in p.stderr
+    assert len(lines) == 1 and "push.impulse_Ns" in lines[0] and "Traceback" not in p.stderr
     assert not out.exists()
 
 

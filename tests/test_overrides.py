@@ -168,11 +168,29 @@ def _cli(*args):
         ),
     ],
 )
-def test_a_bad_override_is_one_line_exit_2_no_files(tmp_path, command, path, text, message):
+def test_a_bad_override_is_one_line_exit_2_no_files(
+    tmp_path, capsys, monkeypatch, command, path, text, message
+):
+    monkeypatch.chdir(ROOT)
     out = tmp_path / "out"
-    p = _cli(command, path, "--out", str(out), "--set", text)
+    rc = cli.main([command, path, "--out", str(out), "--set", text])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert err.strip().splitlines() == [f"cam-push: error: {message}"]
+    assert not out.exists()
+
+
+def test_a_bad_override_in_a_real_process_is_one_line_exit_2_no_files(tmp_path):
+    """``python -m cam_push.cli`` as a user runs it: the same one line and nothing else."""
+    out = tmp_path / "out"
+    p = _cli(
+        "simulate", "configs/simulate.yaml", "--out", str(out), "--set", "controller.alpha=1.5"
+    )
     assert p.returncode == 2, p.stderr
-    assert p.stderr.strip().splitlines() == [f"cam-push: error: {message}"]
+    assert p.stderr.strip().splitlines() == [
+        "cam-push: error: controller.alpha: must be a number in [0, 1], got 1.5 "
+        "(from --set controller.alpha=1.5)"
+    ]
     assert not out.exists()
 
 

@@ -162,6 +162,9 @@ def test_make_simulator_float32_builds_without_truncation_warnings():
     code = (
         "import warnings; warnings.simplefilter('error', UserWarning)\n"
         "import jax; jax.config.update('jax_enable_x64', False)\n"
+        # the persistent cache, as every command enables it: the float32 programs of the
+        # simulator's set-up load instead of compiling
+        "from cam_push._cache import enable_compilation_cache; enable_compilation_cache()\n"
         "from cam_push.sim import rollout\n"
         "sim = rollout.make_simulator(rollout.RolloutConfig())\n"
         "print(sim.total_mass.dtype, sim.limits.q_lo.dtype, sim.support_box.dtype)\n"

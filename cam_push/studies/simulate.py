@@ -19,6 +19,7 @@ reference generator runs in the loop, but nothing it computes acts then.
 from __future__ import annotations
 
 import fnmatch
+import functools
 from pathlib import Path
 
 import jax
@@ -199,10 +200,24 @@ def trajectory_frame(rec: rollout_summary.Record, cam_enabled: bool = True) -> p
     return pd.DataFrame(cols)
 
 
+@functools.lru_cache(maxsize=8)
+def _simulator(rcfg: rollout.RolloutConfig, dtype: np.dtype):
+    """``(Simulator, jitted rollout)`` of ``rcfg`` at ``dtype``, built once per process: runs
+    that differ only in traced values (push, gains, design) share the traced and compiled
+    program instead of tracing it again (seconds per run on a CPU)."""
+    sim = rollout.make_simulator(rcfg, dtype=dtype)
+    return sim, jax.jit(sim.rollout)
+
+
 def run(cfg: config_mod.SimConfig) -> tuple[dict, pd.DataFrame, dict[str, float]]:
-    """Simulate ``cfg``; returns (summary, trajectory table, support polygon)."""
-    sim = rollout.make_simulator(rollout_config(cfg, record=True))
-    res = jax.jit(sim.rollout)(rollout_params(sim, cfg))
+    """Simulate ``cfg``; returns (summary, trajectory table, support polygon).
+
+    Runs of one process with the same static settings (``rollout_config``: support, horizon,
+    CAM on/off, model variation, margin, joint shares) reuse one simulator and its compiled
+    rollout."""
+    dtype = jax.dtypes.canonicalize_dtype(jnp.float64)  # float32 where x64 is off
+    sim, rollout_fn = _simulator(rollout_config(cfg, record=True), np.dtype(dtype))
+    res = rollout_fn(rollout_params(sim, cfg))
     m = jax.tree.map(np.asarray, res.metrics)
     status = int(m.status)
     fall = float(m.fall_time_s)
