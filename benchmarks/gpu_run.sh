@@ -333,7 +333,7 @@ step_bench_grad_8_contact() { # the constraint solve's tangents: implicit, then 
   timed bench_grad_8_contact python3 benchmarks/grad_bench.py --batch 4096 --steps ${GRAD_STEPS:-1000} \
     --tangents 8 --contact-tangents implicit,unrolled --json "$R/bench_grad_8_contact.json"
 }
-step_bench_rollout_pushed() { # the CAM-on closed loop at every batch of issue 9, pushed
+step_bench_rollout_pushed() { # the CAM-on closed loop at the batches of docs/performance.md, pushed
   timed bench_rollout_pushed python3 benchmarks/rollout_bench.py --batch 1024,4096,8192,16384 --steps 500 --cam \
     --json "$R/bench_rollout_pushed.json"
 }

@@ -13,7 +13,7 @@ once (or ``--reps`` times, the fastest kept):
   the 8-dim design subset ``alpha (3), beta (3), kp, ql`` (K = 8: the full forward Jacobian
   ``(batch, 8)``, as ``jax.jacfwd`` computes it); the primal is computed once, not K times.
 
-``ratio_K = tangent_K_s / primal_s`` (issue 9's target: ``ratio_8 <= 5``).
+``ratio_K = tangent_K_s / primal_s`` (the target of docs/performance.md: ``ratio_8 <= 5``).
 
 ``--contact-tangents implicit,unrolled`` times the tangent programs once per way of
 differentiating MJX's constraint solve (``RolloutConfig.contact_tangents``; the primal is the

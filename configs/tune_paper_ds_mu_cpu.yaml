@@ -1,5 +1,5 @@
 # CAM_PUSH_PRECISION=float32 cam-push tune configs/tune_paper_ds_mu_cpu.yaml --out runs/tune_mu_cpu   (then sweeps/curate_tuning.py, docs/tuning.md)
-# A CPU-sized version of paper_ds_mu (configs/README.md; the GPU run of #7), for when no GPU is
+# A CPU-sized version of paper_ds_mu (configs/README.md; its GPU run), for when no GPU is
 # at hand: same support, horizon, push timing, objective, optimizer and start, with fewer
 # pushes and parameters, and a larger step, sized for 2 CPU cores (under an hour).
 # - params: mu (the friction coefficient the wrench QP assumes) reaches the weakest directions

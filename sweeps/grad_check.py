@@ -1,4 +1,4 @@
-"""Forward-mode gradients of the margin vs central differences over a set of pushes (#7).
+"""Forward-mode gradients of the margin vs central differences over a set of pushes.
 
     python sweeps/grad_check.py configs/grad.yaml --directions 0,15,30 --impulses 14,16,18 \
         --out results/tuning/grad_check
@@ -16,7 +16,7 @@ compares the forward-mode gradient ``d margin / d theta`` (``gradients.make_marg
   (``|fd_h| > 1e-6``; a push that starts no CAM phase has a zero gradient, and then
   neither the cosine nor a relative error is defined);
 * ``cosine`` and ``rel_err = |ad - fd_h| / |fd_h|`` over theta; ``pass``: cosine >= 0.95 and
-  rel_err <= 0.10 (issue #7's acceptance, on the smooth pushes).
+  rel_err <= 0.10 (on the smooth pushes).
 
 Writes ``OUT/grad_check.csv`` (one row per push, the AD and FD vectors included) and
 ``OUT/grad_check.json`` (summary, device, precision, timings). float64 unless

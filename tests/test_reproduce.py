@@ -174,8 +174,8 @@ def test_short_exp1_goes_through_phases_1_2_3(sim_ds):
     assert s["phase_sequence"]["y"] == seq
     assert s["peak_abs_cam_Nms"]["l_ref"]["y"] > 1.0  # the hip strategy was asked for CAM
     assert _posture_after_phase_3(sim_ds, res.record) <= 0.02
-    # The optimized joints' measured peaks (RolloutSummary) against the record, and #5's
-    # acceptance: their position and velocity limits are never exceeded.
+    # The optimized joints' measured peaks (RolloutSummary) against the record; their position
+    # and velocity limits are never exceeded.
     slots = np.array(sim_ds.layout.joint_slots)
     lim = jax.tree.map(np.asarray, sim_ds.limits)
     q = res.record.qpos[:, np.array(sim_ds.idx.joint_qpos)[slots]]

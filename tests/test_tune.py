@@ -1,4 +1,4 @@
-"""Gradients of the recovery margin, the boundary gradient and the tuner (issue #7), on the CPU.
+"""Gradients of the recovery margin, the boundary gradient and the tuner, on the CPU.
 
 The closed-loop checks share one simulator (double support, CAM on, a short horizon with the
 push early) and one compiled primal and one compiled forward-mode function of fixed batch shape

@@ -1,6 +1,6 @@
 """Automatic tuning of the design parameters by their margin gradients, and random search.
 
-The paper's future work ("methods for automatically tuning the design parameters"), issue #7.
+The paper's future work ("methods for automatically tuning the design parameters").
 The design vector theta, the margin m(theta, I) with its forward-mode gradient and the boundary
 gradient of I*(theta) are ``gradients``'s.
 
