@@ -3,13 +3,16 @@ summary, trajectory and figure."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
 
 import jax
+import numpy as np
 import pandas as pd
 import pytest
+import yaml
 
 from cam_push import cli
 
@@ -96,6 +99,28 @@ def test_simulate_writes_summary_trajectory_figure(simulated):
     for part in ("tau_ankle", "tau_hip", "tau_v"):
         assert {f"{part}_{a}" for a in "xyz"} <= set(df.columns)
     assert (out / "run.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_simulate_runs_of_one_static_config_share_one_compiled_rollout(simulated):
+    """A second ``simulate.run`` with only the push changed reuses the simulator and rollout of
+    the first (no new trace) and returns that push's run, not the cached one's."""
+    from cam_push.studies import config, simulate
+
+    cfg = config.load_config(yaml.safe_load(RUN))
+    first, df1, _ = simulate.run(cfg)  # the module's `simulated` run built this config's rollout
+    hits = simulate._simulator.cache_info().hits
+    harder = dataclasses.replace(cfg, push=dataclasses.replace(cfg.push, impulse_Ns=8.0))
+    second, df2, _ = simulate.run(harder)
+    assert simulate._simulator.cache_info().hits == hits + 1
+    assert second["config"]["push"]["impulse_Ns"] == 8.0
+    assert second["peak_force_N"] == pytest.approx(8.0 / 5.0 * first["peak_force_N"])
+    push_1, push_2 = (np.hypot(d.push_fx, d.push_fy).max() for d in (df1, df2))
+    assert push_2 == pytest.approx(8.0 / 5.0 * push_1, rel=1e-6)
+    assert second["margin"] < first["margin"]
+    # the first config again: the same run as before, bit for bit
+    again, df3, _ = simulate.run(cfg)
+    assert again["margin"] == first["margin"]
+    pd.testing.assert_frame_equal(df3, df1, check_exact=True)
 
 
 def _strict_json(path):
