@@ -91,8 +91,8 @@ def write_criteria(table: pd.DataFrame, keys: list[str], out: Path) -> None:
         key = key if isinstance(key, tuple) else (key,)
         failed = g[~g.recovered]
         entry = dict(zip(keys, key, strict=True))
-        entry["first_failure_Ns"] = failed.impulse_Ns.min() if len(failed) else np.nan
-        entry["max_recovered_Ns"] = g.impulse_Ns[g.recovered].max() if g.recovered.any() else np.nan
+        entry["first_failure_Ns"] = failed.impulse_Ns.min()  # NaN where none failed
+        entry["max_recovered_Ns"] = g.impulse_Ns[g.recovered].max()  # NaN where none recovered
         entry["recovered_share"] = g.recovered.mean()
         fell = failed[failed.status == "fell"]
         for k in SLACK_NAMES:

@@ -27,19 +27,20 @@ def _cli(*args, cwd=None):
     )
 
 
-@pytest.mark.parametrize(
-    ("text", "field"),
-    [
-        ("push:\n  impulse_Ns: -3\n", "push.impulse_Ns"),
-        ("push:\n  impuls: 3\n", "push.impuls"),
-        ("controller:\n  alpha: {x: 1.5}\n", "controller.alpha.x"),
-        ("horizon_s: fast\n", "horizon_s"),
-        ("support: triple\n", "support"),
-        ("controller:\n  cam_enabled: 1\n", "controller.cam_enabled"),
-        ("horizon_s: 3\npush: {start_s: 2.9, duration_s: 0.435}\n", "push.start_s"),
-        ("push:\n  impulse_Ns: 3\npush:\n  impulse_Ns: 4\n", "push"),
-    ],
-)
+# (config text, the field its one-line error names)
+BAD_CONFIGS = [
+    ("push:\n  impulse_Ns: -3\n", "push.impulse_Ns"),
+    ("push:\n  impuls: 3\n", "push.impuls"),
+    ("controller:\n  alpha: {x: 1.5}\n", "controller.alpha.x"),
+    ("horizon_s: fast\n", "horizon_s"),
+    ("support: triple\n", "support"),
+    ("controller:\n  cam_enabled: 1\n", "controller.cam_enabled"),
+    ("horizon_s: 3\npush: {start_s: 2.9, duration_s: 0.435}\n", "push.start_s"),
+    ("push:\n  impulse_Ns: 3\npush:\n  impulse_Ns: 4\n", "push"),
+]
+
+
+@pytest.mark.parametrize(("text", "field"), BAD_CONFIGS)
 def test_bad_config_one_line_exit_2_no_files(tmp_path, capsys, text, field):
     cfg = tmp_path / "bad.yaml"
     cfg.write_text(text)
@@ -55,13 +56,14 @@ def test_bad_config_one_line_exit_2_no_files(tmp_path, capsys, text, field):
 def test_bad_config_in_a_real_process_is_one_line_exit_2_no_traceback(tmp_path):
     """``python -m cam_push.cli`` as a user runs it: exit status 2, one line on stderr (nothing
     from the imports before it), no traceback, no files."""
+    text, field = BAD_CONFIGS[0]
     cfg = tmp_path / "bad.yaml"
-    cfg.write_text("push:\n  impulse_Ns: -3\n")
+    cfg.write_text(text)
     out = tmp_path / "out"
     p = _cli("simulate", str(cfg), "--out", str(out))
     assert p.returncode == 2
     lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1 and "push.impulse_Ns" in lines[0] and "Traceback" not in p.stderr
+    assert len(lines) == 1 and field in lines[0] and "Traceback" not in p.stderr
     assert not out.exists()
 
 

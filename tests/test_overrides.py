@@ -122,52 +122,51 @@ def _cli(*args):
     )
 
 
-@pytest.mark.parametrize(
-    ("command", "path", "text", "message"),
-    [
-        (
-            "simulate",
-            "configs/simulate.yaml",
-            "controller.alpha=1.5",
-            "controller.alpha: must be a number in [0, 1], got 1.5 "
-            "(from --set controller.alpha=1.5)",
-        ),
-        (
-            "simulate",
-            "configs/simulate.yaml",
-            "push.impuls=3",
-            "push.impuls: unknown key (allowed: start_s, impulse_Ns, direction_deg, duration_s, "
-            "height_offset_m) (from --set push.impuls=3)",
-        ),
-        (
-            "region",
-            "configs/region.yaml",
-            "controller.l_max=-1",
-            "controller.l_max: must be a number in [0, 100], got -1 "
-            "(from --set controller.l_max=-1)",
-        ),
-        (
-            "sweep",
-            "configs/quickstart.yaml",
-            "horizon_s",
-            "--set: must be KEY=VALUE with a dotted KEY, e.g. push.impulse_Ns=20, got 'horizon_s'",
-        ),
-        (
-            "grad",
-            "configs/grad.yaml",
-            "push.impulse_Ns.min=5",
-            "push.impulse_Ns: is 15.0 in the config, not a mapping, so push.impulse_Ns.min cannot "
-            "be set; set push.impulse_Ns itself (--set push.impulse_Ns=VALUE) "
-            "(from --set push.impulse_Ns.min=5)",
-        ),
-        (
-            "tune",
-            "configs/tune_quick.yaml",
-            "iterations=1.5",
-            "iterations: must be an integer in [1, 100000], got 1.5 (from --set iterations=1.5)",
-        ),
-    ],
-)
+# (command, config, --set text, the one-line error after "cam-push: error: ")
+BAD_OVERRIDES = [
+    (
+        "simulate",
+        "configs/simulate.yaml",
+        "controller.alpha=1.5",
+        "controller.alpha: must be a number in [0, 1], got 1.5 (from --set controller.alpha=1.5)",
+    ),
+    (
+        "simulate",
+        "configs/simulate.yaml",
+        "push.impuls=3",
+        "push.impuls: unknown key (allowed: start_s, impulse_Ns, direction_deg, duration_s, "
+        "height_offset_m) (from --set push.impuls=3)",
+    ),
+    (
+        "region",
+        "configs/region.yaml",
+        "controller.l_max=-1",
+        "controller.l_max: must be a number in [0, 100], got -1 (from --set controller.l_max=-1)",
+    ),
+    (
+        "sweep",
+        "configs/quickstart.yaml",
+        "horizon_s",
+        "--set: must be KEY=VALUE with a dotted KEY, e.g. push.impulse_Ns=20, got 'horizon_s'",
+    ),
+    (
+        "grad",
+        "configs/grad.yaml",
+        "push.impulse_Ns.min=5",
+        "push.impulse_Ns: is 15.0 in the config, not a mapping, so push.impulse_Ns.min cannot "
+        "be set; set push.impulse_Ns itself (--set push.impulse_Ns=VALUE) "
+        "(from --set push.impulse_Ns.min=5)",
+    ),
+    (
+        "tune",
+        "configs/tune_quick.yaml",
+        "iterations=1.5",
+        "iterations: must be an integer in [1, 100000], got 1.5 (from --set iterations=1.5)",
+    ),
+]
+
+
+@pytest.mark.parametrize(("command", "path", "text", "message"), BAD_OVERRIDES)
 def test_a_bad_override_is_one_line_exit_2_no_files(
     tmp_path, capsys, monkeypatch, command, path, text, message
 ):
@@ -182,15 +181,11 @@ def test_a_bad_override_is_one_line_exit_2_no_files(
 
 def test_a_bad_override_in_a_real_process_is_one_line_exit_2_no_files(tmp_path):
     """``python -m cam_push.cli`` as a user runs it: the same one line and nothing else."""
+    command, path, text, message = BAD_OVERRIDES[0]
     out = tmp_path / "out"
-    p = _cli(
-        "simulate", "configs/simulate.yaml", "--out", str(out), "--set", "controller.alpha=1.5"
-    )
+    p = _cli(command, path, "--out", str(out), "--set", text)
     assert p.returncode == 2, p.stderr
-    assert p.stderr.strip().splitlines() == [
-        "cam-push: error: controller.alpha: must be a number in [0, 1], got 1.5 "
-        "(from --set controller.alpha=1.5)"
-    ]
+    assert p.stderr.strip().splitlines() == [f"cam-push: error: {message}"]
     assert not out.exists()
 
 
