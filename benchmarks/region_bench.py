@@ -205,6 +205,9 @@ def bench(args: argparse.Namespace) -> dict:
         motion_qp=changes.motion(motion_opt.MotionOptConfig(support=args.support)).qp_settings,
         push_start_s=start if args.share_prefix else None,
         freeze_qps_after_fall=cfg.freeze_qps_after_fall,
+        min_prefix_steps=(
+            region.MIN_PREFIX_STEPS if args.min_prefix_steps is None else args.min_prefix_steps
+        ),
     )
     build_s = time.perf_counter() - t0
     sim = runner.sim
@@ -325,6 +328,13 @@ def main(argv: list[str] | None = None) -> int:
         action=argparse.BooleanOptionalAction,
         default=True,
         help="simulate the ticks before the push once for all directions (region's share_prefix)",
+    )
+    ap.add_argument(
+        "--min-prefix-steps",
+        type=int,
+        default=None,
+        help="share the ticks before the push only when they are at least this many "
+        "(default: region.MIN_PREFIX_STEPS, 200)",
     )
     ap.add_argument(
         "--freeze-qps-after-fall",

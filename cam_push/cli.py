@@ -22,7 +22,7 @@ class UsageError(Exception):
 
 # model --check: a keyframe's pelvis must end its 2 s joint-PD hold at least this share of its
 # start height (measured: 1.00 in double support, 0.96 on the right foot; a fallen robot's
-# pelvis is near the floor).
+# pelvis is near the floor); --min-height-share changes it.
 MODEL_CHECK_SHARE = 0.9
 
 
@@ -33,6 +33,9 @@ def _cmd_model(args: argparse.Namespace) -> int:
 
     from cam_push.robot import toro
 
+    share = args.min_height_share
+    if not (np.isfinite(share) and 0.0 < share < 2.0):
+        raise UsageError(f"model --min-height-share: must be in (0, 2), got {share:g}")
     m = toro.load_model()
     d = mujoco.MjData(m)
     failed: list[str] = []
@@ -63,16 +66,16 @@ def _cmd_model(args: argparse.Namespace) -> int:
                 mujoco.mj_step(m, d)
             z = float(d.qpos[2])
             kf["pd_hold_2s_pelvis_height_m"] = round(z, 4)
-            if not (np.isfinite(d.qpos).all() and z >= MODEL_CHECK_SHARE * z0):
+            if not (np.isfinite(d.qpos).all() and z >= share * z0):
                 failed.append(
-                    f"{name}: pelvis at {z:.3f} m after the 2 s hold, below {MODEL_CHECK_SHARE:g} "
+                    f"{name}: pelvis at {z:.3f} m after the 2 s hold, below {share:g} "
                     f"x its start height {z0:.3f} m"
                 )
         facts["keyframes"][name] = kf
     if args.check:
         facts["check"] = {
             "criterion": f"the double-support keyframe's pelvis ends the 2 s joint-PD hold at >= "
-            f"{MODEL_CHECK_SHARE:g} x its start height",
+            f"{share:g} x its start height",
             "passed": not failed,
         }
     print(json.dumps(facts, indent=2))
@@ -394,6 +397,14 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help=f"also run a 2 s joint-PD hold of stand; exit 1 if the pelvis ends below "
         f"{MODEL_CHECK_SHARE:g} of its start height",
+    )
+    pm.add_argument(
+        "--min-height-share",
+        type=float,
+        default=MODEL_CHECK_SHARE,
+        metavar="SHARE",
+        help="--check's criterion: the share of its start height, in (0, 2), the pelvis must "
+        "keep (default %(default)s)",
     )
     pm.set_defaults(func=_cmd_model)
     ps = _add_command(sub, "simulate", "one closed-loop push-recovery run")

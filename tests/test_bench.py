@@ -128,14 +128,15 @@ def test_bench_region_multisection_equals_bisection(region_runs):
     assert any(m["status"] == "ok" for m in multi["boundary"])
 
 
-def test_bench_region_shared_prefix_same_boundary(region_runs, tmp_path, monkeypatch):
+def test_bench_region_shared_prefix_same_boundary(region_runs, tmp_path):
     """The bench's ahead-of-time compile of the shared prefix and its continuation (threshold
     lowered so that the tiny map's 99 ticks before the push are shared): same plan, statuses
     and brackets as the whole rollouts, one prefix call."""
     multi, _ = region_runs
     assert multi["prefix_steps"] == 0  # 99 ticks < MIN_PREFIX_STEPS: not shared by default
-    monkeypatch.setattr(region, "MIN_PREFIX_STEPS", 50)
-    shared = _bench(tmp_path, "region", "--directions", "2", *TINY_REGION)
+    shared = _bench(
+        tmp_path, "region", "--directions", "2", "--min-prefix-steps", "50", *TINY_REGION
+    )
     # one prefix row: the map's one design serves both directions
     assert (shared["prefix_steps"], shared["prefix_calls"], shared["prefix_batch"]) == (99, 1, 1)
     # each round's wall time; round 1 holds the prefix call

@@ -314,15 +314,15 @@ def test_version(capsys):
     assert capsys.readouterr().out.startswith(f"cam-push {__version__}")
 
 
-def test_model_check_exits_non_zero_when_it_fails(capsys, monkeypatch):
+def test_model_check_exits_non_zero_when_it_fails(capsys):
     assert cli.main(["model", "--check"]) == 0
     facts = json.loads(capsys.readouterr().out)
     assert (
         facts["check"]["passed"] is True
         and "0.9 x its start height" in (facts["check"]["criterion"])
     )
-    monkeypatch.setattr(cli, "MODEL_CHECK_SHARE", 1.5)  # no pelvis rises 50 %: it must fail
-    assert cli.main(["model", "--check"]) == 1
+    # no pelvis rises 50 %: the check must fail
+    assert cli.main(["model", "--check", "--min-height-share", "1.5"]) == 1
     out = capsys.readouterr()
     assert json.loads(out.out)["check"]["passed"] is False
     err = out.err.strip().splitlines()
@@ -342,3 +342,14 @@ def test_the_warp_notice_is_silenced_and_nothing_else():
     assert "warp" not in p.stderr.lower()
     text = "Failed to import warp: No module named 'warp'\nFailed to import mujoco_warp: boom\n"
     assert _quiet.filter_notice(text) == "Failed to import mujoco_warp: boom\n"
+
+
+@pytest.mark.parametrize("share", ["0", "2", "nan"])
+def test_model_check_share_out_of_range_is_one_line_exit_2(capsys, share):
+    assert cli.main(["model", "--check", "--min-height-share", share]) == 2
+    out = capsys.readouterr()
+    assert out.out == ""
+    assert (
+        out.err.strip()
+        == f"cam-push: error: model --min-height-share: must be in (0, 2), got {float(share):g}"
+    )

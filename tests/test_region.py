@@ -259,10 +259,8 @@ def test_quiet_steps_end_before_the_push_acts(runner_03):
 @pytest.fixture(scope="module")
 def prefix_runner_03():
     """``runner_03``'s closed loop with the ticks before a 0.1 s push shared (the threshold
-    lowered while building, so that this short horizon uses it)."""
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(region, "MIN_PREFIX_STEPS", 50)
-        r = region.make_runner("double", 0.3, False, push_start_s=0.1)
+    lowered, so that this short horizon uses it)."""
+    r = region.make_runner("double", 0.3, False, push_start_s=0.1, min_prefix_steps=50)
     assert r.prefix_steps == 99
     return r
 

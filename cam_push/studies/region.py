@@ -433,14 +433,15 @@ def make_runner(
     motion_qp: qp.QPSettings | None = None,
     push_start_s: float | None = None,
     freeze_qps_after_fall: bool = True,
+    min_prefix_steps: int = MIN_PREFIX_STEPS,
 ) -> Runner:
     """The simulator of one (support, CAM) pair in the current precision (float64 iff x64 is
     enabled) and ``rollout.batched`` of it (compiles on its first call).
     ``wbc_qp``, ``motion_qp``: the wrench and motion QPs' settings (None: the controller's
-    own), for benchmarks of the solver options. ``push_start_s`` (s): share the ticks before a push
-    that starts then (``Runner.prefix``) when they are at least ``MIN_PREFIX_STEPS``; None:
-    never. ``freeze_qps_after_fall``: ``rollout.RolloutConfig``'s (a map reads only
-    ``recovered``, which it leaves unchanged)."""
+    own), for benchmarks of the solver options. ``push_start_s`` (s): share the ticks before a
+    push that starts then (``Runner.prefix``) when they are at least ``min_prefix_steps``
+    (default ``MIN_PREFIX_STEPS``); None: never. ``freeze_qps_after_fall``:
+    ``rollout.RolloutConfig``'s (a map reads only ``recovered``, which it leaves unchanged)."""
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     motion = motion_opt.MotionOptConfig(support=support, joint_share=joint_share)
     if motion_qp is not None:
@@ -458,7 +459,7 @@ def make_runner(
     )
     sim = rollout.make_simulator(rcfg, dtype=dtype)
     k = 0 if push_start_s is None else rollout.quiet_steps(sim, push_start_s)
-    if k < MIN_PREFIX_STEPS:
+    if k < min_prefix_steps:
         return Runner(sim, rollout.batched(sim))
     return Runner(
         sim,
