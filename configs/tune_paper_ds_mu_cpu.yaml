@@ -2,11 +2,10 @@
 # A CPU-sized version of paper_ds_mu (configs/README.md; its GPU run), for when no GPU is
 # at hand: same support, horizon, push timing, objective, optimizer and start, with fewer
 # pushes and parameters, and a larger step, sized for 2 CPU cores (under an hour).
-# - params: mu (the friction coefficient the wrench QP assumes) reaches the weakest directions
-#   (55-75 and 285-305 deg), which fail by a sliding sole before the CAM reference triggers
-#   (docs/tuning.md); alpha_y and beta_y, the hip strategy's sagittal parameters, move most
-#   in the GPU run of configs/tune_paper_ds.yaml. The others are left out to save tangents
-#   (the z-axis phase does not trigger on these pushes, so their gradient is 0).
+# - params: alpha_y and beta_y, the hip strategy's sagittal parameters, which move most in the
+#   GPU runs of configs/tune_paper_ds.yaml, and mu (the friction coefficient the wrench QP
+#   assumes), which acts on every direction, the side pushes' sliding soles included
+#   (docs/cam.md). The others are left out to save tangents.
 # - pushes: 8 nominal directions jittered by up to +-22.5 deg (so every direction can be drawn)
 #   at 20 N s (+-1.5), 8 rollouts per iteration.
 # - lr 0.2 (0.1 on the GPU): mu = exp(u) needs a step of ln 2 in u to reach 0.25 from 0.5.

@@ -7,9 +7,10 @@ directory under ``results/tuning/`` (what docs/tuning.md and notebook 03 cite).
 copies the run's ``history.parquet``, ``tuned.yaml``, ``convergence.png`` and ``meta.json`` (not
 its ``checkpoint.npz``, which only resumes a run), and each ``--check NAME=DIR`` (a ``cam-push
 region --out``) as ``region_check_NAME/`` with ``boundary.csv`` (from ``boundary.parquet``),
-``meta.json`` and ``region.png``. With two checks it also writes ``region_check.json``, the
-comparison of the second against the first (``sweeps/compare_regions.py``: worst direction,
-mean, per direction). Bad input: one line, exit 2, and nothing written.
+``meta.json`` and ``region.png``. With two checks or more it also writes ``region_check.json``,
+the comparison of the second against the first (``sweeps/compare_regions.py``: worst direction,
+mean, per direction); further checks (e.g. a repeat of the first, or the first in float64) are
+copied beside them. Bad input: one line, exit 2, and nothing written.
 
 ``--unfinished`` takes a run stopped before its end (a deadline or the device's command limit:
 ``history.parquet`` and ``tuned.yaml`` are rewritten after every iteration, ``convergence.png``
@@ -169,7 +170,7 @@ def curate(
             except (OSError, ValueError) as e:
                 raise CurateError(f"--device: {m} is not a readable meta.json ({e})") from None
     cmp = None
-    if len(checks) == 2:
+    if len(checks) >= 2:
         mod = _compare_regions()
         try:
             cmp = mod.compare(

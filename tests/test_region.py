@@ -615,6 +615,12 @@ def test_curate_tuning_collects_the_run_and_its_checks(tmp_path, capsys):
     cmp = json.loads((out / "region_check.json").read_text())
     assert cmp["worst_change_Ns"] == pytest.approx(2.5)
     assert cmp["tuned"]["worst_direction_deg"] == 5.0
+    # a third check is copied beside them; the comparison stays the second against the first
+    out3 = tmp_path / "out3"
+    argv3 = [str(run), "--out", str(out3), *argv[3:], "--check", f"again={checks['paper']}"]
+    assert mod.main(argv3) == 0
+    assert (out3 / "region_check_again" / "boundary.csv").exists()
+    assert json.loads((out3 / "region_check.json").read_text()) == cmp
     # bad input: one line, exit 2, nothing written
     capsys.readouterr()
     bad = tmp_path / "bad_out"

@@ -1,5 +1,5 @@
 # cam-push tune: paper_ds_mu_cpu, method adam, objective softmin_margin
-# final objective on its last batch 0.7455 (first -0.3502); cost 448 rollouts
+# final objective on its last batch 0.3654 (first 0.2078); cost 448 rollouts
 name: paper_ds_mu_cpu_tuned
 support: double
 horizon_s: 3.0
@@ -13,15 +13,15 @@ controller:
   cam_enabled: true
   alpha:
     x: 0.8999999761581421
-    y: 0.9257338643074036
+    y: 0.6740484833717346
     z: 0.8999999761581421
   beta:
     x: 0.4000000059604645
-    y: 0.22773857414722443
+    y: 0.26771172881126404
     z: 0.4000000059604645
   kp: 1.0
   ql: 1.0
   qp: 1.0
   ka: 1.0
-  mu: 0.14424295723438263
+  mu: 0.2557995319366455
 seed: 0
