@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import sys
 
 from cam_push.studies import outdir
@@ -33,9 +34,13 @@ def _cmd_model(args: argparse.Namespace) -> int:
 
     from cam_push.robot import toro
 
-    share = args.min_height_share
-    if not (np.isfinite(share) and 0.0 < share < 2.0):
-        raise UsageError(f"model --min-height-share: must be in (0, 2), got {share:g}")
+    text = str(args.min_height_share).strip()
+    try:
+        share = float(text)
+    except ValueError:
+        share = math.nan
+    if not (0.0 < share < 2.0):  # NaN fails too
+        raise UsageError(f"model --min-height-share: must be a number in (0, 2), got {text}")
     m = toro.load_model()
     d = mujoco.MjData(m)
     failed: list[str] = []
@@ -400,8 +405,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     pm.add_argument(
         "--min-height-share",
-        type=float,
-        default=MODEL_CHECK_SHARE,
+        default=str(MODEL_CHECK_SHARE),  # read as text, checked by the command (one line)
         metavar="SHARE",
         help="--check's criterion: the share of its start height, in (0, 2), the pelvis must "
         "keep (default %(default)s)",

@@ -344,12 +344,11 @@ def test_the_warp_notice_is_silenced_and_nothing_else():
     assert _quiet.filter_notice(text) == "Failed to import mujoco_warp: boom\n"
 
 
-@pytest.mark.parametrize("share", ["0", "2", "nan"])
+@pytest.mark.parametrize("share", ["0", "2", "nan", "high"])
 def test_model_check_share_out_of_range_is_one_line_exit_2(capsys, share):
     assert cli.main(["model", "--check", "--min-height-share", share]) == 2
     out = capsys.readouterr()
     assert out.out == ""
-    assert (
-        out.err.strip()
-        == f"cam-push: error: model --min-height-share: must be in (0, 2), got {float(share):g}"
+    assert out.err.strip() == (
+        f"cam-push: error: model --min-height-share: must be a number in (0, 2), got {share}"
     )
