@@ -427,3 +427,27 @@ def test_second_process_start_compiles_nothing(tmp_path):
         # exact, legitimately: the second process runs the executables the first wrote (it
         # compiled none), the same compiled functions on the same inputs
         np.testing.assert_equal(runs[0]["boundary"], runs[1]["boundary"])
+
+
+def test_determinism_bench_compares_every_pair_of_processes(tmp_path):
+    """benchmarks/determinism_bench.py's comparison: bit-equal margins and differing verdicts
+    per pair of child outputs (the children themselves need a GPU to differ)."""
+    from benchmarks import determinism_bench
+
+    d = np.array([55.0, 55.0, 305.0])
+    i = np.array([20.0, 20.5, 20.0])
+    margins = [
+        np.array([0.5, 0.25, -0.1]),
+        np.array([0.5, 0.25, -0.1]),
+        np.array([0.5, -0.2, -0.1]),
+    ]
+    files = []
+    for k, m in enumerate(margins):
+        files.append(tmp_path / f"c{k}.npz")
+        np.savez(files[-1], margin=m, recovered=m > 0, direction_deg=d, impulse_Ns=i)
+    pairs = determinism_bench.compare(files)
+    assert [p["processes"] for p in pairs] == [[0, 1], [0, 2], [1, 2]]
+    assert [p["bit_equal_margins"] for p in pairs] == [3, 2, 2]
+    assert pairs[0]["verdicts_differ"] == [] and pairs[0]["max_margin_difference"] == 0.0
+    assert pairs[1]["verdicts_differ"] == [{"direction_deg": 55.0, "impulse_Ns": 20.5}]
+    assert pairs[2]["max_margin_difference"] == pytest.approx(0.45)

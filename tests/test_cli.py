@@ -352,3 +352,11 @@ def test_model_check_share_out_of_range_is_one_line_exit_2(capsys, share):
     assert out.err.strip() == (
         f"cam-push: error: model --min-height-share: must be a number in (0, 2), got {share}"
     )
+
+
+def test_a_bad_gpu_determinism_setting_is_one_line_exit_2(capsys, monkeypatch, tmp_path):
+    monkeypatch.setenv("CAM_PUSH_GPU_DETERMINISTIC", "yes")
+    assert cli.main(["simulate", "configs/simulate.yaml", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["cam-push: error: CAM_PUSH_GPU_DETERMINISTIC: must be 0 or 1, got 'yes'"]
+    assert not (tmp_path / "o").exists()

@@ -11,8 +11,8 @@ which code computed it:
 * ``versions``: JAX, jaxlib, MuJoCo, MJX, NumPy, pandas.
 * ``precision``: ``float64`` or ``float32`` (``jax_enable_x64``) and the default matmul
   precision.
-* ``device``: the first JAX device and its kind (``cpu``, ``NVIDIA H100 80GB HBM3``), and the
-  number of local devices.
+* ``device``: the first JAX device and its kind (``cpu``, ``NVIDIA H100 80GB HBM3``), the
+  number of local devices, and whether GPU programs ran with XLA's deterministic ops.
 
 ``key(record)`` is the part that must match before stored rows may stand beside new ones:
 the code (commit, dirty flag, digest, package version), the library versions and the
@@ -131,11 +131,13 @@ def precision() -> dict[str, str]:
 
 
 def device() -> dict[str, Any]:
-    """``{label, kind, platform, count}`` of this process's first JAX device and the number of
-    local devices."""
+    """``{label, kind, platform, count, xla_gpu_deterministic_ops}`` of this process's first JAX
+    device, the number of local devices, and whether XLA_FLAGS turns on deterministic GPU ops
+    (``cam_push._device``; a GPU program's results then repeat exactly from one process to the
+    next on the same card)."""
     import jax
 
-    from cam_push._device import device_label
+    from cam_push._device import deterministic, device_label
 
     d = jax.devices()[0]
     return {
@@ -143,6 +145,7 @@ def device() -> dict[str, Any]:
         "kind": str(getattr(d, "device_kind", "") or d.platform),
         "platform": d.platform,
         "count": len(jax.local_devices()),
+        "xla_gpu_deterministic_ops": deterministic(),
     }
 
 
