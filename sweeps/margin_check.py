@@ -22,7 +22,10 @@ the exact margin at each relative step of ``--steps`` (``gradients.fd_gradient``
 ``h = step * max(|theta|, 0.1)``). Writes ``gradients_<margin>.csv`` (one row per push and
 parameter) and ``gradients_<margin>.json`` (the agreement counts of docs/tuning.md: pairs whose
 difference at step 0.01 exceeds 0.02 in magnitude, and how many of them each gradient predicts
-within 25 % or 0.02, ``gradients.ad_agrees``; timings; device; provenance).
+within 25 % or 0.02, ``gradients.ad_agrees``; timings; device; provenance). Each row also has
+``metrics_change_0.01``: the largest change, between the two rollouts of the 0.01 step, of
+anything the margin reads; ``unmoved_at_0.01`` counts the pairs where it is at most 1e-9, so
+that no margin computed from the rollout could have a difference there.
 
 ``boundary``: the boundary gradient dI*/dtheta by the implicit function theorem
 (``gradients.boundary_gradient``: I* bisected, then ``-(dm/dtheta) / (dm/dI)`` at it) against
@@ -48,6 +51,9 @@ DIRECTIONS = tuple(45.0 * i for i in range(8))
 MAP72_ISTAR = (29.09, 34.46, 33.12, 38.94, 29.09, 38.49, 33.12, 36.70)
 FRACTIONS = tuple(np.round(np.arange(0.0, 1.1001, 0.05), 3))
 REL_TOL, ABS_TOL = 0.25, 0.02  # the agreement rule (docs/tuning.md)
+# A step whose two rollouts differ by no more than this in everything the margin reads counts
+# as leaving the rollout unmoved (the parameter does not act on that push).
+NO_EFFECT = 1e-9
 
 
 def _floats(text: str) -> list[float]:
@@ -112,6 +118,7 @@ def monotone(out: Path, istar: list[float], margin: str) -> dict:
             "recovered": res.recovered,
             "margin": res.margin,
             "capture_slack": res.capture,
+            "torque_reserve": res.torque_reserve,
         }
     )
     table.to_csv(out / "monotone.csv", index=False)
@@ -129,6 +136,37 @@ def monotone(out: Path, istar: list[float], margin: str) -> dict:
             "recovered_to_istar": bool(upto.recovered.all()),
         }
     return {"monotone": per, "monotone_seconds": seconds}
+
+
+def _effects(sim, base, theta, pushes, rel_step: float) -> np.ndarray:
+    """(B, k): the largest change, between the rollouts at theta + h e_i and theta - h e_i
+    (``gradients.fd_steps`` at ``rel_step``), of anything the margin reads (the margin, the
+    five slacks, the capture slack, the torque reserve). 0 where the parameter does not act on
+    the push (the hip strategy's axis not triggered, the friction cone not reached)."""
+    import jax
+    import jax.numpy as jnp
+
+    from cam_push.studies import gradients
+
+    f = gradients.make_margin_fn(sim, base)
+    idx = [gradients.NAMES.index(n) for n in NAMES]
+    h = gradients.fd_steps(np.asarray(theta), NAMES, rel_step)
+    b = int(np.shape(pushes.impulse_Ns)[0])
+    th = np.repeat(np.asarray(theta)[None], 2 * len(NAMES), axis=0)
+    for j, i in enumerate(idx):
+        th[2 * j, i] += h[j]
+        th[2 * j + 1, i] -= h[j]
+    th_b = jnp.asarray(np.repeat(th, b, axis=0), jnp.asarray(theta).dtype)
+    pu = jax.tree.map(lambda x: jnp.tile(jnp.asarray(x), 2 * len(NAMES)), pushes)
+    m = jax.jit(jax.vmap(f))(th_b, pu)
+    read = np.concatenate(
+        [
+            np.asarray(a).reshape(len(th_b), -1)
+            for a in (m.margin, m.slacks, m.capture, m.torque_reserve)
+        ],
+        axis=1,
+    ).reshape(len(NAMES), 2, b, -1)
+    return np.abs(read[:, 0] - read[:, 1]).max(axis=-1).T
 
 
 def gradients(out: Path, margin: str, steps, pairs, sigmas) -> dict:
@@ -153,6 +191,7 @@ def gradients(out: Path, margin: str, steps, pairs, sigmas) -> dict:
         grads[label] = jax.tree.map(np.asarray, fn(theta, pp))
         seconds[label] = time.perf_counter() - t0
     mb = gradients.make_margin_batch(sim, base)
+    effect = _effects(sim, base, theta, pp, 0.01)
     fds = {}
     for h in steps:
         t0 = time.perf_counter()
@@ -171,6 +210,7 @@ def gradients(out: Path, margin: str, steps, pairs, sigmas) -> dict:
                 "dmargin_dimpulse": exact.dimpulse[p],
                 "name": n,
             }
+            row["metrics_change_0.01"] = effect[p, j]
             row |= {f"ad_{lab}": g.dtheta[p, j] for lab, g in grads.items()}
             row |= {f"fd_{h:g}": fd[p, j] for h, fd in fds.items()}
             rows.append(row)
@@ -198,9 +238,11 @@ def gradients(out: Path, margin: str, steps, pairs, sigmas) -> dict:
                 for h in steps
             },
         }
+    unmoved = table["metrics_change_0.01"].to_numpy() <= NO_EFFECT
     return {
         f"gradients_{margin}": {
             "pairs": len(table),
+            "unmoved_at_0.01": int(unmoved.sum()),
             "significant_at_0.01": int(big.sum()),
             "significant_per_step": {
                 f"{h:g}": int(np.sum(np.abs(table[f"fd_{h:g}"]) > ABS_TOL)) for h in steps
@@ -281,7 +323,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("what", choices=("monotone", "gradients", "boundary"))
     ap.add_argument("--out", required=True, help="output directory")
-    ap.add_argument("--margin", default="capture", choices=("capture", "criteria"))
+    ap.add_argument("--margin", default="reserve", choices=("reserve", "capture", "criteria"))
     ap.add_argument("--istar", default=",".join(map(str, MAP72_ISTAR)), help="N s, 8 values")
     ap.add_argument("--steps", default="0.005,0.01,0.02,0.05", help="relative FD steps")
     ap.add_argument("--pairs", default="4", help="GradSmoothing pairs, comma separated")

@@ -16,6 +16,7 @@ from cam_push.robot import toro
 from cam_push.sim import metrics
 
 CRIT = metrics.RecoveryCriteria()
+CAPTURE = metrics.RecoveryCriteria(margin="capture")
 Z2 = np.zeros(2)  # a CoM at rest (m/s)
 # A capture area about the ``stand`` keyframe's CoM (tests/test_metrics.py's own numbers: the
 # area a rollout uses comes from rollout.Simulator.capture_area, tested in tests/test_rollout.py).
@@ -60,7 +61,7 @@ def _scan_fn(criteria):
     def run(mx, template, state, xs):
         def body(st, x):
             dx = template.replace(**{k: v for k, v in x.items() if k != "com_vel"})
-            return metrics.update(criteria, st, mx, dx, dx.time, x["com_vel"]), None
+            return metrics.update(criteria, st, mx, dx, dx.time, x["com_vel"], 0.0), None
 
         return jax.lax.scan(body, state, xs)[0]
 
@@ -122,7 +123,7 @@ def test_stand_keyframe_is_recovered(model, stand):
     assert 1.0 < float(state.pelvis_min_m) < 1.15
     assert float(state.tilt_max_rad) == pytest.approx(0.0, abs=1e-9)
     assert 0.45 < float(state.clearance_min_m) < 0.55  # the knees
-    state = _update(CRIT, state, mx, dx, 0.0, Z2)
+    state = _update(CRIT, state, mx, dx, 0.0, Z2, 0.0)
     out = _finalize(CRIT, state, dx, d.subtree_com[0, :2])
     assert bool(out.recovered)
     assert int(out.status) == metrics.STATUS_RECOVERED
@@ -181,8 +182,8 @@ def test_nan_data_is_diverged(model, stand, poison):
     _m, mx = model
     d, dx, state = stand
     bad = poison(dx)
-    st = _update(CRIT, state, mx, bad, 0.5, Z2)
-    st = _update(CRIT, st, mx, dx, 0.6, Z2)  # a later clean sample does not heal it
+    st = _update(CRIT, state, mx, bad, 0.5, Z2, 0.0)
+    st = _update(CRIT, st, mx, dx, 0.6, Z2, 0.0)  # a later clean sample does not heal it
     out = _finalize(CRIT, st, dx, d.subtree_com[0, :2])
     assert int(out.status) == metrics.STATUS_DIVERGED
     assert not bool(out.recovered)
@@ -219,7 +220,7 @@ def test_margin_differentiable_through_update(model, stand):
     @jax.jit
     def margin_of(dz):
         low = dx.replace(xpos=dx.xpos.at[1, 2].add(dz))
-        st = metrics.update(CRIT, state, mx, low, 0.1, Z2)
+        st = metrics.update(CRIT, state, mx, low, 0.1, Z2, 0.0)
         return metrics.finalize(CRIT, st, dx, com_ref).margin
 
     for dz in (-0.3, -0.5):  # recovered (pelvis 0.83 m) and fallen (0.63 m)
@@ -271,7 +272,7 @@ def test_single_support_ignores_swing_foot(model):
     verdicts = {}
     for support in metrics.SUPPORTS:
         st = metrics.init(mx, dx, support, AREA, Z2)
-        st = _update(CRIT, st, mx, tilted, 0.2, Z2)
+        st = _update(CRIT, st, mx, tilted, 0.2, Z2, 0.0)
         verdicts[support] = _finalize(CRIT, st, dx, com_ref)
     assert int(verdicts["single_right"].status) == metrics.STATUS_RECOVERED
     assert int(verdicts["double"].status) == metrics.STATUS_FELL
@@ -290,7 +291,7 @@ def test_vmap_over_a_batch_of_rollouts(model, stand):
     @jax.jit
     def run(states, dz):
         def one(s, z):
-            s = metrics.update(CRIT, s, mx, dx.replace(xpos=dx.xpos.at[1, 2].add(z)), 0.3, Z2)
+            s = metrics.update(CRIT, s, mx, dx.replace(xpos=dx.xpos.at[1, 2].add(z)), 0.3, Z2, 0.0)
             return metrics.finalize(CRIT, s, dx, d.subtree_com[0, :2])
 
         return jax.vmap(one)(states, dz)
@@ -341,8 +342,11 @@ def test_capture_term_lowers_the_margin_and_keeps_its_sign(model, stand):
 
     @jax.jit
     def verdicts(v):
-        st = metrics.update(CRIT, state, mx, dx, 0.1, jnp.array([v, 0.0]))
-        return metrics.finalize(CRIT, st, dx, com_ref), metrics.finalize(only, st, dx, com_ref)
+        st = metrics.update(CAPTURE, state, mx, dx, 0.1, jnp.array([v, 0.0]), 0.0)
+        return (
+            metrics.finalize(CAPTURE, st, dx, com_ref),
+            metrics.finalize(only, st, dx, com_ref),
+        )
 
     speeds = np.array([0.0, 0.1, 0.2, 0.3, 0.4, 0.6])  # m/s; xi beyond the edge from ~0.3
     cap, crit = jax.vmap(verdicts)(jnp.asarray(speeds))
@@ -369,8 +373,52 @@ def test_capture_term_does_not_rescue_a_fall(model, stand):
     _m, mx = model
     d, dx, state = stand
     low = dx.replace(xpos=dx.xpos.at[1, 2].add(-0.5))  # pelvis at 0.63 m
-    st = _update(CRIT, state, mx, low, 0.1, Z2)
+    st = _update(CRIT, state, mx, low, 0.1, Z2, 0.0)
     out = _finalize(CRIT, st, dx, d.subtree_com[0, :2])
     only = _finalize(metrics.RecoveryCriteria(margin="criteria"), st, dx, d.subtree_com[0, :2])
     assert int(out.status) == metrics.STATUS_FELL
     assert float(out.margin) == float(only.margin) < 0
+
+
+def test_leg_torque_usage_is_the_largest_share_of_a_limit():
+    tau = jnp.array([10.0, -90.0, 20.0])
+    limit = jnp.array([100.0, 100.0, 40.0])
+    assert float(metrics.leg_torque_usage(tau, limit)) == pytest.approx(0.9, rel=1e-15)
+
+
+def test_torque_reserve_scales_the_capture_term(model, stand):
+    """``margin="reserve"``: the distance term is c(s_cap) c(r_tau) with r_tau = (1 - max_t U)
+    / (1 - U_0), U_0 the first tick's usage; the margin falls strictly as a leg torque nears
+    its limit, stays positive (the hard criteria hold), and equals the soft-min by hand."""
+    _m, mx = model
+    d, dx, state = stand
+    com_ref = d.subtree_com[0, :2]
+    vel = jnp.array([0.2, 0.0])  # m/s: s_cap about 0.37
+
+    @jax.jit
+    def verdict(u):
+        st = metrics.update(CRIT, state, mx, dx, 0.0, vel, 0.3)  # standing: U_0 = 0.3
+        st = metrics.update(CRIT, st, mx, dx, 0.1, vel, u)
+        return metrics.finalize(CRIT, st, dx, com_ref), metrics.finalize(CAPTURE, st, dx, com_ref)
+
+    usage = np.array([0.0, 0.3, 0.5, 0.8, 0.95, 1.0])
+    res, cap = jax.vmap(verdict)(jnp.asarray(usage))
+    margin = np.asarray(res.margin)
+    reserve = (1.0 - np.maximum(usage, 0.3)) / 0.7
+    np.testing.assert_allclose(np.asarray(res.torque_reserve), reserve, rtol=1e-12, atol=1e-15)
+    assert np.all(np.diff(margin[1:]) < 0) and margin[0] == margin[1], margin
+    assert np.all(np.asarray(res.recovered)) and np.all(margin > 0)
+    assert np.all(margin <= np.asarray(cap.margin) * (1 + 1e-4))
+    k = CRIT.capture_softness
+
+    def floor(x):
+        return k * np.logaddexp(0.0, x / k)
+
+    term = floor(np.asarray(res.capture)) * floor(reserve)
+    expect = [
+        float(metrics.soft_margin(jnp.append(s, t), CRIT.softmin_temperature))
+        for s, t in zip(np.asarray(res.slacks), term, strict=True)
+    ]
+    np.testing.assert_allclose(margin, expect, rtol=1e-12)
+    # At the limit the term is the capture term times the floor's value at 0, k log 2.
+    assert term[-1] == pytest.approx(floor(float(res.capture[-1])) * k * math.log(2.0), rel=1e-12)

@@ -68,19 +68,41 @@ takes it through the soft floor
 
 (c ~ s_cap above kappa, positive and decreasing towards 0 below), so that it keeps falling, at a
 smaller scale, up to the hip strategy's own boundary while the sign still comes from the hard
-criteria alone. ``margin`` is a smooth, sign-exact soft-min of the five slacks and c
-(``margin = "capture"``, the default) or of the five slacks alone (``margin = "criteria"``):
-with temperature tau = ``softmin_temperature``,
+criteria alone.
+
+Capturability assumes what the pendulum assumes: that the legs can put the CoP anywhere in the
+area. A torque-controlled robot can only while its leg joints have torque to spare: the
+balancer clips every torque at its actuator's limit, and the hip strategy, which carries the
+recovery beyond the capture edge, loads the legs further (the front pushes TORO does not
+survive end with hip-pitch and knee torques at their limits, docs/cam.md). The leg torque
+reserve
+
+    r_tau = (1 - max_t U(t)) / (1 - U_0),     U(t) = max_j |tau_j(t)| / tau_max_j
+
+(j over ``toro.LEG_JOINTS``, the torques applied in tick t; U_0 that of the first tick, the
+balancer holding the keyframe) is 1 standing and 0 once a leg joint reaches its limit. It has
+the soft floor of the capture slack, and the distance term of the default margin is the product
+
+    d = c(s_cap) c(r_tau)                            (``margin = "reserve"``, the default)
+
+the fraction of the capture area left times the fraction of leg torque left: 1 standing,
+falling when either is consumed, near 0 when either is exhausted. A product, not a second
+soft-min term: with a min only the smaller reserve would move the margin, and the design's
+effect on the leg torques (the hip strategy's threshold alpha, for one) would not show while
+the capture term is the smaller (docs/tuning.md measures both). ``margin`` is a smooth,
+sign-exact soft-min of the five slacks and d, of the five slacks and c alone
+(``margin = "capture"``), or of the five slacks alone (``margin = "criteria"``): with
+temperature tau = ``softmin_temperature``,
 
     all s_i > 0:  margin = exp(-tau log sum_i exp(-log(s_i)/tau)) = (sum_i s_i^(-1/tau))^(-tau),
     otherwise:    margin = -(sum_{i: s_i < 0} |s_i|^(1/tau))^tau,
 
 i.e. a log-sum-exp soft-min of log-slacks (positive case) and a soft-max of log-violations
-(negative case). c > 0 never enters the negative branch: ``margin > 0 <=> recovered`` holds
-exactly for both kinds. The margin is exactly 0 on the boundary of the hard criteria (both
-branches tend to the single slack that crosses zero, with matching derivatives). Bias: it never
-exceeds the hard min of its terms, and is no less than n^(-tau) times it when positive and n^tau
-times it when negative (n terms: 0.84 and 1.20 for n = 6, tau = 0.1); it equals the hard min far
+(negative case). c > 0 and d > 0 never enter the negative branch: ``margin > 0 <=>
+recovered`` holds exactly for every kind. The margin is exactly 0 on the boundary of the hard
+criteria (both branches tend to the single slack that crosses zero, with matching
+derivatives). Bias: it never exceeds the hard min of its terms, and is no less than n^(-tau)
+times it when positive and n^tau times it when negative (n terms: 0.84 and 1.20 for n = 6, tau = 0.1); it equals the hard min far
 from ties. Its forward-mode derivative w.r.t. push or controller parameters flows through the
 time extremes (the hard min/max over time are differentiable almost everywhere: the derivative
 of the extreme is that at its time). A diverged rollout gets ``diverged_margin`` = -10 (finite,
@@ -117,6 +139,7 @@ __all__ = [
     "capture_coordinate",
     "finalize",
     "init",
+    "leg_torque_usage",
     "metric_ids",
     "slacks",
     "soft_margin",
@@ -127,7 +150,7 @@ __all__ = [
 SUPPORTS = ("double", "single_right")
 SLACK_NAMES = ("pelvis_height", "sole_tilt", "sole_slide", "body_clearance", "final_com")
 # What ``RolloutMetrics.margin`` is the soft-min of (module docstring).
-MARGINS = ("capture", "criteria")
+MARGINS = ("reserve", "capture", "criteria")
 
 STATUS_RECOVERED = 0
 STATUS_FELL = 1
@@ -149,11 +172,12 @@ class RecoveryCriteria:
         final_com_tol_m: m, final horizontal CoM distance from the reference must be below this.
         softmin_temperature: tau of the margin's soft-min of log-slacks (> 0; smaller = closer
             to the hard min, less smooth near ties).
-        margin: static, ``"capture"`` (the five slacks and the capture term: a distance to
-            falling) or ``"criteria"`` (the five slacks alone: flat until a criterion nears its
-            threshold).
-        capture_softness: kappa of the capture term's soft floor (> 0; the scale, in units of
-            the capture slack, below which the term is exponentially small).
+        margin: static, ``"reserve"`` (the five slacks and the product of the capture and
+            leg torque reserves: a distance to falling), ``"capture"`` (the five slacks and
+            the capture term) or ``"criteria"`` (the five slacks alone: flat until a
+            criterion nears its threshold).
+        capture_softness: kappa of the capture and torque reserves' soft floor (> 0; the
+            scale, in units of the reserve, below which the term is exponentially small).
         max_abs_qvel: |qvel| (rad/s, m/s) at or beyond which the rollout counts as diverged.
         max_abs_pos_m: m, |xpos| at or beyond which the rollout counts as diverged.
         diverged_margin: margin reported for a diverged rollout (finite, negative).
@@ -167,7 +191,7 @@ class RecoveryCriteria:
     clearance_scale_m: float = 0.2
     final_com_tol_m: float = 0.05
     softmin_temperature: float = 0.1
-    margin: str = "capture"
+    margin: str = "reserve"
     capture_softness: float = 0.1
     max_abs_qvel: float = 500.0
     max_abs_pos_m: float = 100.0
@@ -248,6 +272,9 @@ class MetricsState(NamedTuple):
             slide or clearance criteria was violated (+inf if never).
         area: the ``CaptureArea`` of the capture coordinate.
         capture_max: () max over time of the capture coordinate u (0 centre, 1 edge).
+        torque_usage_ref: () the leg torque usage U of the first ``update`` (standing; -1
+            before it).
+        torque_usage_max: () max over time of U (0 before the first ``update``).
     """
 
     stance: jnp.ndarray
@@ -261,6 +288,8 @@ class MetricsState(NamedTuple):
     fall_time_s: jnp.ndarray
     area: CaptureArea
     capture_max: jnp.ndarray
+    torque_usage_ref: jnp.ndarray
+    torque_usage_max: jnp.ndarray
 
 
 class RolloutMetrics(NamedTuple):
@@ -275,6 +304,8 @@ class RolloutMetrics(NamedTuple):
             diverged), for diagnostics.
         capture: () the capture slack s_cap = 1 - max_t u (negative: the capture point left
             the CoP area, which only the hip strategy recovers from).
+        torque_reserve: () the leg torque reserve r_tau = (1 - max_t U) / (1 - U_0): 1
+            standing, 0 when a leg joint's torque reaches its limit.
     """
 
     recovered: jnp.ndarray
@@ -283,6 +314,7 @@ class RolloutMetrics(NamedTuple):
     fall_time_s: jnp.ndarray
     slacks: jnp.ndarray
     capture: jnp.ndarray
+    torque_reserve: jnp.ndarray
 
 
 # --------------------------------------------------------------------------------------------
@@ -382,6 +414,17 @@ def capture_coordinate(area: CaptureArea, com_xy, com_vel_xy) -> jnp.ndarray:
     return jnp.max(jnp.abs(xi - area.center) / area.half)
 
 
+def leg_torque_usage(tau, limit) -> jnp.ndarray:
+    """The leg torque usage U of one tick: () max_j |tau_j| / tau_max_j over the leg joints,
+    0 at zero torque, 1 when a joint's torque is at its limit (the balancer clips there).
+
+    Args:
+        tau: (n_leg,) N m, the torques applied to the leg joints (hips, knees, ankles).
+        limit: (n_leg,) N m, their limits (the actuators' control ranges).
+    """
+    return jnp.max(jnp.abs(tau) / limit)
+
+
 def _measures(ids: MetricIds, state_stance, sole_ref_xy, dx):
     """Instantaneous (pelvis z, stance tilt, stance slide, clearance) of ``dx``: four () arrays."""
     pelvis = dx.xpos[ids.base_body, 2]
@@ -454,12 +497,17 @@ def init(mx, dx, support: str, area: CaptureArea, com_vel_xy) -> MetricsState:
         fall_time_s=jnp.asarray(jnp.inf, dtype=pelvis.dtype),
         area=area,
         capture_max=capture_coordinate(area, dx.subtree_com[0, :2], com_vel_xy),
+        torque_usage_ref=jnp.asarray(-1.0, dtype=pelvis.dtype),
+        torque_usage_max=jnp.zeros((), dtype=pelvis.dtype),
     )
 
 
-def update(criteria: RecoveryCriteria, state: MetricsState, mx, dx, t, com_vel_xy) -> MetricsState:
+def update(
+    criteria: RecoveryCriteria, state: MetricsState, mx, dx, t, com_vel_xy, torque_usage
+) -> MetricsState:
     """Fold one sample ``dx`` (time ``t``, s; ``com_vel_xy`` (2,) m/s, its whole-body CoM
-    velocity, world xy) into the running extremes.
+    velocity, world xy; ``torque_usage`` (), the leg torque usage U of the torques applied in
+    this tick, ``leg_torque_usage``) into the running extremes.
 
     Pure jnp, no control flow on traced values: use it in a ``lax.scan`` carry and under
     ``vmap``. ``criteria`` is static (hashable). NaNs propagate into the extremes on purpose;
@@ -476,6 +524,10 @@ def update(criteria: RecoveryCriteria, state: MetricsState, mx, dx, t, com_vel_x
         capture_max=jnp.maximum(
             state.capture_max, capture_coordinate(state.area, dx.subtree_com[0, :2], com_vel_xy)
         ),
+        torque_usage_ref=jnp.where(
+            state.torque_usage_ref < 0, torque_usage, state.torque_usage_ref
+        ),
+        torque_usage_max=jnp.maximum(state.torque_usage_max, torque_usage),
     )
     t = jnp.asarray(t, dtype=state.fall_time_s.dtype)
     first = jnp.isinf(state.fall_time_s) & _violated(criteria, new)
@@ -548,10 +600,20 @@ def finalize(criteria: RecoveryCriteria, state: MetricsState, dx, com_ref_xy) ->
     ).astype(jnp.int32)
     s_safe = jnp.where(jnp.isfinite(s), s, -1.0)  # never selected when diverged (see below)
     capture = 1.0 - state.capture_max
+    # U_0 < 1 at any standing posture the balancer holds; the clamp only keeps the division
+    # finite for a rollout that started at a torque limit.
+    headroom = jnp.maximum(1.0 - state.torque_usage_ref, 1e-3)
+    reserve = (1.0 - state.torque_usage_max) / headroom
     terms = s_safe
-    if criteria.margin == "capture":
+    if criteria.margin in ("capture", "reserve"):
         kappa = criteria.capture_softness
-        c = kappa * jax.nn.softplus(jnp.where(jnp.isfinite(capture), capture, 0.0) / kappa)
+
+        def floor(x):
+            return kappa * jax.nn.softplus(jnp.where(jnp.isfinite(x), x, 0.0) / kappa)
+
+        c = floor(capture)
+        if criteria.margin == "reserve":
+            c = c * floor(reserve)
         terms = jnp.concatenate([s_safe, c[None]])
     margin = jnp.where(
         diverged, criteria.diverged_margin, soft_margin(terms, criteria.softmin_temperature)
@@ -566,4 +628,5 @@ def finalize(criteria: RecoveryCriteria, state: MetricsState, dx, com_ref_xy) ->
         fall_time_s=fall_time,
         slacks=s,
         capture=capture,
+        torque_reserve=reserve,
     )

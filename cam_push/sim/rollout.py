@@ -216,6 +216,7 @@ class Simulator(NamedTuple):
     joint_half: jax.Array  # (n_lim,) rad, half-widths of their ranges
     joint_dofs: tuple[int, ...]  # qvel indices of the same joints
     joint_rate: jax.Array  # (n_lim,) rad/s, their velocity limits (toro.velocity_limits)
+    leg_actuators: tuple[int, ...]  # actuator (motor) indices of toro.LEG_JOINTS
 
     @property
     def n_steps(self) -> int:
@@ -346,6 +347,7 @@ def make_simulator(
         joint_half=jnp.asarray(0.5 * (rng[:, 1] - rng[:, 0]), dtype),
         joint_dofs=tuple(int(m.jnt_dofadr[j]) for j in hinge),
         joint_rate=jnp.asarray(rate, dtype),
+        leg_actuators=tuple(motor_of[m.joint(n).id] for n in toro.LEG_JOINTS),
     )
 
 
@@ -651,7 +653,9 @@ def _post_stage(
     # A diverged state must not poison the controller's warm start of the next tick.
     dx = dx.replace(ctrl=jnp.where(jnp.isfinite(out.tau), out.tau, 0.0))
     dx = push.apply_push(mp, dx, params.push, sim.push_ids.body, sim.push_ids.site)
-    mstate = metrics.update(sim.cfg.criteria, carry.metrics, mp, dx, t, frame.com_vel[:2])
+    legs = np.array(sim.leg_actuators)
+    usage = metrics.leg_torque_usage(dx.ctrl[legs], sim.torque_limit[legs])
+    mstate = metrics.update(sim.cfg.criteria, carry.metrics, mp, dx, t, frame.com_vel[:2], usage)
     cop, fz = measured_cop(mp, dx)
     summary = update_summary(sim, carry.summary, frame.cam, out.tau_hip, cop, fz, dx.qpos, dx.qvel)
     return _Post(dx, mstate, cop, fz, summary)

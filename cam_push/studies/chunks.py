@@ -227,10 +227,11 @@ def outcome_frame(m, s, n: int, cases: np.ndarray, chunk: int) -> pd.DataFrame:
         "fall_time_s": np.where(np.isfinite(fall), fall, np.nan),
     }
     # Which criterion ended a run, or came closest: each slack's extreme over the horizon
-    # (``metrics.slacks``; <= 0 violated), and the capture slack.
+    # (``metrics.slacks``; <= 0 violated), the capture slack and the leg torque reserve.
     for k, name in enumerate(SLACK_NAMES):
         out[f"slack_{name}"] = m.slacks[:n, k].astype(np.float64)
     out["capture_slack"] = m.capture[:n].astype(np.float64)
+    out["torque_reserve"] = m.torque_reserve[:n].astype(np.float64)
     for k, a in enumerate(AXES):
         out[f"cam_peak_{a}_Nms"] = s.cam_peak[:n, k].astype(np.float64)
     out["hip_torque_peak_Nm"] = s.hip_torque_peak[:n].astype(np.float64)

@@ -375,10 +375,12 @@ def joint_share(cfg):
 
 # ``metrics.MARGINS`` (not imported: reading a config must not load JAX; tests/test_config.py
 # checks that the two agree).
-MARGINS = ("capture", "criteria")
+MARGINS = ("reserve", "capture", "criteria")
 MARGIN_DOC = (
-    "recovery margin: capture (the capture point's distance to the CoP area's edge and the "
-    "fall criteria) | criteria (the fall criteria alone); metrics' docstring"
+    "recovery margin: reserve (the capture point's distance to the CoP area's edge times the "
+    "leg joints' torque reserve, and the fall criteria) | capture (the capture point's "
+    "distance alone, and the fall criteria) | criteria (the fall criteria alone); metrics' "
+    "docstring"
 )
 
 
@@ -455,7 +457,7 @@ class SimConfig:
     model: ModelConfig = dataclasses.field(
         default_factory=ModelConfig, metadata=section(ModelConfig, "model uncertainty")
     )
-    margin: str = option("capture", Choice(MARGINS), MARGIN_DOC)
+    margin: str = option("reserve", Choice(MARGINS), MARGIN_DOC)
     seed: int = option(0, Integer(lo=0), "random seed")
 
 

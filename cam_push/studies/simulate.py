@@ -230,6 +230,7 @@ def run(cfg: config_mod.SimConfig) -> tuple[dict, pd.DataFrame, dict[str, float]
         "fall_time_s": fall if np.isfinite(fall) else None,  # null: did not fall
         "slacks": dict(zip(metrics.SLACK_NAMES, (float(s) for s in m.slacks), strict=True)),
         "capture_slack": float(m.capture),
+        "torque_reserve": float(m.torque_reserve),
         "peak_force_N": float(np.pi * cfg.push.impulse_Ns / (2 * cfg.push.duration_s)),
         "device": device_label(),
         "config": config_mod.to_dict(cfg),

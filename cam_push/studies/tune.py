@@ -241,7 +241,7 @@ class TuneConfig:
     tangent_cost: float = option(1.5, Number(lo=0.0), "cost of one tangent in rollouts")
     cam_smoothing: float = option(0.0, Number(lo=0.0), "N m, temperature of the CAM phase logic")
     contact_tangents: str = option("implicit", Choice(CONTACT_TANGENTS), CONTACT_TANGENTS_DOC)
-    margin: str = option("capture", Choice(cfgmod.MARGINS), cfgmod.MARGIN_DOC)
+    margin: str = option("reserve", Choice(cfgmod.MARGINS), cfgmod.MARGIN_DOC)
     pushes: TunePushes = dataclasses.field(
         default_factory=TunePushes, metadata=section(TunePushes, "the push distribution")
     )
