@@ -209,6 +209,7 @@ def compute_rollout() -> dict:
         "status_code": int(m.status),
         "margin": float(m.margin),
         "capture_slack": float(m.capture),
+        "torque_reserve": float(m.torque_reserve),
         "fall_time_s": float(m.fall_time_s) if np.isfinite(m.fall_time_s) else None,
         **{f"slack_{k}": float(s) for k, s in zip(metrics.SLACK_NAMES, m.slacks, strict=True)},
         **{f"cam_peak_{a}_Nms": float(peaks.cam_peak[k]) for k, a in enumerate("xyz")},

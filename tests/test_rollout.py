@@ -67,6 +67,28 @@ def test_large_push_falls_with_lower_margin(double_support):
     assert 1.0 < m.fall_time_s[2] < 3.0  # the push starts at 1 s
 
 
+def test_torque_reserve_is_that_of_the_leg_joints_recorded_torques(double_support):
+    """metrics' leg torque reserve, from the applied torques of the recorded run: the actuators
+    of toro.LEG_JOINTS found by name here, U_0 the first tick's usage."""
+    import mujoco
+
+    sim, res = double_support
+    m = toro.load_model()
+    joint_of = [
+        mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, int(m.actuator_trnid[i, 0]))
+        for i in range(m.nu)
+    ]
+    legs = [joint_of.index(n) for n in toro.LEG_JOINTS]
+    assert tuple(legs) == sim.leg_actuators
+    lim = m.actuator_ctrlrange[legs, 1]
+    for k in (0, 1):
+        tau = np.clip(res.record.tau[k][:, legs], -lim, lim)
+        usage = np.max(np.abs(tau) / lim, axis=1)
+        expect = (1.0 - usage.max()) / (1.0 - usage[0])
+        assert res.metrics.torque_reserve[k] == pytest.approx(expect, rel=1e-9)
+    assert 0.0 < res.metrics.torque_reserve[1] < res.metrics.torque_reserve[0] <= 1.0
+
+
 def test_virtual_foot_torque_split(double_support):
     """Without commanded motion tau_hip = 0 and tau_v = tau_ankle (eqs. 19, 21)."""
     _, res = double_support

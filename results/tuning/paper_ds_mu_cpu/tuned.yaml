@@ -1,5 +1,5 @@
 # cam-push tune: paper_ds_mu_cpu, method adam, objective softmin_margin
-# final objective on its last batch 0.3654 (first 0.2078); cost 448 rollouts
+# final objective on its last batch 0.2926 (first 0.2077); cost 448 rollouts
 name: paper_ds_mu_cpu_tuned
 support: double
 horizon_s: 3.0
@@ -13,15 +13,15 @@ controller:
   cam_enabled: true
   alpha:
     x: 0.8999999761581421
-    y: 0.6740484833717346
+    y: 0.7151318788528442
     z: 0.8999999761581421
   beta:
     x: 0.4000000059604645
-    y: 0.26771172881126404
+    y: 0.28873851895332336
     z: 0.4000000059604645
   kp: 1.0
   ql: 1.0
   qp: 1.0
   ka: 1.0
-  mu: 0.2557995319366455
+  mu: 0.2655363380908966
 seed: 0

@@ -1,5 +1,5 @@
 # cam-push tune: paper_ds_mu_cpu_random, method random, objective softmin_margin
-# final objective on its last batch 0.3536 (first 0.2216); cost 448 rollouts
+# final objective on its last batch 0.2895 (first 0.2105); cost 448 rollouts
 name: paper_ds_mu_cpu_random_tuned
 support: double
 horizon_s: 3.0
@@ -13,15 +13,15 @@ controller:
   cam_enabled: true
   alpha:
     x: 0.8999999761581421
-    y: 0.4109581708908081
+    y: 0.4875260293483734
     z: 0.8999999761581421
   beta:
     x: 0.4000000059604645
-    y: 0.2622872292995453
+    y: 0.41756346821784973
     z: 0.4000000059604645
   kp: 1.0
   ql: 1.0
   qp: 1.0
   ka: 1.0
-  mu: 0.29961857199668884
+  mu: 0.3668529987335205
 seed: 0
