@@ -64,11 +64,11 @@ balancer's recovery ends. The hip strategy recovers beyond it, the centroidal mo
 CMP outside the CoP area (the paper's Sec. III), so s_cap < 0 does not mean a fall; the margin
 takes it through the soft floor
 
-    c = kappa softplus(s_cap / kappa),      kappa = ``capture_softness``
+    c(x) = kappa softplus(x / kappa),      kappa = ``capture_softness``
 
-(c ~ s_cap above kappa, positive and decreasing towards 0 below), so that it keeps falling, at a
-smaller scale, up to the hip strategy's own boundary while the sign still comes from the hard
-criteria alone.
+(c(s_cap) ~ s_cap above kappa, positive and decreasing towards 0 below), so that it keeps
+falling, at a smaller scale, up to the hip strategy's own boundary while the sign still comes
+from the hard criteria alone.
 
 Capturability assumes what the pendulum assumes: that the legs can put the CoP anywhere in the
 area. A torque-controlled robot can only while its leg joints have torque to spare: the
@@ -90,7 +90,7 @@ falling when either is consumed, near 0 when either is exhausted. A product, not
 soft-min term: with a min only the smaller reserve would move the margin, and the design's
 effect on the leg torques (the hip strategy's threshold alpha, for one) would not show while
 the capture term is the smaller (docs/tuning.md measures both). ``margin`` is a smooth,
-sign-exact soft-min of the five slacks and d, of the five slacks and c alone
+sign-exact soft-min of the five slacks and d, of the five slacks and c(s_cap)
 (``margin = "capture"``), or of the five slacks alone (``margin = "criteria"``): with
 temperature tau = ``softmin_temperature``,
 
@@ -98,15 +98,16 @@ temperature tau = ``softmin_temperature``,
     otherwise:    margin = -(sum_{i: s_i < 0} |s_i|^(1/tau))^tau,
 
 i.e. a log-sum-exp soft-min of log-slacks (positive case) and a soft-max of log-violations
-(negative case). c > 0 and d > 0 never enter the negative branch: ``margin > 0 <=>
+(negative case). c(s_cap) > 0 and d > 0 never enter the negative branch: ``margin > 0 <=>
 recovered`` holds exactly for every kind. The margin is exactly 0 on the boundary of the hard
 criteria (both branches tend to the single slack that crosses zero, with matching
 derivatives). Bias: it never exceeds the hard min of its terms, and is no less than n^(-tau)
-times it when positive and n^tau times it when negative (n terms: 0.84 and 1.20 for n = 6, tau = 0.1); it equals the hard min far
-from ties. Its forward-mode derivative w.r.t. push or controller parameters flows through the
-time extremes (the hard min/max over time are differentiable almost everywhere: the derivative
-of the extreme is that at its time). A diverged rollout gets ``diverged_margin`` = -10 (finite,
-so sweeps can still average and plot it).
+times it when positive and n^tau times it when negative (n terms: 0.84 and 1.20 for n = 6,
+tau = 0.1); it equals the hard min far from ties. Its forward-mode derivative w.r.t. push or
+controller parameters flows through the time extremes (the hard min/max over time are
+differentiable almost everywhere: the derivative of the extreme is that at its time). A
+diverged rollout gets ``diverged_margin`` = -10 (finite, so sweeps can still average and plot
+it).
 """
 
 from __future__ import annotations
