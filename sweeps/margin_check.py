@@ -1,18 +1,20 @@
 """The recovery margin as a distance to falling, and how well its gradients predict it.
 
-    python sweeps/margin_check.py monotone --out results/tuning/margin_check
-    python sweeps/margin_check.py gradients --out results/tuning/margin_check [--margin criteria]
+    python sweeps/margin_check.py monotone --out results/tuning/margin_check [--margin KIND]
+    python sweeps/margin_check.py gradients --out results/tuning/margin_check [--margin KIND]
     python sweeps/margin_check.py boundary --out results/tuning/margin_check
 
+``--margin``: ``reserve`` (the default margin), ``capture`` or ``criteria`` (``metrics``).
 Double support, CAM on, the paper's design (alpha 0.9, beta 0.4, unit gain scalings, mu 0.5),
 3 s rollouts, half-sine pushes at hip height starting at 1 s; float64 unless
 ``CAM_PUSH_PRECISION=float32`` (matmuls at full precision). docs/tuning.md cites the outputs.
 
 ``monotone``: the margin along 8 directions (every 45 deg, 0.1 s pushes) at fractions 0, 0.05,
 ..., 1.1 of each direction's largest recoverable impulse I* (``--istar``, N s, 8 values; default:
-the 72-direction map of results/map72, CAM on). Writes ``monotone.csv`` (direction, fraction,
-impulse, recovered, margin, capture slack) and ``monotone.json`` (per direction: the margin at
-half of I* over the margin without a push, and whether the margin falls strictly up to I*).
+the 72-direction map of results/map72, CAM on). Writes ``monotone_<margin>.csv`` (direction,
+fraction, impulse, recovered, margin, capture slack, torque reserve) and
+``monotone_<margin>.json`` (per direction: the margin at half of I* over the margin without a
+push, and whether the margin falls strictly up to I*).
 
 ``gradients``: 12 pushes k = 0 .. 11 at 30 k deg, 14 + 4 (k mod 4) N s over 0.1 + 0.1 (k mod 3)
 s (a grid fixed in advance, not selected for smoothness). For alpha_y, beta_y, kp and mu: the
@@ -31,8 +33,9 @@ that no margin computed from the rollout could have a difference there.
 (``gradients.boundary_gradient``: I* bisected, then ``-(dm/dtheta) / (dm/dI)`` at it) against
 the central difference of the bisected I* at theta +- h (``h = --boundary-step * max(|theta|,
 0.1)``), for alpha_y, beta_y, kp and mu, on ``--boundary-directions`` (0.1 s pushes; I* in
-``[0, 64]`` N s to ``64 / 2**--rounds``). Writes ``boundary.csv`` (one row per direction and
-parameter) and ``boundary.json`` (how many pairs agree within 25 % or 0.02 N s per unit).
+``[0, 64]`` N s to ``64 / 2**--rounds``). Writes ``boundary_<margin>.csv`` (one row per
+direction and parameter) and ``boundary_<margin>.json`` (how many pairs agree within 25 % or
+0.02 N s per unit).
 """
 
 from __future__ import annotations
@@ -121,7 +124,7 @@ def monotone(out: Path, istar: list[float], margin: str) -> dict:
             "torque_reserve": res.torque_reserve,
         }
     )
-    table.to_csv(out / "monotone.csv", index=False)
+    table.to_csv(out / f"monotone_{margin}.csv", index=False)
     per = {}
     for deg, g in table.groupby("direction_deg"):
         g = g.sort_values("fraction")
@@ -146,6 +149,7 @@ def _effects(sim, base, theta, pushes, rel_step: float) -> np.ndarray:
     import jax
     import jax.numpy as jnp
 
+    from cam_push.sim import rollout
     from cam_push.studies import gradients
 
     f = gradients.make_margin_fn(sim, base)
@@ -158,7 +162,7 @@ def _effects(sim, base, theta, pushes, rel_step: float) -> np.ndarray:
         th[2 * j + 1, i] -= h[j]
     th_b = jnp.asarray(np.repeat(th, b, axis=0), jnp.asarray(theta).dtype)
     pu = jax.tree.map(lambda x: jnp.tile(jnp.asarray(x), 2 * len(NAMES)), pushes)
-    m = jax.jit(jax.vmap(f))(th_b, pu)
+    m = jax.jit(rollout.vmap_blocks(f))(th_b, pu)  # blocks of rows on the CPU (rollout)
     read = np.concatenate(
         [
             np.asarray(a).reshape(len(th_b), -1)
@@ -305,7 +309,7 @@ def boundary(out: Path, margin: str, directions, rel_step: float, rounds: int) -
                 }
             )
     table = pd.DataFrame(rows)
-    table.to_csv(out / "boundary.csv", index=False)
+    table.to_csv(out / f"boundary_{margin}.csv", index=False)
     ok = gradients.ad_agrees(table.ift.to_numpy(), table.fd.to_numpy(), REL_TOL, ABS_TOL)
     return {
         "boundary": {
@@ -365,9 +369,7 @@ def main(argv=None) -> int:
         "dtype": str(jax.numpy.zeros(()).dtype),
         "provenance": prov,
     }
-    name = {"monotone": "monotone.json", "boundary": "boundary.json"}.get(
-        args.what, f"gradients_{args.margin}.json"
-    )
+    name = f"{args.what}_{args.margin}.json"
     _files.write_json(out / name, summary)
     print(f"wrote {out / name}")
     return 0

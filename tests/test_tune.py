@@ -336,9 +336,10 @@ def test_gradient_at_a_phase_1_start_inside_the_step(loop):
 
 
 def test_margin_falls_with_the_impulse_from_standing_to_the_boundary(loop):
-    """The capture-point margin measures the distance to falling: it decreases strictly along
-    the impulse (sagittal and lateral) and has used about half its range at half the largest
-    impulse here (the 0-step capture point moves by I / (m omega))."""
+    """The default margin measures the distance to falling: it decreases strictly along the
+    impulse (sagittal and lateral) and has used at least a quarter of its range at half the
+    largest impulse here (the 0-step capture point moves by I / (m omega), the leg torques
+    grow with the push)."""
     impulses = np.array([0.0, 6.0, 12.0, 18.0, 24.0])
     n = len(impulses)
     pushes = _pushes(np.tile(impulses, 2), np.repeat([0.0, 90.0], n))
