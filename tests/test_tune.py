@@ -20,8 +20,8 @@ import pytest
 import yaml
 
 from cam_push import cli
+from cam_push.sim import metrics, rollout
 from cam_push.sim import push as push_mod
-from cam_push.sim import rollout
 from cam_push.studies import config, gradients, tune
 
 HORIZON = 1.0  # s
@@ -236,10 +236,14 @@ def test_bad_config_exits_2_and_writes_nothing(tmp_path, capsys, command):
 # Closed loop: shared simulator and compiled functions
 
 
-@pytest.fixture(scope="module")
-def loop():
+def _loop(margin: str) -> dict:
     sim = rollout.make_simulator(
-        rollout.RolloutConfig("double", horizon_s=HORIZON, cam_enabled=True)
+        rollout.RolloutConfig(
+            "double",
+            horizon_s=HORIZON,
+            cam_enabled=True,
+            criteria=metrics.RecoveryCriteria(margin=margin),
+        )
     )
     base = rollout.default_params(sim)
     theta = gradients.design_to_vector(rollout.default_design())
@@ -253,8 +257,25 @@ def loop():
 
 
 @pytest.fixture(scope="module")
-def ad_fd(loop):
+def loop():
+    """The closed loop with the default margin (``reserve``)."""
+    return _loop("reserve")
+
+
+@pytest.fixture(scope="module")
+def loop_capture():
+    """The closed loop with the capture margin, for the derivative checks at small steps: the
+    capture slack is smooth in theta where no phase switches, while the default margin's leg
+    torque peak (a max over joints and time) has kinks in theta, one at this file's 16 N s push
+    from behind within 5e-5 of the paper's alpha_y (docs/tuning.md), where a difference at a
+    1e-4 step measures the kink, not the derivative."""
+    return _loop("capture")
+
+
+@pytest.fixture(scope="module")
+def ad_fd(loop_capture):
     """Forward-mode gradient and central differences on B pushes (recovered, CAM active)."""
+    loop = loop_capture
     # Sagittal pushes: the y-axis CAM activates at 16 N s (lateral ones do not: every CAM
     # derivative is exactly 0 there, AD and FD alike; docs/tuning.md).
     directions = np.array([0.0, 180.0])
@@ -303,11 +324,12 @@ SWITCH_ALPHA = 0.885
 SWITCH_IMPULSES = (12.0, 14.0)  # N s, from behind
 
 
-def test_gradient_at_a_phase_1_start_inside_the_step(loop):
+def test_gradient_at_a_phase_1_start_inside_the_step(loop_capture):
     """At the tuner's step (h = 0.01 relative), where the y-axis phase 1 starts inside the step:
     the margin is continuous across the start, and the exact forward-mode derivative agrees with
     the central difference as the acceptance counts it (25 % or 0.02); inside phase 1 it agrees
     within 25 %."""
+    loop = loop_capture
     i = gradients.NAMES.index("alpha_y")
     theta = np.asarray(loop["theta"]).copy()
     theta[i] = SWITCH_ALPHA
