@@ -2,7 +2,7 @@
 
     python sweeps/margin_check.py monotone --out results/tuning/margin_check [--margin KIND]
     python sweeps/margin_check.py gradients --out results/tuning/margin_check [--margin KIND]
-    python sweeps/margin_check.py boundary --out results/tuning/margin_check
+    python sweeps/margin_check.py boundary --out results/tuning/margin_check [--margin KIND]
 
 ``--margin``: ``reserve`` (the default margin), ``capture`` or ``criteria`` (``metrics``).
 Double support, CAM on, the paper's design (alpha 0.9, beta 0.4, unit gain scalings, mu 0.5),
