@@ -1,5 +1,5 @@
-"""The device an output is computed on: its name for a result's meta, and run-to-run
-determinism on GPUs."""
+"""The device an output is computed on: its name for a result's meta, the process's precision,
+and run-to-run determinism on GPUs."""
 
 from __future__ import annotations
 
@@ -76,3 +76,19 @@ def deterministic(environ: MutableMapping[str, str] | None = None) -> bool:
         if flag.startswith("--xla_gpu_deterministic_ops"):
             on = flag.partition("=")[2].lower() in ("", "true", "1")
     return on
+
+
+def configure_precision_and_determinism(environ: MutableMapping[str, str] | None = None) -> str:
+    """What ``cam-push`` and the benchmarks set from the environment before JAX starts a
+    backend: XLA's deterministic GPU ops (``configure_gpu_determinism``) and float64 unless
+    ``CAM_PUSH_PRECISION=float32`` (the GPU speed setting). Returns the precision; raises
+    ``ValueError`` (naming the variable and its allowed values) on another value of either."""
+    import jax
+
+    env = os.environ if environ is None else environ
+    precision = env.get("CAM_PUSH_PRECISION", "float64")
+    if precision not in ("float32", "float64"):
+        raise ValueError(f"CAM_PUSH_PRECISION: must be float32 or float64, got {precision!r}")
+    configure_gpu_determinism(env)
+    jax.config.update("jax_enable_x64", precision == "float64")
+    return precision

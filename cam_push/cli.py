@@ -559,22 +559,16 @@ def _prepare_rendering(args: argparse.Namespace) -> None:
 def _configure_precision(stack: contextlib.ExitStack) -> None:
     """float64 unless CAM_PUSH_PRECISION=float32 (the GPU speed setting; its accuracy:
     docs/performance.md, "Precision"), deterministic GPU programs unless
-    CAM_PUSH_GPU_DETERMINISTIC=0 (``_device.configure_gpu_determinism``), and full-precision
-    matmuls for the command."""
-    import os
-
+    CAM_PUSH_GPU_DETERMINISTIC=0 (``_device.configure_precision_and_determinism``), and
+    full-precision matmuls for the command."""
     import jax
 
-    from cam_push._device import configure_gpu_determinism
+    from cam_push._device import configure_precision_and_determinism
 
-    precision = os.environ.get("CAM_PUSH_PRECISION", "float64")
-    if precision not in ("float32", "float64"):
-        raise UsageError(f"CAM_PUSH_PRECISION: must be float32 or float64, got {precision!r}")
     try:
-        configure_gpu_determinism()
+        configure_precision_and_determinism()
     except ValueError as e:
         raise UsageError(str(e)) from None
-    jax.config.update("jax_enable_x64", precision == "float64")
     # Full float32 matmuls in everything the command traces (the GPU default is TensorFloat-32,
     # too coarse for the dynamics and the QPs; see Simulator.rollout). Scoped to the command:
     # the precision is part of every traced program, so a global setting would change the

@@ -143,7 +143,7 @@ def monotone(out: Path, istar: list[float], margin: str) -> dict:
 
 def _effects(sim, base, theta, pushes, rel_step: float) -> np.ndarray:
     """(B, k): the largest change, between the rollouts at theta + h e_i and theta - h e_i
-    (``gradients.fd_steps`` at ``rel_step``), of anything the margin reads (the margin, the
+    (``gradients.fd_designs`` at ``rel_step``), of anything the margin reads (the margin, the
     five slacks, the capture slack, the torque reserve). 0 where the parameter does not act on
     the push (the hip strategy's axis not triggered, the friction cone not reached)."""
     import jax
@@ -153,13 +153,8 @@ def _effects(sim, base, theta, pushes, rel_step: float) -> np.ndarray:
     from cam_push.studies import gradients
 
     f = gradients.make_margin_fn(sim, base)
-    idx = [gradients.NAMES.index(n) for n in NAMES]
-    h = gradients.fd_steps(np.asarray(theta), NAMES, rel_step)
+    th, _ = gradients.fd_designs(theta, NAMES, rel_step)
     b = int(np.shape(pushes.impulse_Ns)[0])
-    th = np.repeat(np.asarray(theta)[None], 2 * len(NAMES), axis=0)
-    for j, i in enumerate(idx):
-        th[2 * j, i] += h[j]
-        th[2 * j + 1, i] -= h[j]
     th_b = jnp.asarray(np.repeat(th, b, axis=0), jnp.asarray(theta).dtype)
     pu = jax.tree.map(lambda x: jnp.tile(jnp.asarray(x), 2 * len(NAMES)), pushes)
     m = jax.jit(rollout.vmap_blocks(f))(th_b, pu)  # blocks of rows on the CPU (rollout)

@@ -75,6 +75,7 @@ __all__ = [
     "boundary_gradient",
     "design_from_vector",
     "design_to_vector",
+    "fd_designs",
     "fd_gradient",
     "fd_steps",
     "from_unconstrained",
@@ -343,6 +344,18 @@ def fd_steps(theta, names, rel_step: float) -> np.ndarray:
     return np.array([rel_step * max(abs(float(th[_IDX[n]])), 0.1) for n in names])
 
 
+def fd_designs(theta, names, rel_step: float) -> tuple[np.ndarray, np.ndarray]:
+    """The designs of a central difference: ``(designs (2k, 11), h (k,))`` with rows
+    ``theta + h_j e_j`` and ``theta - h_j e_j`` for the j-th of ``names`` (``fd_steps``)."""
+    th = np.asarray(theta, float)
+    h = fd_steps(th, names, rel_step)
+    designs = np.repeat(th[None], 2 * len(names), axis=0)
+    for j, n in enumerate(names):
+        designs[2 * j, _IDX[n]] += h[j]
+        designs[2 * j + 1, _IDX[n]] -= h[j]
+    return designs, h
+
+
 def ad_agrees(ad, fd, rel_tol: float, abs_tol: float):
     """Whether a derivative ``ad`` predicts the central difference ``fd`` (arrays broadcast):
     ``|ad - fd| <= max(rel_tol |fd|, abs_tol)``."""
@@ -364,13 +377,11 @@ def fd_gradient(margin_batch, theta, pushes, names, rel_step: float) -> np.ndarr
     single = th.ndim == 1
     th = np.atleast_2d(th)  # (P, 11)
     n_designs = th.shape[0]
-    h = np.stack([fd_steps(t, names, rel_step) for t in th])  # (P, k)
+    steps = [fd_designs(t, names, rel_step) for t in th]
+    thetas = np.stack([d for d, _ in steps])  # (P, 2k, 11)
+    h = np.stack([hh for _, hh in steps])  # (P, k)
     k = len(names)
     b = int(np.shape(pushes.impulse_Ns)[0])
-    thetas = np.repeat(th[:, None], 2 * k, axis=1)  # (P, 2k, 11)
-    for j, n in enumerate(names):
-        thetas[:, 2 * j, _IDX[n]] += h[:, j]
-        thetas[:, 2 * j + 1, _IDX[n]] -= h[:, j]
     th_b = np.repeat(thetas.reshape(-1, N_THETA), b, axis=0)  # (P 2k B, 11): candidate-major
     pu = jax.tree.map(lambda x: jnp.tile(jnp.asarray(x), 2 * k * n_designs), pushes)
     dt = jnp.asarray(theta).dtype
