@@ -127,15 +127,20 @@ class BalancerParams(NamedTuple):
 
 
 def default_balancer_params(idx: ModelIndex, dtype=jnp.float64) -> BalancerParams:
-    """Hand-tuned gains for TORO (79.2 kg); the CoM loop is near critically damped at ~5 rad/s."""
+    """Gains for TORO (79.2 kg). The paper does not give them. The CoM impedance has the natural
+    frequencies ``sqrt(Kc / m)``, 5.0 rad/s horizontally and 6.2 vertically, and is critically
+    damped on every axis, ``Dc = 2 sqrt(Kc m)`` (N s/m): the CoM returns without overshoot, as
+    fast as this stiffness allows. ``Dc`` sets the peak of the ankle torque of eq. (19) that a
+    short push causes (docs/balancer.md, "Default gains")."""
     nf = len(idx.free_dofs)
 
     def a(v):
         return jnp.asarray(v, dtype=dtype)
 
+    kc = np.array([2000.0, 2000.0, 3000.0])
     return BalancerParams(
-        kc=a([2000.0, 2000.0, 3000.0]),
-        dc=a([600.0, 600.0, 800.0]),
+        kc=a(kc),
+        dc=a(2.0 * np.sqrt(kc * toro.PAPER_MASS_KG)),
         kb=a([400.0, 400.0, 300.0]),
         db=a([60.0, 60.0, 40.0]),
         kf=a(np.full(nf, 150.0)),

@@ -4,10 +4,10 @@
   double support. The paper does not give the push duration; we use 0.1 s (the package's
   default pulse, 188 N peak; 0.02-0.05 s give the same peak ankle torque). Seven closed-loop
   variants run in ONE vmapped batch:
-  ``alpha_y`` in {0.7, 0.8, 0.9} (beta_y = 0.4), ``beta_y`` in {0.3, 0.4, 0.5} (alpha_y = 0.7)
-  and ``Q_l`` scaled by {3, 1, 0.3} from ``motion_opt.default_params`` (alpha_y = 0.7,
-  beta_y = 0.4; see ``FIG3_ALPHA`` for why not 0.9), so ``Q_l,1 > Q_l,2 > Q_l,3`` as in
-  Fig. 3d. The x and z axes keep the defaults (0.9, 0.4).
+  ``alpha_y`` in {0.7, 0.8, 0.9} (beta_y = 0.4), ``beta_y`` in {0.3, 0.4, 0.5} (alpha_y = 0.9)
+  and ``Q_l`` scaled by {3, 1, 0.3} from ``motion_opt.default_params`` (alpha_y = 0.9,
+  beta_y = 0.4), so ``Q_l,1 > Q_l,2 > Q_l,3`` as in Fig. 3d. The x and z axes keep the
+  defaults (0.9, 0.4).
 * ``exp1``: experiment #1 (Sec. IV-B, Fig. 5): double support, from behind at hip height, 65 N
   peak, 18 N s, i.e. a half-sine of T = pi I / (2 F_peak) = 0.435 s.
 * ``exp2``: experiment #2 (Fig. 7, 8): single support on the right leg, from the front (180 deg),
@@ -98,12 +98,8 @@ FIG3_ALPHAS = (0.7, 0.8, 0.9)  # Fig. 3b, beta_y = 0.4
 FIG3_BETAS = (0.3, 0.4, 0.5)  # Fig. 3c, alpha_y = FIG3_ALPHA
 FIG3_QL_SCALES = (3.0, 1.0, 0.3)  # Fig. 3d: Q_l,1 > Q_l,2 > Q_l,3 (factor on the default Q_l)
 BASE_ALPHA, BASE_BETA = 0.9, 0.4  # the paper's experimental values (Sec. IV-A)
-# alpha_y of Fig. 3a, c, d. In our model the 12 N s push peaks at 65 N m of ankle torque, 0.89
-# of the 73 N m limit of eq. (22) (the CoP box the wrench QP enforces), for any duration from
-# 0.02 s to 0.1 s, so alpha_y = 0.9 does not start phase 1 (docs/cam.md, "Where the simulator
-# departs from the paper"); panels (a), (c), (d) use alpha_y = 0.7, the lower end of the paper's
-# range [0.7, 0.9].
-FIG3_ALPHA = 0.7
+# alpha_y of Fig. 3a, c, d: the paper's experimental value (its Fig. 3b compares 0.7, 0.8, 0.9).
+FIG3_ALPHA = BASE_ALPHA
 
 
 @dataclasses.dataclass(frozen=True)
