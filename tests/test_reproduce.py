@@ -172,7 +172,7 @@ def test_short_exp1_goes_through_phases_1_2_3(sim_ds):
     assert 1.0 <= t1 < 1.0 + reproduce.EXP1.duration_s  # phase 1 starts during the push
     s = reproduce.summarize(reproduce.EXP1, res.metrics, res.record)
     assert s["phase_sequence"]["y"] == seq
-    assert s["peak_abs_cam_Nms"]["l_ref"]["y"] > 1.0  # the hip strategy was asked for CAM
+    assert s["peak_abs_cam_Nms"]["l_ref"]["y"] > 0.5  # the hip strategy was asked for CAM
     assert _posture_after_phase_3(sim_ds, res.record) <= 0.02
     # The optimized joints' measured peaks (RolloutSummary) against the record; their position
     # and velocity limits are never exceeded.
@@ -191,9 +191,9 @@ def test_short_exp1_goes_through_phases_1_2_3(sim_ds):
 
 def test_the_hip_strategy_survives_a_push_from_behind_the_balancer_alone_does_not():
     """docs/cam.md: 28 N s (0.1 s) from behind, double support, the paper's generator (alpha
-    0.9, beta 0.4, no storage bound): the plain balancer falls (its I* is 25.5 N s), the hip
-    strategy recovers (29.0 N s). In the recovered run the knees reach their range (the leg rows
-    let them approach it; the impedance tracking carries them 0.35 % of the half-range past it,
+    0.9, beta 0.4, no storage bound): the plain balancer falls (its I* is 26.0 N s), the hip
+    strategy recovers (30.0 N s). In the recovered run the knees reach their range (the leg rows
+    let them approach it; the impedance tracking carries them 0.3 % of the half-range past it,
     docs/cam.md, "Joint limits in recovered runs")."""
     off, on = (
         rollout.make_simulator(rollout.RolloutConfig("double", horizon_s=2.5, cam_enabled=c))

@@ -316,12 +316,12 @@ def test_ad_matches_central_differences(ad_fd):
     assert np.all(g.dimpulse < 0)
 
 
-# A push whose phase 1 starts inside the tuner's step: 12 N s from behind peaks at 0.886-0.892
-# of the ankle-torque limit here, so with alpha_y = 0.885 and the relative step 0.01 of
+# A push whose phase 1 starts inside the tuner's step: 10 N s from behind peaks at 0.886 of
+# the ankle-torque limit here, so with alpha_y = 0.885 and the relative step 0.01 of
 # `cam-push grad --fd`, phase 1 starts at alpha_y - h and not at alpha_y + h. The second push
-# (14 N s) is inside phase 1 over the whole step (its end moves with alpha_y).
+# (12 N s, peak 1.07) is inside phase 1 over the whole step (its end moves with alpha_y).
 SWITCH_ALPHA = 0.885
-SWITCH_IMPULSES = (12.0, 14.0)  # N s, from behind
+SWITCH_IMPULSES = (10.0, 12.0)  # N s, from behind
 
 
 def test_gradient_at_a_phase_1_start_inside_the_step(loop_capture):
