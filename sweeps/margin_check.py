@@ -51,7 +51,7 @@ import numpy as np
 NAMES = ("alpha_y", "beta_y", "kp", "mu")
 DIRECTIONS = tuple(45.0 * i for i in range(8))
 # I* (N s) of results/map72/boundary_ds.csv, CAM on, at DIRECTIONS.
-MAP72_ISTAR = (29.09, 34.46, 33.12, 38.94, 29.09, 38.49, 33.12, 36.70)
+MAP72_ISTAR = (29.99, 41.17, 30.43, 36.25, 32.67, 35.80, 29.09, 40.73)
 FRACTIONS = tuple(np.round(np.arange(0.0, 1.1001, 0.05), 3))
 REL_TOL, ABS_TOL = 0.25, 0.02  # the agreement rule (docs/tuning.md)
 # A step whose two rollouts differ by no more than this in everything the margin reads counts
