@@ -1,8 +1,8 @@
 # CAM_PUSH_PRECISION=float32 cam-push tune configs/tune_paper_ds.yaml --out results/tuning/paper_ds
 # Tune the hip strategy's design parameters for double support (CAM on), starting from the
 # paper's alpha = 0.9, beta = 0.4, unit gain scalings. Objective: the soft-min, over push
-# directions every 22.5 deg (jittered) and three impulses just below the paper design's worst
-# boundary (28.9 N s at 185 deg in configs/region_tune_check.yaml), of the recovery margin; Adam
+# directions every 22.5 deg (jittered) and three impulses (24-28 N s) below the paper design's
+# worst boundary (30.0 N s at 5 deg in configs/region_tune_check.yaml), of the recovery margin; Adam
 # on its forward-mode gradient.
 # Why not `softmin_istar` (also available): near the 0-deg boundary the margin is erratic in
 # the impulse (on the CPU it recovers at 23.008 N s between falls at 23.0 and 23.0096 N s;
