@@ -254,14 +254,6 @@ def plot_fig3(t, recs: dict, variants, exp: Experiment, path: str, title: str = 
     al = FIG3_ALPHA
     a0.plot(t, al * r.tau_min[:, ax_i], color="C1", ls="-.", label=rf"{al:g} $\tau_{{min}}$ (23)")
     a0.plot(t, al * r.tau_max[:, ax_i], color="C1", ls=":", label=rf"{al:g} $\tau_{{max}}$ (23)")
-    a0.plot(
-        t,
-        BASE_ALPHA * r.tau_min[:, ax_i],
-        color="C5",
-        ls="-.",
-        lw=0.8,
-        label=rf"{BASE_ALPHA:g} $\tau_{{min}}$ (never reached)",
-    )
     a0.plot(t, r.tau_min[:, ax_i], color="0.5", lw=0.8, label=r"$\tau_{min}, \tau_{max}$")
     a0.plot(t, r.tau_max[:, ax_i], color="0.5", lw=0.8)
     _decorate(a0, t, r.phase[:, ax_i], win)
@@ -571,15 +563,22 @@ def run(
         peak = float(-r9.tau_ankle[k_peak, exp.axis])
         lim = float(-r9.tau_min[k_peak, exp.axis])  # the limit of eq. (22) at that tick
         rec_all = sum(r["recovered"] for r in runs)
+        by_variant = dict(zip(variants, runs, strict=True))
+        started = [
+            f"{a:g}"
+            for a in FIG3_ALPHAS
+            if 1 in by_variant[Variant(a, BASE_BETA, 1.0)]["phase_sequence"]["y"]
+        ]
+        alphas = ", ".join(f"{a:g}" for a in FIG3_ALPHAS)
         title = (
             f"Fig. 3 reproduction: double support, 12 N s from behind (+x) at t = 1 s, half-sine "
             f"0.1 s (duration not given in the paper; our choice), CAM on; Q_l scaled by "
             f"{', '.join(f'{s:g}' for s in FIG3_QL_SCALES)} x default.\n"
-            f"{rec_all}/{len(runs)} variants recovered. Differs from the paper: the ankle torque "
-            f"peaks at {peak:.0f} N m, {peak / lim:.2f} of its limit, so "
-            f"alpha_y = 0.9 does not start phase 1 (flat in b); (a, c, d) use alpha_y = "
-            f"{FIG3_ALPHA:g} (phases y: {base['phase_sequence']['y']}). Dashed lines: starts of "
-            "phases 1, 2, 3; grey: push."
+            f"{rec_all}/{len(runs)} variants recovered. The ankle torque peaks at {peak:.0f} N m, "
+            f"{peak / lim:.2f} of its limit; phase 1 starts for alpha_y = "
+            f"{', '.join(started) if started else 'none'} of {alphas}; "
+            f"(a, c, d) use alpha_y = {FIG3_ALPHA:g} (phases y: {base['phase_sequence']['y']}). "
+            "Dashed lines: starts of phases 1, 2, 3; grey: push."
         )
         simulate._atomic_write(
             out / "fig3.png", lambda p: plot_fig3(t, recs, variants, exp, p, title)
