@@ -121,8 +121,8 @@ def test_samples_include_active_cop_constraints(sampled_problems):
 
 @pytest.fixture(scope="module")
 def sampled_motion_problems(toro_model):
-    """A pushed CAM rollout (28 N s from the front: the y-axis reference runs phases 1-3, some
-    velocity bounds become active); the box
+    """A pushed CAM rollout (30 N s from the front: the y-axis reference runs phases 1-3, some
+    velocity bounds become active, at 308 of its ticks); the box
     QP of every sampled tick is rebuilt from the recorded state (A_a), the weights and the
     recorded q and bounds."""
     from cam_push.control import motion_opt
@@ -132,7 +132,7 @@ def sampled_motion_problems(toro_model):
     )
     p = rollout.default_params(sim)
     push = p.push._replace(
-        impulse_Ns=jnp.asarray(28.0), direction_deg=jnp.asarray(180.0), start_s=jnp.asarray(0.3)
+        impulse_Ns=jnp.asarray(30.0), direction_deg=jnp.asarray(180.0), start_s=jnp.asarray(0.3)
     )
     res = rollout.to_numpy(jax.jit(sim.rollout)(p._replace(push=push)))
     rec = res.record

@@ -172,7 +172,7 @@ def test_short_exp1_goes_through_phases_1_2_3(sim_ds):
     assert 1.0 <= t1 < 1.0 + reproduce.EXP1.duration_s  # phase 1 starts during the push
     s = reproduce.summarize(reproduce.EXP1, res.metrics, res.record)
     assert s["phase_sequence"]["y"] == seq
-    assert s["peak_abs_cam_Nms"]["l_ref"]["y"] > 0.5  # the hip strategy was asked for CAM
+    assert s["peak_abs_cam_Nms"]["l_ref"]["y"] > 0.5  # asked for CAM (0.78 N m s measured)
     assert _posture_after_phase_3(sim_ds, res.record) <= 0.02
     # The optimized joints' measured peaks (RolloutSummary) against the record; their position
     # and velocity limits are never exceeded.
