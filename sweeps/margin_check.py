@@ -50,8 +50,7 @@ import numpy as np
 
 NAMES = ("alpha_y", "beta_y", "kp", "mu")
 DIRECTIONS = tuple(45.0 * i for i in range(8))
-# I* (N s) of results/map72/boundary_ds.csv, CAM on, at DIRECTIONS.
-MAP72_ISTAR = (29.99, 41.17, 30.43, 36.25, 32.67, 35.80, 29.09, 40.73)
+MAP72 = Path(__file__).resolve().parents[1] / "results" / "map72" / "boundary_ds.csv"
 FRACTIONS = tuple(np.round(np.arange(0.0, 1.1001, 0.05), 3))
 REL_TOL, ABS_TOL = 0.25, 0.02  # the agreement rule (docs/tuning.md)
 # A step whose two rollouts differ by no more than this in everything the margin reads counts
@@ -318,12 +317,22 @@ def boundary(out: Path, margin: str, directions, rel_step: float, rounds: int) -
     }
 
 
+def map72_istar(path: Path = MAP72) -> str:
+    """The default ``--istar``: the curated double-support map's CAM-on I* (N s) at
+    DIRECTIONS, to 0.01 N s, read so that it follows the map when the map is regenerated."""
+    import pandas as pd
+
+    t = pd.read_csv(path)
+    on = t[t.cam_enabled.astype(bool)].set_index("direction_deg").max_impulse_Ns
+    return ",".join(f"{on[d]:.2f}" for d in DIRECTIONS)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("what", choices=("monotone", "gradients", "boundary"))
     ap.add_argument("--out", required=True, help="output directory")
     ap.add_argument("--margin", default="reserve", choices=("reserve", "capture", "criteria"))
-    ap.add_argument("--istar", default=",".join(map(str, MAP72_ISTAR)), help="N s, 8 values")
+    ap.add_argument("--istar", default=None, help="N s, 8 values (default: results/map72)")
     ap.add_argument("--steps", default="0.005,0.01,0.02,0.05", help="relative FD steps")
     ap.add_argument("--pairs", default="4", help="GradSmoothing pairs, comma separated")
     ap.add_argument("--rel-sigma", default="0.01,0.02", help="GradSmoothing rel_sigma values")
@@ -331,7 +340,7 @@ def main(argv=None) -> int:
     ap.add_argument("--boundary-step", type=float, default=0.02, help="relative FD step of I*")
     ap.add_argument("--rounds", type=int, default=16, help="bisection rounds over 0-64 N s")
     args = ap.parse_args(argv)
-    istar = _floats(args.istar)
+    istar = _floats(map72_istar() if args.istar is None else args.istar)
     if len(istar) != len(DIRECTIONS):
         print(f"margin_check: --istar: 8 values (N s), got {len(istar)}", file=sys.stderr)
         return 2

@@ -563,11 +563,10 @@ def run(
         peak = float(-r9.tau_ankle[k_peak, exp.axis])
         lim = float(-r9.tau_min[k_peak, exp.axis])  # the limit of eq. (22) at that tick
         rec_all = sum(r["recovered"] for r in runs)
-        by_variant = dict(zip(variants, runs, strict=True))
         started = [
             f"{a:g}"
             for a in FIG3_ALPHAS
-            if 1 in by_variant[Variant(a, BASE_BETA, 1.0)]["phase_sequence"]["y"]
+            if 1 in phase_sequence(recs[Variant(a, BASE_BETA, 1.0)].phase[:, exp.axis])
         ]
         alphas = ", ".join(f"{a:g}" for a in FIG3_ALPHAS)
         title = (
