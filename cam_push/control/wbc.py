@@ -45,6 +45,7 @@ from cam_push.dynamics import CentroidalFrame, ModelIndex, PaperDynamics, comman
 from cam_push.robot import toro
 
 __all__ = [
+    "FZ_MIN_WEIGHT_SHARE",
     "SUPPORT_MODES",
     "WRENCH_LINEAR_SOLVER",
     "BalancerParams",
@@ -126,12 +127,21 @@ class BalancerParams(NamedTuple):
     # round-off sets it (hip-roll torque spikes at rest); 1e-3 biases the CoM wrench by ~0.1 %.
 
 
+# Share of the robot's weight that the wrench QP leaves at least on each stance sole (fz_min).
+FZ_MIN_WEIGHT_SHARE = 0.05
+
+
 def default_balancer_params(idx: ModelIndex, dtype=jnp.float64) -> BalancerParams:
     """Gains for TORO (79.2 kg). The paper does not give them. The CoM impedance has the natural
     frequencies ``sqrt(Kc / m)``, 5.0 rad/s horizontally and 6.2 vertically, and is critically
     damped on every axis, ``Dc = 2 sqrt(Kc m)`` (N s/m): the CoM returns without overshoot, as
     fast as this stiffness allows. ``Dc`` sets the peak of the ankle torque of eq. (19) that a
-    short push causes (docs/balancer.md, "Default gains")."""
+    short push causes (docs/balancer.md, "Default gains").
+
+    Each stance sole carries between ``FZ_MIN_WEIGHT_SHARE`` (5 %) and twice the robot's weight
+    (the paper's "bounded normal force"). The lower bound keeps a sole that the QP unloads in
+    flat contact: at its limit the QP puts that sole's CoP on a corner, and a sole pressed with
+    10 N there rocks on that corner and slides (docs/balancer.md, "Default gains")."""
     nf = len(idx.free_dofs)
 
     def a(v):
@@ -148,7 +158,7 @@ def default_balancer_params(idx: ModelIndex, dtype=jnp.float64) -> BalancerParam
         k_swing=a([1500.0, 1500.0, 1500.0, 150.0, 150.0, 150.0]),
         d_swing=a([80.0, 80.0, 80.0, 8.0, 8.0, 8.0]),
         mu=a(0.5),
-        fz_min=a(10.0),
+        fz_min=a(FZ_MIN_WEIGHT_SHARE * toro.PAPER_MASS_KG * 9.81),
         fz_max=a(2.0 * toro.PAPER_MASS_KG * 9.81),
         tz_coef=a(0.02),
         cop_margin=a(0.95),

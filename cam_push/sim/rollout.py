@@ -222,26 +222,36 @@ class Simulator(NamedTuple):
     def n_steps(self) -> int:
         return round(self.cfg.horizon_s / float(self.mx.opt.timestep))
 
-    def virtual_foot_box(self, cop_margin: jax.Array) -> jax.Array:
+    def virtual_foot_box(self, balancer: wbc.BalancerParams, f_vz: jax.Array) -> jax.Array:
         """The CoP rectangle of eq. (22), ``(2, 2)`` m relative to the virtual foot centre: the
-        area the wrench QP lets the combined CoP reach, each sole's CoP within ``cop_margin``
-        (``BalancerParams``, traced) of its half-size (``wbc``'s CoP rows), so that eq. (23)'s
-        thresholds are fractions of the limit the balancer enforces."""
-        hx, hy = (cop_margin * h for h in toro.SOLE_HALF_SIZE)
-        return jnp.stack(
-            [jnp.stack([-hx, -hy - self.half_gap]), jnp.stack([hx, hy + self.half_gap])]
-        )
+        area the wrench QP lets the combined CoP reach, so that eq. (23)'s thresholds are
+        fractions of the limit the balancer enforces.
 
-    def capture_area(self, cop_margin: jax.Array) -> metrics.CaptureArea:
+        Each sole's CoP lies within ``cop_margin`` of its half-size (``wbc``'s CoP rows). In
+        double support each sole also carries at least ``fz_min``, so the combined CoP reaches
+        the hull's side only as far as the other sole's share allows: with ``f_vz`` N in all,
+        its lateral reach beyond the sole centres is ``half_gap (1 - 2 fz_min / f_vz)``
+        (``(f_vz - fz_min) (g + c_y) + fz_min (-g + c_y) = f_vz (c_y + g (1 - 2 fz_min /
+        f_vz))``; zero once ``f_vz <= 2 fz_min``). ``balancer``: ``BalancerParams`` (traced
+        ``cop_margin``, ``fz_min``); ``f_vz``: () N, the total vertical contact force."""
+        hx, hy = (balancer.cop_margin * h for h in toro.SOLE_HALF_SIZE)
+        f = jnp.maximum(f_vz, 2.0 * balancer.fz_min)
+        share = 1.0 - 2.0 * balancer.fz_min / jnp.maximum(f, 1e-9)  # in [0, 1]
+        reach = hy + self.half_gap * share
+        return jnp.stack([jnp.stack([-hx, -reach]), jnp.stack([hx, reach])])
+
+    def capture_area(self, balancer: wbc.BalancerParams) -> metrics.CaptureArea:
         """The recovery margin's capture area (``metrics.CaptureArea``): the CoP rectangle of
-        ``virtual_foot_box(cop_margin)`` about the virtual foot's start, and the pendulum's
-        omega = sqrt(g / z_0), z_0 the CoM's height above the stance soles at the keyframe."""
+        ``virtual_foot_box`` with the soles carrying the robot's weight, about the virtual
+        foot's start, and the pendulum's omega = sqrt(g / z_0), z_0 the CoM's height above the
+        stance soles at the keyframe."""
         soles = self.dx0.site_xpos[np.array(self.idx.sole_sites), 2]
         stance = soles if self.cfg.support == "double" else soles[:1]
         z0 = self.cmd.com[2] - jnp.mean(stance)
+        weight = self.total_mass * (-self.gravity[2])
         return metrics.CaptureArea(
             center=self.support_center,
-            half=self.virtual_foot_box(cop_margin)[1],
+            half=self.virtual_foot_box(balancer, weight)[1],
             omega=jnp.sqrt(-self.gravity[2] / z0),
         )
 
@@ -501,10 +511,10 @@ def _rollout(sim: Simulator, params: RolloutParams) -> RolloutResult:
 
 def initial_state(sim: Simulator, params: RolloutParams) -> RolloutState:
     """The state before the first tick: the keyframe, controller states at rest (the margin's
-    capture area depends on ``params.balancer.cop_margin``)."""
+    capture area depends on ``params.balancer``'s ``cop_margin`` and ``fz_min``)."""
     cfg, mx = sim.cfg, sim.mx
     dtype = sim.total_mass.dtype
-    area = sim.capture_area(params.balancer.cop_margin)
+    area = sim.capture_area(params.balancer)
     return RolloutState(
         dx=sim.dx0,
         wbc=wbc.init_state(cfg.wbc, dtype),
@@ -528,10 +538,10 @@ def _plant(sim: Simulator, params: RolloutParams) -> mjx.Model:
 def _cam_stage(sim: Simulator, params: RolloutParams, carry: RolloutState):
     """The CAM reference of this tick (eqs. 22-27) from the last tick's ankle torque and
     vertical force: ``(CamRefState, CamRefOutput, tau_min (3,) N m, tau_max (3,) N m)``. The
-    limits of eq. (22) come from the CoP rectangle the wrench QP enforces
+    limits of eq. (22) come from the CoP rectangle the wrench QP enforces at that force
     (``Simulator.virtual_foot_box``)."""
     cfg = sim.cfg
-    box = sim.virtual_foot_box(params.balancer.cop_margin)
+    box = sim.virtual_foot_box(params.balancer, carry.f_vz)
     tau_min, tau_max = cam_reference.torque_limits(carry.f_vz, box[0], box[1], cfg.tau_z_max)
     cam_state, cam_out = cam_reference.step(
         params.cam,
