@@ -256,3 +256,36 @@ def test_freeze_qps_after_fall_keeps_the_verdict():
     # without it the fallen robot's wrench QP works hard after the fall (why the option exists)
     assert a.record.qp_iterations[1][after].max() > 25
     assert np.abs(b.record.qpos[1][after] - a.record.qpos[1][after]).max() > 1e-2
+
+
+@pytest.mark.parametrize("fz_min", [10.0, 38.9, 150.0])
+def test_virtual_foot_box_is_the_wrench_qps_reach(fz_min):
+    """Eq. (22)'s lateral CoP limit (``Simulator.virtual_foot_box``) is the largest roll torque
+    per newton that the wrench QP's contact rows allow with ``f_vz`` in all: a linear program
+    over the 12 sole-wrench variables, maximizing ``tau_x`` about the virtual foot."""
+    from scipy.optimize import linprog
+
+    from cam_push import dynamics
+    from cam_push.control import wbc
+
+    sim = rollout.make_simulator(rollout.RolloutConfig("double"))
+    bal = rollout.default_params(sim).balancer._replace(fz_min=jnp.asarray(fz_min))
+    frame = dynamics.centroidal_frame(sim.mx, sim.dx0, sim.idx)
+    A, lo, hi = (np.asarray(a) for a in wbc._constraint_rows(frame, bal, (True, True)))
+    soles = np.asarray(frame.sole_pos)
+    dy = soles[:, 1] - soles.mean(axis=0)[1]
+    f_vz = float(sim.total_mass * -sim.gravity[2])
+    # tau_x about the virtual foot = sum_i t_x,i + dy_i f_z,i (the soles lie in its plane)
+    c = np.zeros(12)
+    for i in range(2):
+        c[6 * i + 3], c[6 * i + 2] = 1.0, dy[i]
+    fin = np.isfinite(lo)
+    rows = np.vstack([A, -A[fin]])
+    bounds = np.concatenate([hi, -lo[fin]])
+    eq = np.zeros((1, 12))
+    eq[0, 2] = eq[0, 8] = 1.0
+    lp = linprog(-c, A_ub=rows, b_ub=bounds, A_eq=eq, b_eq=[f_vz], bounds=[(None, None)] * 12)
+    assert lp.status == 0
+    box = np.asarray(sim.virtual_foot_box(bal, jnp.asarray(f_vz)))
+    np.testing.assert_allclose(box[1, 1] * f_vz, -lp.fun, rtol=1e-6)
+    np.testing.assert_allclose(box[0, 1], -box[1, 1])
