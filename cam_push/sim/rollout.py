@@ -227,13 +227,14 @@ class Simulator(NamedTuple):
         area the wrench QP lets the combined CoP reach, so that eq. (23)'s thresholds are
         fractions of the limit the balancer enforces.
 
-        Each sole's CoP lies within ``cop_margin`` of its half-size (``wbc``'s CoP rows). In
-        double support each sole also carries at least ``fz_min``, so the combined CoP reaches
-        the hull's side only as far as the other sole's share allows: with ``f_vz`` N in all,
-        its lateral reach beyond the sole centres is ``half_gap (1 - 2 fz_min / f_vz)``
-        (``(f_vz - fz_min) (g + c_y) + fz_min (-g + c_y) = f_vz (c_y + g (1 - 2 fz_min /
-        f_vz))``; zero once ``f_vz <= 2 fz_min``). ``balancer``: ``BalancerParams`` (traced
-        ``cop_margin``, ``fz_min``); ``f_vz``: () N, the total vertical contact force."""
+        Each sole's CoP lies within ``c = cop_margin * half-size`` of its centre (``wbc``'s CoP
+        rows). In double support each sole also carries at least ``fz_min``, so the combined
+        CoP reaches the hull's side only as far as the other sole's share allows: with ``f_vz``
+        N in all, the outer sole carrying ``f_vz - fz_min`` at ``g + c_y`` and the other
+        ``fz_min`` at ``-g + c_y`` (``g = half_gap``), its lateral reach from the virtual foot's
+        centre is ``c_y + g (1 - 2 fz_min / f_vz)``; the ``g`` term is zero once
+        ``f_vz <= 2 fz_min``. ``balancer``: ``BalancerParams`` (traced ``cop_margin``,
+        ``fz_min``); ``f_vz``: () N, the total vertical contact force."""
         hx, hy = (balancer.cop_margin * h for h in toro.SOLE_HALF_SIZE)
         f = jnp.maximum(f_vz, 2.0 * balancer.fz_min)
         share = 1.0 - 2.0 * balancer.fz_min / jnp.maximum(f, 1e-9)  # in [0, 1]
