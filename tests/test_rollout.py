@@ -10,8 +10,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.optimize import linprog
 from tolerances import FALL_TIME_ATOL, UPRIGHT_ATOL, UPRIGHT_RTOL, VERDICT_MARGIN
 
+from cam_push import dynamics
+from cam_push.control import wbc
 from cam_push.robot import toro
 from cam_push.sim import metrics, rollout
 from cam_push.studies import simulate
@@ -263,18 +266,13 @@ def test_virtual_foot_box_is_the_wrench_qps_reach(fz_min):
     """Eq. (22)'s lateral CoP limit (``Simulator.virtual_foot_box``) is the largest roll torque
     per newton that the wrench QP's contact rows allow with ``f_vz`` in all: a linear program
     over the 12 sole-wrench variables, maximizing ``tau_x`` about the virtual foot."""
-    from scipy.optimize import linprog
-
-    from cam_push import dynamics
-    from cam_push.control import wbc
-
     sim = rollout.make_simulator(rollout.RolloutConfig("double"))
     bal = rollout.default_params(sim).balancer._replace(fz_min=jnp.asarray(fz_min))
     frame = dynamics.centroidal_frame(sim.mx, sim.dx0, sim.idx)
     A, lo, hi = (np.asarray(a) for a in wbc._constraint_rows(frame, bal, (True, True)))
     soles = np.asarray(frame.sole_pos)
     dy = soles[:, 1] - soles.mean(axis=0)[1]
-    f_vz = float(sim.total_mass * -sim.gravity[2])
+    f_vz = float(sim.weight)
     # tau_x about the virtual foot = sum_i t_x,i + dy_i f_z,i (the soles lie in its plane)
     c = np.zeros(12)
     for i in range(2):

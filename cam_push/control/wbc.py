@@ -148,6 +148,7 @@ def default_balancer_params(idx: ModelIndex, dtype=jnp.float64) -> BalancerParam
         return jnp.asarray(v, dtype=dtype)
 
     kc = np.array([2000.0, 2000.0, 3000.0])
+    weight = toro.PAPER_MASS_KG * 9.81  # N
     return BalancerParams(
         kc=a(kc),
         dc=a(2.0 * np.sqrt(kc * toro.PAPER_MASS_KG)),
@@ -158,8 +159,8 @@ def default_balancer_params(idx: ModelIndex, dtype=jnp.float64) -> BalancerParam
         k_swing=a([1500.0, 1500.0, 1500.0, 150.0, 150.0, 150.0]),
         d_swing=a([80.0, 80.0, 80.0, 8.0, 8.0, 8.0]),
         mu=a(0.5),
-        fz_min=a(FZ_MIN_WEIGHT_SHARE * toro.PAPER_MASS_KG * 9.81),
-        fz_max=a(2.0 * toro.PAPER_MASS_KG * 9.81),
+        fz_min=a(FZ_MIN_WEIGHT_SHARE * weight),
+        fz_max=a(2.0 * weight),
         tz_coef=a(0.02),
         cop_margin=a(0.95),
         w_force=a(1.0),

@@ -222,6 +222,11 @@ class Simulator(NamedTuple):
     def n_steps(self) -> int:
         return round(self.cfg.horizon_s / float(self.mx.opt.timestep))
 
+    @property
+    def weight(self) -> jax.Array:
+        """() N, the robot's weight m g (the soles' total vertical force standing)."""
+        return self.total_mass * (-self.gravity[2])
+
     def virtual_foot_box(self, balancer: wbc.BalancerParams, f_vz: jax.Array) -> jax.Array:
         """The CoP rectangle of eq. (22), ``(2, 2)`` m relative to the virtual foot centre: the
         area the wrench QP lets the combined CoP reach, so that eq. (23)'s thresholds are
@@ -236,8 +241,7 @@ class Simulator(NamedTuple):
         ``f_vz <= 2 fz_min``. ``balancer``: ``BalancerParams`` (traced ``cop_margin``,
         ``fz_min``); ``f_vz``: () N, the total vertical contact force."""
         hx, hy = (balancer.cop_margin * h for h in toro.SOLE_HALF_SIZE)
-        f = jnp.maximum(f_vz, 2.0 * balancer.fz_min)
-        share = 1.0 - 2.0 * balancer.fz_min / jnp.maximum(f, 1e-9)  # in [0, 1]
+        share = jnp.clip(1.0 - 2.0 * balancer.fz_min / jnp.maximum(f_vz, 1e-9), 0.0, 1.0)
         reach = hy + self.half_gap * share
         return jnp.stack([jnp.stack([-hx, -reach]), jnp.stack([hx, reach])])
 
@@ -249,10 +253,9 @@ class Simulator(NamedTuple):
         soles = self.dx0.site_xpos[np.array(self.idx.sole_sites), 2]
         stance = soles if self.cfg.support == "double" else soles[:1]
         z0 = self.cmd.com[2] - jnp.mean(stance)
-        weight = self.total_mass * (-self.gravity[2])
         return metrics.CaptureArea(
             center=self.support_center,
-            half=self.virtual_foot_box(balancer, weight)[1],
+            half=self.virtual_foot_box(balancer, self.weight)[1],
             omega=jnp.sqrt(-self.gravity[2] / z0),
         )
 
@@ -523,7 +526,7 @@ def initial_state(sim: Simulator, params: RolloutParams) -> RolloutState:
         cam=cam_reference.init_state(dtype),
         motion=motion_opt.init_state(sim.cmd, sim.layout, cfg.motion),
         tau_ankle=jnp.zeros(3, dtype),
-        f_vz=sim.total_mass * (-sim.gravity[2]),
+        f_vz=sim.weight,
         summary=initial_summary(dtype),
     )
 

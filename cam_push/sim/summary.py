@@ -88,7 +88,7 @@ def update_summary(sim, s: RolloutSummary, cam, tau_hip, cop, fz, qpos, qvel) ->
     hi = sim.support_center + sim.support_box[1]
     edge = jnp.min(jnp.concatenate([cop - lo, hi - cop]))
     # Only ticks that carry weight: without contact the CoP is undefined (0 by convention).
-    edge = jnp.where(fz > 0.1 * sim.total_mass * (-sim.gravity[2]), edge, jnp.inf)
+    edge = jnp.where(fz > 0.1 * sim.weight, edge, jnp.inf)
     q = qpos[np.array(sim.joint_qpos)]
     usage = jnp.max(jnp.abs(q - sim.joint_mid) / sim.joint_half)
     speed = jnp.max(jnp.abs(qvel[np.array(sim.joint_dofs)]) / sim.joint_rate)
