@@ -287,3 +287,33 @@ def test_virtual_foot_box_is_the_wrench_qps_reach(fz_min):
     box = np.asarray(sim.virtual_foot_box(bal, jnp.asarray(f_vz)))
     np.testing.assert_allclose(box[1, 1] * f_vz, -lp.fun, rtol=1e-6)
     np.testing.assert_allclose(box[0, 1], -box[1, 1])
+
+
+@pytest.mark.parametrize("mu", [0.5, 1.2])
+def test_wrench_qps_friction_rows_lie_inside_coulombs_cone(mu):
+    """Every sole force the wrench QP's rows allow obeys Coulomb's law with its ``mu``,
+    ``|f_t| <= mu f_z``, and the pyramid touches the cone (on its edges): the largest tangential
+    force along each horizontal direction, a linear program at a fixed normal force."""
+    sim = rollout.make_simulator(rollout.RolloutConfig("double"))
+    bal = rollout.default_params(sim).balancer._replace(mu=jnp.asarray(mu))
+    frame = dynamics.centroidal_frame(sim.mx, sim.dx0, sim.idx)
+    A, lo, hi = (np.asarray(a) for a in wbc._constraint_rows(frame, bal, (True, True)))
+    rot = np.asarray(frame.sole_rot[0])
+    fz = 300.0
+    fin = np.isfinite(lo)
+    rows = np.vstack([A, -A[fin]])
+    bounds = np.concatenate([hi, -lo[fin]])
+    eq = np.zeros((1, 12))
+    eq[0, :3] = rot[:, 2]  # the right sole's normal force (sole z-axis)
+    reach = []
+    for phi in np.radians(np.arange(0.0, 360.0, 15.0)):
+        e = rot @ np.array([np.cos(phi), np.sin(phi), 0.0])  # a tangential direction, world
+        c = np.zeros(12)
+        c[:3] = e
+        lp = linprog(-c, A_ub=rows, b_ub=bounds, A_eq=eq, b_eq=[fz], bounds=[(None, None)] * 12)
+        assert lp.status == 0
+        reach.append(-lp.fun)
+    reach = np.asarray(reach)
+    assert reach.max() <= mu * fz * (1 + 1e-9)
+    np.testing.assert_allclose(reach.max(), mu * fz, rtol=1e-9)  # on the pyramid's edges
+    np.testing.assert_allclose(reach.min(), mu * fz / np.sqrt(2.0), rtol=1e-9)  # along its faces

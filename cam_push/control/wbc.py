@@ -11,8 +11,9 @@ and the commanded task-space trajectory (``Command``):
    ref. [22]).
 3. Wrench distribution: a QP over the sole wrenches ``w_grf = (f_r, t_r, f_l, t_l)`` (world axes,
    at the sole contact-surface centres) minimizing ``|Ad^T w_grf - w_des|_Q^2 + reg |w_grf|^2``
-   subject to unilateral contact, linearized Coulomb friction, bounded normal force, bounded
-   torque about z and CoP inside each sole; solved by ``cam_push.qp``, warm-started every tick.
+   subject to unilateral contact, Coulomb friction (the pyramid inscribed in the cone), bounded
+   normal force, bounded torque about z and CoP inside each sole; solved by ``cam_push.qp``,
+   warm-started every tick.
 4. Joint torques by eq. (9):
    ``tau = M_q nudot_cmd + C_q nu_cmd - J'^T w_grf (- J'_l^T w_imp_l) - S_f^T tau_imp``, clipped
    to the motor limits.
@@ -70,6 +71,8 @@ SUPPORT_MODES = ("double", "single_right")
 _F_SCALE = 100.0
 _T_SCALE = 10.0
 _N_ROWS_PER_FOOT = 11
+# Half-width of the friction pyramid inscribed in the cone of unit coefficient.
+_PYRAMID_INSCRIBED = 1.0 / np.sqrt(2.0)
 
 # The wrench QP's ADMM linear solves (``qp.ADMMSettings.linear_solver``): the explicit inverse
 # plus one refinement step. In float32 the plain inverse's residual error (~cond(K) eps ~ 0.1 here)
@@ -115,7 +118,7 @@ class BalancerParams(NamedTuple):
     df: jax.Array  # (n_f,) N m s/rad, free-joint damping D_f
     k_swing: jax.Array  # (6,) N/m and N m/rad, swing-sole Cartesian stiffness (single support)
     d_swing: jax.Array  # (6,) N s/m and N m s/rad, swing-sole damping
-    mu: jax.Array  # () friction coefficient of the wrench QP's linearized cone
+    mu: jax.Array  # () friction coefficient of the wrench QP's Coulomb cone (inscribed pyramid)
     fz_min: jax.Array  # () N, minimum normal force of a stance sole (unilateral, with margin)
     fz_max: jax.Array  # () N, maximum normal force of a sole
     tz_coef: jax.Array  # () m, |t_z| <= tz_coef * f_z (bounded torque about z)
@@ -236,13 +239,21 @@ def virtual_foot(frame: CentroidalFrame, support: str) -> jax.Array:
 
 
 def _constraint_rows(frame: CentroidalFrame, params: BalancerParams, contact) -> tuple:
-    """Contact constraints ``l <= A w <= u`` of the wrench QP, ``A: (22, 12)`` (unscaled w)."""
+    """Contact constraints ``l <= A w <= u`` of the wrench QP, ``A: (22, 12)`` (unscaled w).
+
+    Coulomb friction ``|f_t| <= mu f_z`` (sole axes) is linearized by the four-sided pyramid
+    inscribed in the cone, ``|f_x|, |f_y| <= (mu / sqrt 2) f_z``: every wrench the QP allows obeys
+    Coulomb's law with ``mu``. (The circumscribed pyramid ``|f_x|, |f_y| <= mu f_z`` admits
+    ``|f_t|`` up to ``sqrt(2) mu f_z`` on its edges, and the QP uses those edges: a sole unloaded to
+    ``fz_min`` then takes 0.70 ``f_z`` of tangential force against ``mu`` = 0.5.)
+    """
     hx, hy = toro.SOLE_HALF_SIZE
     rows, lo, hi = [], [], []
     dt = frame.com.dtype
     inf = jnp.asarray(jnp.inf, dt)
     z3 = jnp.zeros(3, dt)
     cx, cy = params.cop_margin * hx, params.cop_margin * hy
+    mu_t = params.mu * _PYRAMID_INSCRIBED
     for i in range(2):
         r = frame.sole_rot[i]  # sole -> world; local f = R^T f_world
         ex, ey, ez = r[:, 0], r[:, 1], r[:, 2]
@@ -254,10 +265,10 @@ def _constraint_rows(frame: CentroidalFrame, params: BalancerParams, contact) ->
 
         foot_rows = [
             row(ez, z3),  # normal force
-            row(ex - params.mu * ez, z3),  # friction pyramid, +x
-            row(-ex - params.mu * ez, z3),
-            row(ey - params.mu * ez, z3),
-            row(-ey - params.mu * ez, z3),
+            row(ex - mu_t * ez, z3),  # friction pyramid inscribed in the cone, +x
+            row(-ex - mu_t * ez, z3),
+            row(ey - mu_t * ez, z3),
+            row(-ey - mu_t * ez, z3),
             row(-cy * ez, ex),  # CoP y = t_x / f_z in [-cy, cy]
             row(-cy * ez, -ex),
             row(-cx * ez, ey),  # CoP x = -t_y / f_z in [-cx, cx]
