@@ -261,15 +261,38 @@ def test_freeze_qps_after_fall_keeps_the_verdict():
     assert np.abs(b.record.qpos[1][after] - a.record.qpos[1][after]).max() > 1e-2
 
 
+@pytest.fixture(scope="module")
+def standing():
+    """The double-support simulator and its keyframe's centroidal frame."""
+    sim = rollout.make_simulator(rollout.RolloutConfig("double"))
+    return sim, dynamics.centroidal_frame(sim.mx, sim.dx0, sim.idx)
+
+
+def _contact_lp(frame, bal, objective, eq_row, eq_value):
+    """The largest ``objective @ w`` over the 12 sole-wrench variables that the wrench QP's
+    double-support contact rows allow (``wbc._constraint_rows``, two-sided rows split) with
+    ``eq_row @ w = eq_value``; scipy's linprog."""
+    A, lo, hi = (np.asarray(a) for a in wbc._constraint_rows(frame, bal, (True, True)))
+    fin = np.isfinite(lo)
+    lp = linprog(
+        -objective,
+        A_ub=np.vstack([A, -A[fin]]),
+        b_ub=np.concatenate([hi, -lo[fin]]),
+        A_eq=eq_row[None, :],
+        b_eq=[eq_value],
+        bounds=[(None, None)] * 12,
+    )
+    assert lp.status == 0
+    return -lp.fun
+
+
 @pytest.mark.parametrize("fz_min", [10.0, 38.9, 150.0])
-def test_virtual_foot_box_is_the_wrench_qps_reach(fz_min):
+def test_virtual_foot_box_is_the_wrench_qps_reach(standing, fz_min):
     """Eq. (22)'s lateral CoP limit (``Simulator.virtual_foot_box``) is the largest roll torque
     per newton that the wrench QP's contact rows allow with ``f_vz`` in all: a linear program
     over the 12 sole-wrench variables, maximizing ``tau_x`` about the virtual foot."""
-    sim = rollout.make_simulator(rollout.RolloutConfig("double"))
+    sim, frame = standing
     bal = rollout.default_params(sim).balancer._replace(fz_min=jnp.asarray(fz_min))
-    frame = dynamics.centroidal_frame(sim.mx, sim.dx0, sim.idx)
-    A, lo, hi = (np.asarray(a) for a in wbc._constraint_rows(frame, bal, (True, True)))
     soles = np.asarray(frame.sole_pos)
     dy = soles[:, 1] - soles.mean(axis=0)[1]
     f_vz = float(sim.weight)
@@ -277,42 +300,30 @@ def test_virtual_foot_box_is_the_wrench_qps_reach(fz_min):
     c = np.zeros(12)
     for i in range(2):
         c[6 * i + 3], c[6 * i + 2] = 1.0, dy[i]
-    fin = np.isfinite(lo)
-    rows = np.vstack([A, -A[fin]])
-    bounds = np.concatenate([hi, -lo[fin]])
-    eq = np.zeros((1, 12))
-    eq[0, 2] = eq[0, 8] = 1.0
-    lp = linprog(-c, A_ub=rows, b_ub=bounds, A_eq=eq, b_eq=[f_vz], bounds=[(None, None)] * 12)
-    assert lp.status == 0
+    eq = np.zeros(12)
+    eq[2] = eq[8] = 1.0
+    tau_x = _contact_lp(frame, bal, c, eq, f_vz)
     box = np.asarray(sim.virtual_foot_box(bal, jnp.asarray(f_vz)))
-    np.testing.assert_allclose(box[1, 1] * f_vz, -lp.fun, rtol=1e-6)
+    np.testing.assert_allclose(box[1, 1] * f_vz, tau_x, rtol=1e-6)
     np.testing.assert_allclose(box[0, 1], -box[1, 1])
 
 
 @pytest.mark.parametrize("mu", [0.5, 1.2])
-def test_wrench_qps_friction_rows_lie_inside_coulombs_cone(mu):
+def test_wrench_qps_friction_rows_lie_inside_coulombs_cone(standing, mu):
     """Every sole force the wrench QP's rows allow obeys Coulomb's law with its ``mu``,
     ``|f_t| <= mu f_z``, and the pyramid touches the cone (on its edges): the largest tangential
     force along each horizontal direction, a linear program at a fixed normal force."""
-    sim = rollout.make_simulator(rollout.RolloutConfig("double"))
+    sim, frame = standing
     bal = rollout.default_params(sim).balancer._replace(mu=jnp.asarray(mu))
-    frame = dynamics.centroidal_frame(sim.mx, sim.dx0, sim.idx)
-    A, lo, hi = (np.asarray(a) for a in wbc._constraint_rows(frame, bal, (True, True)))
     rot = np.asarray(frame.sole_rot[0])
     fz = 300.0
-    fin = np.isfinite(lo)
-    rows = np.vstack([A, -A[fin]])
-    bounds = np.concatenate([hi, -lo[fin]])
-    eq = np.zeros((1, 12))
-    eq[0, :3] = rot[:, 2]  # the right sole's normal force (sole z-axis)
+    eq = np.zeros(12)
+    eq[:3] = rot[:, 2]  # the right sole's normal force (sole z-axis)
     reach = []
     for phi in np.radians(np.arange(0.0, 360.0, 15.0)):
-        e = rot @ np.array([np.cos(phi), np.sin(phi), 0.0])  # a tangential direction, world
         c = np.zeros(12)
-        c[:3] = e
-        lp = linprog(-c, A_ub=rows, b_ub=bounds, A_eq=eq, b_eq=[fz], bounds=[(None, None)] * 12)
-        assert lp.status == 0
-        reach.append(-lp.fun)
+        c[:3] = rot @ np.array([np.cos(phi), np.sin(phi), 0.0])  # a tangential direction, world
+        reach.append(_contact_lp(frame, bal, c, eq, fz))
     reach = np.asarray(reach)
     assert reach.max() <= mu * fz * (1 + 1e-9)
     np.testing.assert_allclose(reach.max(), mu * fz, rtol=1e-9)  # on the pyramid's edges
