@@ -293,19 +293,16 @@ def default_params(lay: Layout, dtype=jnp.float64) -> MotionOptParams:
     paper describes between the CAM task and the posture task: with ``S = A_a Q_p^-1 A_a'`` the
     commanded CAM follows the reference with the gain ``Q_l S / (1 + Q_l S)`` and the posture
     returns, in phase 3, at the rate ``K_p / (1 + Q_l S)`` along the CAM it would make. The
-    defaults, ``Q_l = diag(0.003, 0.01, 0.01) / (N m s)^2`` (about x, y, z, the axes of alpha
-    and beta) and ``K_p = 10 /s``, follow docs/cam.md's "Weights": ``Q_l`` about y and ``K_p`` are the
-    setting with the largest smallest CAM-on over CAM-off recoverable impulse of the four
-    sagittal pushes (double and single support, from behind and from the front), ``Q_l`` about
-    x the value with the largest smallest ratio of the four side pushes (90 and 270 deg,
-    double and single support). ``controller.ql`` scales the whole matrix."""
+    defaults, ``Q_l = 0.01 / (N m s)^2`` and ``K_p = 10 /s``, are the setting of docs/cam.md's
+    "Weights" table with the largest smallest CAM-on over CAM-off recoverable impulse of the
+    four sagittal pushes (double and single support, from behind and from the front)."""
     k = len(lay.task)
     qp_w = np.full(k, 0.02)
     qp_w[: lay.n_hip] = 0.5  # keep the trunk from doing all the work (it carries the head)
     if lay.n_swing:
         qp_w[k - lay.n_swing :] = 0.02 * np.square(lay.swing_rad_per_m)
     return MotionOptParams(
-        ql=jnp.asarray([0.003, 0.01, 0.01], dtype),
+        ql=jnp.asarray([0.01, 0.01, 0.01], dtype),
         qp=jnp.asarray(qp_w, dtype),
         kp=jnp.asarray(np.full(k, 10.0), dtype),
         ka=jnp.asarray(np.full(k, 10.0), dtype),
