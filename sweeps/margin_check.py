@@ -3,6 +3,7 @@
     python sweeps/margin_check.py monotone --out results/tuning/margin_check [--margin KIND]
     python sweeps/margin_check.py gradients --out results/tuning/margin_check [--margin KIND]
     python sweeps/margin_check.py boundary --out results/tuning/margin_check [--margin KIND]
+    python sweeps/margin_check.py smoothing --out results/tuning/margin_check [--margin KIND]
 
 ``--margin``: ``reserve`` (the default margin), ``capture`` or ``criteria`` (``metrics``).
 Double support, CAM on, the paper's design (alpha 0.9, beta 0.4, unit gain scalings, mu 0.5),
@@ -24,10 +25,13 @@ the exact margin at each relative step of ``--steps`` (``gradients.fd_gradient``
 ``h = step * max(|theta|, 0.1)``). Writes ``gradients_<margin>.csv`` (one row per push and
 parameter) and ``gradients_<margin>.json`` (the agreement counts of docs/tuning.md: pairs whose
 difference at step 0.01 exceeds 0.02 in magnitude, and how many of them each gradient predicts
-within 25 % or 0.02, ``gradients.ad_agrees``; timings; device; provenance). Each row also has
-``metrics_change_0.01``: the largest change, between the two rollouts of the 0.01 step, of
-anything the margin reads; ``unmoved_at_0.01`` counts the pairs where it is at most 1e-9, so
-that no margin computed from the rollout could have a difference there.
+within 25 % or 0.02, ``gradients.ad_agrees``; timings; device; provenance).
+``--logic-smoothing K``: also the exact derivative of the rollout with the smoothed phase
+logic (``RolloutConfig.cam_smoothing`` = K N m), against the same differences of the exact
+margin (columns ``ad_logic_kK``). Each row also has ``metrics_change_0.01``: the largest
+change, between the two rollouts of the 0.01 step, of anything the margin reads;
+``unmoved_at_0.01`` counts the pairs where it is at most 1e-9, so that no margin computed from
+the rollout could have a difference there.
 
 ``boundary``: the boundary gradient dI*/dtheta by the implicit function theorem
 (``gradients.boundary_gradient``: I* bisected, then ``-(dm/dtheta) / (dm/dI)`` at it) against
@@ -36,6 +40,12 @@ the central difference of the bisected I* at theta +- h (``h = --boundary-step *
 ``[0, 64]`` N s to ``64 / 2**--rounds``). Writes ``boundary_<margin>.csv`` (one row per
 direction and parameter) and ``boundary_<margin>.json`` (how many pairs agree within 25 % or
 0.02 N s per unit).
+
+``smoothing``: what the smoothed phase logic (``RolloutConfig.cam_smoothing`` = k N m) does to
+the margin itself, on the 12 pushes of ``gradients``: the margin and the verdict at each k of
+``--temperatures`` beside the exact logic (k = 0). Writes ``smoothing_<margin>.csv`` (one row
+per push and k) and ``smoothing_<margin>.json`` (per k: the largest |margin change| over the
+pushes recovered with the exact logic, and how many verdicts change).
 """
 
 from __future__ import annotations
@@ -66,7 +76,7 @@ def _ints(text: str) -> list[int]:
     return [int(v) for v in text.split(",") if v.strip()]
 
 
-def _setup(margin: str):
+def _setup(margin: str, cam_smoothing: float = 0.0):
     import jax.numpy as jnp
 
     from cam_push.sim import metrics, push, rollout
@@ -78,6 +88,7 @@ def _setup(margin: str):
             cam_enabled=True,
             horizon_s=3.0,
             criteria=metrics.RecoveryCriteria(margin=margin),
+            cam_smoothing=cam_smoothing,
         )
     )
     base = rollout.default_params(sim)
@@ -167,15 +178,20 @@ def _effects(sim, base, theta, pushes, rel_step: float) -> np.ndarray:
     return np.abs(read[:, 0] - read[:, 1]).max(axis=-1).T
 
 
-def gradients(out: Path, margin: str, steps, pairs, sigmas) -> dict:
+def _twelve_pushes() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The 12 pushes of ``gradients`` (direction deg, impulse N s, duration s)."""
+    k = np.arange(12)
+    return 30.0 * k, 14.0 + 4.0 * (k % 4), 0.1 + 0.1 * (k % 3)
+
+
+def gradients(out: Path, margin: str, steps, pairs, sigmas, logic=()) -> dict:
     import jax
     import pandas as pd
 
     from cam_push.studies import gradients
 
     sim, base, theta, pushes = _setup(margin)
-    k = np.arange(12)
-    d, i, t = 30.0 * k, 14.0 + 4.0 * (k % 4), 0.1 + 0.1 * (k % 3)
+    d, i, t = _twelve_pushes()
     pp = pushes(d, i, t)
     grads, seconds = {}, {}
     variants = [("exact", None)] + [
@@ -188,6 +204,12 @@ def gradients(out: Path, margin: str, steps, pairs, sigmas) -> dict:
         fn = gradients.make_margin_grad(sim, base, NAMES, wrt_impulse=True, smoothing=sm)
         grads[label] = jax.tree.map(np.asarray, fn(theta, pp))
         seconds[label] = time.perf_counter() - t0
+    for k in logic:  # the exact derivative of the rollout with the smoothed phase logic
+        sim_k, base_k, _, _ = _setup(margin, cam_smoothing=k)
+        t0 = time.perf_counter()
+        fn = gradients.make_margin_grad(sim_k, base_k, NAMES, wrt_impulse=True)
+        grads[f"logic_k{k:g}"] = jax.tree.map(np.asarray, fn(theta, pp))
+        seconds[f"logic_k{k:g}"] = time.perf_counter() - t0
     mb = gradients.make_margin_batch(sim, base)
     effect = _effects(sim, base, theta, pp, 0.01)
     fds = {}
@@ -317,6 +339,57 @@ def boundary(out: Path, margin: str, directions, rel_step: float, rounds: int) -
     }
 
 
+def smoothing(out: Path, margin: str, temperatures) -> dict:
+    import jax
+    import pandas as pd
+
+    from cam_push.sim import rollout
+
+    d, i, t = _twelve_pushes()
+    rows, seconds = [], {}
+    for k in [0.0, *temperatures]:
+        sim, base, _, pushes = _setup(margin, cam_smoothing=k)
+        params = jax.tree.map(lambda x: np.broadcast_to(x, (len(d), *np.shape(x))), base)
+        t0 = time.perf_counter()
+        res = rollout.to_numpy(rollout.batched(sim)(params._replace(push=pushes(d, i, t))).metrics)
+        seconds[f"{k:g}"] = time.perf_counter() - t0
+        for p in range(len(d)):
+            rows.append(
+                {
+                    "direction_deg": d[p],
+                    "impulse_Ns": i[p],
+                    "duration_s": t[p],
+                    "cam_smoothing_Nm": k,
+                    "margin": res.margin[p],
+                    "recovered": bool(res.recovered[p]),
+                }
+            )
+    table = pd.DataFrame(rows)
+    exact = table[table.cam_smoothing_Nm == 0.0].reset_index(drop=True)
+    per = {}
+    for k in temperatures:
+        sm = table[table.cam_smoothing_Nm == k].reset_index(drop=True)
+        change = (sm.margin - exact.margin).to_numpy()
+        rec = exact.recovered.to_numpy()
+        table.loc[table.cam_smoothing_Nm == k, "margin_change"] = change
+        per[f"{k:g}"] = {
+            "max_abs_margin_change_recovered": float(np.max(np.abs(change[rec])))
+            if rec.any()
+            else None,
+            "verdicts_changed": int(np.sum(sm.recovered.to_numpy() != rec)),
+        }
+    table.loc[table.cam_smoothing_Nm == 0.0, "margin_change"] = 0.0
+    table.to_csv(out / f"smoothing_{margin}.csv", index=False)
+    return {
+        f"smoothing_{margin}": {
+            "pushes": len(d),
+            "recovered_exact": int(exact.recovered.sum()),
+            "per_temperature_Nm": per,
+            "seconds": seconds,
+        }
+    }
+
+
 def map72_istar(path: Path = MAP72) -> str:
     """The default ``--istar``: the curated double-support map's CAM-on I* (N s) at
     DIRECTIONS, to 0.01 N s, read so that it follows the map when the map is regenerated."""
@@ -329,7 +402,7 @@ def map72_istar(path: Path = MAP72) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("what", choices=("monotone", "gradients", "boundary"))
+    ap.add_argument("what", choices=("monotone", "gradients", "boundary", "smoothing"))
     ap.add_argument("--out", required=True, help="output directory")
     ap.add_argument("--margin", default="reserve", choices=("reserve", "capture", "criteria"))
     ap.add_argument("--istar", default=None, help="N s, 8 values (default: results/map72)")
@@ -339,6 +412,14 @@ def main(argv=None) -> int:
     ap.add_argument("--boundary-directions", default="0,180", help="deg, comma separated")
     ap.add_argument("--boundary-step", type=float, default=0.02, help="relative FD step of I*")
     ap.add_argument("--rounds", type=int, default=16, help="bisection rounds over 0-64 N s")
+    ap.add_argument(
+        "--temperatures", default="1,3,10", help="N m, cam_smoothing values, comma separated"
+    )
+    ap.add_argument(
+        "--logic-smoothing",
+        default="",
+        help="gradients: also the derivative with cam_smoothing = these (N m, comma separated)",
+    )
     args = ap.parse_args(argv)
     istar = _floats(map72_istar() if args.istar is None else args.istar)
     if len(istar) != len(DIRECTIONS):
@@ -364,9 +445,21 @@ def main(argv=None) -> int:
     elif args.what == "boundary":
         dirs = _floats(args.boundary_directions)
         summary = boundary(out, args.margin, dirs, args.boundary_step, args.rounds)
+    elif args.what == "smoothing":
+        temps = _floats(args.temperatures)
+        if not temps or min(temps) <= 0.0:
+            print("margin_check: --temperatures: N m, numbers > 0", file=sys.stderr)
+            return 2
+        summary = smoothing(out, args.margin, temps)
     else:
         steps = _floats(args.steps)
-        summary = gradients(out, args.margin, steps, _ints(args.pairs), _floats(args.rel_sigma))
+        logic = _floats(args.logic_smoothing)
+        if any(k <= 0.0 for k in logic):
+            print("margin_check: --logic-smoothing: N m, numbers > 0", file=sys.stderr)
+            return 2
+        summary = gradients(
+            out, args.margin, steps, _ints(args.pairs), _floats(args.rel_sigma), logic
+        )
     summary |= {
         "command": " ".join(["python", "sweeps/margin_check.py", *(argv or sys.argv[1:])]),
         "device": device_label(),
