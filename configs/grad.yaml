@@ -23,5 +23,7 @@ controller:
 grad:
   params: [alpha_x, alpha_y, alpha_z, beta_x, beta_y, beta_z, kp, ql, qp, ka, mu]
   cam_smoothing: 0.0       # N m; 0 = the exact phase logic of eqs. (23)-(24)
+  smoothing_pairs: 0       # randomized smoothing: antithetic pairs of jittered designs; 0 = exact
+  smoothing_rel_sigma: 0.02  # their sigma / max(|theta|, 0.1)
   fd_rel_step: 0.01        # --fd: central differences with h = fd_rel_step * max(|theta|, 0.1)
 seed: 0

@@ -189,6 +189,9 @@ def test_tuned_yaml_is_a_valid_simulate_config():
         ({"grad": {"cam_smoothing": -1.0}}, "grad.cam_smoothing"),
         ({"grad": {"contact_tangents": "exact"}}, "grad.contact_tangents"),
         ({"grad": {"fd_rel_step": 0.5}}, "grad.fd_rel_step"),
+        ({"grad": {"smoothing_pairs": -1}}, "grad.smoothing_pairs"),
+        ({"grad": {"smoothing_pairs": 1.5}}, "grad.smoothing_pairs"),
+        ({"grad": {"smoothing_rel_sigma": 0.0}}, "grad.smoothing_rel_sigma"),
         ({"push": {"impulse_Ns": -1.0}}, "push.impulse_Ns"),
         ({"horizon_s": 0.5, "push": {"start_s": 0.45}}, "push.start_s"),
         ({"grad": {"nope": 1}}, "grad.nope"),
@@ -434,6 +437,16 @@ def test_grad_cli_writes_gradient_json(tmp_path):
     for n in ("alpha_y", "kp", "impulse_Ns"):
         assert np.isfinite(rep[n]["ad"])
     assert rep["impulse_Ns"]["ad"] < 0  # a larger push lowers the margin
+    assert rep["meta"]["smoothing"] is None
+    # grad.smoothing_pairs: GradSmoothing's mean over jittered designs; the margin stays theta's
+    cfg["grad"] |= {"smoothing_pairs": 1, "smoothing_rel_sigma": 0.05}
+    path.write_text(yaml.safe_dump(cfg))
+    assert cli.main(["grad", str(path), "--out", str(tmp_path / "smooth")]) == 0
+    sm = json.loads((tmp_path / "smooth" / "gradient.json").read_text())
+    assert sm["meta"]["smoothing"] == {"pairs": 1, "rel_sigma": 0.05, "seed": 0}
+    assert sm["margin"] == rep["margin"]
+    for n in ("alpha_y", "kp"):
+        assert np.isfinite(sm[n]["ad"]) and sm[n]["ad"] != rep[n]["ad"]
 
 
 def test_tune_quick_config_runs_and_writes_outputs(tmp_path):

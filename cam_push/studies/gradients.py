@@ -52,7 +52,15 @@ from cam_push.sim.contact_solve import CONTACT_TANGENTS
 from cam_push.studies import config as cfgmod
 from cam_push.studies import files as _files
 from cam_push.studies import provenance, simulate
-from cam_push.studies.config import Choice, ConfigError, Number, Spec, option, parse_section
+from cam_push.studies.config import (
+    Choice,
+    ConfigError,
+    Integer,
+    Number,
+    Spec,
+    option,
+    parse_section,
+)
 from cam_push.studies.search import first_failure_bracket, interior_points
 
 # How MJX's constraint solve is differentiated (``RolloutConfig.contact_tangents``).
@@ -557,6 +565,12 @@ class GradOptions:
     params: tuple[str, ...] = option(NAMES, Names(), "names to differentiate")
     cam_smoothing: float = option(0.0, Number(lo=0.0), "N m, temperature of the CAM phase logic")
     contact_tangents: str = option("implicit", Choice(CONTACT_TANGENTS), CONTACT_TANGENTS_DOC)
+    smoothing_pairs: int = option(
+        0, Integer(lo=0, hi=64), "randomized smoothing (GradSmoothing): antithetic pairs; 0: exact"
+    )
+    smoothing_rel_sigma: float = option(
+        0.02, Number(lo=0.0, hi=0.5, lo_open=True), "smoothing: sigma / max(|theta|, 0.1)"
+    )
     fd_rel_step: float = option(
         0.01, Number(lo=0.0, hi=0.1, lo_open=True), "central-difference step / max(|theta|, 0.1)"
     )
@@ -600,12 +614,24 @@ def gradient_report(cfg: GradConfig, fd: bool, log=print) -> dict:
     theta = design_to_vector(simulate.design_from_config(cfg.sim.controller, dt))
     pushes = jax.tree.map(lambda x: jnp.reshape(x, (1,)), params.push)
     names = cfg.grad.params
+    opts = cfg.grad
+    smoothing = (
+        GradSmoothing(opts.smoothing_pairs, opts.smoothing_rel_sigma, seed=cfg.sim.seed)
+        if opts.smoothing_pairs
+        else None
+    )
     t0 = time.perf_counter()
     g = jax.tree.map(
-        np.asarray, make_margin_grad(sim, params, names, wrt_impulse=True)(theta, pushes)
+        np.asarray,
+        make_margin_grad(sim, params, names, wrt_impulse=True, smoothing=smoothing)(theta, pushes),
     )
     t_ad = time.perf_counter() - t0
-    log(f"margin {float(g.margin[0]):.6f}, forward-mode gradient of {len(names)} in {t_ad:.1f} s")
+    kind = (
+        f"randomized smoothing over {2 * smoothing.pairs} designs"
+        if smoothing
+        else "the exact forward-mode gradient"
+    )
+    log(f"margin {float(g.margin[0]):.6f}, {kind} of {len(names)} in {t_ad:.1f} s")
     out: dict[str, Any] = {
         "margin": float(g.margin[0]),
         "recovered": bool(g.recovered[0]),
@@ -616,6 +642,9 @@ def gradient_report(cfg: GradConfig, fd: bool, log=print) -> dict:
     meta = {
         "cam_smoothing_Nm": cfg.grad.cam_smoothing,
         "contact_tangents": cfg.grad.contact_tangents,
+        "smoothing": None
+        if smoothing is None
+        else {"pairs": smoothing.pairs, "rel_sigma": smoothing.rel_sigma, "seed": smoothing.seed},
         "theta": dict(zip(NAMES, map(float, np.asarray(theta)), strict=True)),
         "ad_seconds": t_ad,
         "device": device_label(),
