@@ -216,6 +216,8 @@ def test_bad_grad_config_names_the_field(bad, field):
         ({"adam": {"lr": 0}}, "adam.lr"),
         ({"pushes": {"impulse_Ns": []}}, "pushes.impulse_Ns"),
         ({"istar": {"min_Ns": 50.0, "max_Ns": 40.0}}, "istar.min_Ns"),
+        ({"smoothing_pairs": -1}, "smoothing_pairs"),
+        ({"smoothing_rel_sigma": 0.6}, "smoothing_rel_sigma"),
     ],
 )
 def test_bad_tune_config_names_the_field(bad, field):
@@ -475,6 +477,23 @@ def test_tune_quick_config_runs_and_writes_outputs(tmp_path):
     assert cli.main(["tune", "configs/tune_quick.yaml", "--out", str(out)]) == 0
     again = pd.read_parquet(out / "history.parquet")
     pd.testing.assert_frame_equal(again, hist, check_exact=True)
+
+
+def test_tune_with_randomized_smoothing_counts_its_gradient_calls(tmp_path):
+    """smoothing_pairs = 1: each gradient is 3 exact calls (theta and one antithetic pair), and
+    the budget counts them; the step still moves the tuned parameters."""
+    cfg = tune.load_tune_config("configs/tune_quick.yaml")
+    b = len(cfg.pushes.directions_deg) * len(cfg.pushes.impulse_Ns)
+    k = len(cfg.params)
+    out = tmp_path / "out"
+    args = ["--set", "iterations=2", "--set", "smoothing_pairs=1", "--out", str(out)]
+    assert cli.main(["tune", "configs/tune_quick.yaml", *args]) == 0
+    hist = pd.read_parquet(out / "history.parquet")
+    assert hist.rollouts.iloc[-1] == 2 * 3 * b
+    assert hist.tangents.iloc[-1] == 2 * 3 * b * (k + 1)
+    assert np.all(np.isfinite(hist.grad_norm)) and hist.grad_norm.iloc[0] > 0
+    names = list(cfg.params)
+    assert np.any(hist[names].iloc[1].to_numpy() != hist[names].iloc[0].to_numpy())
 
 
 # ---------------------------------------------------------------------------------------------

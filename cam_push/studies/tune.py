@@ -18,6 +18,9 @@ Objectives (maximized; ``TuneConfig.objective``):
 The baseline ``method: random`` is a (1 + lambda) random search in the same u-space, scored on the
 same push batches, stopped at the same rollout budget.
 
+The gradient is the exact forward-mode one, or with ``smoothing_pairs`` > 0 randomized smoothing
+(``gradients.GradSmoothing``, ``2 smoothing_pairs + 1`` exact calls per gradient).
+
 Costs are counted in rollouts (primal trajectories) and tangents (one jvp direction of one
 rollout); ``budget_rollouts`` is spent at ``rollouts + tangent_cost * tangents``.
 
@@ -63,6 +66,7 @@ from cam_push.studies.gradients import (
     CONTACT_TANGENTS_DOC,
     N_THETA,
     NAMES,
+    GradSmoothing,
     Names,
     bisect_istar,
     boundary_gradient,
@@ -241,6 +245,12 @@ class TuneConfig:
     tangent_cost: float = option(1.5, Number(lo=0.0), "cost of one tangent in rollouts")
     cam_smoothing: float = option(0.0, Number(lo=0.0), "N m, temperature of the CAM phase logic")
     contact_tangents: str = option("implicit", Choice(CONTACT_TANGENTS), CONTACT_TANGENTS_DOC)
+    smoothing_pairs: int = option(
+        0, Integer(lo=0, hi=64), "randomized smoothing (GradSmoothing): antithetic pairs; 0: exact"
+    )
+    smoothing_rel_sigma: float = option(
+        0.02, Number(lo=0.0, hi=0.5, lo_open=True), "smoothing: sigma / max(|theta|, 0.1)"
+    )
     margin: str = option("reserve", Choice(cfgmod.MARGINS), cfgmod.MARGIN_DOC)
     pushes: TunePushes = dataclasses.field(
         default_factory=TunePushes, metadata=section(TunePushes, "the push distribution")
@@ -327,7 +337,17 @@ class Tuner:
         self.margin_batch = make_margin_batch(self.sim, self.base, chunk=chunk)
         # dm/dI is needed by softmin_istar only; computed always (one tangent more) so that every
         # objective shares one compiled program (and the tests' persistent-cache entries).
-        self.margin_grad = make_margin_grad(self.sim, self.base, self.names, wrt_impulse=True)
+        # smoothing_pairs > 0: GradSmoothing's mean of the exact gradients at 2 pairs jittered
+        # designs (drawn from the config's seed), one exact call each and one at theta.
+        smoothing = (
+            GradSmoothing(cfg.smoothing_pairs, cfg.smoothing_rel_sigma, seed=cfg.seed)
+            if cfg.smoothing_pairs
+            else None
+        )
+        self.grad_calls = 2 * cfg.smoothing_pairs + 1  # exact-gradient calls per gradient
+        self.margin_grad = make_margin_grad(
+            self.sim, self.base, self.names, wrt_impulse=True, smoothing=smoothing
+        )
         self.last_istar: np.ndarray | None = None
 
     def pushes(self, rng: np.random.Generator) -> push_mod.PushParams:
@@ -374,7 +394,10 @@ class Tuner:
                 bg = boundary_gradient(
                     self.margin_batch, self.margin_grad, theta, pushes, lo, hi, rounds, check, pts
                 )
-                istar, status, rollouts, tangents = bg.istar, bg.status, bg.rollouts, bg.tangents
+                istar, status = bg.istar, bg.status
+                # boundary_gradient counts one exact-gradient call
+                rollouts = bg.rollouts + b * (self.grad_calls - 1)
+                tangents = bg.tangents * self.grad_calls
             else:
                 br = bisect_istar(
                     self.margin_batch, theta, pushes, lo, hi, rounds, check, cfg.istar.points
@@ -395,7 +418,7 @@ class Tuner:
         if with_grad:
             g = jax.tree.map(np.asarray, self.margin_grad(theta, pushes))
             m, dm = g.margin, g.dtheta
-            rollouts, tangents = b, b * (k + 1)
+            rollouts, tangents = b * self.grad_calls, b * (k + 1) * self.grad_calls
         else:
             m, _ = self.margin_batch(theta, pushes)
             m, dm = np.asarray(m), None
