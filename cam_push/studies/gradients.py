@@ -251,6 +251,11 @@ class GradSmoothing:
         if not (math.isfinite(self.rel_sigma) and self.rel_sigma > 0):
             raise ValueError(f"GradSmoothing.rel_sigma: must be > 0, got {self.rel_sigma}")
 
+    @property
+    def calls(self) -> int:
+        """Calls of the exact gradient's compiled program per gradient: 2 pairs + 1 (1: exact)."""
+        return 2 * self.pairs + 1
+
     def jitter(self, k: int) -> np.ndarray:
         """``(1 + 2 pairs, k)``: row 0 zeros (theta itself), then eps_1 .. eps_P ~ N(0, I) from
         ``seed`` and their negatives (the antithetic pairs), in units of sigma."""
@@ -503,10 +508,13 @@ def boundary_gradient(
     rounds: int,
     check_ends: bool = True,
     points: int = 1,
+    grad_calls: int = 1,
 ) -> BoundaryGrad:
     """I* per push by ``bisect_istar`` and dI*/dtheta by (IFT) at the bisected I*.
 
-    ``margin_grad`` must be ``make_margin_grad(..., wrt_impulse=True)``. Where dm/dI is not
+    ``margin_grad`` must be ``make_margin_grad(..., wrt_impulse=True)``; ``grad_calls``: the
+    calls of the exact gradient one of its calls makes (``GradSmoothing.calls``), for the
+    rollout and tangent counts. Where dm/dI is not
     negative (no regular crossing) or the case is out of range, the gradient is 0. Gradient-safe:
     the division uses a clamped denominator (``dm/dI <= -1e-6``).
     """
@@ -527,8 +535,8 @@ def boundary_gradient(
         dm_dI=dm_di,
         margin=np.asarray(g.margin),
         status=br.status,
-        rollouts=br.rollouts + b,
-        tangents=b * (k + 1),
+        rollouts=br.rollouts + b * grad_calls,
+        tangents=b * (k + 1) * grad_calls,
     )
 
 
@@ -558,6 +566,13 @@ class Names(Spec):
 # `cam-push grad`
 
 
+# The randomized-smoothing keys of grad and tune configs (``GradSmoothing``'s pairs, rel_sigma).
+SMOOTHING_PAIRS = Integer(lo=0, hi=64)
+SMOOTHING_PAIRS_DOC = "randomized smoothing (GradSmoothing): antithetic pairs; 0: exact"
+SMOOTHING_SIGMA = Number(lo=0.0, hi=0.5, lo_open=True)
+SMOOTHING_SIGMA_DOC = "smoothing: sigma / max(|theta|, 0.1)"
+
+
 @dataclasses.dataclass(frozen=True)
 class GradOptions:
     """The ``grad:`` section of a grad config (everything else is the simulate schema)."""
@@ -565,12 +580,8 @@ class GradOptions:
     params: tuple[str, ...] = option(NAMES, Names(), "names to differentiate")
     cam_smoothing: float = option(0.0, Number(lo=0.0), "N m, temperature of the CAM phase logic")
     contact_tangents: str = option("implicit", Choice(CONTACT_TANGENTS), CONTACT_TANGENTS_DOC)
-    smoothing_pairs: int = option(
-        0, Integer(lo=0, hi=64), "randomized smoothing (GradSmoothing): antithetic pairs; 0: exact"
-    )
-    smoothing_rel_sigma: float = option(
-        0.02, Number(lo=0.0, hi=0.5, lo_open=True), "smoothing: sigma / max(|theta|, 0.1)"
-    )
+    smoothing_pairs: int = option(0, SMOOTHING_PAIRS, SMOOTHING_PAIRS_DOC)
+    smoothing_rel_sigma: float = option(0.02, SMOOTHING_SIGMA, SMOOTHING_SIGMA_DOC)
     fd_rel_step: float = option(
         0.01, Number(lo=0.0, hi=0.1, lo_open=True), "central-difference step / max(|theta|, 0.1)"
     )
@@ -615,11 +626,7 @@ def gradient_report(cfg: GradConfig, fd: bool, log=print) -> dict:
     pushes = jax.tree.map(lambda x: jnp.reshape(x, (1,)), params.push)
     names = cfg.grad.params
     opts = cfg.grad
-    smoothing = (
-        GradSmoothing(opts.smoothing_pairs, opts.smoothing_rel_sigma, seed=cfg.sim.seed)
-        if opts.smoothing_pairs
-        else None
-    )
+    smoothing = GradSmoothing(opts.smoothing_pairs, opts.smoothing_rel_sigma, seed=cfg.sim.seed)
     t0 = time.perf_counter()
     g = jax.tree.map(
         np.asarray,
@@ -628,7 +635,7 @@ def gradient_report(cfg: GradConfig, fd: bool, log=print) -> dict:
     t_ad = time.perf_counter() - t0
     kind = (
         f"randomized smoothing over {2 * smoothing.pairs} designs"
-        if smoothing
+        if smoothing.pairs
         else "the exact forward-mode gradient"
     )
     log(f"margin {float(g.margin[0]):.6f}, {kind} of {len(names)} in {t_ad:.1f} s")
@@ -642,9 +649,7 @@ def gradient_report(cfg: GradConfig, fd: bool, log=print) -> dict:
     meta = {
         "cam_smoothing_Nm": cfg.grad.cam_smoothing,
         "contact_tangents": cfg.grad.contact_tangents,
-        "smoothing": None
-        if smoothing is None
-        else {"pairs": smoothing.pairs, "rel_sigma": smoothing.rel_sigma, "seed": smoothing.seed},
+        "smoothing": dataclasses.asdict(smoothing) if smoothing.pairs else None,
         "theta": dict(zip(NAMES, map(float, np.asarray(theta)), strict=True)),
         "ad_seconds": t_ad,
         "device": device_label(),

@@ -66,6 +66,10 @@ from cam_push.studies.gradients import (
     CONTACT_TANGENTS_DOC,
     N_THETA,
     NAMES,
+    SMOOTHING_PAIRS,
+    SMOOTHING_PAIRS_DOC,
+    SMOOTHING_SIGMA,
+    SMOOTHING_SIGMA_DOC,
     GradSmoothing,
     Names,
     bisect_istar,
@@ -245,12 +249,8 @@ class TuneConfig:
     tangent_cost: float = option(1.5, Number(lo=0.0), "cost of one tangent in rollouts")
     cam_smoothing: float = option(0.0, Number(lo=0.0), "N m, temperature of the CAM phase logic")
     contact_tangents: str = option("implicit", Choice(CONTACT_TANGENTS), CONTACT_TANGENTS_DOC)
-    smoothing_pairs: int = option(
-        0, Integer(lo=0, hi=64), "randomized smoothing (GradSmoothing): antithetic pairs; 0: exact"
-    )
-    smoothing_rel_sigma: float = option(
-        0.02, Number(lo=0.0, hi=0.5, lo_open=True), "smoothing: sigma / max(|theta|, 0.1)"
-    )
+    smoothing_pairs: int = option(0, SMOOTHING_PAIRS, SMOOTHING_PAIRS_DOC)
+    smoothing_rel_sigma: float = option(0.02, SMOOTHING_SIGMA, SMOOTHING_SIGMA_DOC)
     margin: str = option("reserve", Choice(cfgmod.MARGINS), cfgmod.MARGIN_DOC)
     pushes: TunePushes = dataclasses.field(
         default_factory=TunePushes, metadata=section(TunePushes, "the push distribution")
@@ -339,14 +339,9 @@ class Tuner:
         # objective shares one compiled program (and the tests' persistent-cache entries).
         # smoothing_pairs > 0: GradSmoothing's mean of the exact gradients at 2 pairs jittered
         # designs (drawn from the config's seed), one exact call each and one at theta.
-        smoothing = (
-            GradSmoothing(cfg.smoothing_pairs, cfg.smoothing_rel_sigma, seed=cfg.seed)
-            if cfg.smoothing_pairs
-            else None
-        )
-        self.grad_calls = 2 * cfg.smoothing_pairs + 1  # exact-gradient calls per gradient
+        self.smoothing = GradSmoothing(cfg.smoothing_pairs, cfg.smoothing_rel_sigma, seed=cfg.seed)
         self.margin_grad = make_margin_grad(
-            self.sim, self.base, self.names, wrt_impulse=True, smoothing=smoothing
+            self.sim, self.base, self.names, wrt_impulse=True, smoothing=self.smoothing
         )
         self.last_istar: np.ndarray | None = None
 
@@ -392,12 +387,18 @@ class Tuner:
             if with_grad:
                 pts = cfg.istar.points
                 bg = boundary_gradient(
-                    self.margin_batch, self.margin_grad, theta, pushes, lo, hi, rounds, check, pts
+                    self.margin_batch,
+                    self.margin_grad,
+                    theta,
+                    pushes,
+                    lo,
+                    hi,
+                    rounds,
+                    check,
+                    pts,
+                    grad_calls=self.smoothing.calls,
                 )
-                istar, status = bg.istar, bg.status
-                # boundary_gradient counts one exact-gradient call
-                rollouts = bg.rollouts + b * (self.grad_calls - 1)
-                tangents = bg.tangents * self.grad_calls
+                istar, status, rollouts, tangents = bg.istar, bg.status, bg.rollouts, bg.tangents
             else:
                 br = bisect_istar(
                     self.margin_batch, theta, pushes, lo, hi, rounds, check, cfg.istar.points
@@ -418,7 +419,8 @@ class Tuner:
         if with_grad:
             g = jax.tree.map(np.asarray, self.margin_grad(theta, pushes))
             m, dm = g.margin, g.dtheta
-            rollouts, tangents = b * self.grad_calls, b * (k + 1) * self.grad_calls
+            calls = self.smoothing.calls
+            rollouts, tangents = b * calls, b * (k + 1) * calls
         else:
             m, _ = self.margin_batch(theta, pushes)
             m, dm = np.asarray(m), None
