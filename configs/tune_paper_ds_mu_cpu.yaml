@@ -1,7 +1,7 @@
 # CAM_PUSH_PRECISION=float32 cam-push tune configs/tune_paper_ds_mu_cpu.yaml --out runs/tune_mu_cpu   (then sweeps/curate_tuning.py, docs/tuning.md)
 # A CPU-sized version of paper_ds_mu (configs/README.md; its GPU run), for when no GPU is
 # at hand: same support, horizon, push timing, objective, optimizer and start, with fewer
-# pushes and parameters, and a larger step, sized for 2 CPU cores (under an hour).
+# pushes and parameters, and a larger step, sized for 2 CPU cores (about 11 min in float32).
 # - params: alpha_y and beta_y, the hip strategy's sagittal parameters, which move most in the
 #   GPU runs of configs/tune_paper_ds.yaml, and mu (the friction coefficient the wrench QP
 #   assumes), which acts on every direction, the side pushes' sliding soles included
