@@ -194,22 +194,20 @@ def gradients(out: Path, margin: str, steps, pairs, sigmas, logic=()) -> dict:
     d, i, t = _twelve_pushes()
     pp = pushes(d, i, t)
     grads, seconds = {}, {}
-    variants = [("exact", None)] + [
-        (f"smooth_p{p}_s{s:g}", gradients.GradSmoothing(pairs=p, rel_sigma=s))
+    # (label, simulator, its base params, smoothing): the exact gradient, randomized smoothing,
+    # and the exact derivative of the rollout with the smoothed phase logic (cam_smoothing = k)
+    variants = [("exact", sim, base, None)]
+    variants += [
+        (f"smooth_p{p}_s{s:g}", sim, base, gradients.GradSmoothing(pairs=p, rel_sigma=s))
         for p in pairs
         for s in sigmas
     ]
-    for label, sm in variants:
+    variants += [(f"logic_k{k:g}", *_setup(margin, cam_smoothing=k)[:2], None) for k in logic]
+    for label, sim_v, base_v, sm in variants:
         t0 = time.perf_counter()
-        fn = gradients.make_margin_grad(sim, base, NAMES, wrt_impulse=True, smoothing=sm)
+        fn = gradients.make_margin_grad(sim_v, base_v, NAMES, wrt_impulse=True, smoothing=sm)
         grads[label] = jax.tree.map(np.asarray, fn(theta, pp))
         seconds[label] = time.perf_counter() - t0
-    for k in logic:  # the exact derivative of the rollout with the smoothed phase logic
-        sim_k, base_k, _, _ = _setup(margin, cam_smoothing=k)
-        t0 = time.perf_counter()
-        fn = gradients.make_margin_grad(sim_k, base_k, NAMES, wrt_impulse=True)
-        grads[f"logic_k{k:g}"] = jax.tree.map(np.asarray, fn(theta, pp))
-        seconds[f"logic_k{k:g}"] = time.perf_counter() - t0
     mb = gradients.make_margin_batch(sim, base)
     effect = _effects(sim, base, theta, pp, 0.01)
     fds = {}
